@@ -1,0 +1,1 @@
+//! The thesis' baselines. OWNER: baselines helper.

@@ -1,0 +1,1 @@
+//! Accuracy metrics as the thesis reports them. OWNER: baselines helper.
