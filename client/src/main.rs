@@ -1,0 +1,4 @@
+fn main() {
+    eprintln!("sdpgd: not wired yet");
+    std::process::exit(2);
+}

@@ -1,0 +1,1 @@
+//! gRPC definitions of the sdpgd service (generated from `sdpgd.proto`).

@@ -1,0 +1,1 @@
+//! Import of recordings (ROS1 bags, MCAP) into runs. OWNER: import engineer.

@@ -1,0 +1,1 @@
+//! Estimation problems built from runs (thesis variations). OWNER: runs engineer.
