@@ -44,12 +44,14 @@ pub mod gd;
 pub mod metrics;
 pub mod noise_scale;
 pub mod posterior;
+pub mod preprocess;
 pub mod problem;
 pub mod result;
 pub mod sdp;
 pub mod settings;
 pub mod smoother;
 pub mod solve;
+pub mod sysid;
 pub mod validate;
 
 pub use control::{CancelToken, Control, ProgressEvent, Stage};
