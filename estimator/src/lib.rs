@@ -32,6 +32,8 @@
 //! - [`noise_scale`]: automatic choice of the noise scales.
 //! - [`solve`]: the pipeline over rows ([`solve()`]).
 //! - [`baselines`]: the thesis' sonar-SLAM baseline; [`metrics`]: RMSE and R².
+//! - [`scenario`]: reproducible thesis-like problems (benchmarks, examples).
+//! - [`grid`]: Gaussian-weighted seabed gridding with per-cell uncertainty.
 //! - [`control`]: progress events, cancellation, deadlines; [`settings`], [`result`], [`error`].
 #![allow(non_snake_case)]
 
@@ -41,17 +43,20 @@ pub mod cost;
 pub mod error;
 pub mod format;
 pub mod gd;
+pub mod grid;
 pub mod metrics;
 pub mod noise_scale;
 pub mod posterior;
 pub mod preprocess;
 pub mod problem;
 pub mod result;
+pub mod scenario;
 pub mod sdp;
 pub mod settings;
 pub mod smoother;
 pub mod solve;
 pub mod sysid;
+pub mod testing;
 pub mod validate;
 
 pub use control::{CancelToken, Control, ProgressEvent, Stage};
