@@ -1,0 +1,111 @@
+//! Memory model of the SDP solve, used to refuse a problem before building it.
+//!
+//! Clarabel's memory is dominated by the dense blocks of the PSD cones after chordal
+//! decomposition: each cone of dimension n keeps a dense scaling matrix of size
+//! (n(n+1)/2)², which also enters the KKT matrix and its factor. For this SDP the big cones are
+//! the second LMI (N + 1) and the clique of the first LMI that holds S (N plus the states coupled
+//! to it by the elimination: nothing for the independent model, about two steps of states for the
+//! block-tridiagonal propagated model, everything for a dense Σ_x). The rest is linear in the
+//! number of constraint rows and nonzeros.
+//!
+//! The coefficients were fitted to peak-RSS measurements of `examples/sdp_memory.rs` (VmHWM
+//! minus the value before the solve) on the depth-like problem; see that example for the
+//! procedure.
+
+use crate::problem::{Prior, Problem, StateCovariance};
+
+use super::assemble::tri;
+
+/// Bytes per entry of the dense cone blocks, (n(n+1)/2)² summed over the big cones.
+const BYTES_PER_DENSE_ENTRY: f64 = 60.0;
+/// Bytes per constraint row and per structural nonzero of the constraint matrix.
+const BYTES_PER_ROW_OR_NONZERO: f64 = 200.0;
+/// Constant part of one solve (solver structures, workspaces).
+const BYTES_PER_SOLVE: f64 = 2.0e6;
+
+/// The estimated memory of an SDP stage.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MemoryEstimate {
+    /// Estimated peak bytes of the whole stage (concurrent batches included).
+    pub bytes: u64,
+    /// Estimated bytes of the largest single SDP.
+    pub per_sdp_bytes: u64,
+    /// How many SDPs are assumed to be in memory at once.
+    pub concurrent: usize,
+}
+
+/// Estimated bytes of one SDP over `steps` steps with `n_obs` observed scalar measurements.
+fn one_sdp(problem: &Problem, steps: usize, n_obs: usize) -> f64 {
+    let n_x = problem.n_x();
+    let n_theta = problem.n_theta();
+    let coupled = match &problem.state_covariance {
+        StateCovariance::Independent { .. } => 0,
+        StateCovariance::Propagated { .. } => 2 * n_x,
+        StateCovariance::Dense(_) => steps * n_x,
+    };
+    let dense = if n_obs > 0 {
+        let a = tri(n_obs + 1) as f64;
+        let b = tri((n_obs + coupled).min(n_obs + steps * n_x)) as f64;
+        a * a + b * b
+    } else {
+        0.0
+    };
+    let d1 = if n_obs > 0 { n_obs + steps * n_x } else { 0 };
+    let prior_nnz = match &problem.prior {
+        Prior::RandomWalk { .. } => steps * n_theta * (n_theta + 1),
+        Prior::Dense { .. } => tri(steps * n_theta),
+    };
+    let state_nnz = match &problem.state_covariance {
+        StateCovariance::Independent { .. } => steps * tri(n_x),
+        StateCovariance::Propagated { .. } => steps * (tri(n_x) + n_x * n_x),
+        StateCovariance::Dense(_) => tri(steps * n_x),
+    };
+    let rows_nnz = tri(d1) + tri(n_obs + 1) + 2 * tri(n_obs) + 2 * n_obs * n_x + prior_nnz + state_nnz;
+    BYTES_PER_SOLVE + BYTES_PER_DENSE_ENTRY * dense + BYTES_PER_ROW_OR_NONZERO * rows_nnz as f64
+}
+
+fn concurrency(batches: usize, parallel: bool) -> usize {
+    if parallel { batches.min(rayon::current_num_threads()).max(1) } else { 1 }
+}
+
+/// Estimated memory of the SDP stage: the full horizon (`batch_size = None`) or batches of
+/// `batch_size` steps (`parallel`: as many batches at once as rayon has threads).
+pub fn estimate_memory_bytes(problem: &Problem, batch_size: Option<usize>, parallel: bool) -> MemoryEstimate {
+    let n_t = problem.n_t();
+    let b = batch_size.unwrap_or(n_t).clamp(1, n_t.max(1));
+    let mut worst = 0.0f64;
+    let mut k0 = 0;
+    let mut batches = 0;
+    while k0 < n_t {
+        let len = b.min(n_t - k0);
+        let mut n_obs = 0;
+        for k in k0..k0 + len {
+            for i in 0..problem.n_y() {
+                n_obs += problem.observed(k, i) as usize;
+            }
+        }
+        worst = worst.max(one_sdp(problem, len, n_obs));
+        batches += 1;
+        k0 += len;
+    }
+    let concurrent = if batch_size.is_some() { concurrency(batches, parallel) } else { 1 };
+    MemoryEstimate {
+        bytes: (worst * concurrent as f64).ceil() as u64,
+        per_sdp_bytes: worst.ceil() as u64,
+        concurrent,
+    }
+}
+
+/// The largest batch size whose batched SDP fits in `budget_bytes` (assuming every sample
+/// observed, so the answer is safe with missing data); 0 when not even one step fits.
+pub fn largest_fitting_batch(problem: &Problem, budget_bytes: u64, parallel: bool) -> usize {
+    let n_t = problem.n_t();
+    let n_y = problem.n_y();
+    let fits = |b: usize| {
+        let batches = n_t.div_ceil(b);
+        let conc = concurrency(batches, parallel) as f64;
+        one_sdp(problem, b, b * n_y) * conc <= budget_bytes as f64
+    };
+    // not monotone in b (fewer, larger batches run fewer at once): scan from the largest
+    (1..=n_t).rev().find(|&b| fits(b)).unwrap_or(0)
+}
