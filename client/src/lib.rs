@@ -1,0 +1,7 @@
+//! # sdpgd-client
+//!
+//! The simulator client of the sdpgd service: it simulates AUV/ROV runs with known ground truth
+//! ([`sim`]), sends them to a server over REST or gRPC, and measures what comes back.
+#![allow(non_snake_case)]
+
+pub mod sim;
