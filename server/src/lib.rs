@@ -1,10 +1,161 @@
 //! # sdpgd-server
 //!
-//! The networked product around the estimator.
+//! The networked product around the estimator: REST (axum) and gRPC (tonic) over one
+//! transport-free core ([`ops`]), a durable job queue ([`store`], SQLite by default) and a
+//! worker pool ([`worker`]) that runs `estimator::solve` off the async runtime.
 //!
 //! ## Layout
 //!
+//! - [`config`]: settings from file, environment and flags (documented defaults there);
+//! - [`ops`]: the core operations; [`error`]: the one error type and its HTTP / gRPC mapping;
+//! - [`exec`]: execute requests (validation) and job execution (methods, result documents);
+//! - [`store`]: the [`store::JobStore`] trait and its SQLite implementation;
+//! - [`worker`]: the worker pool; [`events`]: live fan-out of job events;
+//! - [`rest`], [`grpc`]: the transports; [`telemetry`]: metrics and logs;
 //! - [`runs`]: vehicle runs (the recorded streams a user brings), their import from ROS bags, and
 //!   the estimation problems built from them.
+//!
+//! ## Durability
+//!
+//! A job is committed (with its idempotency key) before the submit reply. Workers claim jobs
+//! with a lease and heartbeat; at start-up, jobs left `running` by a dead process are re-queued
+//! (the embedded SQLite store belongs to one process) or, past `max_attempts`, failed with the
+//! reason. A result is stored in the same transaction that marks the job successful, and only by
+//! the lease owner, so it is stored exactly once.
 
+pub mod config;
+pub mod error;
+pub mod events;
+pub mod exec;
+pub mod grpc;
+pub mod model;
+pub mod ops;
+pub mod rest;
 pub mod runs;
+pub mod store;
+pub mod telemetry;
+pub mod worker;
+
+use std::future::Future;
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+use tokio::net::TcpListener;
+use tokio::sync::watch;
+
+pub use config::Config;
+
+/// Open the store the configuration selects.
+pub async fn open_store(config: &Config) -> anyhow::Result<Arc<dyn store::JobStore>> {
+    Ok(match config.store_choice()? {
+        config::StoreChoice::EmbeddedSqlite(dir) => Arc::new(store::sqlite::SqliteStore::open_dir(&dir).await?),
+        config::StoreChoice::SqliteUrl(url) => Arc::new(store::sqlite::SqliteStore::open_url(&url).await?),
+    })
+}
+
+/// Run the service on the given listeners until `shutdown` completes; then stop accepting,
+/// let running jobs finish for up to `shutdown_grace_s`, re-queue the rest, and return.
+pub async fn serve(
+    config: Config,
+    http: TcpListener,
+    grpc: TcpListener,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    config.validate()?;
+    telemetry::init_metrics();
+    let store = open_store(&config).await?;
+    let recovery = store.recover(config.max_attempts, true).await?;
+    if !recovery.requeued.is_empty() || !recovery.failed.is_empty() {
+        tracing::info!(requeued = recovery.requeued.len(), failed = recovery.failed.len(), "recovered interrupted jobs");
+    }
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let ctx = Arc::new(ops::Ctx {
+        config: config.clone(),
+        store,
+        hub: events::EventHub::default(),
+        queued: tokio::sync::Notify::new(),
+        running: Default::default(),
+        instance_id: uuid::Uuid::new_v4().simple().to_string()[..12].to_string(),
+        shutting_down: Default::default(),
+        shutdown: stop_rx.clone(),
+    });
+    let workers = worker::spawn_workers(ctx.clone(), stop_rx.clone());
+
+    // Maintenance: expired leases (other processes sharing a store) and retention.
+    let maint = {
+        let ctx = ctx.clone();
+        let mut stop = stop_rx.clone();
+        tokio::spawn(async move {
+            loop {
+                tokio::select! {
+                    _ = tokio::time::sleep(Duration::from_secs_f64(ctx.config.lease_s.max(1.0))) => {}
+                    _ = stop.changed() => return,
+                }
+                if let Ok(r) = ctx.store.recover(ctx.config.max_attempts, false).await {
+                    if !r.requeued.is_empty() {
+                        ctx.queued.notify_waiters();
+                    }
+                }
+                let before = model::now_ms() - (ctx.config.retention_s as i64).saturating_mul(1000);
+                let _ = ctx.store.purge_finished(before).await;
+            }
+        })
+    };
+
+    let (http_stop_tx, http_stop_rx) = watch::channel(false);
+    let app = rest::router(ctx.clone());
+    let mut hs = http_stop_rx.clone();
+    let http_task = tokio::spawn(async move {
+        axum::serve(http, app)
+            .with_graceful_shutdown(async move {
+                let _ = hs.wait_for(|v| *v).await;
+            })
+            .await
+    });
+
+    let (health_reporter, health_service) = tonic_health::server::health_reporter();
+    health_reporter.set_serving::<sdpgd_proto::v1::sdpgd_server::SdpgdServer<grpc::GrpcService>>().await;
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(sdpgd_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()?;
+    let svc = sdpgd_proto::v1::sdpgd_server::SdpgdServer::new(grpc::GrpcService::new(ctx.clone()))
+        .max_decoding_message_size(config.max_body_bytes)
+        .max_encoding_message_size(usize::MAX);
+    let svc = tonic::service::interceptor::InterceptedService::new(svc, grpc::auth_interceptor(config.auth_token.clone()));
+    let mut gs = http_stop_rx.clone();
+    let grpc_task = tokio::spawn(async move {
+        tonic::transport::Server::builder()
+            .add_service(health_service)
+            .add_service(reflection)
+            .add_service(svc)
+            .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(grpc), async move {
+                let _ = gs.wait_for(|v| *v).await;
+            })
+            .await
+    });
+
+    tracing::info!(workers = config.workers, "sdpgd-server ready");
+    shutdown.await;
+    tracing::info!("shutting down: no new requests, running jobs get {} s", config.shutdown_grace_s);
+    ctx.shutting_down.store(true, Ordering::SeqCst);
+    let _ = stop_tx.send(true);
+    let _ = http_stop_tx.send(true);
+    health_reporter.set_not_serving::<sdpgd_proto::v1::sdpgd_server::SdpgdServer<grpc::GrpcService>>().await;
+
+    // Let running jobs finish for the grace period, then cancel them (they are re-queued).
+    let grace = Duration::from_secs_f64(config.shutdown_grace_s);
+    let all = futures::future::join_all(workers);
+    tokio::pin!(all);
+    if tokio::time::timeout(grace, &mut all).await.is_err() {
+        for t in ctx.running.lock().unwrap_or_else(|e| e.into_inner()).values() {
+            t.cancel();
+        }
+        let _ = all.await;
+    }
+    maint.abort();
+    let _ = tokio::time::timeout(Duration::from_secs(5), http_task).await;
+    let _ = tokio::time::timeout(Duration::from_secs(5), grpc_task).await;
+    Ok(())
+}

@@ -1,0 +1,618 @@
+//! Job requests (decoding and validation of the execute body) and job execution (building the
+//! problem, running the method, making the result document). Transport-free and synchronous:
+//! the worker runs [`execute`] on the blocking pool.
+
+use std::time::Instant;
+
+use estimator::format::{mat_to_json, parse_problem};
+use estimator::problem::{MeasurementNoise, PerStep, Prior, Problem, SdpScaling, StateCovariance};
+use estimator::{CancelToken, Control, Estimate, EstimatorError, ProgressEvent, SolveSettings};
+use faer::Mat;
+use serde::{Deserialize, Serialize};
+use serde_json::{Value, json};
+
+use crate::error::{ApiError, decode_json, join_path};
+use crate::model::{JobErrorInfo, PROCESSES};
+use crate::runs::Run;
+use crate::runs::problem::{BuiltProblem, ProblemSpec, build_problem};
+
+/// Horizon handling of an execute request.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(tag = "mode", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Horizon {
+    /// Solve only the first `max_steps` steps.
+    Truncate { max_steps: usize },
+    /// Solve consecutive windows of `window` steps, each its own problem (the window's prior and
+    /// state covariance are the marginals at its first step); results per window.
+    Windows { window: usize },
+}
+
+/// A seabed grid request.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct GridRequest {
+    /// Cell size, m.
+    pub cell_size: f64,
+    /// `[xmin, xmax, ymin, ymax]`, m.
+    pub extent: [f64; 4],
+}
+
+/// What the job reads.
+#[derive(Clone, Debug, PartialEq)]
+pub enum JobInputs {
+    /// An inline problem file (`estimator::format`, structured or reference form).
+    Inline { problem: Value },
+    /// A run (and, for sonar-slam, a map run) with the problem builder's options.
+    Run { run: String, map_run: Option<String>, spec: ProblemSpec },
+}
+
+/// A decoded, validated execute request.
+#[derive(Clone, Debug)]
+pub struct ExecuteRequest {
+    pub process_id: String,
+    pub inputs: JobInputs,
+    pub settings: SolveSettings,
+    pub compare: Vec<String>,
+    pub horizon: Option<Horizon>,
+    pub grid: Option<GridRequest>,
+}
+
+impl ExecuteRequest {
+    /// Run ids the request reads.
+    pub fn run_ids(&self) -> Vec<String> {
+        match &self.inputs {
+            JobInputs::Inline { .. } => vec![],
+            JobInputs::Run { run, map_run, .. } => {
+                let mut v = vec![run.clone()];
+                if let Some(m) = map_run {
+                    if m != run {
+                        v.push(m.clone());
+                    }
+                }
+                v
+            }
+        }
+    }
+}
+
+fn expect_object<'a>(v: &'a Value, field: &str) -> Result<&'a serde_json::Map<String, Value>, ApiError> {
+    v.as_object().ok_or_else(|| ApiError::invalid(field, format!("must be a JSON object, found {}", kind_of(v))))
+}
+
+fn kind_of(v: &Value) -> &'static str {
+    match v {
+        Value::Null => "null",
+        Value::Bool(_) => "a boolean",
+        Value::Number(_) => "a number",
+        Value::String(_) => "a string",
+        Value::Array(_) => "an array",
+        Value::Object(_) => "an object",
+    }
+}
+
+fn check_keys(map: &serde_json::Map<String, Value>, allowed: &[&str], prefix: &str) -> Result<(), ApiError> {
+    for k in map.keys() {
+        if !allowed.contains(&k.as_str()) {
+            return Err(ApiError::invalid(join_path(prefix, k), format!("unknown field; expected one of {}", allowed.join(", "))));
+        }
+    }
+    Ok(())
+}
+
+/// Check a process id.
+pub fn check_process(process_id: &str) -> Result<(), ApiError> {
+    if PROCESSES.contains(&process_id) {
+        Ok(())
+    } else {
+        Err(ApiError::NotFound { what: "process", id: process_id.to_string() })
+    }
+}
+
+/// Decode and validate an execute request body (everything except the inline problem's
+/// contents, which [`check_inline_problem`] parses, and the existence of runs).
+pub fn decode_execute(process_id: &str, body: &Value) -> Result<ExecuteRequest, ApiError> {
+    check_process(process_id)?;
+    let map = expect_object(body, "")
+        .map_err(|_| ApiError::invalid("", format!("the execute request must be a JSON object, found {}", kind_of(body))))?;
+    check_keys(map, &["inputs", "settings", "compare", "horizon", "grid"], "")?;
+    let inputs_v = map.get("inputs").ok_or_else(|| ApiError::invalid("inputs", "required"))?;
+    let inputs_m = expect_object(inputs_v, "inputs")?;
+    let inputs = if inputs_m.contains_key("run") {
+        check_keys(inputs_m, &["run", "map_run", "problem"], "inputs")?;
+        let run = id_string(&inputs_m["run"], "inputs.run")?;
+        let map_run = match inputs_m.get("map_run") {
+            None | Some(Value::Null) => None,
+            Some(v) => Some(id_string(v, "inputs.map_run")?),
+        };
+        let spec: ProblemSpec = match inputs_m.get("problem") {
+            None | Some(Value::Null) => ProblemSpec::default(),
+            Some(v) => {
+                expect_object(v, "inputs.problem")?;
+                decode_json(v.clone(), "inputs.problem")?
+            }
+        };
+        if !(spec.rate_hz.is_finite() && spec.rate_hz > 0.0) {
+            return Err(ApiError::invalid("inputs.problem.rate_hz", "must be a positive finite rate in Hz"));
+        }
+        JobInputs::Run { run, map_run, spec }
+    } else {
+        check_keys(inputs_m, &["problem"], "inputs")?;
+        let problem = inputs_m
+            .get("problem")
+            .ok_or_else(|| ApiError::invalid("inputs", "needs `problem` (an inline problem) or `run` (a run id)"))?;
+        expect_object(problem, "inputs.problem")?;
+        JobInputs::Inline { problem: problem.clone() }
+    };
+    let settings: SolveSettings = match map.get("settings") {
+        None | Some(Value::Null) => SolveSettings::default(),
+        Some(v) => {
+            expect_object(v, "settings")?;
+            decode_json(v.clone(), "settings")?
+        }
+    };
+    settings.validate().map_err(|e| ApiError::invalid(join_path("settings", &e.field), e.reason))?;
+    let compare: Vec<String> = match map.get("compare") {
+        None | Some(Value::Null) => vec![],
+        Some(v) => decode_json(v.clone(), "compare")?,
+    };
+    for (i, c) in compare.iter().enumerate() {
+        if !PROCESSES.contains(&c.as_str()) {
+            return Err(ApiError::invalid(format!("compare[{i}]"), format!("unknown process `{c}`; expected one of {}", PROCESSES.join(", "))));
+        }
+        if c == process_id || compare[..i].contains(c) {
+            return Err(ApiError::invalid(format!("compare[{i}]"), format!("`{c}` is already computed by this job")));
+        }
+    }
+    let horizon: Option<Horizon> = match map.get("horizon") {
+        None | Some(Value::Null) => None,
+        Some(v) => Some(decode_json(v.clone(), "horizon")?),
+    };
+    match &horizon {
+        Some(Horizon::Truncate { max_steps: 0 }) => return Err(ApiError::invalid("horizon.max_steps", "must be at least 1")),
+        Some(Horizon::Windows { window: 0 }) => return Err(ApiError::invalid("horizon.window", "must be at least 1")),
+        _ => {}
+    }
+    let grid: Option<GridRequest> = match map.get("grid") {
+        None | Some(Value::Null) => None,
+        Some(v) => Some(decode_json(v.clone(), "grid")?),
+    };
+    if let Some(g) = &grid {
+        if !(g.cell_size.is_finite() && g.cell_size > 0.0) {
+            return Err(ApiError::invalid("grid.cell_size", "must be a positive finite size in m"));
+        }
+        let [x0, x1, y0, y1] = g.extent;
+        if !(x0 < x1 && y0 < y1) {
+            return Err(ApiError::invalid("grid.extent", "must be [xmin, xmax, ymin, ymax] with xmin < xmax and ymin < ymax"));
+        }
+        return Err(ApiError::unprocessable("grid", "the seabed grid is not available yet in this build"));
+    }
+    let needs_runs = process_id == "sonar-slam" || compare.iter().any(|c| c == "sonar-slam");
+    if needs_runs {
+        match &inputs {
+            JobInputs::Inline { .. } => {
+                return Err(ApiError::unprocessable(
+                    "inputs.run",
+                    "sonar-slam needs runs: give `inputs.run` (the test run) and `inputs.map_run` (the run that made the map)",
+                ));
+            }
+            JobInputs::Run { map_run: None, .. } => {
+                return Err(ApiError::invalid("inputs.map_run", "sonar-slam needs the id of the run that makes the map"));
+            }
+            _ => {}
+        }
+    }
+    Ok(ExecuteRequest { process_id: process_id.to_string(), inputs, settings, compare, horizon, grid })
+}
+
+fn id_string(v: &Value, field: &str) -> Result<String, ApiError> {
+    match v.as_str() {
+        Some(s) if !s.is_empty() && s.len() <= 64 && s.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') => Ok(s.to_string()),
+        Some(_) => Err(ApiError::invalid(field, "must be a run id (letters, digits, `-`, `_`; at most 64)")),
+        None => Err(ApiError::invalid(field, format!("must be a string (a run id), found {}", kind_of(v)))),
+    }
+}
+
+/// Parse an inline problem (so bad problems are refused at submission with their JSON path).
+/// May take a while for big problems: call it off the async runtime.
+pub fn check_inline_problem(problem: &Value) -> Result<(), ApiError> {
+    guarded(|| parse_problem(problem))
+        .map_err(|m| ApiError::Internal(format!("problem parser failed: {m}")))?
+        .map_err(|e| ApiError::invalid(join_path("inputs.problem", e.path.trim_start_matches('$').trim_start_matches('.')), e.reason))?;
+    Ok(())
+}
+
+/// Run `f`, turning a panic into an error message (a bug must fail the job, not the worker).
+pub fn guarded<T>(f: impl FnOnce() -> T) -> Result<T, String> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)).map_err(|p| {
+        p.downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| p.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "panic".into())
+    })
+}
+
+/// Canonical JSON text (object keys sorted at every level), for the idempotency hash.
+pub fn canonical_json(v: &Value) -> String {
+    fn canon(v: &Value) -> Value {
+        match v {
+            Value::Object(m) => {
+                let mut keys: Vec<&String> = m.keys().collect();
+                keys.sort();
+                let mut out = serde_json::Map::new();
+                for k in keys {
+                    out.insert(k.clone(), canon(&m[k]));
+                }
+                Value::Object(out)
+            }
+            Value::Array(a) => Value::Array(a.iter().map(canon).collect()),
+            other => other.clone(),
+        }
+    }
+    // serde_json's default map is ordered by key; `canon` makes that explicit either way.
+    let c = canon(v);
+    let mut out = String::new();
+    write_sorted(&c, &mut out);
+    out
+}
+
+fn write_sorted(v: &Value, out: &mut String) {
+    match v {
+        Value::Object(m) => {
+            let mut keys: Vec<&String> = m.keys().collect();
+            keys.sort();
+            out.push('{');
+            for (i, k) in keys.iter().enumerate() {
+                if i > 0 {
+                    out.push(',');
+                }
+                out.push_str(&Value::String((*k).clone()).to_string());
+                out.push(':');
+                write_sorted(&m[*k], out);
+            }
+            out.push('}');
+        }
+        Value::Array(a) => {
+            out.push('[');
+            for (i, x) in a.iter().enumerate() {
+                if i > 0 {
+                    out.push(',');
+                }
+                write_sorted(x, out);
+            }
+            out.push(']');
+        }
+        other => out.push_str(&other.to_string()),
+    }
+}
+
+/// FNV-1a (64 bit) of the canonical request with its length: the idempotency fingerprint.
+pub fn request_hash(process_id: &str, body: &Value) -> String {
+    let text = format!("{process_id}\n{}", canonical_json(body));
+    let mut h: u64 = 0xcbf29ce484222325;
+    for b in text.as_bytes() {
+        h ^= *b as u64;
+        h = h.wrapping_mul(0x100000001b3);
+    }
+    format!("{h:016x}-{}", text.len())
+}
+
+// ---------------------------------------------------------------------------------------------
+// Problem slicing (horizon handling)
+
+fn sub(m: &Mat<f64>, r0: usize, c0: usize, nr: usize, nc: usize) -> Mat<f64> {
+    Mat::from_fn(nr, nc, |i, j| m[(r0 + i, c0 + j)])
+}
+
+fn slice_trans(ps: &PerStep<Mat<f64>>, start: usize, len: usize) -> PerStep<Mat<f64>> {
+    // Lists indexed k = 0 .. n_T−2: a window of `len` steps needs `len − 1` of them.
+    ps.slice(start, len.saturating_sub(1))
+}
+
+/// The problem restricted to steps `start .. start + len`.
+///
+/// Time-indexed data, per-step blocks and dense covariances are restricted to the window. For
+/// the propagated state covariance, the window's initial covariance is the marginal covariance
+/// of δx_start (Σ_x0 propagated through A_k, plus Σ_w,k); for the random-walk prior, the window's
+/// initial covariance is the marginal of θ_start (Σ_θ0 + Σ_{k<start} Σ_η,k). So the window's
+/// prior and state model are exactly the marginals of the full problem's on those steps.
+pub fn slice_problem(p: &Problem, start: usize, len: usize) -> Problem {
+    let (n_x, n_y) = (p.n_x(), p.n_y());
+    let n_theta = p.n_theta();
+    assert!(len >= 1 && start + len <= p.n_t(), "window {start}+{len} outside the horizon {}", p.n_t());
+    let nominal_state = sub(&p.nominal_state, start, 0, len, n_x);
+    let measurements = sub(&p.measurements, start, 0, len, n_y);
+    let measurement_noise = match &p.measurement_noise {
+        MeasurementNoise::Blocks(b) => MeasurementNoise::Blocks(b.slice(start, len)),
+        MeasurementNoise::Dense(m) => MeasurementNoise::Dense(sub(m, start * n_y, start * n_y, len * n_y, len * n_y)),
+    };
+    let state_covariance = match &p.state_covariance {
+        StateCovariance::Independent { blocks } => StateCovariance::Independent { blocks: blocks.slice(start, len) },
+        StateCovariance::Propagated { transition, initial, process_noise } => {
+            let mut cov = initial.clone();
+            for k in 0..start {
+                let a = transition.at(k);
+                let q = process_noise.at(k);
+                cov = Mat::from_fn(n_x, n_x, |i, j| {
+                    let mut s = q[(i, j)];
+                    for l in 0..n_x {
+                        for m in 0..n_x {
+                            s += a[(i, l)] * cov[(l, m)] * a[(j, m)];
+                        }
+                    }
+                    s
+                });
+                // Keep it exactly symmetric.
+                cov = Mat::from_fn(n_x, n_x, |i, j| 0.5 * (cov[(i, j)] + cov[(j, i)]));
+            }
+            StateCovariance::Propagated {
+                transition: slice_trans(transition, start, len),
+                initial: cov,
+                process_noise: slice_trans(process_noise, start, len),
+            }
+        }
+        StateCovariance::Dense(m) => StateCovariance::Dense(sub(m, start * n_x, start * n_x, len * n_x, len * n_x)),
+    };
+    let prior = match &p.prior {
+        Prior::RandomWalk { mean, initial_cov, step_cov } => {
+            let mut cov = initial_cov.clone();
+            for k in 0..start {
+                let s = step_cov.at(k);
+                cov = Mat::from_fn(n_theta, n_theta, |i, j| cov[(i, j)] + s[(i, j)]);
+            }
+            Prior::RandomWalk { mean: sub(mean, start, 0, len, n_theta), initial_cov: cov, step_cov: slice_trans(step_cov, start, len) }
+        }
+        Prior::Dense { mean, cov } => Prior::Dense {
+            mean: mean[start * n_theta..(start + len) * n_theta].to_vec(),
+            cov: sub(cov, start * n_theta, start * n_theta, len * n_theta, len * n_theta),
+        },
+    };
+    let matrix_scale = p.sdp_scaling.matrix_scale.as_ref().map(|m| sub(m, start * n_y, start * n_y, len * n_y, len * n_y));
+    Problem {
+        nominal_state,
+        measurements,
+        measurement_noise,
+        state_covariance,
+        prior,
+        estimate_bias: p.estimate_bias,
+        sdp_scaling: SdpScaling { desired_snr: p.sdp_scaling.desired_snr, matrix_scale },
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Execution
+
+/// Why a job failed (stored as the job's error).
+#[derive(Clone, Debug, PartialEq)]
+pub struct JobFailure {
+    pub code: &'static str,
+    pub message: String,
+}
+
+impl JobFailure {
+    fn new(code: &'static str, message: impl Into<String>) -> Self {
+        JobFailure { code, message: message.into() }
+    }
+    /// As the job's error info.
+    pub fn info(&self) -> JobErrorInfo {
+        JobErrorInfo::new(self.code, self.message.clone())
+    }
+}
+
+impl From<EstimatorError> for JobFailure {
+    fn from(e: EstimatorError) -> Self {
+        match &e {
+            EstimatorError::Cancelled => JobFailure::new("cancelled", "cancelled while running"),
+            EstimatorError::Problem(_) => JobFailure::new("invalid_problem", e.to_string()),
+            EstimatorError::Settings(_) => JobFailure::new("invalid_settings", e.to_string()),
+            EstimatorError::SdpTooLarge { .. } => JobFailure::new("sdp_too_large", e.to_string()),
+            _ => JobFailure::new("solver_error", e.to_string()),
+        }
+    }
+}
+
+/// Callbacks of a running job (called from solver threads).
+pub struct JobHooks<'a> {
+    /// Progress of a stage.
+    pub progress: &'a (dyn Fn(&ProgressEvent) + Sync),
+    /// Another event (`row_result`, `profile`, …) with its data.
+    pub event: &'a (dyn Fn(&str, Value) + Sync),
+    pub cancel: CancelToken,
+    pub deadline: Option<Instant>,
+}
+
+/// The runs a job reads, loaded by the worker.
+pub struct LoadedRuns {
+    pub run: Run,
+    pub map_run: Option<Run>,
+}
+
+/// Which fast path a problem takes (reported with results and by `estimate`).
+pub fn structure_json(s: &estimator::format::Structure) -> Value {
+    serde_json::to_value(s).unwrap_or(Value::Null)
+}
+
+/// One row's (or the joint) estimate as a `row_result` event.
+pub fn estimate_event(e: &Estimate, window: Option<usize>) -> Value {
+    json!({
+        "rows": e.rows,
+        "window": window,
+        "theta": mat_to_json(&e.theta),
+        "bias": e.bias,
+        "predicted": mat_to_json(&e.predicted),
+        "smoothed": mat_to_json(&e.smoothed),
+        "predicted_std": e.predicted_std.as_ref().map(mat_to_json),
+        "cost": finite(e.cost),
+        "cost_warm_start": finite(e.cost_warm_start),
+        "iterations": e.iterations,
+        "stop_reason": e.stop_reason,
+        "warm_start": e.warm_start,
+        "evaluator": e.evaluator,
+    })
+}
+
+fn finite(x: f64) -> Value {
+    if x.is_finite() { json!(x) } else { Value::Null }
+}
+
+/// Run the job's method(s) and return the result document.
+pub fn execute(req: &ExecuteRequest, runs: Option<&LoadedRuns>, hooks: &JobHooks) -> Result<Value, JobFailure> {
+    let ctl = Control::new(hooks.progress, hooks.cancel.clone(), hooks.deadline);
+    // The problem (and what we know about it).
+    let (problem, structure, warnings, built): (Problem, Value, Vec<String>, Option<BuiltProblem>) = match &req.inputs {
+        JobInputs::Inline { problem } => {
+            let parsed = guarded(|| parse_problem(problem))
+                .map_err(|m| JobFailure::new("internal", format!("problem parser failed: {m}")))?
+                .map_err(|e| JobFailure::new("invalid_problem", format!("inputs.problem{}: {}", e.path.trim_start_matches('$'), e.reason)))?;
+            let s = structure_json(&parsed.structure);
+            (parsed.problem, s, parsed.warnings, None)
+        }
+        JobInputs::Run { spec, .. } => {
+            let runs = runs.ok_or_else(|| JobFailure::new("internal", "the job's runs were not loaded"))?;
+            let built = guarded(|| build_problem(&runs.run, spec))
+                .map_err(|m| JobFailure::new("internal", format!("problem builder failed: {m}")))?
+                .map_err(|e| JobFailure::new("invalid_run", format!("{}: {}", e.field, e.reason)))?;
+            (built.problem.clone(), json!({"form": "run"}), vec![built.noise_note.clone()], Some(built))
+        }
+    };
+    let problem = match &req.horizon {
+        Some(Horizon::Truncate { max_steps }) if *max_steps < problem.n_t() => slice_problem(&problem, 0, *max_steps),
+        _ => problem,
+    };
+    let per_window = if req.settings.rows == estimator::RowMode::Joint || problem.n_y() == 1 { 1 } else { problem.n_y() };
+    let windows = match &req.horizon {
+        Some(Horizon::Windows { window }) => problem.n_t().div_ceil(*window),
+        _ => 1,
+    };
+    (hooks.event)("_plan", json!({"parts": if req.process_id == "sdpgd" { per_window * windows } else { 0 }}));
+    let mut methods = vec![req.process_id.clone()];
+    methods.extend(req.compare.iter().cloned());
+    let mut results = serde_json::Map::new();
+    for m in &methods {
+        if hooks.cancel.is_cancelled() {
+            return Err(JobFailure::new("cancelled", "cancelled while running"));
+        }
+        let r = run_method(m, &problem, &structure, &warnings, built.as_ref(), runs, req, &ctl, hooks)?;
+        results.insert(m.clone(), r);
+    }
+    let mut doc = results.remove(&req.process_id).unwrap_or(Value::Null);
+    if let Value::Object(o) = &mut doc {
+        o.insert("method".into(), json!(req.process_id));
+        if !results.is_empty() {
+            o.insert("compare".into(), Value::Object(results));
+        }
+        if let Some(b) = &built {
+            o.insert("times".into(), json!(b.times));
+            o.insert("row_names".into(), json!(b.row_names));
+            o.insert("depth_offset".into(), json!(b.depth_offset));
+            o.insert("built".into(), serde_json::to_value(b.summary()).unwrap_or(Value::Null));
+        }
+    }
+    Ok(doc)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn run_method(
+    method: &str,
+    problem: &Problem,
+    structure: &Value,
+    warnings: &[String],
+    built: Option<&BuiltProblem>,
+    runs: Option<&LoadedRuns>,
+    req: &ExecuteRequest,
+    ctl: &Control,
+    hooks: &JobHooks,
+) -> Result<Value, JobFailure> {
+    match method {
+        "sdpgd" => {
+            let st: estimator::format::Structure = serde_json::from_value(structure.clone()).unwrap_or(estimator::format::Structure {
+                form: "run".into(),
+                state_covariance: String::new(),
+                measurement_noise: String::new(),
+                prior: String::new(),
+            });
+            match &req.horizon {
+                Some(Horizon::Windows { window }) if *window < problem.n_t() => {
+                    let mut out = Vec::new();
+                    let mut start = 0;
+                    let mut w = 0;
+                    while start < problem.n_t() {
+                        let len = (*window).min(problem.n_t() - start);
+                        let sub = slice_problem(problem, start, len);
+                        let on_part = |e: &Estimate| (hooks.event)("row_result", estimate_event(e, Some(w)));
+                        let sol = guarded(|| estimator::solve(&sub, &req.settings, ctl, &on_part))
+                            .map_err(|m| JobFailure::new("internal", format!("solver panicked: {m}")))??;
+                        let mut j = estimator::format::solution_to_json(&sol, &sub, &st, warnings);
+                        if let Value::Object(o) = &mut j {
+                            o.insert("start_step".into(), json!(start));
+                            o.insert("steps".into(), json!(len));
+                        }
+                        out.push(j);
+                        start += len;
+                        w += 1;
+                    }
+                    Ok(json!({"structure": structure, "windows": out, "window": window, "n_t": problem.n_t()}))
+                }
+                _ => {
+                    let on_part = |e: &Estimate| (hooks.event)("row_result", estimate_event(e, None));
+                    let sol = guarded(|| estimator::solve(problem, &req.settings, ctl, &on_part))
+                        .map_err(|m| JobFailure::new("internal", format!("solver panicked: {m}")))??;
+                    let mut j = estimator::format::solution_to_json(&sol, problem, &st, warnings);
+                    if let Value::Object(o) = &mut j {
+                        o.insert("structure".into(), structure.clone());
+                        if built.is_some() {
+                            (hooks.event)("profile", json!({"predicted": mat_to_json(&sol.predicted), "smoothed": mat_to_json(&sol.smoothed)}));
+                        }
+                    }
+                    Ok(j)
+                }
+            }
+        }
+        "smoother" => {
+            let t0 = Instant::now();
+            let z = guarded(|| estimator::smoother::dual_kalman_smoother(problem, ctl))
+                .map_err(|m| JobFailure::new("internal", format!("smoother panicked: {m}")))??;
+            smoother_json(problem, &z, t0.elapsed().as_secs_f64())
+        }
+        "sonar-slam" => {
+            let (Some(runs), Some(built)) = (runs, built) else {
+                return Err(JobFailure::new("unsupported", "sonar-slam needs runs (inputs.run and inputs.map_run)"));
+            };
+            let map_run = runs.map_run.as_ref().ok_or_else(|| JobFailure::new("unsupported", "sonar-slam needs inputs.map_run"))?;
+            let JobInputs::Run { spec, .. } = &req.inputs else {
+                return Err(JobFailure::new("unsupported", "sonar-slam needs runs"));
+            };
+            let map_built = guarded(|| build_problem(map_run, spec))
+                .map_err(|m| JobFailure::new("internal", format!("problem builder failed: {m}")))?
+                .map_err(|e| JobFailure::new("invalid_run", format!("map run: {}: {}", e.field, e.reason)))?;
+            let nav = |b: &BuiltProblem| b.navigation.clone();
+            let settings = estimator::baselines::sonar_slam::SonarSlamSettings::default();
+            let r = estimator::baselines::sonar_slam::sonar_slam(&nav(&map_built), &nav(built), &settings)
+                .map_err(|e| JobFailure::new("baseline_error", e.to_string()))?;
+            Ok(json!({"positions": mat_to_json(&r.positions), "ranges": r.ranges.iter().map(|x| finite(*x)).collect::<Vec<_>>(), "filtered_map": r.filtered_map}))
+        }
+        other => Err(JobFailure::new("unsupported", format!("unknown method `{other}`"))),
+    }
+}
+
+/// The smoother's θ as a result document (θ, bias, C_k, the nominal reconstruction and J at θ).
+fn smoother_json(problem: &Problem, z: &[f64], seconds: f64) -> Result<Value, JobFailure> {
+    let (n_t, n_x, n_y) = (problem.n_t(), problem.n_x(), problem.n_y());
+    let n_theta = problem.n_theta();
+    if z.len() < n_t * n_theta {
+        return Err(JobFailure::new("solver_error", format!("smoother returned {} values, expected {}", z.len(), n_t * n_theta)));
+    }
+    let theta = Mat::from_fn(n_t, n_theta, |k, a| z[k * n_theta + a]);
+    let bias: Vec<f64> = if problem.estimate_bias && z.len() >= n_t * n_theta + n_y { z[n_t * n_theta..n_t * n_theta + n_y].to_vec() } else { vec![0.0; n_y] };
+    let predicted = Mat::from_fn(n_t, n_y, |k, i| bias[i] + (0..n_x).map(|j| theta[(k, i * n_x + j)] * problem.nominal_state[(k, j)]).sum::<f64>());
+    let output_maps: Vec<Value> = (0..n_t).map(|k| mat_to_json(&Mat::from_fn(n_y, n_x, |i, j| theta[(k, i * n_x + j)]))).collect();
+    let terms = estimator::cost::CostModel::new(problem).ok().and_then(|m| m.terms(z));
+    Ok(json!({
+        "theta": mat_to_json(&theta),
+        "output_maps": output_maps,
+        "bias": bias,
+        "predicted": mat_to_json(&predicted),
+        "cost": terms.map(|t| finite(t.total())),
+        "cost_terms": terms.map(|t| json!({"logdet": finite(t.logdet), "residual": finite(t.residual), "prior": finite(t.prior)})),
+        "timings": {"total": seconds},
+    }))
+}

@@ -1,0 +1,548 @@
+//! The transport-free core: one function per operation. REST and gRPC handlers only decode,
+//! authorise and encode around these.
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+use tokio::sync::{Notify, broadcast, mpsc, watch};
+use utoipa::ToSchema;
+
+use crate::config::Config;
+use crate::error::ApiError;
+use crate::events::EventHub;
+use crate::exec::{self, JobInputs};
+use crate::model::*;
+use crate::runs::{Run, RunBatch, Stream};
+use crate::store::{AppendOutcome, CancelOutcome, InsertOutcome, JobFilter, JobStore};
+
+/// The core operations and the gRPC rpc that exposes each (checked against the proto by a test).
+pub const CORE_OPERATIONS: &[(&str, &str)] = &[
+    ("list_processes", "ListProcesses"),
+    ("submit_job", "Execute"),
+    ("get_job", "GetJob"),
+    ("list_jobs", "ListJobs"),
+    ("cancel_job", "CancelJob"),
+    ("delete_job", "DeleteJob"),
+    ("get_results", "GetResults"),
+    ("watch_job", "WatchJob"),
+    ("create_run", "CreateRun"),
+    ("upload_run", "UploadRun"),
+    ("get_run_data", "GetRun"),
+    ("list_runs", "ListRuns"),
+    ("delete_run", "DeleteRun"),
+    ("import_run", "ImportRun"),
+];
+
+/// Everything an operation needs: configuration, store, live events, the worker wake-up and
+/// the cancellation tokens of the jobs running in this process.
+pub struct Ctx {
+    pub config: Config,
+    pub store: Arc<dyn JobStore>,
+    pub hub: EventHub,
+    /// Wakes a worker when a job is queued.
+    pub queued: Notify,
+    /// Cancellation tokens of the jobs running here.
+    pub running: Mutex<HashMap<String, estimator::CancelToken>>,
+    /// Identity of this process (prefix of worker lease owners).
+    pub instance_id: String,
+    /// Set when shutting down: workers stop claiming, interrupted jobs are re-queued.
+    pub shutting_down: AtomicBool,
+    /// Becomes true at shutdown (ends event streams).
+    pub shutdown: watch::Receiver<bool>,
+}
+
+impl Ctx {
+    /// Whether the process is shutting down.
+    pub fn is_shutting_down(&self) -> bool {
+        self.shutting_down.load(Ordering::SeqCst)
+    }
+}
+
+/// One process description (OGC process summary).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ProcessSummary {
+    pub id: String,
+    pub title: String,
+    pub description: String,
+    pub version: String,
+    #[serde(rename = "jobControlOptions")]
+    pub job_control_options: Vec<String>,
+    pub links: Vec<Link>,
+}
+
+/// The process list.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct ProcessList {
+    pub processes: Vec<ProcessSummary>,
+    pub links: Vec<Link>,
+}
+
+fn process(id: &str) -> ProcessSummary {
+    let (title, description) = match id {
+        "sdpgd" => (
+            "SDP-GD output-map estimation",
+            "MAP estimation of the time-varying output maps C_k (SDP warm start with Clarabel PSD cones, quasi-Newton refinement) of an inline problem or a run.",
+        ),
+        "smoother" => ("Dual Kalman smoother", "The closed-form dual Kalman (RTS) smoother for θ with the output covariance held fixed."),
+        _ => ("Sonar-based SLAM baseline", "Dead reckoning, a Kalman filter on position and velocity, and a nearest-neighbour range lookup in a map run (needs runs)."),
+    };
+    ProcessSummary {
+        id: id.into(),
+        title: title.into(),
+        description: description.into(),
+        version: env!("CARGO_PKG_VERSION").into(),
+        job_control_options: vec!["async-execute".into(), "dismiss".into()],
+        links: vec![
+            Link::new("self", format!("/processes/{id}"), Some("application/json")),
+            Link::new("http://www.opengis.net/def/rel/ogc/1.0/execute", format!("/processes/{id}/execution"), Some("application/json")),
+        ],
+    }
+}
+
+/// The processes this service runs.
+pub fn list_processes() -> ProcessList {
+    ProcessList { processes: PROCESSES.iter().map(|p| process(p)).collect(), links: vec![Link::new("self", "/processes", Some("application/json"))] }
+}
+
+/// One process.
+pub fn get_process(id: &str) -> Result<ProcessSummary, ApiError> {
+    exec::check_process(id)?;
+    Ok(process(id))
+}
+
+/// A job submission as the transports hand it over.
+#[derive(Clone, Debug)]
+pub struct SubmitRequest {
+    pub process_id: String,
+    pub body: Value,
+    pub idempotency_key: Option<String>,
+    pub request_id: Option<String>,
+}
+
+/// What a submission did.
+#[derive(Clone, Debug)]
+pub struct Submitted {
+    pub job: JobView,
+    /// False when an idempotent retry returned the existing job.
+    pub created: bool,
+}
+
+/// Validate and queue a job. The job is committed to the store before this returns; a worker
+/// is then woken.
+pub async fn submit_job(ctx: &Ctx, req: SubmitRequest) -> Result<Submitted, ApiError> {
+    if let Some(k) = &req.idempotency_key {
+        if k.is_empty() || k.len() > 200 || !k.chars().all(|c| c.is_ascii_graphic()) {
+            return Err(ApiError::invalid("Idempotency-Key", "must be 1 to 200 visible ASCII characters"));
+        }
+    }
+    let parsed = exec::decode_execute(&req.process_id, &req.body)?;
+    match &parsed.inputs {
+        JobInputs::Inline { problem } => {
+            let problem = problem.clone();
+            tokio::task::spawn_blocking(move || exec::check_inline_problem(&problem))
+                .await
+                .map_err(|e| ApiError::Internal(format!("validation task: {e}")))??;
+        }
+        JobInputs::Run { run, map_run, .. } => {
+            for (field, id) in [("inputs.run", Some(run)), ("inputs.map_run", map_run.as_ref())] {
+                if let Some(id) = id {
+                    match ctx.store.get_run(id).await? {
+                        None => return Err(ApiError::invalid(field, format!("run `{id}` not found"))),
+                        Some(s) if s.status == RunState::Open => {
+                            return Err(ApiError::unprocessable(field, format!("run `{id}` is still open; close it first")));
+                        }
+                        _ => {}
+                    }
+                }
+            }
+        }
+    }
+    let new = NewJob {
+        id: uuid::Uuid::now_v7().to_string(),
+        process_id: req.process_id.clone(),
+        request_hash: exec::request_hash(&req.process_id, &req.body),
+        request: req.body,
+        idempotency_key: req.idempotency_key.clone(),
+        runs: parsed.run_ids(),
+        created_ms: now_ms(),
+        request_id: req.request_id,
+    };
+    match ctx.store.insert_job(new, ctx.config.max_queued).await? {
+        InsertOutcome::Inserted(job, ev) => {
+            ctx.hub.publish(&job.id, ev);
+            ctx.queued.notify_one();
+            metrics::counter!("sdpgd_jobs_submitted_total", "process" => job.process_id.clone()).increment(1);
+            tracing::info!(job_id = %job.id, process = %job.process_id, request_id = job.request_id.as_deref().unwrap_or(""), "job accepted");
+            Ok(Submitted { job: JobView::from(&job), created: true })
+        }
+        InsertOutcome::Existing(job) => Ok(Submitted { job: JobView::from(&job), created: false }),
+        InsertOutcome::Conflict(job) => Err(ApiError::IdempotencyConflict { key: req.idempotency_key.unwrap_or_default(), job_id: job.id }),
+        InsertOutcome::QueueFull => {
+            metrics::counter!("sdpgd_jobs_rejected_total", "reason" => "queue_full").increment(1);
+            Err(ApiError::QueueFull { max_queued: ctx.config.max_queued, retry_after_s: ctx.config.retry_after_s })
+        }
+    }
+}
+
+fn check_id(id: &str, what: &'static str) -> Result<(), ApiError> {
+    if id.is_empty() || id.len() > 64 || !id.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_') {
+        return Err(ApiError::NotFound { what, id: id.chars().take(64).collect() });
+    }
+    Ok(())
+}
+
+/// One job's status.
+pub async fn get_job(ctx: &Ctx, id: &str) -> Result<JobView, ApiError> {
+    check_id(id, "job")?;
+    ctx.store.get_job(id).await?.map(|j| JobView::from(&j)).ok_or_else(|| ApiError::job_not_found(id))
+}
+
+/// Job listing query (all optional).
+#[derive(Clone, Debug, Default, PartialEq, Deserialize, utoipa::IntoParams)]
+#[serde(deny_unknown_fields)]
+pub struct ListJobsQuery {
+    /// `accepted`, `running`, `successful`, `failed` or `dismissed`.
+    pub status: Option<String>,
+    #[serde(rename = "processID")]
+    #[param(rename = "processID")]
+    pub process_id: Option<String>,
+    /// A run id.
+    pub run: Option<String>,
+    /// RFC 3339.
+    #[serde(rename = "createdAfter")]
+    #[param(rename = "createdAfter")]
+    pub created_after: Option<String>,
+    /// RFC 3339.
+    #[serde(rename = "createdBefore")]
+    #[param(rename = "createdBefore")]
+    pub created_before: Option<String>,
+    /// Page size, 1–1000 (default 50).
+    pub limit: Option<usize>,
+    /// Cursor from the previous page's `next` link.
+    pub cursor: Option<String>,
+}
+
+/// A page of jobs.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct JobList {
+    pub jobs: Vec<JobView>,
+    /// Cursor of the next page (also in the `next` link).
+    pub next_cursor: Option<String>,
+    pub links: Vec<Link>,
+}
+
+fn limit_of(limit: Option<usize>) -> Result<usize, ApiError> {
+    match limit {
+        None => Ok(50),
+        Some(l) if (1..=1000).contains(&l) => Ok(l),
+        Some(_) => Err(ApiError::invalid("limit", "must be between 1 and 1000")),
+    }
+}
+
+/// Jobs, newest first.
+pub async fn list_jobs(ctx: &Ctx, q: ListJobsQuery) -> Result<JobList, ApiError> {
+    let status = match q.status.as_deref() {
+        None | Some("") => None,
+        Some(s) => Some(s.parse::<JobStatus>().map_err(|e| ApiError::invalid("status", e))?),
+    };
+    if let Some(p) = q.process_id.as_deref().filter(|p| !p.is_empty()) {
+        if !PROCESSES.contains(&p) {
+            return Err(ApiError::invalid("processID", format!("unknown process `{p}`")));
+        }
+    }
+    let time = |v: &Option<String>, f: &str| -> Result<Option<i64>, ApiError> {
+        match v.as_deref() {
+            None | Some("") => Ok(None),
+            Some(s) => parse_rfc3339(s).map(Some).ok_or_else(|| ApiError::invalid(f, "must be an RFC 3339 time, e.g. 2026-01-31T12:00:00Z")),
+        }
+    };
+    let created_after_ms = time(&q.created_after, "createdAfter")?;
+    let created_before_ms = time(&q.created_before, "createdBefore")?;
+    let cursor = q.cursor.clone().filter(|c| !c.is_empty());
+    if let Some(c) = &cursor {
+        crate::store::decode_cursor(c).ok_or_else(|| ApiError::invalid("cursor", "not a cursor returned by this service"))?;
+    }
+    let filter = JobFilter {
+        status,
+        process_id: q.process_id.clone().filter(|p| !p.is_empty()),
+        run: q.run.clone().filter(|r| !r.is_empty()),
+        created_after_ms,
+        created_before_ms,
+        limit: limit_of(q.limit)?,
+        cursor,
+    };
+    let page = ctx.store.list_jobs(&filter).await?;
+    let mut links = vec![Link::new("self", "/jobs", Some("application/json"))];
+    if let Some(c) = &page.next_cursor {
+        let mut qs = vec![format!("limit={}", filter.limit), format!("cursor={c}")];
+        for (k, v) in [("status", &q.status), ("processID", &q.process_id), ("run", &q.run), ("createdAfter", &q.created_after), ("createdBefore", &q.created_before)] {
+            if let Some(v) = v.as_deref().filter(|v| !v.is_empty()) {
+                qs.push(format!("{k}={}", urlencode(v)));
+            }
+        }
+        links.push(Link::new("next", format!("/jobs?{}", qs.join("&")), Some("application/json")));
+    }
+    Ok(JobList { jobs: page.items.iter().map(JobView::from).collect(), next_cursor: page.next_cursor, links })
+}
+
+fn urlencode(s: &str) -> String {
+    s.bytes()
+        .map(|b| match b {
+            b'A'..=b'Z' | b'a'..=b'z' | b'0'..=b'9' | b'-' | b'_' | b'.' | b'~' => (b as char).to_string(),
+            _ => format!("%{b:02X}"),
+        })
+        .collect()
+}
+
+/// Cancel a job: a queued job is dismissed at once, a running one is stopped cooperatively
+/// (its token here, and the store flag for other processes), a finished one is returned as is.
+pub async fn cancel_job(ctx: &Ctx, id: &str) -> Result<JobView, ApiError> {
+    check_id(id, "job")?;
+    match ctx.store.request_cancel(id).await? {
+        None => Err(ApiError::job_not_found(id)),
+        Some(CancelOutcome::Dismissed(job, ev)) => {
+            ctx.hub.publish(id, ev);
+            ctx.hub.close(id);
+            Ok(JobView::from(&job))
+        }
+        Some(CancelOutcome::Requested(job)) => {
+            if let Some(t) = ctx.running.lock().unwrap_or_else(|e| e.into_inner()).get(id) {
+                t.cancel();
+            }
+            Ok(JobView::from(&job))
+        }
+        Some(CancelOutcome::AlreadyFinished(job)) => Ok(JobView::from(&job)),
+    }
+}
+
+/// Dismiss a job (OGC): cancel it if active, then remove its record, events and results.
+pub async fn delete_job(ctx: &Ctx, id: &str) -> Result<JobView, ApiError> {
+    check_id(id, "job")?;
+    let before = cancel_job(ctx, id).await?;
+    let job = ctx.store.delete_job(id).await?.ok_or_else(|| ApiError::job_not_found(id))?;
+    ctx.hub.close(id);
+    let mut view = JobView::from(&job);
+    if !view.status.is_terminal() {
+        view.status = JobStatus::Dismissed;
+        view.message = "dismissed".into();
+    }
+    let _ = before;
+    Ok(view)
+}
+
+/// The results of a successful job.
+pub async fn get_results(ctx: &Ctx, id: &str) -> Result<Value, ApiError> {
+    check_id(id, "job")?;
+    let job = ctx.store.get_job(id).await?.ok_or_else(|| ApiError::job_not_found(id))?;
+    match job.status {
+        JobStatus::Successful => ctx
+            .store
+            .get_result(id)
+            .await?
+            .ok_or_else(|| ApiError::Internal(format!("job {id} is successful but its result is missing"))),
+        JobStatus::Accepted | JobStatus::Running => {
+            Err(ApiError::NotReady(format!("job {id} is {}; results are available once it is successful", job.status.as_str())))
+        }
+        JobStatus::Failed | JobStatus::Dismissed => Err(ApiError::NotReady(format!(
+            "job {id} is {} and has no results: {}",
+            job.status.as_str(),
+            job.error.map(|e| e.message).unwrap_or_default()
+        ))),
+    }
+}
+
+/// A job's events after `after`, then live ones, in order without gaps or duplicates; the
+/// stream ends after the terminal status event (or when the job is deleted, or at shutdown).
+///
+/// The watcher subscribes to the live channel before replaying the store, forwards live events
+/// that continue the sequence, re-reads the store on any gap (and once a second, which also
+/// covers jobs run by another process), and skips what it has already sent.
+pub async fn watch_job(ctx: &Arc<Ctx>, id: &str, after: u64) -> Result<mpsc::Receiver<JobEvent>, ApiError> {
+    check_id(id, "job")?;
+    let mut live = ctx.hub.subscribe(id);
+    let job = ctx.store.get_job(id).await?.ok_or_else(|| ApiError::job_not_found(id))?;
+    let (tx, rx) = mpsc::channel::<JobEvent>(256);
+    let ctx = ctx.clone();
+    let id = id.to_string();
+    let _ = job;
+    tokio::spawn(async move {
+        let mut last = after;
+        let mut shutdown = ctx.shutdown.clone();
+        let mut tick = tokio::time::interval(std::time::Duration::from_millis(1000));
+        // Replay everything stored, then follow.
+        let mut resync = true;
+        loop {
+            if resync {
+                resync = false;
+                let events = match ctx.store.list_events(&id, last).await {
+                    Ok(e) => e,
+                    Err(_) => return,
+                };
+                for ev in events {
+                    if ev.sequence <= last {
+                        continue;
+                    }
+                    last = ev.sequence;
+                    let terminal = ev.is_terminal();
+                    if tx.send(ev).await.is_err() || terminal {
+                        return;
+                    }
+                }
+                // A deleted job ends the stream.
+                match ctx.store.get_job(&id).await {
+                    Ok(Some(_)) => {}
+                    _ => return,
+                }
+            }
+            tokio::select! {
+                r = live.recv() => match r {
+                    Ok(ev) => {
+                        if ev.sequence <= last {
+                            continue;
+                        }
+                        if ev.sequence != last + 1 {
+                            resync = true;
+                            continue;
+                        }
+                        last = ev.sequence;
+                        let terminal = ev.is_terminal();
+                        if tx.send(ev).await.is_err() || terminal {
+                            return;
+                        }
+                    }
+                    Err(broadcast::error::RecvError::Lagged(_)) => resync = true,
+                    Err(broadcast::error::RecvError::Closed) => {
+                        live = ctx.hub.subscribe(&id);
+                        resync = true;
+                    }
+                },
+                _ = tick.tick() => resync = true,
+                _ = shutdown.changed() => return,
+                _ = tx.closed() => return,
+            }
+        }
+    });
+    Ok(rx)
+}
+
+/// Reply to run creation and batches.
+pub type RunView = RunSummary;
+
+fn strip_empty(s: &mut Option<Stream>) {
+    if s.as_ref().is_some_and(|s| s.columns.is_empty() && s.t.is_empty() && s.values.is_empty()) {
+        *s = None;
+    }
+}
+
+fn check_run_size(ctx: &Ctx, samples: u64, field: &str) -> Result<(), ApiError> {
+    if samples > ctx.config.max_run_samples {
+        return Err(ApiError::TooLarge {
+            field: field.into(),
+            reason: format!("the run would hold {samples} samples, over the limit of {} (SDPGD_MAX_RUN_SAMPLES)", ctx.config.max_run_samples),
+        });
+    }
+    Ok(())
+}
+
+/// Create a run, whole (closed, validated) or open for batches (empty streams allowed).
+pub async fn create_run(ctx: &Ctx, mut run: Run, open: bool) -> Result<RunView, ApiError> {
+    for s in [&mut run.inputs, &mut run.dvl_velocity, &mut run.ranges, &mut run.attitude, &mut run.depth, &mut run.positions] {
+        strip_empty(s);
+    }
+    if let Some(gt) = &mut run.ground_truth {
+        for s in [&mut gt.position, &mut gt.attitude, &mut gt.ranges, &mut gt.seabed, &mut gt.current] {
+            strip_empty(s);
+        }
+    }
+    run.validate()?;
+    check_run_size(ctx, run.sample_count() as u64, "run")?;
+    let id = uuid::Uuid::now_v7().to_string();
+    Ok(ctx.store.create_run(&id, &run, open).await?)
+}
+
+/// Append a batch to an open run (all or nothing).
+pub async fn append_run_batch(ctx: &Ctx, id: &str, batch: RunBatch) -> Result<RunView, ApiError> {
+    check_id(id, "run")?;
+    match ctx.store.append_batch(id, &batch, ctx.config.max_run_samples).await? {
+        AppendOutcome::Appended(s) => Ok(s),
+        AppendOutcome::NotFound => Err(ApiError::run_not_found(id)),
+        AppendOutcome::Closed => Err(ApiError::Conflict(format!("run {id} is closed; it takes no more batches"))),
+        AppendOutcome::Invalid(e) => Err(e.into()),
+        AppendOutcome::TooLarge { samples, limit } => Err(ApiError::TooLarge {
+            field: "batch".into(),
+            reason: format!("the run would hold {samples} samples, over the limit of {limit} (SDPGD_MAX_RUN_SAMPLES)"),
+        }),
+    }
+}
+
+/// Close a run.
+pub async fn close_run(ctx: &Ctx, id: &str) -> Result<RunView, ApiError> {
+    check_id(id, "run")?;
+    ctx.store.close_run(id).await?.ok_or_else(|| ApiError::run_not_found(id))
+}
+
+/// A run's summary.
+pub async fn get_run(ctx: &Ctx, id: &str) -> Result<RunView, ApiError> {
+    check_id(id, "run")?;
+    ctx.store.get_run(id).await?.ok_or_else(|| ApiError::run_not_found(id))
+}
+
+/// A run with its data.
+pub async fn get_run_data(ctx: &Ctx, id: &str) -> Result<(RunView, Run), ApiError> {
+    check_id(id, "run")?;
+    ctx.store.get_run_data(id).await?.ok_or_else(|| ApiError::run_not_found(id))
+}
+
+/// A page of runs.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct RunList {
+    pub runs: Vec<RunSummary>,
+    pub next_cursor: Option<String>,
+    pub links: Vec<Link>,
+}
+
+/// Runs, newest first.
+pub async fn list_runs(ctx: &Ctx, limit: Option<usize>, cursor: Option<String>) -> Result<RunList, ApiError> {
+    let limit = limit_of(limit)?;
+    let cursor = cursor.filter(|c| !c.is_empty());
+    if let Some(c) = &cursor {
+        crate::store::decode_cursor(c).ok_or_else(|| ApiError::invalid("cursor", "not a cursor returned by this service"))?;
+    }
+    let page = ctx.store.list_runs(limit, cursor.as_deref()).await?;
+    let mut links = vec![Link::new("self", "/runs", Some("application/json"))];
+    if let Some(c) = &page.next_cursor {
+        links.push(Link::new("next", format!("/runs?limit={limit}&cursor={c}"), Some("application/json")));
+    }
+    Ok(RunList { runs: page.items, next_cursor: page.next_cursor, links })
+}
+
+/// Delete a run.
+pub async fn delete_run(ctx: &Ctx, id: &str) -> Result<(), ApiError> {
+    check_id(id, "run")?;
+    if ctx.store.delete_run(id).await? { Ok(()) } else { Err(ApiError::run_not_found(id)) }
+}
+
+/// Options of an import.
+#[derive(Clone, Debug, Default, PartialEq, Deserialize)]
+pub struct ImportOptions {
+    pub name: Option<String>,
+    pub format: Option<String>,
+    pub topics: HashMap<String, String>,
+}
+
+/// Import a recording into a run. Not available until the importer (`runs::import`) publishes
+/// its entry point.
+pub async fn import_run(ctx: &Ctx, bytes: Vec<u8>, opts: ImportOptions) -> Result<RunView, ApiError> {
+    let _ = ctx;
+    if bytes.len() > ctx.config.max_body_bytes {
+        return Err(ApiError::TooLarge { field: "body".into(), reason: format!("over {} bytes", ctx.config.max_body_bytes) });
+    }
+    match opts.format.as_deref() {
+        None | Some("rosbag") | Some("mcap") => {}
+        Some(f) => return Err(ApiError::invalid("format", format!("unknown format `{f}` (rosbag or mcap)"))),
+    }
+    Err(ApiError::unprocessable("format", "importing recordings is not available yet in this build"))
+}

@@ -1,0 +1,382 @@
+//! REST transport (axum): decode, authorise, call [`crate::ops`], encode. Errors are RFC 7807
+//! problem details (see [`crate::error::ApiError`]).
+
+use std::convert::Infallible;
+use std::sync::Arc;
+use std::time::Instant;
+
+use axum::Json;
+use axum::body::Bytes;
+use axum::extract::rejection::{BytesRejection, QueryRejection};
+use axum::extract::{DefaultBodyLimit, MatchedPath, Path, Query, Request, State};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, header};
+use axum::middleware::Next;
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use futures::Stream;
+use serde::Deserialize;
+use serde_json::{Value, json};
+use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
+use utoipa::OpenApi;
+
+use crate::error::{ApiError, ProblemDetails, decode_json, parse_json_text};
+use crate::model::*;
+use crate::ops::{self, Ctx, JobList, ListJobsQuery, ProcessList, ProcessSummary, RunList, SubmitRequest};
+use crate::runs::{Run, RunBatch};
+
+type AppState = Arc<Ctx>;
+type ApiResult<T> = Result<T, ApiError>;
+
+/// The REST router.
+pub fn router(ctx: Arc<Ctx>) -> axum::Router {
+    let limit = ctx.config.max_body_bytes;
+    axum::Router::new()
+        .route("/processes", get(list_processes))
+        .route("/processes/{process_id}", get(get_process))
+        .route("/processes/{process_id}/execution", post(execute))
+        .route("/jobs", get(list_jobs))
+        .route("/jobs/{job_id}", get(get_job).delete(delete_job))
+        .route("/jobs/{job_id}/cancel", post(cancel_job))
+        .route("/jobs/{job_id}/results", get(get_results))
+        .route("/jobs/{job_id}/results/grid.png", get(get_grid_png))
+        .route("/jobs/{job_id}/events", get(job_events))
+        .route("/runs", get(list_runs).post(create_run))
+        .route("/runs/import", post(import_run))
+        .route("/runs/{run_id}", get(get_run).delete(delete_run))
+        .route("/runs/{run_id}/data", get(get_run_data))
+        .route("/runs/{run_id}/batches", post(append_batch))
+        .route("/runs/{run_id}/close", post(close_run))
+        .layer(axum::middleware::from_fn_with_state(ctx.clone(), auth))
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics_text))
+        .route("/openapi.json", get(openapi_json))
+        .fallback(not_found)
+        .layer(DefaultBodyLimit::max(limit))
+        .layer(axum::middleware::from_fn(observe))
+        .layer(PropagateRequestIdLayer::x_request_id())
+        .layer(SetRequestIdLayer::x_request_id(MakeRequestUuid))
+        .with_state(ctx)
+}
+
+async fn not_found(req: Request) -> ApiError {
+    ApiError::NotFound { what: "route", id: req.uri().path().chars().take(200).collect() }
+}
+
+/// Bearer-token check (when a token is configured).
+async fn auth(State(ctx): State<AppState>, req: Request, next: Next) -> Response {
+    if let Some(token) = &ctx.config.auth_token {
+        let ok = req
+            .headers()
+            .get(header::AUTHORIZATION)
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.strip_prefix("Bearer "))
+            .is_some_and(|t| constant_time_eq(t.as_bytes(), token.as_bytes()));
+        if !ok {
+            let mut r = ApiError::Unauthenticated.into_response();
+            r.headers_mut().insert(header::WWW_AUTHENTICATE, HeaderValue::from_static("Bearer"));
+            return r;
+        }
+    }
+    next.run(req).await
+}
+
+/// Compare without early exit.
+pub fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    if a.len() != b.len() {
+        return false;
+    }
+    a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+/// Request metrics and a span with the request id.
+async fn observe(req: Request, next: Next) -> Response {
+    let start = Instant::now();
+    let method = req.method().to_string();
+    let path = req.extensions().get::<MatchedPath>().map(|p| p.as_str().to_string()).unwrap_or_else(|| "unmatched".into());
+    let rid = req.headers().get("x-request-id").and_then(|v| v.to_str().ok()).unwrap_or("").to_string();
+    let span = tracing::info_span!("http", method = %method, path = %path, request_id = %rid);
+    let resp = {
+        let _e = span.enter();
+        tracing::debug!("request");
+        drop(_e);
+        use tracing::Instrument;
+        next.run(req).instrument(span.clone()).await
+    };
+    let status = resp.status().as_u16().to_string();
+    metrics::counter!("sdpgd_http_requests_total", "method" => method.clone(), "path" => path.clone(), "status" => status).increment(1);
+    metrics::histogram!("sdpgd_http_request_duration_seconds", "method" => method, "path" => path).record(start.elapsed().as_secs_f64());
+    resp
+}
+
+fn request_id(headers: &HeaderMap) -> Option<String> {
+    headers.get("x-request-id").and_then(|v| v.to_str().ok()).map(str::to_string)
+}
+
+fn body_bytes(body: Result<Bytes, BytesRejection>, limit: usize) -> ApiResult<Bytes> {
+    body.map_err(|e| {
+        if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+            ApiError::TooLarge { field: "body".into(), reason: format!("the request body is over the limit of {limit} bytes (SDPGD_MAX_BODY_BYTES)") }
+        } else {
+            ApiError::invalid("body", e.body_text())
+        }
+    })
+}
+
+fn json_body(body: Result<Bytes, BytesRejection>, limit: usize) -> ApiResult<Value> {
+    let b = body_bytes(body, limit)?;
+    if b.is_empty() {
+        return Err(ApiError::invalid("body", "empty; a JSON object is required"));
+    }
+    parse_json_text(&b, "body")
+}
+
+fn query<T>(q: Result<Query<T>, QueryRejection>) -> ApiResult<T> {
+    q.map(|Query(v)| v).map_err(|e| ApiError::invalid("query", e.body_text()))
+}
+
+#[utoipa::path(get, path = "/healthz", tag = "operations", responses((status = 200, description = "the process is up")))]
+async fn healthz() -> Json<Value> {
+    Json(json!({"status": "ok"}))
+}
+
+#[utoipa::path(get, path = "/readyz", tag = "operations",
+    responses((status = 200, description = "the store is reachable"), (status = 503, body = ProblemDetails)))]
+async fn readyz(State(ctx): State<AppState>) -> ApiResult<Json<Value>> {
+    ctx.store.ping().await?;
+    if ctx.is_shutting_down() {
+        return Err(ApiError::Unavailable("shutting down".into()));
+    }
+    Ok(Json(json!({"status": "ready"})))
+}
+
+#[utoipa::path(get, path = "/metrics", tag = "operations", responses((status = 200, description = "Prometheus text format", content_type = "text/plain")))]
+async fn metrics_text(State(ctx): State<AppState>) -> Response {
+    crate::telemetry::refresh_gauges(&ctx).await;
+    (
+        [(header::CONTENT_TYPE, HeaderValue::from_static("text/plain; version=0.0.4"))],
+        crate::telemetry::render(),
+    )
+        .into_response()
+}
+
+async fn openapi_json() -> Json<Value> {
+    Json(openapi_value())
+}
+
+/// The OpenAPI document of the REST API, as JSON.
+pub fn openapi_value() -> Value {
+    serde_json::to_value(ApiDoc::openapi()).unwrap_or(Value::Null)
+}
+
+#[utoipa::path(get, path = "/processes", tag = "processes", responses((status = 200, body = ProcessList)))]
+async fn list_processes() -> Json<ProcessList> {
+    Json(ops::list_processes())
+}
+
+#[utoipa::path(get, path = "/processes/{processId}", tag = "processes",
+    params(("processId" = String, Path, description = "sdpgd, smoother or sonar-slam")),
+    responses((status = 200, body = ProcessSummary), (status = 404, body = ProblemDetails)))]
+async fn get_process(Path(id): Path<String>) -> ApiResult<Json<ProcessSummary>> {
+    Ok(Json(ops::get_process(&id)?))
+}
+
+#[utoipa::path(post, path = "/processes/{processId}/execution", tag = "jobs",
+    params(("processId" = String, Path, description = "sdpgd, smoother or sonar-slam"),
+           ("Idempotency-Key" = Option<String>, Header, description = "same key + same body: the same job; different body: 409")),
+    request_body(content = Object, description = "execute request: {inputs: {problem} | {run, map_run, problem}, settings, compare, horizon, grid}"),
+    responses((status = 201, body = JobView, description = "accepted; Location: /jobs/{jobId}"),
+              (status = 200, body = JobView, description = "an idempotent retry: the existing job"),
+              (status = 400, body = ProblemDetails), (status = 404, body = ProblemDetails), (status = 409, body = ProblemDetails),
+              (status = 413, body = ProblemDetails), (status = 422, body = ProblemDetails),
+              (status = 429, body = ProblemDetails, description = "queue full; see Retry-After")))]
+async fn execute(State(ctx): State<AppState>, Path(id): Path<String>, headers: HeaderMap, body: Result<Bytes, BytesRejection>) -> ApiResult<Response> {
+    let body = json_body(body, ctx.config.max_body_bytes)?;
+    let key = match headers.get("idempotency-key") {
+        None => None,
+        Some(v) => Some(v.to_str().map_err(|_| ApiError::invalid("Idempotency-Key", "must be visible ASCII"))?.to_string()),
+    };
+    let sub = ops::submit_job(&ctx, SubmitRequest { process_id: id, body, idempotency_key: key, request_id: request_id(&headers) }).await?;
+    let status = if sub.created { StatusCode::CREATED } else { StatusCode::OK };
+    let loc = HeaderValue::from_str(&format!("/jobs/{}", sub.job.job_id)).map_err(|e| ApiError::Internal(e.to_string()))?;
+    Ok((status, [(header::LOCATION, loc)], Json(sub.job)).into_response())
+}
+
+#[utoipa::path(get, path = "/jobs", tag = "jobs", params(ListJobsQuery),
+    responses((status = 200, body = JobList), (status = 400, body = ProblemDetails)))]
+async fn list_jobs(State(ctx): State<AppState>, q: Result<Query<ListJobsQuery>, QueryRejection>) -> ApiResult<Json<JobList>> {
+    Ok(Json(ops::list_jobs(&ctx, query(q)?).await?))
+}
+
+#[utoipa::path(get, path = "/jobs/{jobId}", tag = "jobs", params(("jobId" = String, Path)),
+    responses((status = 200, body = JobView), (status = 404, body = ProblemDetails)))]
+async fn get_job(State(ctx): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<JobView>> {
+    Ok(Json(ops::get_job(&ctx, &id).await?))
+}
+
+#[utoipa::path(post, path = "/jobs/{jobId}/cancel", tag = "jobs", params(("jobId" = String, Path)),
+    responses((status = 200, body = JobView, description = "the job's state (cancelling a finished job is not an error)"), (status = 404, body = ProblemDetails)))]
+async fn cancel_job(State(ctx): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<JobView>> {
+    Ok(Json(ops::cancel_job(&ctx, &id).await?))
+}
+
+#[utoipa::path(delete, path = "/jobs/{jobId}", tag = "jobs", params(("jobId" = String, Path)),
+    responses((status = 200, body = JobView, description = "dismissed and removed"), (status = 404, body = ProblemDetails)))]
+async fn delete_job(State(ctx): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<JobView>> {
+    Ok(Json(ops::delete_job(&ctx, &id).await?))
+}
+
+#[utoipa::path(get, path = "/jobs/{jobId}/results", tag = "jobs", params(("jobId" = String, Path)),
+    responses((status = 200, body = Object, description = "estimator::format::solution_to_json plus method, structure, compare"),
+              (status = 404, body = ProblemDetails, description = "unknown job, or results not ready")))]
+async fn get_results(State(ctx): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<Value>> {
+    Ok(Json(ops::get_results(&ctx, &id).await?))
+}
+
+#[utoipa::path(get, path = "/jobs/{jobId}/results/grid.png", tag = "jobs", params(("jobId" = String, Path)),
+    responses((status = 404, body = ProblemDetails, description = "the seabed grid is not available yet")))]
+async fn get_grid_png(State(ctx): State<AppState>, Path(id): Path<String>) -> ApiResult<Response> {
+    ops::get_job(&ctx, &id).await?;
+    Err(ApiError::NotFound { what: "grid of job", id })
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct EventsQuery {
+    /// Resume after this sequence number (alternative to the Last-Event-ID header).
+    after: Option<u64>,
+}
+
+#[utoipa::path(get, path = "/jobs/{jobId}/events", tag = "jobs",
+    params(("jobId" = String, Path), ("Last-Event-ID" = Option<u64>, Header, description = "resume after this sequence number"),
+           ("after" = Option<u64>, Query, description = "resume after this sequence number")),
+    responses((status = 200, description = "Server-Sent Events: status, progress, row_result, profile, grid, completed; id = sequence", content_type = "text/event-stream"),
+              (status = 404, body = ProblemDetails)))]
+async fn job_events(
+    State(ctx): State<AppState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    q: Result<Query<EventsQuery>, QueryRejection>,
+) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
+    let q = query(q)?;
+    let after = match headers.get("last-event-id") {
+        Some(v) => v
+            .to_str()
+            .ok()
+            .and_then(|s| s.trim().parse::<u64>().ok())
+            .ok_or_else(|| ApiError::invalid("Last-Event-ID", "must be an event sequence number"))?,
+        None => q.after.unwrap_or(0),
+    };
+    let rx = ops::watch_job(&ctx, &id, after).await?;
+    let stream = futures::StreamExt::map(tokio_stream::wrappers::ReceiverStream::new(rx), |ev: JobEvent| {
+        Ok(Event::default().id(ev.sequence.to_string()).event(ev.kind.clone()).data(sse_data(&ev)))
+    });
+    Ok(Sse::new(stream).keep_alive(KeepAlive::default()))
+}
+
+/// The SSE `data:` of an event: `{"sequence", "type", "time", "data"}` on one line.
+pub fn sse_data(ev: &JobEvent) -> String {
+    serde_json::to_string(ev).unwrap_or_default()
+}
+
+#[derive(Deserialize, utoipa::IntoParams)]
+#[serde(deny_unknown_fields)]
+struct CreateRunQuery {
+    /// Create the run open (batches follow).
+    open: Option<bool>,
+}
+
+#[utoipa::path(post, path = "/runs", tag = "runs", params(CreateRunQuery),
+    request_body(content = Object, description = "a Run (sdpgd_server::runs::Run)"),
+    responses((status = 201, body = RunSummary), (status = 400, body = ProblemDetails), (status = 413, body = ProblemDetails)))]
+async fn create_run(State(ctx): State<AppState>, q: Result<Query<CreateRunQuery>, QueryRejection>, body: Result<Bytes, BytesRejection>) -> ApiResult<Response> {
+    let q = query(q)?;
+    let v = json_body(body, ctx.config.max_body_bytes)?;
+    let run: Run = decode_json(v, "")?;
+    let s = ops::create_run(&ctx, run, q.open.unwrap_or(false)).await?;
+    let loc = HeaderValue::from_str(&format!("/runs/{}", s.id)).map_err(|e| ApiError::Internal(e.to_string()))?;
+    Ok((StatusCode::CREATED, [(header::LOCATION, loc)], Json(s)).into_response())
+}
+
+#[utoipa::path(post, path = "/runs/{runId}/batches", tag = "runs", params(("runId" = String, Path)),
+    request_body(content = Object, description = "a RunBatch"),
+    responses((status = 200, body = RunSummary), (status = 400, body = ProblemDetails), (status = 404, body = ProblemDetails),
+              (status = 409, body = ProblemDetails, description = "the run is closed"), (status = 413, body = ProblemDetails)))]
+async fn append_batch(State(ctx): State<AppState>, Path(id): Path<String>, body: Result<Bytes, BytesRejection>) -> ApiResult<Json<RunSummary>> {
+    let v = json_body(body, ctx.config.max_body_bytes)?;
+    let batch: RunBatch = decode_json(v, "")?;
+    Ok(Json(ops::append_run_batch(&ctx, &id, batch).await?))
+}
+
+#[utoipa::path(post, path = "/runs/{runId}/close", tag = "runs", params(("runId" = String, Path)),
+    responses((status = 200, body = RunSummary), (status = 404, body = ProblemDetails)))]
+async fn close_run(State(ctx): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<RunSummary>> {
+    Ok(Json(ops::close_run(&ctx, &id).await?))
+}
+
+#[derive(Deserialize, utoipa::IntoParams)]
+#[serde(deny_unknown_fields)]
+struct PageQuery {
+    /// Page size, 1–1000 (default 50).
+    limit: Option<usize>,
+    /// Cursor from the previous page.
+    cursor: Option<String>,
+}
+
+#[utoipa::path(get, path = "/runs", tag = "runs", params(PageQuery), responses((status = 200, body = RunList)))]
+async fn list_runs(State(ctx): State<AppState>, q: Result<Query<PageQuery>, QueryRejection>) -> ApiResult<Json<RunList>> {
+    let q = query(q)?;
+    Ok(Json(ops::list_runs(&ctx, q.limit, q.cursor).await?))
+}
+
+#[utoipa::path(get, path = "/runs/{runId}", tag = "runs", params(("runId" = String, Path)),
+    responses((status = 200, body = RunSummary), (status = 404, body = ProblemDetails)))]
+async fn get_run(State(ctx): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<RunSummary>> {
+    Ok(Json(ops::get_run(&ctx, &id).await?))
+}
+
+#[utoipa::path(get, path = "/runs/{runId}/data", tag = "runs", params(("runId" = String, Path)),
+    responses((status = 200, body = Object, description = "the full Run"), (status = 404, body = ProblemDetails)))]
+async fn get_run_data(State(ctx): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<Run>> {
+    Ok(Json(ops::get_run_data(&ctx, &id).await?.1))
+}
+
+#[utoipa::path(delete, path = "/runs/{runId}", tag = "runs", params(("runId" = String, Path)),
+    responses((status = 204, description = "deleted"), (status = 404, body = ProblemDetails)))]
+async fn delete_run(State(ctx): State<AppState>, Path(id): Path<String>) -> ApiResult<StatusCode> {
+    ops::delete_run(&ctx, &id).await?;
+    Ok(StatusCode::NO_CONTENT)
+}
+
+#[derive(Deserialize, utoipa::IntoParams)]
+struct ImportQuery {
+    /// Name of the new run.
+    name: Option<String>,
+    /// `rosbag` or `mcap`.
+    format: Option<String>,
+    /// Topic overrides, `topic.<stream>=/ros/topic`.
+    #[serde(flatten)]
+    #[param(value_type = Object)]
+    topics: std::collections::HashMap<String, String>,
+}
+
+#[utoipa::path(post, path = "/runs/import", tag = "runs", params(ImportQuery),
+    request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "the bag file"),
+    responses((status = 201, body = RunSummary), (status = 400, body = ProblemDetails), (status = 413, body = ProblemDetails), (status = 422, body = ProblemDetails)))]
+async fn import_run(State(ctx): State<AppState>, q: Result<Query<ImportQuery>, QueryRejection>, body: Result<Bytes, BytesRejection>) -> ApiResult<Response> {
+    let q = query(q)?;
+    let bytes = body_bytes(body, ctx.config.max_body_bytes)?;
+    let s = ops::import_run(&ctx, bytes.to_vec(), ops::ImportOptions { name: q.name, format: q.format, topics: q.topics }).await?;
+    Ok((StatusCode::CREATED, Json(s)).into_response())
+}
+
+/// The OpenAPI document (generated from the handlers' annotations).
+#[derive(OpenApi)]
+#[openapi(
+    info(title = "sdpgd", description = "SDP-GD estimation of time-varying output maps as a service (OGC API – Processes style jobs, runs)."),
+    paths(healthz, readyz, metrics_text, list_processes, get_process, execute, list_jobs, get_job, cancel_job, delete_job, get_results,
+          get_grid_png, job_events, create_run, append_batch, close_run, list_runs, get_run, get_run_data, delete_run, import_run),
+    components(schemas(ProblemDetails, JobView, JobStatus, JobErrorInfo, Link, JobEvent, RunSummary, RunState, JobList, RunList, ProcessList, ProcessSummary))
+)]
+pub struct ApiDoc;

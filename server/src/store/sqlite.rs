@@ -1,0 +1,733 @@
+//! [`JobStore`] on SQLite (sqlx): WAL journal, one file `sdpgd.db` in the data directory,
+//! migrations in `server/migrations/sqlite/`.
+//!
+//! Writes run in `BEGIN IMMEDIATE` transactions (the write lock is taken up front, so two
+//! writers never deadlock on a lock upgrade) and are serialised inside the process by a mutex;
+//! `busy_timeout` covers other processes.
+
+use std::path::Path;
+use std::str::FromStr;
+use std::time::Duration;
+
+use async_trait::async_trait;
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteRow, SqliteSynchronous};
+use sqlx::{Row, SqlSafeStr, SqlitePool, Transaction};
+
+use super::*;
+use crate::model::{JobView, RunState, now_ms, rfc3339};
+
+/// The embedded store.
+pub struct SqliteStore {
+    pool: SqlitePool,
+    write: tokio::sync::Mutex<()>,
+}
+
+fn unavailable(e: sqlx::Error) -> StoreError {
+    StoreError::Unavailable(e.to_string())
+}
+
+const JOB_COLUMNS: &str = "id, process_id, status, message, request, request_hash, idempotency_key, runs, created_ms, \
+    started_ms, finished_ms, updated_ms, progress, attempts, error, lease_owner, lease_expires_ms, cancel_requested, request_id";
+
+type Tx = Transaction<'static, sqlx::Sqlite>;
+
+impl SqliteStore {
+    /// Open (creating if needed) the store in `data_dir/sdpgd.db` and run the migrations.
+    pub async fn open_dir(data_dir: &Path) -> Result<Self, StoreError> {
+        std::fs::create_dir_all(data_dir)
+            .map_err(|e| StoreError::Unavailable(format!("cannot create data directory {}: {e}", data_dir.display())))?;
+        let opts = SqliteConnectOptions::new().filename(data_dir.join("sdpgd.db")).create_if_missing(true);
+        Self::open(opts).await
+    }
+
+    /// Open the store at a `sqlite:` URL.
+    pub async fn open_url(url: &str) -> Result<Self, StoreError> {
+        let opts = SqliteConnectOptions::from_str(url)
+            .map_err(|e| StoreError::Unavailable(format!("bad SQLite URL `{url}`: {e}")))?
+            .create_if_missing(true);
+        Self::open(opts).await
+    }
+
+    async fn open(opts: SqliteConnectOptions) -> Result<Self, StoreError> {
+        let opts = opts
+            .journal_mode(SqliteJournalMode::Wal)
+            .synchronous(SqliteSynchronous::Normal)
+            .busy_timeout(Duration::from_secs(10))
+            .foreign_keys(false);
+        let pool = SqlitePoolOptions::new()
+            .max_connections(4)
+            .acquire_timeout(Duration::from_secs(10))
+            .connect_with(opts)
+            .await
+            .map_err(unavailable)?;
+        migrator()
+            .run(&pool)
+            .await
+            .map_err(|e| StoreError::Unavailable(format!("migrations failed: {e}")))?;
+        Ok(SqliteStore { pool, write: tokio::sync::Mutex::new(()) })
+    }
+
+    async fn write_tx(&self) -> Result<(tokio::sync::MutexGuard<'_, ()>, Tx), StoreError> {
+        let guard = self.write.lock().await;
+        let tx = self.pool.begin_with("BEGIN IMMEDIATE").await.map_err(unavailable)?;
+        Ok((guard, tx))
+    }
+}
+
+/// The migrations of `server/migrations/sqlite/`, embedded in the binary.
+fn migrator() -> sqlx::migrate::Migrator {
+    use sqlx::migrate::{Migration, MigrationType};
+    sqlx::migrate::Migrator::with_migrations(vec![Migration::new(
+        1,
+        "init".into(),
+        MigrationType::Simple,
+        sqlx::AssertSqlSafe(include_str!("../../migrations/sqlite/0001_init.sql")).into_sql_str(),
+        false,
+    )])
+}
+
+fn opt_i64(row: &SqliteRow, col: &str) -> Result<Option<i64>, StoreError> {
+    row.try_get::<Option<i64>, _>(col).map_err(|e| StoreError::Corrupt(format!("{col}: {e}")))
+}
+fn get_i64(row: &SqliteRow, col: &str) -> Result<i64, StoreError> {
+    row.try_get::<i64, _>(col).map_err(|e| StoreError::Corrupt(format!("{col}: {e}")))
+}
+fn get_str(row: &SqliteRow, col: &str) -> Result<String, StoreError> {
+    row.try_get::<String, _>(col).map_err(|e| StoreError::Corrupt(format!("{col}: {e}")))
+}
+fn opt_str(row: &SqliteRow, col: &str) -> Result<Option<String>, StoreError> {
+    row.try_get::<Option<String>, _>(col).map_err(|e| StoreError::Corrupt(format!("{col}: {e}")))
+}
+
+fn job_from_row(row: &SqliteRow) -> Result<JobRecord, StoreError> {
+    let status: String = get_str(row, "status")?;
+    let request: String = get_str(row, "request")?;
+    let runs: String = get_str(row, "runs")?;
+    let error = opt_str(row, "error")?;
+    Ok(JobRecord {
+        id: get_str(row, "id")?,
+        process_id: get_str(row, "process_id")?,
+        status: status.parse().map_err(StoreError::Corrupt)?,
+        message: get_str(row, "message")?,
+        request: serde_json::from_str(&request).map_err(|e| StoreError::Corrupt(format!("request: {e}")))?,
+        request_hash: get_str(row, "request_hash")?,
+        idempotency_key: opt_str(row, "idempotency_key")?,
+        runs: serde_json::from_str(&runs).map_err(|e| StoreError::Corrupt(format!("runs: {e}")))?,
+        created_ms: get_i64(row, "created_ms")?,
+        started_ms: opt_i64(row, "started_ms")?,
+        finished_ms: opt_i64(row, "finished_ms")?,
+        updated_ms: get_i64(row, "updated_ms")?,
+        progress: get_i64(row, "progress")?.clamp(0, 100) as u8,
+        attempts: get_i64(row, "attempts")?.max(0) as u32,
+        error: match error {
+            Some(e) => Some(serde_json::from_str(&e).map_err(|e| StoreError::Corrupt(format!("error: {e}")))?),
+            None => None,
+        },
+        lease_owner: opt_str(row, "lease_owner")?,
+        lease_expires_ms: opt_i64(row, "lease_expires_ms")?,
+        cancel_requested: get_i64(row, "cancel_requested")? != 0,
+        request_id: opt_str(row, "request_id")?,
+    })
+}
+
+fn event_from_row(row: &SqliteRow) -> Result<JobEvent, StoreError> {
+    let data: String = get_str(row, "data")?;
+    Ok(JobEvent {
+        sequence: get_i64(row, "seq")? as u64,
+        kind: get_str(row, "kind")?,
+        data: serde_json::from_str(&data).map_err(|e| StoreError::Corrupt(format!("event data: {e}")))?,
+        time: rfc3339(get_i64(row, "time_ms")?),
+    })
+}
+
+fn run_from_row(row: &SqliteRow) -> Result<RunSummary, StoreError> {
+    let status = get_str(row, "status")?;
+    let streams = get_str(row, "streams")?;
+    Ok(RunSummary {
+        id: get_str(row, "id")?,
+        name: get_str(row, "name")?,
+        status: if status == "open" { RunState::Open } else { RunState::Closed },
+        samples: get_i64(row, "samples")? as u64,
+        batches: get_i64(row, "batches")? as u64,
+        created: rfc3339(get_i64(row, "created_ms")?),
+        updated: rfc3339(get_i64(row, "updated_ms")?),
+        streams: serde_json::from_str(&streams).map_err(|e| StoreError::Corrupt(format!("streams: {e}")))?,
+    })
+}
+
+async fn job_tx(tx: &mut Tx, id: &str) -> Result<Option<JobRecord>, StoreError> {
+    let sql = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1");
+    let row = sqlx::query(sqlx::AssertSqlSafe(sql)).bind(id).fetch_optional(&mut **tx).await.map_err(unavailable)?;
+    row.as_ref().map(job_from_row).transpose()
+}
+
+async fn event_tx(tx: &mut Tx, id: &str, kind: &str, data: &serde_json::Value, now: i64) -> Result<Option<JobEvent>, StoreError> {
+    let seq: Option<i64> = sqlx::query_scalar("UPDATE jobs SET last_event_seq = last_event_seq + 1 WHERE id = $1 RETURNING last_event_seq")
+        .bind(id)
+        .fetch_optional(&mut **tx)
+        .await
+        .map_err(unavailable)?;
+    let Some(seq) = seq else { return Ok(None) };
+    sqlx::query("INSERT INTO job_events (job_id, seq, kind, data, time_ms) VALUES ($1, $2, $3, $4, $5)")
+        .bind(id)
+        .bind(seq)
+        .bind(kind)
+        .bind(data.to_string())
+        .bind(now)
+        .execute(&mut **tx)
+        .await
+        .map_err(unavailable)?;
+    Ok(Some(JobEvent { sequence: seq as u64, kind: kind.to_string(), data: data.clone(), time: rfc3339(now) }))
+}
+
+/// Append the `status` event of the job's current record.
+async fn status_event_tx(tx: &mut Tx, job: &JobRecord, now: i64) -> Result<JobEvent, StoreError> {
+    let view = serde_json::to_value(JobView::from(job)).map_err(|e| StoreError::Corrupt(e.to_string()))?;
+    event_tx(tx, &job.id, "status", &view, now)
+        .await?
+        .ok_or_else(|| StoreError::Corrupt(format!("job {} vanished inside its transaction", job.id)))
+}
+
+async fn run_tx(tx: &mut Tx, id: &str) -> Result<Option<(RunSummary, String)>, StoreError> {
+    let row = sqlx::query("SELECT id, name, status, samples, batches, streams, created_ms, updated_ms, data FROM runs WHERE id = $1")
+        .bind(id)
+        .fetch_optional(&mut **tx)
+        .await
+        .map_err(unavailable)?;
+    match row {
+        Some(r) => Ok(Some((run_from_row(&r)?, get_str(&r, "data")?))),
+        None => Ok(None),
+    }
+}
+
+#[async_trait]
+impl JobStore for SqliteStore {
+    async fn ping(&self) -> Result<(), StoreError> {
+        sqlx::query("SELECT 1").execute(&self.pool).await.map_err(unavailable)?;
+        Ok(())
+    }
+
+    async fn insert_job(&self, job: NewJob, max_queued: usize) -> Result<InsertOutcome, StoreError> {
+        let (_g, mut tx) = self.write_tx().await?;
+        if let Some(key) = &job.idempotency_key {
+            let sql = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE idempotency_key = $1");
+            let row = sqlx::query(sqlx::AssertSqlSafe(sql)).bind(key).fetch_optional(&mut *tx).await.map_err(unavailable)?;
+            if let Some(row) = row {
+                let existing = job_from_row(&row)?;
+                tx.rollback().await.map_err(unavailable)?;
+                return Ok(if existing.request_hash == job.request_hash && existing.process_id == job.process_id {
+                    InsertOutcome::Existing(existing)
+                } else {
+                    InsertOutcome::Conflict(existing)
+                });
+            }
+        }
+        let queued: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE status = 'accepted'")
+            .fetch_one(&mut *tx)
+            .await
+            .map_err(unavailable)?;
+        if queued as usize >= max_queued {
+            tx.rollback().await.map_err(unavailable)?;
+            return Ok(InsertOutcome::QueueFull);
+        }
+        let runs = serde_json::to_string(&job.runs).unwrap_or_else(|_| "[]".into());
+        sqlx::query(
+            "INSERT INTO jobs (id, process_id, status, message, request, request_hash, idempotency_key, runs, created_ms, updated_ms, request_id) \
+             VALUES ($1, $2, 'accepted', 'queued', $3, $4, $5, $6, $7, $7, $8)",
+        )
+        .bind(&job.id)
+        .bind(&job.process_id)
+        .bind(job.request.to_string())
+        .bind(&job.request_hash)
+        .bind(&job.idempotency_key)
+        .bind(&runs)
+        .bind(job.created_ms)
+        .bind(&job.request_id)
+        .execute(&mut *tx)
+        .await
+        .map_err(unavailable)?;
+        for r in &job.runs {
+            sqlx::query("INSERT INTO job_runs (job_id, run_id) VALUES ($1, $2) ON CONFLICT DO NOTHING")
+                .bind(&job.id)
+                .bind(r)
+                .execute(&mut *tx)
+                .await
+                .map_err(unavailable)?;
+        }
+        let rec = job_tx(&mut tx, &job.id).await?.ok_or_else(|| StoreError::Corrupt("inserted job missing".into()))?;
+        let ev = status_event_tx(&mut tx, &rec, job.created_ms).await?;
+        tx.commit().await.map_err(unavailable)?;
+        Ok(InsertOutcome::Inserted(rec, ev))
+    }
+
+    async fn claim_next(&self, owner: &str, lease_ms: i64) -> Result<Option<(JobRecord, JobEvent)>, StoreError> {
+        let (_g, mut tx) = self.write_tx().await?;
+        let now = now_ms();
+        let id: Option<String> = sqlx::query_scalar(
+            "UPDATE jobs SET status = 'running', message = 'running', lease_owner = $1, lease_expires_ms = $2, \
+             attempts = attempts + 1, started_ms = $3, updated_ms = $3, progress = 0 \
+             WHERE id = (SELECT id FROM jobs WHERE status = 'accepted' ORDER BY created_ms, id LIMIT 1) RETURNING id",
+        )
+        .bind(owner)
+        .bind(now + lease_ms)
+        .bind(now)
+        .fetch_optional(&mut *tx)
+        .await
+        .map_err(unavailable)?;
+        let Some(id) = id else {
+            tx.rollback().await.map_err(unavailable)?;
+            return Ok(None);
+        };
+        let rec = job_tx(&mut tx, &id).await?.ok_or_else(|| StoreError::Corrupt("claimed job missing".into()))?;
+        let ev = status_event_tx(&mut tx, &rec, now).await?;
+        tx.commit().await.map_err(unavailable)?;
+        Ok(Some((rec, ev)))
+    }
+
+    async fn heartbeat(&self, id: &str, owner: &str, lease_ms: i64) -> Result<Heartbeat, StoreError> {
+        let _g = self.write.lock().await;
+        let now = now_ms();
+        let row: Option<i64> = sqlx::query_scalar(
+            "UPDATE jobs SET lease_expires_ms = $1 WHERE id = $2 AND lease_owner = $3 AND status = 'running' RETURNING cancel_requested",
+        )
+        .bind(now + lease_ms)
+        .bind(id)
+        .bind(owner)
+        .fetch_optional(&self.pool)
+        .await
+        .map_err(unavailable)?;
+        Ok(match row {
+            Some(c) => Heartbeat { owned: true, cancel_requested: c != 0 },
+            None => Heartbeat { owned: false, cancel_requested: false },
+        })
+    }
+
+    async fn set_progress(&self, id: &str, owner: &str, progress: u8, message: &str) -> Result<(), StoreError> {
+        let _g = self.write.lock().await;
+        sqlx::query("UPDATE jobs SET progress = $1, message = $2, updated_ms = $3 WHERE id = $4 AND lease_owner = $5 AND status = 'running'")
+            .bind(progress.min(100) as i64)
+            .bind(message)
+            .bind(now_ms())
+            .bind(id)
+            .bind(owner)
+            .execute(&self.pool)
+            .await
+            .map_err(unavailable)?;
+        Ok(())
+    }
+
+    async fn append_event(&self, id: &str, kind: &str, data: &serde_json::Value) -> Result<Option<JobEvent>, StoreError> {
+        let (_g, mut tx) = self.write_tx().await?;
+        let ev = event_tx(&mut tx, id, kind, data, now_ms()).await?;
+        tx.commit().await.map_err(unavailable)?;
+        Ok(ev)
+    }
+
+    async fn finish(&self, id: &str, owner: &str, finish: Finish) -> Result<Option<(JobRecord, JobEvent)>, StoreError> {
+        let (_g, mut tx) = self.write_tx().await?;
+        let now = now_ms();
+        let error = finish.error.as_ref().map(|e| serde_json::to_string(e).unwrap_or_default());
+        let progress: i64 = if finish.status == JobStatus::Successful { 100 } else { -1 };
+        let done = sqlx::query(
+            "UPDATE jobs SET status = $1, message = $2, error = $3, finished_ms = $4, updated_ms = $4, \
+             progress = CASE WHEN $5 >= 0 THEN $5 ELSE progress END, lease_owner = NULL, lease_expires_ms = NULL \
+             WHERE id = $6 AND lease_owner = $7 AND status = 'running'",
+        )
+        .bind(finish.status.as_str())
+        .bind(&finish.message)
+        .bind(&error)
+        .bind(now)
+        .bind(progress)
+        .bind(id)
+        .bind(owner)
+        .execute(&mut *tx)
+        .await
+        .map_err(unavailable)?;
+        if done.rows_affected() == 0 {
+            tx.rollback().await.map_err(unavailable)?;
+            return Ok(None);
+        }
+        if let Some(result) = &finish.result {
+            sqlx::query("INSERT INTO job_results (job_id, result, created_ms) VALUES ($1, $2, $3)")
+                .bind(id)
+                .bind(result.to_string())
+                .bind(now)
+                .execute(&mut *tx)
+                .await
+                .map_err(unavailable)?;
+        }
+        let rec = job_tx(&mut tx, id).await?.ok_or_else(|| StoreError::Corrupt("finished job missing".into()))?;
+        let ev = status_event_tx(&mut tx, &rec, now).await?;
+        tx.commit().await.map_err(unavailable)?;
+        Ok(Some((rec, ev)))
+    }
+
+    async fn requeue(&self, id: &str, owner: &str, message: &str) -> Result<Option<(JobRecord, JobEvent)>, StoreError> {
+        let (_g, mut tx) = self.write_tx().await?;
+        let now = now_ms();
+        let done = sqlx::query(
+            "UPDATE jobs SET status = 'accepted', message = $1, updated_ms = $2, progress = 0, lease_owner = NULL, lease_expires_ms = NULL \
+             WHERE id = $3 AND lease_owner = $4 AND status = 'running'",
+        )
+        .bind(message)
+        .bind(now)
+        .bind(id)
+        .bind(owner)
+        .execute(&mut *tx)
+        .await
+        .map_err(unavailable)?;
+        if done.rows_affected() == 0 {
+            tx.rollback().await.map_err(unavailable)?;
+            return Ok(None);
+        }
+        let rec = job_tx(&mut tx, id).await?.ok_or_else(|| StoreError::Corrupt("requeued job missing".into()))?;
+        let ev = status_event_tx(&mut tx, &rec, now).await?;
+        tx.commit().await.map_err(unavailable)?;
+        Ok(Some((rec, ev)))
+    }
+
+    async fn request_cancel(&self, id: &str) -> Result<Option<CancelOutcome>, StoreError> {
+        let (_g, mut tx) = self.write_tx().await?;
+        let Some(job) = job_tx(&mut tx, id).await? else {
+            tx.rollback().await.map_err(unavailable)?;
+            return Ok(None);
+        };
+        let now = now_ms();
+        let out = match job.status {
+            JobStatus::Accepted => {
+                let err = serde_json::to_string(&JobErrorInfo::new("cancelled", "cancelled before it started")).unwrap_or_default();
+                sqlx::query(
+                    "UPDATE jobs SET status = 'dismissed', message = 'cancelled', error = $1, finished_ms = $2, updated_ms = $2, \
+                     cancel_requested = 1 WHERE id = $3",
+                )
+                .bind(err)
+                .bind(now)
+                .bind(id)
+                .execute(&mut *tx)
+                .await
+                .map_err(unavailable)?;
+                let rec = job_tx(&mut tx, id).await?.ok_or_else(|| StoreError::Corrupt("cancelled job missing".into()))?;
+                let ev = status_event_tx(&mut tx, &rec, now).await?;
+                CancelOutcome::Dismissed(rec, ev)
+            }
+            JobStatus::Running => {
+                sqlx::query("UPDATE jobs SET cancel_requested = 1, message = 'cancelling', updated_ms = $1 WHERE id = $2")
+                    .bind(now)
+                    .bind(id)
+                    .execute(&mut *tx)
+                    .await
+                    .map_err(unavailable)?;
+                CancelOutcome::Requested(job_tx(&mut tx, id).await?.ok_or_else(|| StoreError::Corrupt("job missing".into()))?)
+            }
+            _ => CancelOutcome::AlreadyFinished(job),
+        };
+        tx.commit().await.map_err(unavailable)?;
+        Ok(Some(out))
+    }
+
+    async fn get_job(&self, id: &str) -> Result<Option<JobRecord>, StoreError> {
+        let sql = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1");
+        let row = sqlx::query(sqlx::AssertSqlSafe(sql)).bind(id).fetch_optional(&self.pool).await.map_err(unavailable)?;
+        row.as_ref().map(job_from_row).transpose()
+    }
+
+    async fn get_result(&self, id: &str) -> Result<Option<serde_json::Value>, StoreError> {
+        let row: Option<String> = sqlx::query_scalar("SELECT result FROM job_results WHERE job_id = $1")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await
+            .map_err(unavailable)?;
+        row.map(|s| serde_json::from_str(&s).map_err(|e| StoreError::Corrupt(format!("result: {e}")))).transpose()
+    }
+
+    async fn list_events(&self, id: &str, after: u64) -> Result<Vec<JobEvent>, StoreError> {
+        let rows = sqlx::query("SELECT seq, kind, data, time_ms FROM job_events WHERE job_id = $1 AND seq > $2 ORDER BY seq")
+            .bind(id)
+            .bind(after.min(i64::MAX as u64) as i64)
+            .fetch_all(&self.pool)
+            .await
+            .map_err(unavailable)?;
+        rows.iter().map(event_from_row).collect()
+    }
+
+    async fn list_jobs(&self, f: &JobFilter) -> Result<Page<JobRecord>, StoreError> {
+        let mut q = sqlx::QueryBuilder::<sqlx::Sqlite>::new(format!("SELECT {JOB_COLUMNS} FROM jobs WHERE 1 = 1"));
+        if let Some(s) = f.status {
+            q.push(" AND status = ").push_bind(s.as_str());
+        }
+        if let Some(p) = &f.process_id {
+            q.push(" AND process_id = ").push_bind(p.clone());
+        }
+        if let Some(r) = &f.run {
+            q.push(" AND EXISTS (SELECT 1 FROM job_runs jr WHERE jr.job_id = jobs.id AND jr.run_id = ").push_bind(r.clone()).push(")");
+        }
+        if let Some(a) = f.created_after_ms {
+            q.push(" AND created_ms > ").push_bind(a);
+        }
+        if let Some(b) = f.created_before_ms {
+            q.push(" AND created_ms < ").push_bind(b);
+        }
+        if let Some(c) = &f.cursor {
+            let (ms, id) = decode_cursor(c).ok_or_else(|| StoreError::Corrupt("bad cursor".into()))?;
+            q.push(" AND (created_ms < ").push_bind(ms).push(" OR (created_ms = ").push_bind(ms).push(" AND id < ").push_bind(id).push("))");
+        }
+        q.push(" ORDER BY created_ms DESC, id DESC LIMIT ").push_bind((f.limit + 1) as i64);
+        let rows = q.build().fetch_all(&self.pool).await.map_err(unavailable)?;
+        let mut items: Vec<JobRecord> = rows.iter().map(job_from_row).collect::<Result<_, _>>()?;
+        let next_cursor = if items.len() > f.limit {
+            items.truncate(f.limit);
+            items.last().map(|j| encode_cursor(j.created_ms, &j.id))
+        } else {
+            None
+        };
+        Ok(Page { items, next_cursor })
+    }
+
+    async fn delete_job(&self, id: &str) -> Result<Option<JobRecord>, StoreError> {
+        let (_g, mut tx) = self.write_tx().await?;
+        let Some(job) = job_tx(&mut tx, id).await? else {
+            tx.rollback().await.map_err(unavailable)?;
+            return Ok(None);
+        };
+        for sql in [
+            "DELETE FROM job_events WHERE job_id = $1",
+            "DELETE FROM job_results WHERE job_id = $1",
+            "DELETE FROM job_runs WHERE job_id = $1",
+            "DELETE FROM jobs WHERE id = $1",
+        ] {
+            sqlx::query(sql).bind(id).execute(&mut *tx).await.map_err(unavailable)?;
+        }
+        tx.commit().await.map_err(unavailable)?;
+        Ok(Some(job))
+    }
+
+    async fn recover(&self, max_attempts: u32, all_running: bool) -> Result<Recovery, StoreError> {
+        let (_g, mut tx) = self.write_tx().await?;
+        let now = now_ms();
+        let sql = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE status = 'running' AND ($1 = 1 OR lease_expires_ms < $2) ORDER BY created_ms, id");
+        let rows = sqlx::query(sqlx::AssertSqlSafe(sql))
+            .bind(all_running as i64)
+            .bind(now)
+            .fetch_all(&mut *tx)
+            .await
+            .map_err(unavailable)?;
+        let mut out = Recovery::default();
+        for row in &rows {
+            let job = job_from_row(row)?;
+            if job.cancel_requested {
+                let err = serde_json::to_string(&JobErrorInfo::new("cancelled", "cancelled while running; the worker was interrupted"))
+                    .unwrap_or_default();
+                sqlx::query(
+                    "UPDATE jobs SET status = 'dismissed', message = 'cancelled', error = $1, finished_ms = $2, updated_ms = $2, \
+                     lease_owner = NULL, lease_expires_ms = NULL WHERE id = $3",
+                )
+                .bind(err)
+                .bind(now)
+                .bind(&job.id)
+                .execute(&mut *tx)
+                .await
+                .map_err(unavailable)?;
+                out.failed.push(job.id.clone());
+            } else if job.attempts >= max_attempts {
+                let reason = format!(
+                    "interrupted during attempt {} of at most {max_attempts} (worker lost: crash, kill or lease expiry)",
+                    job.attempts
+                );
+                let err = serde_json::to_string(&JobErrorInfo::new("attempts_exhausted", reason.clone())).unwrap_or_default();
+                sqlx::query(
+                    "UPDATE jobs SET status = 'failed', message = $1, error = $2, finished_ms = $3, updated_ms = $3, \
+                     lease_owner = NULL, lease_expires_ms = NULL WHERE id = $4",
+                )
+                .bind(&reason)
+                .bind(err)
+                .bind(now)
+                .bind(&job.id)
+                .execute(&mut *tx)
+                .await
+                .map_err(unavailable)?;
+                out.failed.push(job.id.clone());
+            } else {
+                let msg = format!("re-queued after an interrupted attempt {}", job.attempts);
+                sqlx::query(
+                    "UPDATE jobs SET status = 'accepted', message = $1, progress = 0, updated_ms = $2, lease_owner = NULL, \
+                     lease_expires_ms = NULL WHERE id = $3",
+                )
+                .bind(&msg)
+                .bind(now)
+                .bind(&job.id)
+                .execute(&mut *tx)
+                .await
+                .map_err(unavailable)?;
+                out.requeued.push(job.id.clone());
+            }
+            let rec = job_tx(&mut tx, &job.id).await?.ok_or_else(|| StoreError::Corrupt("recovered job missing".into()))?;
+            status_event_tx(&mut tx, &rec, now).await?;
+        }
+        tx.commit().await.map_err(unavailable)?;
+        Ok(out)
+    }
+
+    async fn purge_finished(&self, before_ms: i64) -> Result<u64, StoreError> {
+        let (_g, mut tx) = self.write_tx().await?;
+        let ids: Vec<String> = sqlx::query_scalar(
+            "SELECT id FROM jobs WHERE status IN ('successful', 'failed', 'dismissed') AND finished_ms < $1",
+        )
+        .bind(before_ms)
+        .fetch_all(&mut *tx)
+        .await
+        .map_err(unavailable)?;
+        for id in &ids {
+            for sql in [
+                "DELETE FROM job_events WHERE job_id = $1",
+                "DELETE FROM job_results WHERE job_id = $1",
+                "DELETE FROM job_runs WHERE job_id = $1",
+                "DELETE FROM jobs WHERE id = $1",
+            ] {
+                sqlx::query(sql).bind(id).execute(&mut *tx).await.map_err(unavailable)?;
+            }
+        }
+        tx.commit().await.map_err(unavailable)?;
+        Ok(ids.len() as u64)
+    }
+
+    async fn counts(&self) -> Result<Vec<(JobStatus, u64)>, StoreError> {
+        let rows = sqlx::query("SELECT status, COUNT(*) AS n FROM jobs GROUP BY status").fetch_all(&self.pool).await.map_err(unavailable)?;
+        let mut out: Vec<(JobStatus, u64)> = JobStatus::ALL.iter().map(|s| (*s, 0)).collect();
+        for r in &rows {
+            let s: JobStatus = get_str(r, "status")?.parse().map_err(StoreError::Corrupt)?;
+            let n = get_i64(r, "n")? as u64;
+            if let Some(e) = out.iter_mut().find(|(t, _)| *t == s) {
+                e.1 = n;
+            }
+        }
+        Ok(out)
+    }
+
+    async fn create_run(&self, id: &str, run: &Run, open: bool) -> Result<RunSummary, StoreError> {
+        let (_g, mut tx) = self.write_tx().await?;
+        let now = now_ms();
+        let data = serde_json::to_string(run).map_err(|e| StoreError::Corrupt(e.to_string()))?;
+        let streams = serde_json::to_string(&stream_names(run)).unwrap_or_else(|_| "[]".into());
+        sqlx::query(
+            "INSERT INTO runs (id, name, status, samples, batches, streams, data, created_ms, updated_ms) VALUES ($1, $2, $3, $4, 0, $5, $6, $7, $7)",
+        )
+        .bind(id)
+        .bind(&run.name)
+        .bind(if open { "open" } else { "closed" })
+        .bind(run.sample_count() as i64)
+        .bind(streams)
+        .bind(data)
+        .bind(now)
+        .execute(&mut *tx)
+        .await
+        .map_err(unavailable)?;
+        let (summary, _) = run_tx(&mut tx, id).await?.ok_or_else(|| StoreError::Corrupt("created run missing".into()))?;
+        tx.commit().await.map_err(unavailable)?;
+        Ok(summary)
+    }
+
+    async fn append_batch(&self, id: &str, batch: &RunBatch, max_samples: u64) -> Result<AppendOutcome, StoreError> {
+        let (_g, mut tx) = self.write_tx().await?;
+        let Some((summary, data)) = run_tx(&mut tx, id).await? else {
+            tx.rollback().await.map_err(unavailable)?;
+            return Ok(AppendOutcome::NotFound);
+        };
+        if summary.status == RunState::Closed {
+            tx.rollback().await.map_err(unavailable)?;
+            return Ok(AppendOutcome::Closed);
+        }
+        let mut run: Run = serde_json::from_str(&data).map_err(|e| StoreError::Corrupt(format!("run data: {e}")))?;
+        if let Err(e) = run.append(batch) {
+            tx.rollback().await.map_err(unavailable)?;
+            return Ok(AppendOutcome::Invalid(e));
+        }
+        let samples = run.sample_count() as u64;
+        if samples > max_samples {
+            tx.rollback().await.map_err(unavailable)?;
+            return Ok(AppendOutcome::TooLarge { samples, limit: max_samples });
+        }
+        let data = serde_json::to_string(&run).map_err(|e| StoreError::Corrupt(e.to_string()))?;
+        let streams = serde_json::to_string(&stream_names(&run)).unwrap_or_else(|_| "[]".into());
+        sqlx::query("UPDATE runs SET data = $1, samples = $2, batches = batches + 1, streams = $3, updated_ms = $4 WHERE id = $5")
+            .bind(data)
+            .bind(samples as i64)
+            .bind(streams)
+            .bind(now_ms())
+            .bind(id)
+            .execute(&mut *tx)
+            .await
+            .map_err(unavailable)?;
+        let (summary, _) = run_tx(&mut tx, id).await?.ok_or_else(|| StoreError::Corrupt("run missing".into()))?;
+        tx.commit().await.map_err(unavailable)?;
+        Ok(AppendOutcome::Appended(summary))
+    }
+
+    async fn close_run(&self, id: &str) -> Result<Option<RunSummary>, StoreError> {
+        let (_g, mut tx) = self.write_tx().await?;
+        sqlx::query("UPDATE runs SET status = 'closed', updated_ms = $1 WHERE id = $2 AND status = 'open'")
+            .bind(now_ms())
+            .bind(id)
+            .execute(&mut *tx)
+            .await
+            .map_err(unavailable)?;
+        let out = run_tx(&mut tx, id).await?.map(|(s, _)| s);
+        tx.commit().await.map_err(unavailable)?;
+        Ok(out)
+    }
+
+    async fn get_run(&self, id: &str) -> Result<Option<RunSummary>, StoreError> {
+        let row = sqlx::query("SELECT id, name, status, samples, batches, streams, created_ms, updated_ms FROM runs WHERE id = $1")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await
+            .map_err(unavailable)?;
+        row.as_ref().map(run_from_row).transpose()
+    }
+
+    async fn get_run_data(&self, id: &str) -> Result<Option<(RunSummary, Run)>, StoreError> {
+        let row = sqlx::query("SELECT id, name, status, samples, batches, streams, created_ms, updated_ms, data FROM runs WHERE id = $1")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await
+            .map_err(unavailable)?;
+        match row {
+            Some(r) => {
+                let run: Run = serde_json::from_str(&get_str(&r, "data")?).map_err(|e| StoreError::Corrupt(format!("run data: {e}")))?;
+                Ok(Some((run_from_row(&r)?, run)))
+            }
+            None => Ok(None),
+        }
+    }
+
+    async fn list_runs(&self, limit: usize, cursor: Option<&str>) -> Result<Page<RunSummary>, StoreError> {
+        let mut q = sqlx::QueryBuilder::<sqlx::Sqlite>::new(
+            "SELECT id, name, status, samples, batches, streams, created_ms, updated_ms FROM runs WHERE 1 = 1",
+        );
+        if let Some(c) = cursor {
+            let (ms, id) = decode_cursor(c).ok_or_else(|| StoreError::Corrupt("bad cursor".into()))?;
+            q.push(" AND (created_ms < ").push_bind(ms).push(" OR (created_ms = ").push_bind(ms).push(" AND id < ").push_bind(id).push("))");
+        }
+        q.push(" ORDER BY created_ms DESC, id DESC LIMIT ").push_bind((limit + 1) as i64);
+        let rows = q.build().fetch_all(&self.pool).await.map_err(unavailable)?;
+        let mut items = Vec::new();
+        let mut keys = Vec::new();
+        for r in &rows {
+            items.push(run_from_row(r)?);
+            keys.push(get_i64(r, "created_ms")?);
+        }
+        let next_cursor = if items.len() > limit {
+            items.truncate(limit);
+            items.last().map(|s| encode_cursor(keys[limit - 1], &s.id))
+        } else {
+            None
+        };
+        Ok(Page { items, next_cursor })
+    }
+
+    async fn delete_run(&self, id: &str) -> Result<bool, StoreError> {
+        let (_g, mut tx) = self.write_tx().await?;
+        let n = sqlx::query("DELETE FROM runs WHERE id = $1").bind(id).execute(&mut *tx).await.map_err(unavailable)?.rows_affected();
+        tx.commit().await.map_err(unavailable)?;
+        Ok(n > 0)
+    }
+}

@@ -1,0 +1,286 @@
+//! The worker pool: `workers` async tasks, each claiming one job at a time from the store and
+//! running its solve on the blocking pool (never on the async runtime), with a lease heartbeat,
+//! an event pump (store first, then the live channel) and cooperative cancellation.
+
+use std::collections::HashMap;
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use estimator::{CancelToken, ProgressEvent, Stage};
+use serde_json::{Value, json};
+use tokio::sync::{mpsc, watch};
+use tracing::Instrument;
+
+use crate::exec::{self, JobHooks, LoadedRuns};
+use crate::model::{JobErrorInfo, JobRecord, JobStatus};
+use crate::ops::Ctx;
+use crate::store::Finish;
+
+/// Start the workers. They stop claiming when `stop` becomes true and return once their
+/// current job has finished or been re-queued.
+pub fn spawn_workers(ctx: Arc<Ctx>, stop: watch::Receiver<bool>) -> Vec<tokio::task::JoinHandle<()>> {
+    (0..ctx.config.workers)
+        .map(|i| {
+            let ctx = ctx.clone();
+            let stop = stop.clone();
+            tokio::spawn(async move { worker_loop(ctx, i, stop).await })
+        })
+        .collect()
+}
+
+fn lease_ms(ctx: &Ctx) -> i64 {
+    (ctx.config.lease_s * 1000.0) as i64
+}
+
+async fn worker_loop(ctx: Arc<Ctx>, index: usize, mut stop: watch::Receiver<bool>) {
+    let owner = format!("{}-w{index}", ctx.instance_id);
+    loop {
+        if *stop.borrow() {
+            return;
+        }
+        match ctx.store.claim_next(&owner, lease_ms(&ctx)).await {
+            Ok(Some((job, ev))) => {
+                ctx.hub.publish(&job.id, ev);
+                let span = tracing::info_span!("job", job_id = %job.id, process = %job.process_id, request_id = job.request_id.as_deref().unwrap_or(""), attempt = job.attempts);
+                run_job(&ctx, job, &owner).instrument(span).await;
+            }
+            Ok(None) => {
+                tokio::select! {
+                    _ = ctx.queued.notified() => {}
+                    _ = tokio::time::sleep(Duration::from_millis(500)) => {}
+                    _ = stop.changed() => {}
+                }
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "claiming a job failed");
+                tokio::time::sleep(Duration::from_secs(1)).await;
+            }
+        }
+    }
+}
+
+/// Events from the solver threads to the pump.
+enum Msg {
+    Event(String, Value),
+    Progress(u8, String),
+}
+
+fn size_label(n_t: usize) -> &'static str {
+    match n_t {
+        0..=50 => "n_t<=50",
+        51..=500 => "n_t<=500",
+        501..=5000 => "n_t<=5000",
+        _ => "n_t>5000",
+    }
+}
+
+async fn run_job(ctx: &Arc<Ctx>, job: JobRecord, owner: &str) {
+    let started = Instant::now();
+    tracing::info!("job started");
+    let fail = |code: &str, msg: String| Finish {
+        status: JobStatus::Failed,
+        message: msg.clone(),
+        error: Some(JobErrorInfo::new(code, msg)),
+        result: None,
+    };
+    // Decode the request (it was validated at submission; a failure here is reported, not a panic).
+    let req = match exec::decode_execute(&job.process_id, &job.request) {
+        Ok(r) => r,
+        Err(e) => return finish(ctx, &job, owner, fail("invalid_request", e.to_string()), started, 0).await,
+    };
+    let runs = match &req.inputs {
+        exec::JobInputs::Inline { .. } => None,
+        exec::JobInputs::Run { run, map_run, .. } => {
+            let load = |id: String| {
+                let ctx = ctx.clone();
+                async move { ctx.store.get_run_data(&id).await }
+            };
+            let run = match load(run.clone()).await {
+                Ok(Some((_, r))) => r,
+                Ok(None) => return finish(ctx, &job, owner, fail("run_not_found", format!("run {run} no longer exists")), started, 0).await,
+                Err(e) => return finish(ctx, &job, owner, fail("store", e.to_string()), started, 0).await,
+            };
+            let map_run = match map_run {
+                None => None,
+                Some(m) => match load(m.clone()).await {
+                    Ok(Some((_, r))) => Some(r),
+                    Ok(None) => return finish(ctx, &job, owner, fail("run_not_found", format!("map run {m} no longer exists")), started, 0).await,
+                    Err(e) => return finish(ctx, &job, owner, fail("store", e.to_string()), started, 0).await,
+                },
+            };
+            Some(LoadedRuns { run, map_run })
+        }
+    };
+
+    let cancel = CancelToken::new();
+    if job.cancel_requested {
+        cancel.cancel();
+    }
+    ctx.running.lock().unwrap_or_else(|e| e.into_inner()).insert(job.id.clone(), cancel.clone());
+    let deadline = Instant::now() + Duration::from_secs_f64(ctx.config.job_time_limit_s);
+
+    // Event pump: one consumer, so the store's sequence order is the publication order.
+    let (tx, mut rx) = mpsc::unbounded_channel::<Msg>();
+    let pump = {
+        let ctx = ctx.clone();
+        let id = job.id.clone();
+        let owner = owner.to_string();
+        tokio::spawn(async move {
+            while let Some(m) = rx.recv().await {
+                match m {
+                    Msg::Event(kind, data) => match ctx.store.append_event(&id, &kind, &data).await {
+                        Ok(Some(ev)) => ctx.hub.publish(&id, ev),
+                        Ok(None) => {}
+                        Err(e) => tracing::warn!(error = %e, "could not store an event"),
+                    },
+                    Msg::Progress(p, msg) => {
+                        if let Err(e) = ctx.store.set_progress(&id, &owner, p, &msg).await {
+                            tracing::warn!(error = %e, "could not store progress");
+                        }
+                    }
+                }
+            }
+        })
+    };
+
+    // Heartbeat: extend the lease, pick up cancellation from the store (other processes).
+    let lost = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let heartbeat = {
+        let ctx = ctx.clone();
+        let id = job.id.clone();
+        let owner = owner.to_string();
+        let cancel = cancel.clone();
+        let lost = lost.clone();
+        let period = Duration::from_secs_f64((ctx.config.lease_s / 3.0).max(0.1));
+        tokio::spawn(async move {
+            loop {
+                tokio::time::sleep(period).await;
+                match ctx.store.heartbeat(&id, &owner, lease_ms(&ctx)).await {
+                    Ok(hb) => {
+                        if hb.cancel_requested {
+                            cancel.cancel();
+                        }
+                        if !hb.owned {
+                            lost.store(true, Ordering::SeqCst);
+                            cancel.cancel();
+                            return;
+                        }
+                    }
+                    Err(e) => tracing::warn!(error = %e, "heartbeat failed"),
+                }
+            }
+        })
+    };
+
+    // The solve, on the blocking pool.
+    let solve = {
+        let tx = tx.clone();
+        let cancel = cancel.clone();
+        tokio::task::spawn_blocking(move || {
+            let parts_total = Mutex::new(None::<usize>);
+            let parts_done = std::sync::atomic::AtomicUsize::new(0);
+            let last_emit: Mutex<HashMap<(Option<usize>, Stage), Instant>> = Mutex::new(HashMap::new());
+            let progress = |p: &ProgressEvent| {
+                let key = (p.row, p.stage);
+                let now = Instant::now();
+                let mut m = last_emit.lock().unwrap_or_else(|e| e.into_inner());
+                let due = match m.get(&key) {
+                    None => true,
+                    Some(t) => now.duration_since(*t) >= Duration::from_millis(100),
+                };
+                if due {
+                    m.insert(key, now);
+                    let cost = if p.cost.is_finite() { json!(p.cost) } else { Value::Null };
+                    let _ = tx.send(Msg::Event(
+                        "progress".into(),
+                        json!({"row": p.row, "stage": p.stage, "iteration": p.iteration, "cost": cost}),
+                    ));
+                }
+            };
+            let event = |kind: &str, data: Value| {
+                if kind == "row_result" {
+                    let done = parts_done.fetch_add(1, Ordering::SeqCst) + 1;
+                    let total = parts_total.lock().unwrap_or_else(|e| e.into_inner()).unwrap_or(0);
+                    if total > 0 {
+                        let pct = ((done * 95) / total).min(95) as u8;
+                        let _ = tx.send(Msg::Progress(pct, format!("{done} of {total} parts solved")));
+                    }
+                }
+                if kind == "_plan" {
+                    *parts_total.lock().unwrap_or_else(|e| e.into_inner()) = data.get("parts").and_then(|v| v.as_u64()).map(|v| v as usize);
+                    return;
+                }
+                let _ = tx.send(Msg::Event(kind.to_string(), data));
+            };
+            let hooks = JobHooks { progress: &progress, event: &event, cancel, deadline: Some(deadline) };
+            exec::execute(&req, runs.as_ref(), &hooks)
+        })
+    };
+    drop(tx);
+    let outcome = solve.await;
+    heartbeat.abort();
+    let _ = pump.await;
+    ctx.running.lock().unwrap_or_else(|e| e.into_inner()).remove(&job.id);
+
+    if lost.load(Ordering::SeqCst) {
+        tracing::warn!("lease lost; another worker or recovery owns the job now");
+        return;
+    }
+    let n_t = job.request.pointer("/inputs/problem/measurements").and_then(|m| m.as_array()).map(|a| a.len()).unwrap_or(0);
+    let fin = match outcome {
+        Ok(Ok(doc)) => {
+            let summary = json!({
+                "status": "successful",
+                "method": job.process_id,
+                "cost": doc.get("cost").cloned().unwrap_or(Value::Null),
+                "stop_reason": doc.get("stop_reason").cloned().unwrap_or(Value::Null),
+                "seconds": started.elapsed().as_secs_f64(),
+                "attempts": job.attempts,
+            });
+            if let Ok(Some(ev)) = ctx.store.append_event(&job.id, "completed", &summary).await {
+                ctx.hub.publish(&job.id, ev);
+            }
+            Finish { status: JobStatus::Successful, message: "successful".into(), error: None, result: Some(doc) }
+        }
+        Ok(Err(f)) if f.code == "cancelled" => {
+            if ctx.shutting_down.load(Ordering::SeqCst) && !user_cancelled(ctx, &job.id).await {
+                match ctx.store.requeue(&job.id, owner, "re-queued at shutdown").await {
+                    Ok(Some((_, ev))) => ctx.hub.publish(&job.id, ev),
+                    Ok(None) => {}
+                    Err(e) => tracing::warn!(error = %e, "re-queue failed"),
+                }
+                tracing::info!("job re-queued at shutdown");
+                return;
+            }
+            Finish { status: JobStatus::Dismissed, message: "cancelled".into(), error: Some(f.info()), result: None }
+        }
+        Ok(Err(f)) => Finish { status: JobStatus::Failed, message: f.message.clone(), error: Some(f.info()), result: None },
+        Err(join) => {
+            let msg = format!("internal error: the solve task failed: {join}");
+            Finish { status: JobStatus::Failed, message: msg.clone(), error: Some(JobErrorInfo::new("internal", msg)), result: None }
+        }
+    };
+    finish(ctx, &job, owner, fin, started, n_t).await;
+}
+
+async fn user_cancelled(ctx: &Ctx, id: &str) -> bool {
+    matches!(ctx.store.get_job(id).await, Ok(Some(j)) if j.cancel_requested)
+}
+
+async fn finish(ctx: &Ctx, job: &JobRecord, owner: &str, fin: Finish, started: Instant, n_t: usize) {
+    let status = fin.status;
+    match ctx.store.finish(&job.id, owner, fin).await {
+        Ok(Some((_, ev))) => {
+            ctx.hub.publish(&job.id, ev);
+            ctx.hub.close(&job.id);
+        }
+        Ok(None) => tracing::warn!("job was no longer ours when finishing (deleted or re-queued)"),
+        Err(e) => tracing::error!(error = %e, "could not store the job's outcome; it will be retried after its lease expires"),
+    }
+    let secs = started.elapsed().as_secs_f64();
+    metrics::histogram!("sdpgd_solve_duration_seconds", "method" => job.process_id.clone(), "size" => size_label(n_t), "status" => status.as_str())
+        .record(secs);
+    metrics::counter!("sdpgd_jobs_finished_total", "method" => job.process_id.clone(), "status" => status.as_str()).increment(1);
+    tracing::info!(status = status.as_str(), seconds = secs, "job finished");
+}
