@@ -1,1 +1,1184 @@
-//! Import of recordings (ROS1 bags, MCAP) into runs. OWNER: import engineer.
+//! Import of recordings into runs: ROS1 bags (chunked; uncompressed, bz2 or lz4 chunks).
+//!
+//! [`import`] reads a bag ([`bag`]), decodes every message the topic mapping needs from the
+//! definitions stored in the bag's connection records ([`msgdef`], [`wire`]: no message layout is
+//! hard-coded), converts frames ([`frames`]) and assembles a [`Run`] plus an [`ImportReport`].
+//! It is all or nothing: any error returns an [`ImportError`] and no run.
+//!
+//! ## Topic roles (defaults: UUV Simulator / Desistek SAGA, namespace `/desistek_saga`)
+//!
+//! | role | default topic | fields used |
+//! |---|---|---|
+//! | inputs, velocity command | `cmd_vel` | `linear.{x,y,z}`, `angular.{x,y,z}` (or `twist.…`) |
+//! | inputs, thruster command | `thrusters/{0,1,2}/input` | `data` |
+//! | DVL velocity | `dvl` | `velocity.{x,y,z}`, `velocity_covariance[0]` (−1 = invalid) |
+//! | beam ranges | `dvl_sonar{0..3}` | `range`, `min_range`, `max_range` |
+//! | attitude | `imu` | `orientation.{x,y,z,w}` |
+//! | ground truth pose | `pose_gt` | `pose.pose.position`, `pose.pose.orientation` (or `pose.…`) |
+//! | water current | `/hydrodynamics/current_velocity` | `twist.linear` (or `linear`, `vector`) |
+//!
+//! Relative topic names are resolved under `topics.namespace`; absolute names are used as is.
+//!
+//! ## Frames
+//!
+//! The source world frame is read from the data (`auto`): the ground-truth pose's
+//! `header.frame_id` (`world` → ENU, Gazebo; `world_ned` / `*_ned` → NED), else the current's.
+//! The run is written in `frame` (NED by default, with an FRD body, as [`crate::runs::model`]
+//! documents; `enu` keeps REP-103 ENU with an FLU body). See [`frames`] for the matrices. The
+//! DVL's own frame is mapped to the FRD body by `topics.dvl_to_body`
+//! ([`frames::SAGA_DVL_TO_FRD`] by default).
+//!
+//! ## Times
+//!
+//! Run times are seconds since the earliest record time in the bag (reported as
+//! `start_time`). By default every stream uses the record (receive) time, the one clock all
+//! topics share: in the UUV Simulator bags the header stamps of `dvl`, `imu` and `pose_gt` equal
+//! the record time (±10 ms), while the `dvl_sonar*` stamps lag it by one sensor period (0.15 s),
+//! so mixing stamps would shift the ranges against the other streams; moreover the DVL's own beam
+//! ranges, stamped at their record time, equal the `dvl_sonar0` range recorded 0.11 s earlier, so
+//! the sonar's record time is the closer of the two to the DVL's clock. `time: "header"` uses
+//! header stamps where messages have them. The report gives each topic's mean record − stamp lag.
+//!
+//! ## Missing and invalid values
+//!
+//! Non-finite values, ranges outside `(0, max_range]` or below `min_range`, DVL samples whose
+//! covariance marks them invalid or whose speed exceeds `limits.max_speed`, and quaternions whose
+//! norm is off by more than `limits.quaternion_norm_tolerance` become `null` (never a number);
+//! the report counts each kind per column. Samples at a time already seen on a stream are
+//! dropped and counted.
+//!
+//! MCAP (ROS2) is recognised but not imported yet: it gives [`ImportError::UnsupportedFormat`].
+
+pub mod bag;
+pub mod error;
+pub mod frames;
+pub mod msgdef;
+pub mod wire;
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+pub use error::ImportError;
+
+use crate::runs::model::{Frame, GroundTruth, InputKind, Run, Stream};
+use bag::{BagConnection, RawBag};
+use frames::Mat3;
+use msgdef::Schema;
+use wire::Value;
+
+/// The MCAP magic bytes.
+pub const MCAP_MAGIC: &[u8] = b"\x89MCAP0\r\n";
+
+/// File format of the recording.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Format {
+    /// Detect from the magic bytes.
+    #[default]
+    Auto,
+    /// ROS1 bag, `#ROSBAG V2.0`.
+    #[serde(rename = "rosbag", alias = "ros1", alias = "bag")]
+    RosBag,
+    /// MCAP (ROS2): recognised, not imported yet.
+    Mcap,
+}
+
+/// Which clock the run's times come from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TimeSource {
+    /// The bag's record (receive) time of each message: one clock for all topics.
+    #[default]
+    Record,
+    /// `header.stamp` where the message has a header (record time otherwise).
+    Header,
+}
+
+/// The world frame of the source data.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SourceFrame {
+    /// From the ground truth's (or current's) `header.frame_id`; ENU (REP-103) when neither.
+    #[default]
+    Auto,
+    /// ENU world, FLU body (Gazebo `world`, `base_link`).
+    Enu,
+    /// NED world, FRD body (`world_ned`, `base_link_ned`).
+    Ned,
+}
+
+/// Which velocity-command columns to keep.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InputColumns {
+    /// All six: surge, sway, heave, roll_rate, pitch_rate, yaw_rate.
+    #[default]
+    All,
+    /// Those not zero at every sample.
+    Nonzero,
+    /// These, by name, in this order.
+    Named(Vec<String>),
+}
+
+/// Velocity-command column names (body frame of the run).
+pub const VELOCITY_COMMAND_COLUMNS: [&str; 6] = ["surge", "sway", "heave", "roll_rate", "pitch_rate", "yaw_rate"];
+
+fn default_namespace() -> String {
+    "/desistek_saga".into()
+}
+fn default_cmd_vel() -> Option<String> {
+    Some("cmd_vel".into())
+}
+fn default_thrusters() -> Vec<String> {
+    (0..3).map(|i| format!("thrusters/{i}/input")).collect()
+}
+fn default_dvl() -> Option<String> {
+    Some("dvl".into())
+}
+fn default_dvl_to_body() -> Mat3 {
+    frames::SAGA_DVL_TO_FRD
+}
+fn default_ranges() -> Vec<String> {
+    (0..4).map(|i| format!("dvl_sonar{i}")).collect()
+}
+fn default_imu() -> Option<String> {
+    Some("imu".into())
+}
+fn default_pose_gt() -> Option<String> {
+    Some("pose_gt".into())
+}
+fn default_current() -> Option<String> {
+    Some("/hydrodynamics/current_velocity".into())
+}
+fn default_input() -> InputKind {
+    InputKind::VelocityCommand
+}
+
+/// Which topic plays which role. `null` (or an empty list) leaves a role out; a role that is
+/// set must be in the recording, except the ground truth and the current, which are optional.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TopicMapping {
+    /// Namespace for relative topic names.
+    #[serde(default = "default_namespace")]
+    pub namespace: String,
+    /// What the run's `inputs` hold.
+    #[serde(default = "default_input")]
+    pub input: InputKind,
+    /// Velocity command topic (`geometry_msgs/Twist` or `TwistStamped`), body frame of the source.
+    #[serde(default = "default_cmd_vel")]
+    pub velocity_command: Option<String>,
+    /// Velocity-command columns to keep.
+    #[serde(default)]
+    pub input_columns: InputColumns,
+    /// Thruster command topics (a `data` field each), one column per topic.
+    #[serde(default = "default_thrusters")]
+    pub thruster_commands: Vec<String>,
+    /// DVL topic (a `velocity` vector in the DVL's frame).
+    #[serde(default = "default_dvl")]
+    pub dvl: Option<String>,
+    /// Rotation DVL frame → FRD body (rows); must be a proper rotation.
+    #[serde(default = "default_dvl_to_body")]
+    pub dvl_to_body: Mat3,
+    /// Beam range topics (`sensor_msgs/Range`), one column each (`beam0`, `beam1`, ...).
+    #[serde(default = "default_ranges")]
+    pub ranges: Vec<String>,
+    /// Attitude topic (an `orientation` quaternion, e.g. `sensor_msgs/Imu`).
+    #[serde(default = "default_imu")]
+    pub attitude: Option<String>,
+    /// Ground-truth pose (`nav_msgs/Odometry` or `geometry_msgs/PoseStamped`), optional.
+    #[serde(default = "default_pose_gt")]
+    pub ground_truth: Option<String>,
+    /// Water current (`geometry_msgs/TwistStamped`, world frame), optional.
+    #[serde(default = "default_current")]
+    pub current: Option<String>,
+}
+
+impl Default for TopicMapping {
+    fn default() -> Self {
+        TopicMapping {
+            namespace: default_namespace(),
+            input: default_input(),
+            velocity_command: default_cmd_vel(),
+            input_columns: InputColumns::All,
+            thruster_commands: default_thrusters(),
+            dvl: default_dvl(),
+            dvl_to_body: default_dvl_to_body(),
+            ranges: default_ranges(),
+            attitude: default_imu(),
+            ground_truth: default_pose_gt(),
+            current: default_current(),
+        }
+    }
+}
+
+fn default_max_speed() -> f64 {
+    10.0
+}
+fn default_quat_tol() -> f64 {
+    0.05
+}
+
+/// Plausibility limits for flagging values.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Limits {
+    /// DVL speeds above this (m/s) are flagged out of range.
+    #[serde(default = "default_max_speed")]
+    pub max_speed: f64,
+    /// Quaternions with | |q| − 1 | above this are flagged.
+    #[serde(default = "default_quat_tol")]
+    pub quaternion_norm_tolerance: f64,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Limits { max_speed: default_max_speed(), quaternion_norm_tolerance: default_quat_tol() }
+    }
+}
+
+/// How to import a recording.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ImportOptions {
+    /// The run's name (default: `imported bag`).
+    #[serde(default)]
+    pub name: Option<String>,
+    #[serde(default)]
+    pub format: Format,
+    #[serde(default)]
+    pub topics: TopicMapping,
+    /// The run's world frame.
+    #[serde(default)]
+    pub frame: Frame,
+    /// The source's world frame.
+    #[serde(default)]
+    pub source_frame: SourceFrame,
+    #[serde(default)]
+    pub time: TimeSource,
+    #[serde(default)]
+    pub limits: Limits,
+    /// Seabed identifier to store with the run.
+    #[serde(default)]
+    pub seabed_id: Option<String>,
+}
+
+/// Whether a topic's declared md5sum matches the one computed from its stored definition.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Md5Check {
+    Ok,
+    Mismatch,
+    /// The definition could not be parsed (the topic was not needed).
+    Unparsed,
+}
+
+/// One topic of the recording.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TopicReport {
+    pub topic: String,
+    pub type_name: String,
+    pub messages: usize,
+    /// Mean rate over the record times, Hz.
+    pub rate_hz: Option<f64>,
+    /// First and last record time, s (run clock).
+    pub first_t: f64,
+    pub last_t: f64,
+    pub md5: Md5Check,
+    /// The role it plays in the run, if any.
+    pub role: Option<String>,
+    /// Mean record time − `header.stamp`, s, for decoded topics with a header.
+    pub header_lag_s: Option<f64>,
+}
+
+/// Values turned into `null` in one column, by reason.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ColumnFlags {
+    pub column: String,
+    pub non_finite: usize,
+    pub out_of_range: usize,
+    /// Marked invalid by the sensor (DVL covariance −1).
+    pub invalid: usize,
+    /// No sample of this column's topic near the stream's time (multi-topic streams).
+    pub unmatched: usize,
+}
+
+/// One stream of the run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StreamReport {
+    /// `inputs`, `ranges`, `ground_truth.position`, ...
+    pub stream: String,
+    pub topics: Vec<String>,
+    pub samples: usize,
+    pub rate_hz: Option<f64>,
+    pub first_t: Option<f64>,
+    pub last_t: Option<f64>,
+    /// Samples dropped because their time was already on the stream.
+    pub dropped_duplicate_times: usize,
+    pub flagged: Vec<ColumnFlags>,
+}
+
+/// What the import found and did.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ImportReport {
+    /// `ros1`.
+    pub format: String,
+    /// Chunk compressions seen.
+    pub compression: Vec<String>,
+    /// Absolute record time (s) of the run's t = 0.
+    pub start_time: f64,
+    /// Last − first record time, s.
+    pub duration: f64,
+    pub messages: usize,
+    pub source_frame: Frame,
+    /// Why that source frame.
+    pub source_frame_evidence: String,
+    pub frame: Frame,
+    pub time: TimeSource,
+    pub topics: Vec<TopicReport>,
+    pub streams: Vec<StreamReport>,
+    pub notes: Vec<String>,
+}
+
+/// A run and its import report.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ImportedRun {
+    pub run: Run,
+    pub report: ImportReport,
+}
+
+/// Import a recording. All or nothing: on any error no run is returned.
+pub fn import(bytes: &[u8], options: &ImportOptions) -> Result<ImportedRun, ImportError> {
+    validate_options(options)?;
+    let detected = if bytes.starts_with(bag::ROSBAG_MAGIC) {
+        Format::RosBag
+    } else if bytes.starts_with(MCAP_MAGIC) {
+        Format::Mcap
+    } else {
+        Format::Auto
+    };
+    match (options.format, detected) {
+        (Format::Mcap, _) | (Format::Auto, Format::Mcap) => {
+            if detected != Format::Mcap {
+                return Err(ImportError::UnknownFormat { detail: "format `mcap` was requested but the file does not start with the MCAP magic".into() });
+            }
+            Err(ImportError::UnsupportedFormat {
+                format: "MCAP".into(),
+                detail: "ROS2 MCAP import (CDR decoding) is not implemented yet; convert to a ROS1 bag".into(),
+            })
+        }
+        (_, Format::RosBag) => {
+            let raw = bag::read_ros1(bytes)?;
+            assemble(raw, options)
+        }
+        _ => {
+            let head: String = bytes.iter().take(16).map(|b| if b.is_ascii_graphic() { *b as char } else { '.' }).collect();
+            Err(ImportError::UnknownFormat { detail: format!("the file starts with `{head}`, neither `#ROSBAG V2.0` nor the MCAP magic") })
+        }
+    }
+}
+
+fn opt_err(field: &str, reason: impl Into<String>) -> ImportError {
+    ImportError::InvalidOption { field: field.to_string(), reason: reason.into() }
+}
+
+fn validate_options(o: &ImportOptions) -> Result<(), ImportError> {
+    if let Some(n) = &o.name {
+        if n.trim().is_empty() {
+            return Err(opt_err("name", "must not be empty when given"));
+        }
+    }
+    let t = &o.topics;
+    if !frames::is_rotation(&t.dvl_to_body, 1e-6) {
+        return Err(opt_err("topics.dvl_to_body", "must be a proper rotation matrix (orthonormal rows, determinant +1)"));
+    }
+    let check_topic = |field: &str, s: &str| -> Result<(), ImportError> {
+        if s.trim().is_empty() || s.chars().any(|c| c.is_whitespace()) {
+            Err(opt_err(field, format!("`{s}` is not a topic name")))
+        } else {
+            Ok(())
+        }
+    };
+    for (f, v) in [
+        ("topics.velocity_command", &t.velocity_command),
+        ("topics.dvl", &t.dvl),
+        ("topics.attitude", &t.attitude),
+        ("topics.ground_truth", &t.ground_truth),
+        ("topics.current", &t.current),
+    ] {
+        if let Some(s) = v {
+            check_topic(f, s)?;
+        }
+    }
+    for (i, s) in t.thruster_commands.iter().enumerate() {
+        check_topic(&format!("topics.thruster_commands[{i}]"), s)?;
+    }
+    for (i, s) in t.ranges.iter().enumerate() {
+        check_topic(&format!("topics.ranges[{i}]"), s)?;
+    }
+    match t.input {
+        InputKind::VelocityCommand if t.velocity_command.is_none() => {
+            return Err(opt_err("topics.velocity_command", "is required when `topics.input` is `velocity_command`"))
+        }
+        InputKind::ThrusterCommand if t.thruster_commands.is_empty() => {
+            return Err(opt_err("topics.thruster_commands", "is required when `topics.input` is `thruster_command`"))
+        }
+        _ => {}
+    }
+    if let InputColumns::Named(cols) = &t.input_columns {
+        if cols.is_empty() {
+            return Err(opt_err("topics.input_columns.named", "must name at least one column"));
+        }
+        for (i, c) in cols.iter().enumerate() {
+            if !VELOCITY_COMMAND_COLUMNS.contains(&c.as_str()) {
+                return Err(opt_err(&format!("topics.input_columns.named[{i}]"), format!("`{c}` is not one of {VELOCITY_COMMAND_COLUMNS:?}")));
+            }
+        }
+    }
+    if !(o.limits.max_speed.is_finite() && o.limits.max_speed > 0.0) {
+        return Err(opt_err("limits.max_speed", "must be a positive number of m/s"));
+    }
+    if !(o.limits.quaternion_norm_tolerance.is_finite() && o.limits.quaternion_norm_tolerance > 0.0) {
+        return Err(opt_err("limits.quaternion_norm_tolerance", "must be a positive number"));
+    }
+    Ok(())
+}
+
+fn resolve_topic(namespace: &str, name: &str) -> String {
+    if name.starts_with('/') {
+        name.to_string()
+    } else {
+        let ns = namespace.trim_end_matches('/');
+        if ns.is_empty() {
+            format!("/{name}")
+        } else if ns.starts_with('/') {
+            format!("{ns}/{name}")
+        } else {
+            format!("/{ns}/{name}")
+        }
+    }
+}
+
+fn norm_topic(t: &str) -> &str {
+    t.trim_start_matches('/')
+}
+
+/// Messages of one topic grouped with their connections' schemas.
+struct Topic<'a> {
+    name: String,
+    type_name: String,
+    conns: Vec<&'a BagConnection>,
+    /// Indices into `RawBag::messages`, file order.
+    messages: Vec<usize>,
+}
+
+struct Decoded {
+    /// Record time, s (run clock).
+    t_record: f64,
+    /// Header stamp, s (run clock), if the message has one.
+    t_header: Option<f64>,
+    value: Value,
+}
+
+struct Ctx<'a> {
+    raw: &'a RawBag,
+    topics: BTreeMap<String, Topic<'a>>,
+    schemas: BTreeMap<u32, Result<Schema, msgdef::DefinitionError>>,
+    t0_ns: u64,
+    options: &'a ImportOptions,
+    roles: BTreeMap<String, String>,
+    lags: BTreeMap<String, f64>,
+}
+
+impl<'a> Ctx<'a> {
+    fn find(&self, topic: &str) -> Option<&Topic<'a>> {
+        self.topics.get(norm_topic(topic))
+    }
+
+    fn available(&self) -> String {
+        self.topics.values().map(|t| t.name.as_str()).collect::<Vec<_>>().join(", ")
+    }
+
+    /// Decode every message of a topic for `role`; `Ok(None)` when optional and absent.
+    fn decode(&mut self, role: &str, name: &str, required: bool) -> Result<Option<Vec<Decoded>>, ImportError> {
+        let topic_name = resolve_topic(&self.options.topics.namespace, name);
+        let Some(found) = self.find(&topic_name) else {
+            if required {
+                return Err(ImportError::MissingTopic { role: role.into(), topic: topic_name, available: self.available() });
+            }
+            return Ok(None);
+        };
+        let (tname, ttype, indices) = (found.name.clone(), found.type_name.clone(), found.messages.clone());
+        let conn_types: Vec<(u32, String)> = found.conns.iter().map(|c| (c.id, c.type_name.clone())).collect();
+        let mut out = Vec::with_capacity(indices.len());
+        let mut lag_sum = 0.0;
+        let mut lag_n = 0usize;
+        for (k, &mi) in indices.iter().enumerate() {
+            let m = &self.raw.messages[mi];
+            let schema = match self.schemas.get(&m.conn) {
+                Some(Ok(s)) => s,
+                Some(Err(e)) => {
+                    let conn = conn_types.iter().find(|c| c.0 == m.conn).map(|c| c.1.clone()).unwrap_or_default();
+                    return Err(if e.unknown_type {
+                        ImportError::UnknownType { topic: tname, type_name: conn, detail: e.to_string() }
+                    } else {
+                        ImportError::Definition { topic: tname, type_name: conn, detail: e.to_string() }
+                    });
+                }
+                None => return Err(ImportError::UnknownType { topic: tname, type_name: ttype, detail: "no connection record".into() }),
+            };
+            let value = wire::decode(schema, &m.data).map_err(|e| ImportError::Decode {
+                topic: tname.clone(),
+                index: k,
+                chunk_offset: m.chunk_offset,
+                detail: format!("type `{}`: {e}", schema.root_type().name),
+            })?;
+            let t_record = (m.time_ns - self.t0_ns) as f64 * 1e-9;
+            let t_header = match value.get("header.stamp") {
+                Some(Value::Time { sec, nsec }) => {
+                    let ns = *sec as i128 * 1_000_000_000 + *nsec as i128;
+                    Some((ns - self.t0_ns as i128) as f64 * 1e-9)
+                }
+                _ => None,
+            };
+            if let Some(th) = t_header {
+                lag_sum += t_record - th;
+                lag_n += 1;
+            }
+            out.push(Decoded { t_record, t_header, value });
+        }
+        if lag_n > 0 {
+            self.lags.insert(tname.clone(), lag_sum / lag_n as f64);
+        }
+        self.roles.insert(tname, role.to_string());
+        Ok(Some(out))
+    }
+
+    fn time_of(&self, d: &Decoded) -> f64 {
+        match self.options.time {
+            TimeSource::Record => d.t_record,
+            TimeSource::Header => d.t_header.unwrap_or(d.t_record),
+        }
+    }
+
+    fn topic_name(&self, name: &str) -> String {
+        let n = resolve_topic(&self.options.topics.namespace, name);
+        self.find(&n).map(|t| t.name.clone()).unwrap_or(n)
+    }
+}
+
+fn missing_field(role: &str, topic: &str, v: &Value, field: &str) -> ImportError {
+    let ty = v.as_message().map(|m| m.type_name.to_string()).unwrap_or_default();
+    let fields = v.as_message().map(|m| m.field_names().join(", ")).unwrap_or_default();
+    ImportError::MissingField {
+        role: role.into(),
+        topic: topic.into(),
+        type_name: ty,
+        field: field.into(),
+        detail: format!("is not a field of the message (it has: {fields})"),
+    }
+}
+
+/// The first of `candidates` that is a message with numeric `x, y, z` (`w` too when `quat`).
+fn pick_vector(v: &Value, candidates: &[&str], quat: bool) -> Option<String> {
+    candidates
+        .iter()
+        .find(|p| {
+            let keys: &[&str] = if quat { &["x", "y", "z", "w"] } else { &["x", "y", "z"] };
+            keys.iter().all(|k| v.f64_at(&if p.is_empty() { k.to_string() } else { format!("{p}.{k}") }).is_some())
+        })
+        .map(|s| s.to_string())
+}
+
+fn vec_at(v: &Value, path: &str, keys: &[&str]) -> Vec<f64> {
+    keys.iter().map(|k| v.f64_at(&format!("{path}.{k}")).unwrap_or(f64::NAN)).collect()
+}
+
+/// A stream under construction with its flag counts.
+struct Builder {
+    name: String,
+    topics: Vec<String>,
+    columns: Vec<String>,
+    t: Vec<f64>,
+    rows: Vec<Vec<Option<f64>>>,
+    flags: Vec<ColumnFlags>,
+    dropped: usize,
+}
+
+impl Builder {
+    fn new(name: &str, topics: Vec<String>, columns: &[&str]) -> Builder {
+        Builder {
+            name: name.into(),
+            topics,
+            columns: columns.iter().map(|c| c.to_string()).collect(),
+            t: Vec::new(),
+            rows: Vec::new(),
+            flags: columns.iter().map(|c| ColumnFlags { column: c.to_string(), ..Default::default() }).collect(),
+            dropped: 0,
+        }
+    }
+
+    /// Sort by time, drop repeated times (first kept), and build the stream + its report.
+    fn finish(mut self) -> (Stream, StreamReport) {
+        let mut idx: Vec<usize> = (0..self.t.len()).collect();
+        idx.sort_by(|&a, &b| self.t[a].total_cmp(&self.t[b]));
+        let mut t = Vec::with_capacity(idx.len());
+        let mut rows = Vec::with_capacity(idx.len());
+        for i in idx {
+            if let Some(&last) = t.last() {
+                if !(self.t[i] > last) {
+                    self.dropped += 1;
+                    continue;
+                }
+            }
+            t.push(self.t[i]);
+            rows.push(std::mem::take(&mut self.rows[i]));
+        }
+        let report = StreamReport {
+            stream: self.name.clone(),
+            topics: self.topics.clone(),
+            samples: t.len(),
+            rate_hz: rate(&t),
+            first_t: t.first().copied(),
+            last_t: t.last().copied(),
+            dropped_duplicate_times: self.dropped,
+            flagged: self.flags,
+        };
+        (Stream { columns: self.columns, t, values: rows }, report)
+    }
+}
+
+fn rate(t: &[f64]) -> Option<f64> {
+    if t.len() < 2 {
+        return None;
+    }
+    let span = t[t.len() - 1] - t[0];
+    (span > 0.0).then(|| (t.len() - 1) as f64 / span)
+}
+
+/// A finite value or `None`, counting non-finite ones.
+fn finite(x: f64, flags: &mut ColumnFlags) -> Option<f64> {
+    if x.is_finite() {
+        Some(x)
+    } else {
+        flags.non_finite += 1;
+        None
+    }
+}
+
+/// Samples of one topic at one time each, for multi-topic streams.
+type Series = Vec<(f64, Option<f64>, Reason)>;
+
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Reason {
+    Ok,
+    NonFinite,
+    OutOfRange,
+}
+
+/// Median sample spacing.
+fn median_period(t: &[f64]) -> Option<f64> {
+    let mut d: Vec<f64> = t.windows(2).map(|w| w[1] - w[0]).filter(|d| *d > 0.0).collect();
+    if d.is_empty() {
+        return None;
+    }
+    d.sort_by(f64::total_cmp);
+    Some(d[d.len() / 2])
+}
+
+/// Align several single-column topics on the first topic's times: each other topic contributes
+/// its nearest sample within half its median period, else `null` (counted as unmatched).
+fn align(b: &mut Builder, series: Vec<Series>) {
+    let mut series: Vec<Series> = series
+        .into_iter()
+        .map(|mut s| {
+            s.sort_by(|a, b| a.0.total_cmp(&b.0));
+            s
+        })
+        .collect();
+    let base = std::mem::take(&mut series[0]);
+    let others: Vec<(Vec<f64>, f64, &Series)> = series[1..]
+        .iter()
+        .map(|s| {
+            let t: Vec<f64> = s.iter().map(|x| x.0).collect();
+            let half = median_period(&t).unwrap_or(0.0) * 0.5;
+            (t, half, s)
+        })
+        .collect();
+    let count = |f: &mut ColumnFlags, r: Reason| match r {
+        Reason::NonFinite => f.non_finite += 1,
+        Reason::OutOfRange => f.out_of_range += 1,
+        Reason::Ok => {}
+    };
+    for (tb, vb, rb) in base {
+        let mut row = vec![vb];
+        count(&mut b.flags[0], rb);
+        for (j, (t, half, s)) in others.iter().enumerate() {
+            let i = t.partition_point(|&x| x < tb);
+            let mut best: Option<usize> = None;
+            for c in [i.wrapping_sub(1), i] {
+                if c < t.len() && (t[c] - tb).abs() <= *half + 1e-9 && best.is_none_or(|bi| (t[c] - tb).abs() < (t[bi] - tb).abs()) {
+                    best = Some(c);
+                }
+            }
+            match best {
+                Some(c) => {
+                    row.push(s[c].1);
+                    count(&mut b.flags[j + 1], s[c].2);
+                }
+                None => {
+                    row.push(None);
+                    b.flags[j + 1].unmatched += 1;
+                }
+            }
+        }
+        b.t.push(tb);
+        b.rows.push(row);
+    }
+}
+
+fn assemble(raw: RawBag, options: &ImportOptions) -> Result<ImportedRun, ImportError> {
+    if raw.messages.is_empty() {
+        return Err(ImportError::Corrupt { what: "bag".into(), offset: 0, detail: "the bag holds no messages".into() });
+    }
+    // Topics and schemas.
+    let mut topics: BTreeMap<String, Topic<'_>> = BTreeMap::new();
+    let mut schemas = BTreeMap::new();
+    for c in &raw.connections {
+        schemas.insert(c.id, Schema::from_definition(&c.type_name, &c.definition));
+        let e = topics.entry(norm_topic(&c.topic).to_string()).or_insert_with(|| Topic {
+            name: c.topic.clone(),
+            type_name: c.type_name.clone(),
+            conns: Vec::new(),
+            messages: Vec::new(),
+        });
+        if e.type_name != c.type_name {
+            return Err(ImportError::Corrupt {
+                what: "connection records".into(),
+                offset: 0,
+                detail: format!("topic `{}` is recorded with two types, `{}` and `{}`", c.topic, e.type_name, c.type_name),
+            });
+        }
+        e.conns.push(c);
+    }
+    let conn_topic: BTreeMap<u32, String> = raw.connections.iter().map(|c| (c.id, norm_topic(&c.topic).to_string())).collect();
+    for (i, m) in raw.messages.iter().enumerate() {
+        if let Some(t) = conn_topic.get(&m.conn).and_then(|k| topics.get_mut(k)) {
+            t.messages.push(i);
+        }
+    }
+    let t0_ns = raw.messages.iter().map(|m| m.time_ns).min().unwrap_or(0);
+    let t_end_ns = raw.messages.iter().map(|m| m.time_ns).max().unwrap_or(0);
+    let mut ctx = Ctx { raw: &raw, topics, schemas, t0_ns, options, roles: BTreeMap::new(), lags: BTreeMap::new() };
+    let o = options;
+    let tm = &o.topics;
+    let mut notes = Vec::new();
+    let mut reports = Vec::new();
+
+    // Source frame.
+    let gt = match &tm.ground_truth {
+        Some(n) => ctx.decode("ground truth", n, false)?,
+        None => None,
+    };
+    let current = match &tm.current {
+        Some(n) => ctx.decode("current", n, false)?,
+        None => None,
+    };
+    let frame_of = |d: &Option<Vec<Decoded>>| -> Option<String> {
+        d.as_ref().and_then(|v| v.first()).and_then(|m| m.value.get("header.frame_id")).and_then(Value::as_str).map(str::to_string)
+    };
+    let (source, evidence) = match o.source_frame {
+        SourceFrame::Enu => (Frame::Enu, "set by the request (`source_frame: enu`)".to_string()),
+        SourceFrame::Ned => (Frame::Ned, "set by the request (`source_frame: ned`)".to_string()),
+        SourceFrame::Auto => {
+            let from = frame_of(&gt).map(|f| ("ground truth", f)).or_else(|| frame_of(&current).map(|f| ("current", f)));
+            match from {
+                Some((what, f)) => {
+                    let ned = f.trim_start_matches('/').ends_with("ned");
+                    (
+                        if ned { Frame::Ned } else { Frame::Enu },
+                        format!("the {what}'s header.frame_id is `{f}`: {}", if ned { "NED (REP-105 `*_ned`)" } else { "ENU (REP-103, Gazebo world)" }),
+                    )
+                }
+                None => (Frame::Enu, "no ground truth or current with a frame_id: assumed ENU (REP-103 default)".to_string()),
+            }
+        }
+    };
+    let world: Mat3 = if source == o.frame { frames::IDENTITY } else { frames::ENU_NED };
+    // body_dst → body_src (and back: it is an involution).
+    let body: Mat3 = if source == o.frame { frames::IDENTITY } else { frames::FLU_FRD };
+    // DVL → run body: the option maps to FRD; an ENU run's body is FLU.
+    let dvl_to_run: Mat3 = if o.frame == Frame::Ned { tm.dvl_to_body } else { frames::mul(&frames::FLU_FRD, &tm.dvl_to_body) };
+    let attitude_rpy = |q: [f64; 4]| -> [f64; 3] {
+        let r = frames::quat_to_matrix(q);
+        frames::euler_zyx(&frames::mul(&world, &frames::mul(&r, &body)))
+    };
+    let qtol = o.limits.quaternion_norm_tolerance;
+    let quat_flags = |q: &[f64], flags: &mut [ColumnFlags]| -> Option<[f64; 4]> {
+        if q.iter().any(|x| !x.is_finite()) {
+            flags.iter_mut().for_each(|f| f.non_finite += 1);
+            return None;
+        }
+        let n = q.iter().map(|x| x * x).sum::<f64>().sqrt();
+        if (n - 1.0).abs() > qtol {
+            flags.iter_mut().for_each(|f| f.out_of_range += 1);
+            return None;
+        }
+        Some([q[0], q[1], q[2], q[3]])
+    };
+
+    // Inputs.
+    let mut run = Run {
+        name: o.name.clone().unwrap_or_else(|| "imported bag".into()),
+        frame: o.frame,
+        seabed_id: o.seabed_id.clone(),
+        input_kind: Some(tm.input),
+        ..Default::default()
+    };
+    match tm.input {
+        InputKind::VelocityCommand => {
+            let name = tm.velocity_command.as_deref().unwrap_or_default();
+            let msgs = ctx.decode("inputs (velocity command)", name, true)?.unwrap_or_default();
+            let topic = ctx.topic_name(name);
+            let mut b = Builder::new("inputs", vec![topic.clone()], &VELOCITY_COMMAND_COLUMNS);
+            if let Some(first) = msgs.first() {
+                let lin = pick_vector(&first.value, &["linear", "twist.linear"], false).ok_or_else(|| missing_field("inputs (velocity command)", &topic, &first.value, "linear"))?;
+                let ang = lin.replace("linear", "angular");
+                for m in &msgs {
+                    let l = vec_at(&m.value, &lin, &["x", "y", "z"]);
+                    let a = vec_at(&m.value, &ang, &["x", "y", "z"]);
+                    let l = frames::apply(&body, [l[0], l[1], l[2]]);
+                    let a = frames::apply(&body, [a[0], a[1], a[2]]);
+                    let vals = [l[0], l[1], l[2], a[0], a[1], a[2]];
+                    let row = vals.iter().zip(b.flags.iter_mut()).map(|(&x, f)| finite(x, f)).collect();
+                    b.t.push(ctx.time_of(m));
+                    b.rows.push(row);
+                }
+            }
+            let (mut s, r) = b.finish();
+            let keep: Vec<usize> = match &tm.input_columns {
+                InputColumns::All => (0..6).collect(),
+                InputColumns::Nonzero => {
+                    (0..6).filter(|&j| s.values.iter().any(|row| row[j].is_some_and(|x| x != 0.0))).collect()
+                }
+                InputColumns::Named(names) => names.iter().filter_map(|n| VELOCITY_COMMAND_COLUMNS.iter().position(|c| c == n)).collect(),
+            };
+            if keep.is_empty() {
+                return Err(ImportError::MissingField {
+                    role: "inputs (velocity command)".into(),
+                    topic,
+                    type_name: "velocity command".into(),
+                    field: "linear/angular".into(),
+                    detail: "is zero in every column at every sample, so `input_columns: nonzero` keeps nothing".into(),
+                });
+            }
+            s.columns = keep.iter().map(|&j| s.columns[j].clone()).collect();
+            s.values = s.values.into_iter().map(|row| keep.iter().map(|&j| row[j]).collect()).collect();
+            let mut r = r;
+            r.flagged = keep.iter().map(|&j| r.flagged[j].clone()).collect();
+            run.inputs = Some(s);
+            reports.push(r);
+        }
+        InputKind::ThrusterCommand => {
+            let mut series = Vec::new();
+            let mut names = Vec::new();
+            for name in &tm.thruster_commands {
+                let msgs = ctx.decode("inputs (thruster command)", name, true)?.unwrap_or_default();
+                let topic = ctx.topic_name(name);
+                if let Some(first) = msgs.first() {
+                    if first.value.f64_at("data").is_none() {
+                        return Err(missing_field("inputs (thruster command)", &topic, &first.value, "data"));
+                    }
+                }
+                series.push(
+                    msgs.iter()
+                        .map(|m| {
+                            let x = m.value.f64_at("data").unwrap_or(f64::NAN);
+                            if x.is_finite() { (ctx.time_of(m), Some(x), Reason::Ok) } else { (ctx.time_of(m), None, Reason::NonFinite) }
+                        })
+                        .collect(),
+                );
+                names.push(topic);
+            }
+            let cols: Vec<String> = (0..names.len()).map(|i| format!("thruster{i}")).collect();
+            let cols_ref: Vec<&str> = cols.iter().map(String::as_str).collect();
+            let mut b = Builder::new("inputs", names, &cols_ref);
+            align(&mut b, series);
+            let (s, r) = b.finish();
+            run.inputs = Some(s);
+            reports.push(r);
+        }
+    }
+
+    // DVL velocity.
+    if let Some(name) = &tm.dvl {
+        let msgs = ctx.decode("DVL velocity", name, true)?.unwrap_or_default();
+        let topic = ctx.topic_name(name);
+        let mut b = Builder::new("dvl_velocity", vec![topic.clone()], &["u", "v", "w"]);
+        if let Some(first) = msgs.first() {
+            let vp = pick_vector(&first.value, &["velocity", "twist.twist.linear", "twist.linear"], false)
+                .ok_or_else(|| missing_field("DVL velocity", &topic, &first.value, "velocity"))?;
+            let cov = format!("{vp}_covariance[0]");
+            for m in &msgs {
+                let v = vec_at(&m.value, &vp, &["x", "y", "z"]);
+                let mut row: Vec<Option<f64>> = vec![None; 3];
+                if v.iter().any(|x| !x.is_finite()) {
+                    b.flags.iter_mut().for_each(|f| f.non_finite += 1);
+                } else if m.value.f64_at(&cov).is_some_and(|c| c < 0.0) {
+                    b.flags.iter_mut().for_each(|f| f.invalid += 1);
+                } else if (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt() > o.limits.max_speed {
+                    b.flags.iter_mut().for_each(|f| f.out_of_range += 1);
+                } else {
+                    let w = frames::apply(&dvl_to_run, [v[0], v[1], v[2]]);
+                    row = w.iter().map(|&x| Some(x)).collect();
+                }
+                b.t.push(ctx.time_of(m));
+                b.rows.push(row);
+            }
+        }
+        let (s, r) = b.finish();
+        run.dvl_velocity = Some(s);
+        reports.push(r);
+    }
+
+    // Beam ranges.
+    if !tm.ranges.is_empty() {
+        let mut series = Vec::new();
+        let mut names = Vec::new();
+        for name in &tm.ranges {
+            let msgs = ctx.decode("beam ranges", name, true)?.unwrap_or_default();
+            let topic = ctx.topic_name(name);
+            if let Some(first) = msgs.first() {
+                if first.value.f64_at("range").is_none() {
+                    return Err(missing_field("beam ranges", &topic, &first.value, "range"));
+                }
+            }
+            series.push(
+                msgs.iter()
+                    .map(|m| {
+                        let x = m.value.f64_at("range").unwrap_or(f64::NAN);
+                        let lo = m.value.f64_at("min_range").filter(|v| v.is_finite()).unwrap_or(0.0);
+                        let hi = m.value.f64_at("max_range").filter(|v| v.is_finite() && *v > 0.0).unwrap_or(f64::INFINITY);
+                        let (v, why) = if !x.is_finite() {
+                            (None, Reason::NonFinite)
+                        } else if x <= 0.0 || x < lo || x > hi {
+                            (None, Reason::OutOfRange)
+                        } else {
+                            (Some(x), Reason::Ok)
+                        };
+                        (ctx.time_of(m), v, why)
+                    })
+                    .collect(),
+            );
+            names.push(topic);
+        }
+        let cols: Vec<String> = (0..names.len()).map(|i| format!("beam{i}")).collect();
+        let cols_ref: Vec<&str> = cols.iter().map(String::as_str).collect();
+        let mut b = Builder::new("ranges", names, &cols_ref);
+        align(&mut b, series);
+        let (s, r) = b.finish();
+        run.ranges = Some(s);
+        reports.push(r);
+    }
+
+    // Attitude.
+    if let Some(name) = &tm.attitude {
+        let msgs = ctx.decode("attitude", name, true)?.unwrap_or_default();
+        let topic = ctx.topic_name(name);
+        let mut b = Builder::new("attitude", vec![topic.clone()], &["roll", "pitch", "yaw"]);
+        if let Some(first) = msgs.first() {
+            let qp = pick_vector(&first.value, &["orientation", "pose.pose.orientation", "pose.orientation"], true)
+                .ok_or_else(|| missing_field("attitude", &topic, &first.value, "orientation"))?;
+            for m in &msgs {
+                let q = vec_at(&m.value, &qp, &["x", "y", "z", "w"]);
+                let row = match quat_flags(&q, &mut b.flags) {
+                    Some(q) => attitude_rpy(q).iter().map(|&x| Some(x)).collect(),
+                    None => vec![None; 3],
+                };
+                b.t.push(ctx.time_of(m));
+                b.rows.push(row);
+            }
+        }
+        let (s, r) = b.finish();
+        run.attitude = Some(s);
+        reports.push(r);
+    }
+
+    // Ground truth and current.
+    let mut truth = GroundTruth::default();
+    if let (Some(name), Some(msgs)) = (&tm.ground_truth, &gt) {
+        let topic = ctx.topic_name(name);
+        let mut bp = Builder::new("ground_truth.position", vec![topic.clone()], &["x", "y", "z"]);
+        let mut ba = Builder::new("ground_truth.attitude", vec![topic.clone()], &["roll", "pitch", "yaw"]);
+        if let Some(first) = msgs.first() {
+            let pp = pick_vector(&first.value, &["pose.pose.position", "pose.position", "position"], false)
+                .ok_or_else(|| missing_field("ground truth", &topic, &first.value, "pose.pose.position"))?;
+            let qp = pick_vector(&first.value, &["pose.pose.orientation", "pose.orientation", "orientation"], true);
+            for m in msgs {
+                let p = vec_at(&m.value, &pp, &["x", "y", "z"]);
+                let row = if p.iter().any(|x| !x.is_finite()) {
+                    bp.flags.iter_mut().for_each(|f| f.non_finite += 1);
+                    vec![None; 3]
+                } else {
+                    frames::apply(&world, [p[0], p[1], p[2]]).iter().map(|&x| Some(x)).collect()
+                };
+                bp.t.push(ctx.time_of(m));
+                bp.rows.push(row);
+                if let Some(qp) = &qp {
+                    let q = vec_at(&m.value, qp, &["x", "y", "z", "w"]);
+                    let row = match quat_flags(&q, &mut ba.flags) {
+                        Some(q) => attitude_rpy(q).iter().map(|&x| Some(x)).collect(),
+                        None => vec![None; 3],
+                    };
+                    ba.t.push(ctx.time_of(m));
+                    ba.rows.push(row);
+                }
+            }
+            let (s, r) = bp.finish();
+            truth.position = Some(s);
+            reports.push(r);
+            if qp.is_some() {
+                let (s, r) = ba.finish();
+                truth.attitude = Some(s);
+                reports.push(r);
+            }
+        }
+    } else if let Some(name) = &tm.ground_truth {
+        notes.push(format!("no ground truth: topic `{}` is not in the recording", resolve_topic(&tm.namespace, name)));
+    }
+    if let (Some(name), Some(msgs)) = (&tm.current, &current) {
+        let topic = ctx.topic_name(name);
+        let mut b = Builder::new("ground_truth.current", vec![topic.clone()], &["cx", "cy", "cz"]);
+        if let Some(first) = msgs.first() {
+            let cp = pick_vector(&first.value, &["twist.linear", "linear", "vector"], false)
+                .ok_or_else(|| missing_field("current", &topic, &first.value, "twist.linear"))?;
+            for m in msgs {
+                let c = vec_at(&m.value, &cp, &["x", "y", "z"]);
+                let row = if c.iter().any(|x| !x.is_finite()) {
+                    b.flags.iter_mut().for_each(|f| f.non_finite += 1);
+                    vec![None; 3]
+                } else {
+                    frames::apply(&world, [c[0], c[1], c[2]]).iter().map(|&x| Some(x)).collect()
+                };
+                b.t.push(ctx.time_of(m));
+                b.rows.push(row);
+            }
+            let (s, r) = b.finish();
+            truth.current = Some(s);
+            reports.push(r);
+        }
+    } else if let Some(name) = &tm.current {
+        notes.push(format!("no water current: topic `{}` is not in the recording", resolve_topic(&tm.namespace, name)));
+    }
+    if truth != GroundTruth::default() {
+        run.ground_truth = Some(truth);
+    }
+
+    // Report on every topic.
+    let mut topic_reports = Vec::new();
+    for t in ctx.topics.values() {
+        let times: Vec<f64> = t.messages.iter().map(|&i| (raw.messages[i].time_ns - t0_ns) as f64 * 1e-9).collect();
+        let mut md5 = Md5Check::Ok;
+        for c in &t.conns {
+            match ctx.schemas.get(&c.id) {
+                Some(Ok(s)) => {
+                    if s.md5sum(s.root) != c.md5sum {
+                        md5 = Md5Check::Mismatch;
+                        notes.push(format!("topic `{}`: declared md5sum {} differs from the one computed from its stored definition ({})", t.name, c.md5sum, s.md5sum(s.root)));
+                    }
+                }
+                _ => md5 = Md5Check::Unparsed,
+            }
+        }
+        topic_reports.push(TopicReport {
+            topic: t.name.clone(),
+            type_name: t.type_name.clone(),
+            messages: t.messages.len(),
+            rate_hz: rate(&times),
+            first_t: times.first().copied().unwrap_or(0.0),
+            last_t: times.last().copied().unwrap_or(0.0),
+            md5,
+            role: ctx.roles.get(&t.name).cloned(),
+            header_lag_s: ctx.lags.get(&t.name).copied(),
+        });
+    }
+
+    run.description = Some(format!(
+        "imported from a ROS1 bag: {} messages on {} topics, {:.1} s; source frame {:?} ({evidence}); run frame {:?}",
+        raw.messages.len(),
+        topic_reports.len(),
+        (t_end_ns - t0_ns) as f64 * 1e-9,
+        source,
+        o.frame
+    ));
+    run.validate().map_err(ImportError::InvalidRun)?;
+    let report = ImportReport {
+        format: "ros1".into(),
+        compression: raw.compression.clone(),
+        start_time: t0_ns as f64 * 1e-9,
+        duration: (t_end_ns - t0_ns) as f64 * 1e-9,
+        messages: raw.messages.len(),
+        source_frame: source,
+        source_frame_evidence: evidence,
+        frame: o.frame,
+        time: o.time,
+        topics: topic_reports,
+        streams: reports,
+        notes,
+    };
+    Ok(ImportedRun { run, report })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn options_parse_with_defaults_and_reject_unknown_fields() {
+        let o: ImportOptions = serde_json::from_str("{}").unwrap();
+        assert_eq!(o, ImportOptions::default());
+        assert_eq!(o.topics.ranges.len(), 4);
+        let o: ImportOptions = serde_json::from_str(r#"{"topics": {"attitude": null, "input_columns": {"named": ["surge", "yaw_rate"]}}, "format": "rosbag"}"#).unwrap();
+        assert_eq!(o.topics.attitude, None);
+        assert_eq!(o.format, Format::RosBag);
+        assert!(serde_json::from_str::<ImportOptions>(r#"{"topic": {}}"#).is_err());
+        assert!(serde_json::from_str::<ImportOptions>(r#"{"topics": {"dvll": "x"}}"#).is_err());
+    }
+
+    #[test]
+    fn invalid_options_name_the_field() {
+        let mut o = ImportOptions::default();
+        o.topics.dvl_to_body = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]];
+        let e = validate_options(&o).unwrap_err();
+        assert_eq!(e.field().as_deref(), Some("topics.dvl_to_body"));
+        let mut o = ImportOptions::default();
+        o.topics.input_columns = InputColumns::Named(vec!["surge".into(), "speed".into()]);
+        assert_eq!(validate_options(&o).unwrap_err().field().as_deref(), Some("topics.input_columns.named[1]"));
+        let mut o = ImportOptions::default();
+        o.topics.velocity_command = None;
+        assert_eq!(validate_options(&o).unwrap_err().field().as_deref(), Some("topics.velocity_command"));
+        let mut o = ImportOptions::default();
+        o.limits.max_speed = f64::NAN;
+        assert_eq!(validate_options(&o).unwrap_err().field().as_deref(), Some("limits.max_speed"));
+    }
+
+    #[test]
+    fn topic_names_resolve_under_the_namespace() {
+        assert_eq!(resolve_topic("/desistek_saga", "dvl"), "/desistek_saga/dvl");
+        assert_eq!(resolve_topic("/desistek_saga/", "/hydrodynamics/current_velocity"), "/hydrodynamics/current_velocity");
+        assert_eq!(resolve_topic("", "imu"), "/imu");
+        assert_eq!(resolve_topic("rov", "imu"), "/rov/imu");
+    }
+
+    #[test]
+    fn non_bags_are_rejected_by_format() {
+        let e = import(b"hello world", &ImportOptions::default()).unwrap_err();
+        assert_eq!(e.code(), "import.unknown_format");
+        let mut mcap = MCAP_MAGIC.to_vec();
+        mcap.extend_from_slice(&[0; 32]);
+        assert_eq!(import(&mcap, &ImportOptions::default()).unwrap_err().code(), "import.unsupported_format");
+        let e = import(b"", &ImportOptions::default()).unwrap_err();
+        assert_eq!(e.code(), "import.unknown_format");
+    }
+}
