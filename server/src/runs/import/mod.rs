@@ -264,6 +264,53 @@ pub struct ImportOptions {
     pub seabed_id: Option<String>,
 }
 
+impl ImportOptions {
+    /// Apply one `key=value` override, as query parameters (`POST /runs/import?dvl=/rov/dvl`) or
+    /// client flags give them. Keys: `name`, `format`, `frame`, `source_frame`, `time`,
+    /// `seabed_id`, `namespace`, `input`, `input_columns` (`all`, `nonzero` or a comma list),
+    /// `velocity_command`, `thruster_commands` and `ranges` (comma lists), `dvl`, `attitude`,
+    /// `ground_truth`, `current`. An empty value or `none` leaves a role out.
+    pub fn apply_override(&mut self, key: &str, value: &str) -> Result<(), ImportError> {
+        let v = value.trim();
+        let off = v.is_empty() || v == "none" || v == "null";
+        let topic = || if off { None } else { Some(v.to_string()) };
+        let list = || if off { Vec::new() } else { v.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect() };
+        fn parse<T: serde::de::DeserializeOwned>(field: &str, v: &str) -> Result<T, ImportError> {
+            serde_json::from_value(serde_json::Value::String(v.to_string())).map_err(|e| opt_err(field, e.to_string()))
+        }
+        let mut next = self.clone();
+        let t = &mut next.topics;
+        match key {
+            "name" => next.name = (!off).then(|| v.to_string()),
+            "format" => next.format = parse("format", v)?,
+            "frame" => next.frame = parse("frame", v)?,
+            "source_frame" => next.source_frame = parse("source_frame", v)?,
+            "time" => next.time = parse("time", v)?,
+            "seabed_id" => next.seabed_id = (!off).then(|| v.to_string()),
+            "namespace" => t.namespace = v.to_string(),
+            "input" => t.input = parse("topics.input", v)?,
+            "input_columns" => {
+                t.input_columns = match v {
+                    "all" => InputColumns::All,
+                    "nonzero" => InputColumns::Nonzero,
+                    _ => InputColumns::Named(list()),
+                }
+            }
+            "velocity_command" | "cmd_vel" => t.velocity_command = topic(),
+            "thruster_commands" | "thrusters" => t.thruster_commands = list(),
+            "dvl" => t.dvl = topic(),
+            "ranges" => t.ranges = list(),
+            "attitude" | "imu" => t.attitude = topic(),
+            "ground_truth" | "pose_gt" => t.ground_truth = topic(),
+            "current" => t.current = topic(),
+            _ => return Err(opt_err(key, "unknown import option")),
+        }
+        validate_options(&next)?;
+        *self = next;
+        Ok(())
+    }
+}
+
 /// Whether a topic's declared md5sum matches the one computed from its stored definition.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -1161,6 +1208,28 @@ mod tests {
         let mut o = ImportOptions::default();
         o.limits.max_speed = f64::NAN;
         assert_eq!(validate_options(&o).unwrap_err().field().as_deref(), Some("limits.max_speed"));
+    }
+
+    #[test]
+    fn query_style_overrides() {
+        let mut o = ImportOptions::default();
+        o.apply_override("dvl", "/rov/dvl").unwrap();
+        o.apply_override("ranges", "a, b").unwrap();
+        o.apply_override("attitude", "none").unwrap();
+        o.apply_override("input", "thruster_command").unwrap();
+        o.apply_override("frame", "enu").unwrap();
+        o.apply_override("format", "rosbag").unwrap();
+        o.apply_override("input_columns", "surge,yaw_rate").unwrap();
+        assert_eq!(o.topics.dvl.as_deref(), Some("/rov/dvl"));
+        assert_eq!(o.topics.ranges, ["a", "b"]);
+        assert_eq!(o.topics.attitude, None);
+        assert_eq!(o.topics.input, InputKind::ThrusterCommand);
+        assert_eq!(o.frame, Frame::Enu);
+        assert_eq!(o.topics.input_columns, InputColumns::Named(vec!["surge".into(), "yaw_rate".into()]));
+        assert_eq!(o.apply_override("frame", "up").unwrap_err().field().as_deref(), Some("frame"));
+        assert_eq!(o.apply_override("dvll", "x").unwrap_err().field().as_deref(), Some("dvll"));
+        assert_eq!(o.apply_override("input_columns", "surge,speed").unwrap_err().code(), "import.invalid_option");
+        assert_eq!(o.topics.input_columns, InputColumns::Named(vec!["surge".into(), "yaw_rate".into()]), "a rejected override changes nothing");
     }
 
     #[test]
