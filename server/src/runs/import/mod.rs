@@ -673,8 +673,9 @@ impl Builder {
         let mut t = Vec::with_capacity(idx.len());
         let mut rows = Vec::with_capacity(idx.len());
         for i in idx {
+            // Times are finite (record times or header stamps), sorted: a repeat is `<=`.
             if let Some(&last) = t.last() {
-                if !(self.t[i] > last) {
+                if self.t[i] <= last {
                     self.dropped += 1;
                     continue;
                 }
