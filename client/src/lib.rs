@@ -4,4 +4,5 @@
 //! ([`sim`]), sends them to a server over REST or gRPC, and measures what comes back.
 #![allow(non_snake_case)]
 
+pub mod api;
 pub mod sim;

@@ -1,0 +1,303 @@
+//! A client of the sdpgd service over REST (reqwest, SSE) or gRPC (tonic), behind one type.
+//!
+//! Job statuses come back as the REST status-info JSON in both cases (gRPC `JobStatus` messages
+//! are converted: `jobID`, `processID`, `status`, `message`, `progress`, `attempts`, `error`),
+//! and events as the service's [`JobEvent`].
+
+use anyhow::{Context, anyhow, bail};
+use futures::StreamExt;
+use sdpgd_proto::v1 as pb;
+use sdpgd_proto::v1::sdpgd_client::SdpgdClient;
+use sdpgd_server::model::JobEvent;
+use sdpgd_server::runs::Run;
+use serde_json::{Value, json};
+
+/// Transport to use.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Protocol {
+    Rest,
+    Grpc,
+}
+
+enum Inner {
+    Rest { base: String, http: reqwest::Client },
+    Grpc { client: SdpgdClient<tonic::transport::Channel> },
+}
+
+/// A connection to one server.
+pub struct Api {
+    inner: Inner,
+}
+
+/// A request the server refused, with the HTTP status (or gRPC code) and the server's detail.
+#[derive(Debug, thiserror::Error)]
+#[error("{operation}: {status}: {detail}")]
+pub struct ApiRefusal {
+    pub operation: String,
+    /// HTTP status, or the gRPC code's name.
+    pub status: String,
+    pub detail: String,
+    /// The offending field, when the server names it.
+    pub field: Option<String>,
+    /// `Retry-After`, s, when the queue is full.
+    pub retry_after_s: Option<f64>,
+}
+
+fn state_name(s: i32) -> &'static str {
+    match pb::JobState::try_from(s).unwrap_or(pb::JobState::Unspecified) {
+        pb::JobState::Accepted => "accepted",
+        pb::JobState::Running => "running",
+        pb::JobState::Successful => "successful",
+        pb::JobState::Failed => "failed",
+        pb::JobState::Dismissed => "dismissed",
+        pb::JobState::Unspecified => "unspecified",
+    }
+}
+
+fn status_json(s: &pb::JobStatus) -> Value {
+    json!({
+        "jobID": s.job_id,
+        "processID": s.process_id,
+        "status": state_name(s.status),
+        "message": s.message,
+        "created": s.created,
+        "started": s.started,
+        "finished": s.finished,
+        "updated": s.updated,
+        "progress": s.progress,
+        "attempts": s.attempts,
+        "error": s.error.as_ref().map(|e| json!({"message": e.message, "code": e.code, "type": e.r#type, "link": e.link})),
+    })
+}
+
+fn grpc_refusal(operation: &str, s: tonic::Status) -> anyhow::Error {
+    let meta = |k: &str| s.metadata().get(k).and_then(|v| v.to_str().ok()).map(|v| v.to_string());
+    anyhow!(ApiRefusal {
+        operation: operation.into(),
+        status: format!("{:?}", s.code()),
+        detail: s.message().to_string(),
+        field: meta("x-field"),
+        retry_after_s: meta("retry-after").and_then(|v| v.parse().ok()),
+    })
+}
+
+async fn rest_check(operation: &str, resp: reqwest::Response) -> anyhow::Result<Value> {
+    let status = resp.status();
+    let retry = resp.headers().get("retry-after").and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<f64>().ok());
+    let body = resp.bytes().await.with_context(|| format!("{operation}: reading the reply"))?;
+    let v: Value = if body.is_empty() { Value::Null } else { serde_json::from_slice(&body).unwrap_or_else(|_| Value::String(String::from_utf8_lossy(&body).into_owned())) };
+    if status.is_success() {
+        return Ok(v);
+    }
+    Err(anyhow!(ApiRefusal {
+        operation: operation.into(),
+        status: status.as_u16().to_string(),
+        detail: v.get("detail").and_then(|d| d.as_str()).map(str::to_string).unwrap_or_else(|| v.to_string()),
+        field: v.get("field").and_then(|d| d.as_str()).map(str::to_string),
+        retry_after_s: retry,
+    }))
+}
+
+impl Api {
+    /// Connect to `url` (`http://host:port`) with `protocol`.
+    pub async fn connect(url: &str, protocol: Protocol) -> anyhow::Result<Api> {
+        let url = url.trim_end_matches('/').to_string();
+        let inner = match protocol {
+            Protocol::Rest => Inner::Rest {
+                base: url,
+                http: reqwest::Client::builder().connect_timeout(std::time::Duration::from_secs(5)).build()?,
+            },
+            Protocol::Grpc => {
+                let client = SdpgdClient::connect(url.clone()).await.with_context(|| format!("connecting to the gRPC server at {url}"))?;
+                Inner::Grpc { client: client.max_decoding_message_size(256 << 20).max_encoding_message_size(256 << 20) }
+            }
+        };
+        Ok(Api { inner })
+    }
+
+    /// Create a closed run; returns the run summary (`id`, `name`, `status`, `samples`, ...).
+    pub async fn create_run(&mut self, run: &Run) -> anyhow::Result<Value> {
+        match &mut self.inner {
+            Inner::Rest { base, http } => {
+                let resp = http.post(format!("{base}/runs")).json(run).send().await.context("POST /runs")?;
+                rest_check("POST /runs", resp).await
+            }
+            Inner::Grpc { client } => {
+                let r = client
+                    .create_run(pb::CreateRunRequest { run_json: serde_json::to_string(run)?, open: false })
+                    .await
+                    .map_err(|s| grpc_refusal("CreateRun", s))?
+                    .into_inner();
+                Ok(json!({"id": r.id, "name": r.name, "status": r.status, "samples": r.samples}))
+            }
+        }
+    }
+
+    /// Submit a job; returns its status info.
+    pub async fn execute(&mut self, process: &str, request: &Value, idempotency_key: Option<&str>) -> anyhow::Result<Value> {
+        match &mut self.inner {
+            Inner::Rest { base, http } => {
+                let mut rb = http.post(format!("{base}/processes/{process}/execution")).json(request);
+                if let Some(k) = idempotency_key {
+                    rb = rb.header("Idempotency-Key", k);
+                }
+                let resp = rb.send().await.context("POST execution")?;
+                rest_check(&format!("POST /processes/{process}/execution"), resp).await
+            }
+            Inner::Grpc { client } => {
+                let r = client
+                    .execute(pb::ExecuteRequest {
+                        process_id: process.into(),
+                        request_json: request.to_string(),
+                        idempotency_key: idempotency_key.unwrap_or_default().into(),
+                    })
+                    .await
+                    .map_err(|s| grpc_refusal("Execute", s))?
+                    .into_inner();
+                Ok(status_json(&r))
+            }
+        }
+    }
+
+    /// The job's status info.
+    pub async fn job(&mut self, job: &str) -> anyhow::Result<Value> {
+        match &mut self.inner {
+            Inner::Rest { base, http } => {
+                let resp = http.get(format!("{base}/jobs/{job}")).send().await.context("GET /jobs/{id}")?;
+                rest_check("GET /jobs/{id}", resp).await
+            }
+            Inner::Grpc { client } => {
+                let r = client.get_job(pb::GetJobRequest { job_id: job.into() }).await.map_err(|s| grpc_refusal("GetJob", s))?.into_inner();
+                Ok(status_json(&r))
+            }
+        }
+    }
+
+    /// The results document of a successful job.
+    pub async fn results(&mut self, job: &str) -> anyhow::Result<Value> {
+        match &mut self.inner {
+            Inner::Rest { base, http } => {
+                let resp = http.get(format!("{base}/jobs/{job}/results")).send().await.context("GET results")?;
+                rest_check("GET /jobs/{id}/results", resp).await
+            }
+            Inner::Grpc { client } => {
+                let r = client.get_results(pb::GetResultsRequest { job_id: job.into() }).await.map_err(|s| grpc_refusal("GetResults", s))?.into_inner();
+                Ok(serde_json::from_str(&r.results_json).context("GetResults: results_json is not JSON")?)
+            }
+        }
+    }
+
+    /// The seabed grid image of a job (REST only), `None` when the job has none.
+    pub async fn grid_png(&mut self, job: &str) -> anyhow::Result<Option<Vec<u8>>> {
+        match &mut self.inner {
+            Inner::Rest { base, http } => {
+                let resp = http.get(format!("{base}/jobs/{job}/results/grid.png")).send().await?;
+                if resp.status().is_success() { Ok(Some(resp.bytes().await?.to_vec())) } else { Ok(None) }
+            }
+            Inner::Grpc { .. } => Ok(None),
+        }
+    }
+
+    /// Follow the job's events after sequence `from` until the terminal status (the server ends
+    /// the stream there), calling `on_event` for each; returns the last sequence seen.
+    /// Reconnects (resuming with `Last-Event-ID` / `from_sequence`) up to 5 times if the stream
+    /// breaks before the end.
+    pub async fn watch(&mut self, job: &str, from: u64, mut on_event: impl FnMut(&JobEvent)) -> anyhow::Result<u64> {
+        let mut last = from;
+        let mut retries = 0;
+        loop {
+            let ended = match &mut self.inner {
+                Inner::Rest { base, http } => {
+                    let resp = http
+                        .get(format!("{base}/jobs/{job}/events"))
+                        .header("Accept", "text/event-stream")
+                        .header("Last-Event-ID", last.to_string())
+                        .send()
+                        .await
+                        .context("GET /jobs/{id}/events")?;
+                    if !resp.status().is_success() {
+                        rest_check("GET /jobs/{id}/events", resp).await?;
+                        bail!("event stream refused");
+                    }
+                    let mut body = resp.bytes_stream();
+                    let mut buf = String::new();
+                    let mut terminal = false;
+                    'read: while let Some(chunk) = body.next().await {
+                        let Ok(chunk) = chunk else { break };
+                        buf.push_str(&String::from_utf8_lossy(&chunk));
+                        while let Some(end) = buf.find("\n\n") {
+                            let block: String = buf.drain(..end + 2).collect();
+                            let data: String = block
+                                .lines()
+                                .filter_map(|l| l.strip_prefix("data:").map(|d| d.strip_prefix(' ').unwrap_or(d)))
+                                .collect::<Vec<_>>()
+                                .join("\n");
+                            if data.is_empty() {
+                                continue; // keep-alive comment
+                            }
+                            let ev: JobEvent = serde_json::from_str(&data).with_context(|| format!("bad SSE event data: {data}"))?;
+                            if ev.sequence > last {
+                                last = ev.sequence;
+                                on_event(&ev);
+                            }
+                            if ev.is_terminal() {
+                                terminal = true;
+                                break 'read;
+                            }
+                        }
+                    }
+                    terminal
+                }
+                Inner::Grpc { client } => {
+                    let mut stream = client
+                        .watch_job(pb::WatchJobRequest { job_id: job.into(), from_sequence: last })
+                        .await
+                        .map_err(|s| grpc_refusal("WatchJob", s))?
+                        .into_inner();
+                    let mut terminal = false;
+                    while let Some(msg) = stream.next().await {
+                        let Ok(m) = msg else { break };
+                        let ev = JobEvent {
+                            sequence: m.sequence,
+                            kind: m.r#type.clone(),
+                            data: serde_json::from_str(&m.data_json).unwrap_or(Value::Null),
+                            time: m.time.clone(),
+                        };
+                        if ev.sequence > last {
+                            last = ev.sequence;
+                            on_event(&ev);
+                        }
+                        if ev.is_terminal() {
+                            terminal = true;
+                            break;
+                        }
+                    }
+                    terminal
+                }
+            };
+            if ended {
+                return Ok(last);
+            }
+            // The stream ended without a terminal event: the job may have finished between
+            // events, or the connection broke. Check, then resume.
+            let st = self.job(job).await?;
+            let status = st.get("status").and_then(|s| s.as_str()).unwrap_or("");
+            if matches!(status, "successful" | "failed" | "dismissed") && retries > 0 {
+                return Ok(last);
+            }
+            retries += 1;
+            if retries > 5 {
+                bail!("the event stream of job {job} kept breaking (last event {last})");
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(200 * retries)).await;
+        }
+    }
+
+    /// `GET /readyz` (REST) or a GetJob probe (gRPC): whether the server answers.
+    pub async fn ready(&mut self) -> bool {
+        match &mut self.inner {
+            Inner::Rest { base, http } => http.get(format!("{base}/readyz")).send().await.map(|r| r.status().is_success()).unwrap_or(false),
+            Inner::Grpc { client } => client.list_processes(pb::ListProcessesRequest {}).await.is_ok(),
+        }
+    }
+}
