@@ -1,0 +1,111 @@
+//! Benchmarks of the SDP stage on the depth-like problem (thesis settings: n_x 6, n_y 1,
+//! independent Σ_x = 5·I, σ_v = 0.01, random-walk prior Σ_θ0 = Σ_η = I, prior C = [1 … 1]).
+//!
+//! - `sdp_full/<n_T>`: full-horizon SDP, n_T = 10, 30, 60 (n_T = 100 is measured once with
+//!   `examples/sdp_memory.rs`: it takes minutes);
+//! - `sdp_batched/<n_T>/b<b>`: batched SDP, b = 1, 5, 10, n_T = 100, 1 000, 10 000, batches in
+//!   parallel;
+//! - `sdp_thesis/3rows_nT60_b10`: the service's constant overhead, three output rows (x, y,
+//!   depth) of n_T = 60 solved in parallel, each batched with b = 10.
+//!
+//! `cargo bench -p sdpgd-estimator --bench sdp [-- <filter>]`
+#![allow(non_snake_case)]
+
+use std::hint::black_box;
+use std::time::Duration;
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use estimator::problem::{MeasurementNoise, PerStep, Prior, Problem, SdpScaling, StateCovariance};
+use estimator::{Control, SdpSettings};
+use faer::Mat;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use rayon::prelude::*;
+
+/// The depth-like problem of one output row: 0 = x position, 1 = y position, 2 = range to the
+/// seabed, with the nominal AUV state [x, y, z, vx, vy, vz] of a straight survey line.
+fn depth_problem(seed: u64, n_t: usize, row: usize) -> Problem {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let n_x = 6;
+    let nominal_state = Mat::from_fn(n_t, n_x, |k, j| {
+        let t = k as f64;
+        match j {
+            0 => 1.5 * t,
+            1 => 0.2 * t,
+            2 => 10.0 + 0.5 * (0.05 * t).sin(),
+            3 => 1.5,
+            4 => 0.2,
+            _ => 0.025 * (0.05 * t).cos(),
+        }
+    });
+    let measurements = Mat::from_fn(n_t, 1, |k, _| {
+        let e: f64 = StandardNormal.sample(&mut rng);
+        let truth = match row {
+            0 => nominal_state[(k, 0)],
+            1 => nominal_state[(k, 1)],
+            _ => 30.0 + 2.0 * (0.05 * nominal_state[(k, 0)]).sin() - nominal_state[(k, 2)],
+        };
+        truth + 0.01 * e
+    });
+    let eye = |n: usize, s: f64| Mat::from_fn(n, n, |i, j| if i == j { s } else { 0.0 });
+    Problem::new(
+        nominal_state,
+        measurements,
+        MeasurementNoise::Blocks(PerStep::Constant(eye(1, 1e-4))),
+        StateCovariance::Independent { blocks: PerStep::Constant(eye(n_x, 5.0)) },
+        Prior::random_walk(n_t, &[1.0; 6], &[0.0; 6], eye(n_x, 1.0), eye(n_x, 1.0)),
+        false,
+        SdpScaling::default(),
+    )
+    .expect("valid depth problem")
+}
+
+fn settings() -> SdpSettings {
+    SdpSettings { memory_budget_bytes: 16 << 30, parallel_batches: true, ..SdpSettings::default() }
+}
+
+fn bench_full(c: &mut Criterion) {
+    let mut g = c.benchmark_group("sdp_full");
+    g.sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(5));
+    for n_t in [10, 30, 60] {
+        let p = depth_problem(1, n_t, 2);
+        g.bench_function(format!("{n_t}"), |b| {
+            b.iter(|| black_box(estimator::sdp::warm_start(&p, None, &settings(), &Control::none()).unwrap()))
+        });
+    }
+    g.finish();
+}
+
+fn bench_batched(c: &mut Criterion) {
+    let mut g = c.benchmark_group("sdp_batched");
+    g.sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(5));
+    for n_t in [100, 1_000, 10_000] {
+        let p = depth_problem(1, n_t, 2);
+        for bs in [1, 5, 10] {
+            g.bench_function(format!("{n_t}/b{bs}"), |b| {
+                b.iter(|| black_box(estimator::sdp::warm_start(&p, Some(bs), &settings(), &Control::none()).unwrap()))
+            });
+        }
+    }
+    g.finish();
+}
+
+fn bench_thesis(c: &mut Criterion) {
+    let mut g = c.benchmark_group("sdp_thesis");
+    g.sample_size(20);
+    let rows: Vec<Problem> = (0..3).map(|r| depth_problem(1 + r as u64, 60, r)).collect();
+    g.bench_function("3rows_nT60_b10", |b| {
+        b.iter(|| {
+            let out: Vec<_> = rows
+                .par_iter()
+                .map(|p| estimator::sdp::warm_start(p, Some(10), &settings(), &Control::none()).unwrap())
+                .collect();
+            black_box(out)
+        })
+    });
+    g.finish();
+}
+
+criterion_group!(benches, bench_thesis, bench_full, bench_batched);
+criterion_main!(benches);
