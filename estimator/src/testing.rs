@@ -182,18 +182,20 @@ pub fn random_problem(seed: u64, spec: RandomProblemSpec) -> Problem {
 /// System (dt = 0.1): A = [[0.7,0.25,0],[0,0.5,0],[0,0.25,0.7]], B = [0,1,1]ᵀ,
 /// x̄_0 = μ_x0 = [1, 0.5, 2], input u_k = sin(k·dt) + 1. Two outputs.
 ///
-/// True output map: a random walk C_{k+1} = C_k + 0.02·N(0, I) entrywise from
+/// True output map: a random walk C_{k+1} = C_k + 0.05·N(0, I) entrywise from
 /// C_0 = [[5,1.5,2],[3,4.5,3.5]].
 ///
-/// Noise (propagated covariance model): Σ_x0 = 0.01·I, Σ_w = 0.001·I, Σ_v = 0.01·I (σ_v = 0.1);
+/// Noise (propagated covariance model): Σ_x0 = 10⁻⁴·I, Σ_w = 10⁻⁵·I, Σ_v = 0.01·I (σ_v = 0.1),
+/// so C Σ_x Cᵀ stays below Σ_v and the data inform C_k mostly through C_k x̄_k;
 /// the data are simulated with these: x_0 ~ N(μ_x0, Σ_x0), x_{k+1} = A x_k + B u_k + w_k,
 /// y_k = C_k x_k + v_k.
 ///
-/// Prior (random walk): mean C_0 at every step, Σ_θ0 = 0.1·I, Σ_η = 0.02²·I (the true drift),
+/// Prior (random walk): mean C_0 at every step, Σ_θ0 = 0.1·I, Σ_η = 0.05²·I (the true drift),
 /// no bias.
 ///
 /// Returns the problem and the true θ (time-major, C_k row-major, n_T·6 entries).
 pub fn synthetic_example(seed: u64, n_t: usize) -> (Problem, Vec<f64>) {
+    const DRIFT: f64 = 0.05;
     assert!(n_t >= 1, "synthetic_example needs n_t >= 1");
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let (n_x, n_y) = (3usize, 2usize);
@@ -211,12 +213,12 @@ pub fn synthetic_example(seed: u64, n_t: usize) -> (Problem, Vec<f64>) {
     for k in 0..n_t {
         if k > 0 {
             for v in c.iter_mut() {
-                *v += 0.02 * normal(&mut rng);
+                *v += DRIFT * normal(&mut rng);
             }
         }
         true_theta.extend_from_slice(&c);
     }
-    let (sx0, sw, sv): (f64, f64, f64) = (0.01, 0.001, 0.01);
+    let (sx0, sw, sv): (f64, f64, f64) = (1e-4, 1e-5, 0.01);
     // Simulate the true state and the measurements.
     let mut x: Vec<f64> = x0.iter().map(|&m| m + sx0.sqrt() * normal(&mut rng)).collect();
     let mut measurements = Mat::zeros(n_t, n_y);
@@ -239,7 +241,7 @@ pub fn synthetic_example(seed: u64, n_t: usize) -> (Problem, Vec<f64>) {
         x = next;
     }
     let eye = |n: usize, s: f64| Mat::from_fn(n, n, |i, j| if i == j { s } else { 0.0 });
-    let prior = Prior::random_walk(n_t, &c0, &[0.0; 6], eye(n_theta, 0.1), eye(n_theta, 0.02 * 0.02));
+    let prior = Prior::random_walk(n_t, &c0, &[0.0; 6], eye(n_theta, 0.1), eye(n_theta, DRIFT * DRIFT));
     let problem = Problem::new(
         nominal_state,
         measurements,
@@ -321,9 +323,9 @@ mod tests {
         assert_eq!((p.n_t(), p.n_x(), p.n_y()), (50, 3, 2));
         assert_eq!(theta.len(), 50 * 6);
         assert_eq!(&theta[..6], &[5.0, 1.5, 2.0, 3.0, 4.5, 3.5]);
-        // The drift is slow: one step moves each entry by about 0.02.
+        // The drift is slow: one step moves each entry by about 0.05.
         let max_step = (1..50).flat_map(|k| (0..6).map(move |a| (k, a))).map(|(k, a)| (theta[k * 6 + a] - theta[(k - 1) * 6 + a]).abs()).fold(0.0, f64::max);
-        assert!(max_step < 0.1, "max step {max_step}");
+        assert!(max_step < 0.25, "max step {max_step}");
     }
 
     #[test]
