@@ -27,6 +27,17 @@ const OP_CHUNK: u8 = 0x05;
 const OP_CHUNK_INFO: u8 = 0x06;
 const OP_CONNECTION: u8 = 0x07;
 
+/// How a connection's messages are serialized.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum MessageEncoding {
+    /// ROS1 wire format, definition in ROS1 `.msg` syntax.
+    Ros1,
+    /// CDR (ROS2), schema in `ros2msg` syntax.
+    Cdr,
+    /// Something this importer does not decode (the reason says what).
+    Unsupported(String),
+}
+
 /// One connection (a topic with its type and definition).
 #[derive(Clone, Debug, PartialEq)]
 pub struct BagConnection {
@@ -39,6 +50,7 @@ pub struct BagConnection {
     /// The full `message_definition` text.
     pub definition: String,
     pub caller_id: String,
+    pub encoding: MessageEncoding,
 }
 
 /// One message as stored: connection, record time, and the serialized bytes.
@@ -47,8 +59,8 @@ pub struct BagMessage {
     pub conn: u32,
     /// Record (receive) time, nanoseconds.
     pub time_ns: u64,
-    /// Byte offset of the chunk record holding the message.
-    pub chunk_offset: u64,
+    /// Byte offset of the chunk record holding the message (ROS1 bags).
+    pub chunk_offset: Option<u64>,
     pub data: Vec<u8>,
 }
 
@@ -302,6 +314,7 @@ pub fn read_ros1(bytes: &[u8]) -> Result<RawBag, ImportError> {
                         md5sum: hex(&c.md5sum),
                         definition: c.message_definition.to_string(),
                         caller_id: c.caller_id.to_string(),
+                        encoding: MessageEncoding::Ros1,
                     };
                     match out.connections.iter().find(|k| k.id == conn.id) {
                         Some(k) if k.topic != conn.topic || k.type_name != conn.type_name => {
@@ -316,7 +329,7 @@ pub fn read_ros1(bytes: &[u8]) -> Result<RawBag, ImportError> {
                     }
                 }
                 MessageRecord::MessageData(m) => {
-                    out.messages.push(BagMessage { conn: m.conn_id, time_ns: m.time, chunk_offset: offset, data: m.data.to_vec() });
+                    out.messages.push(BagMessage { conn: m.conn_id, time_ns: m.time, chunk_offset: Some(offset), data: m.data.to_vec() });
                 }
             }
         }
@@ -325,7 +338,7 @@ pub fn read_ros1(bytes: &[u8]) -> Result<RawBag, ImportError> {
         return Err(corrupt("chunk section", chunk_offsets.get(chunk_index).copied().unwrap_or(0), "the bag reader found fewer chunks than the structure check"));
     }
     if let Some(m) = out.messages.iter().find(|m| !out.connections.iter().any(|c| c.id == m.conn)) {
-        return Err(corrupt("message data record", m.chunk_offset, format!("refers to connection {}, which has no connection record", m.conn)));
+        return Err(corrupt("message data record", m.chunk_offset.unwrap_or(0), format!("refers to connection {}, which has no connection record", m.conn)));
     }
     Ok(out)
 }

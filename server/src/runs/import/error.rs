@@ -29,8 +29,8 @@ pub enum ImportError {
     #[error("topic `{topic}` (type `{type_name}`): bad message definition: {detail}")]
     Definition { topic: String, type_name: String, detail: String },
     /// A message does not decode with its definition.
-    #[error("topic `{topic}`, message {index} (chunk at byte offset {chunk_offset}): {detail}")]
-    Decode { topic: String, index: usize, chunk_offset: u64, detail: String },
+    #[error("topic `{topic}`, message {index}{}: {detail}", .chunk_offset.map(|o| format!(" (chunk at byte offset {o})")).unwrap_or_default())]
+    Decode { topic: String, index: usize, chunk_offset: Option<u64>, detail: String },
     /// A topic the mapping requires is not in the recording.
     #[error("topic `{topic}` for {role} is not in the recording (topics present: {available})")]
     MissingTopic { role: String, topic: String, available: String },

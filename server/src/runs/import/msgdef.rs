@@ -14,6 +14,27 @@ use std::collections::HashMap;
 /// Largest fixed array length accepted in a definition (guards size computations).
 const MAX_FIXED_ARRAY: usize = 1 << 24;
 
+/// Which IDL a definition is written in.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Dialect {
+    /// ROS1 `.msg` (bag connection records).
+    #[default]
+    Ros1,
+    /// ROS2 `.msg` (MCAP `ros2msg` schemas): `pkg/msg/Type` names, bounded strings and arrays
+    /// (`string<=8`, `T[<=4]`), default values after the field name.
+    Ros2,
+}
+
+/// `pkg/msg/Type` → `pkg/Type` (ROS2 names; ROS1 names are unchanged).
+pub fn normalize_type_name(name: &str) -> String {
+    let parts: Vec<&str> = name.split('/').collect();
+    if parts.len() == 3 && parts[1] == "msg" {
+        format!("{}/{}", parts[0], parts[2])
+    } else {
+        name.to_string()
+    }
+}
+
 /// ROS1 builtin field types.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Primitive {
@@ -165,7 +186,7 @@ fn valid_type_name(name: &str) -> bool {
 }
 
 /// Parse one type's body (lines `first_line..`), named `name`.
-fn parse_body(name: &str, lines: &[(usize, &str)]) -> Result<MsgDef, DefinitionError> {
+fn parse_body(name: &str, lines: &[(usize, &str)], dialect: Dialect) -> Result<MsgDef, DefinitionError> {
     let err = |line: usize, reason: String| DefinitionError { type_name: name.to_string(), line: Some(line), reason, unknown_type: false };
     let mut fields = Vec::new();
     let mut constants = Vec::new();
@@ -178,7 +199,8 @@ fn parse_body(name: &str, lines: &[(usize, &str)]) -> Result<MsgDef, DefinitionE
             Some((t, r)) => (t, r.trim()),
             None => return Err(err(lineno, format!("expected `type name`, found `{clean}`"))),
         };
-        if clean.contains('=') {
+        // A constant has `=` outside a ROS2 bound (`string<=8`, `T[<=4]`).
+        if clean.replace("<=", "").contains('=') {
             // A constant. String constants take the raw rest of the line (comments included).
             let (cname, value) = if type_tok == "string" {
                 let raw_rest = raw.trim_start();
@@ -205,10 +227,32 @@ fn parse_body(name: &str, lines: &[(usize, &str)]) -> Result<MsgDef, DefinitionE
             constants.push(ConstantDef { type_text: type_tok.to_string(), name: cname, value_text: value });
             continue;
         }
-        if rest.split_whitespace().count() != 1 {
+        // ROS2 allows a default value after the name (`int32 x 5`); it does not change the wire.
+        let words = rest.split_whitespace().count();
+        if words != 1 && !(dialect == Dialect::Ros2 && words > 1) {
             return Err(err(lineno, format!("expected `type name`, found `{clean}`")));
         }
-        let fname = rest;
+        let fname = rest.split_whitespace().next().unwrap_or("");
+        let owned_tok;
+        let type_tok = if dialect == Dialect::Ros2 {
+            // Bounded strings `string<=N` are strings; bounded arrays `T[<=N]` are sequences.
+            let (base, arr) = match type_tok.find('[') {
+                Some(i) => (&type_tok[..i], &type_tok[i..]),
+                None => (type_tok, ""),
+            };
+            let base = match base.find("<=") {
+                Some(i) if base.starts_with("string") || base.starts_with("wstring") => &base[..i],
+                _ => base,
+            };
+            if base == "wstring" {
+                return Err(err(lineno, format!("field `{fname}`: wstring (UTF-16) fields are not supported")));
+            }
+            let arr = if arr.starts_with("[<=") { "[]" } else { arr };
+            owned_tok = format!("{}{arr}", normalize_type_name(base));
+            owned_tok.as_str()
+        } else {
+            type_tok
+        };
         if !valid_name(fname) {
             return Err(err(lineno, format!("invalid field name `{fname}`")));
         }
@@ -245,6 +289,13 @@ fn parse_body(name: &str, lines: &[(usize, &str)]) -> Result<MsgDef, DefinitionE
 /// Parse a connection's `message_definition` for the main type `main_type` (`pkg/Type`): the
 /// main definition first, then every `MSG: pkg/Type` block.
 pub fn parse_definition(main_type: &str, text: &str) -> Result<Vec<MsgDef>, DefinitionError> {
+    parse_definition_in(main_type, text, Dialect::Ros1)
+}
+
+/// [`parse_definition`] for a given IDL dialect.
+pub fn parse_definition_in(main_type: &str, text: &str, dialect: Dialect) -> Result<Vec<MsgDef>, DefinitionError> {
+    let main_owned = if dialect == Dialect::Ros2 { normalize_type_name(main_type) } else { main_type.to_string() };
+    let main_type = main_owned.as_str();
     if !main_type.contains('/') || !valid_type_name(main_type) {
         return Err(DefinitionError {
             type_name: main_type.to_string(),
@@ -274,7 +325,8 @@ pub fn parse_definition(main_type: &str, text: &str) -> Result<Vec<MsgDef>, Defi
                     unknown_type: false,
                 });
             };
-            let name = name.trim();
+            let name_owned = if dialect == Dialect::Ros2 { normalize_type_name(name.trim()) } else { name.trim().to_string() };
+            let name = name_owned.as_str();
             if !name.contains('/') || !valid_type_name(name) {
                 return Err(DefinitionError {
                     type_name: main_type.to_string(),
@@ -293,7 +345,7 @@ pub fn parse_definition(main_type: &str, text: &str) -> Result<Vec<MsgDef>, Defi
     }
     let mut defs = Vec::with_capacity(blocks.len());
     for (name, body) in &blocks {
-        defs.push(parse_body(name, body)?);
+        defs.push(parse_body(name, body, dialect)?);
     }
     Ok(defs)
 }
@@ -337,6 +389,12 @@ impl Schema {
     /// Parse and resolve a connection's definition of `main_type`.
     pub fn from_definition(main_type: &str, text: &str) -> Result<Schema, DefinitionError> {
         let defs = parse_definition(main_type, text)?;
+        Schema::resolve(defs)
+    }
+
+    /// Parse and resolve a definition in the given dialect.
+    pub fn from_definition_in(main_type: &str, text: &str, dialect: Dialect) -> Result<Schema, DefinitionError> {
+        let defs = parse_definition_in(main_type, text, dialect)?;
         Schema::resolve(defs)
     }
 
@@ -537,6 +595,21 @@ mod tests {
         let e = Schema::from_definition("p/A", "float64 a\n=====\nnot a header\n").unwrap_err();
         assert_eq!(e.line, Some(3));
         assert!(Schema::from_definition("NoPackage", "float64 a\n").is_err());
+    }
+
+    #[test]
+    fn ros2_dialect_names_bounds_and_defaults() {
+        let text = "std_msgs/Header header\nstring<=8 name\nint32[<=4] small\nfloat64[3] v\nint32 count 7\nuint8 MODE=2\n=====\nMSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n=====\nMSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n";
+        let s = Schema::from_definition_in("p/msg/Thing", text, Dialect::Ros2).unwrap();
+        let r = s.root_type();
+        assert_eq!(r.name, "p/Thing");
+        assert_eq!(r.fields.len(), 5);
+        assert_eq!(r.fields[1].kind, FieldKind::Primitive(Primitive::String));
+        assert_eq!(r.fields[2].array, ArrayKind::Variable);
+        assert_eq!(r.fields[3].array, ArrayKind::Fixed(3));
+        assert_eq!(r.fields[4].name, "count");
+        assert!(Schema::from_definition("p/Thing", text).is_err(), "ROS1 rejects ROS2 syntax");
+        assert!(Schema::from_definition_in("p/msg/W", "wstring w\n", Dialect::Ros2).unwrap_err().reason.contains("wstring"));
     }
 
     #[test]

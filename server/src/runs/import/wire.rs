@@ -272,9 +272,194 @@ pub fn decode(schema: &Schema, data: &[u8]) -> Result<Value, DecodeError> {
     Ok(Value::Message(m))
 }
 
+/// CDR (ROS2, XCDR1) reader: primitives aligned to their size from the start of the payload
+/// (after the 4-byte encapsulation header), strings as a u32 length including the NUL.
+struct Cdr<'a> {
+    data: &'a [u8],
+    pos: usize,
+    little: bool,
+}
+
+impl<'a> Cdr<'a> {
+    fn align(&mut self, n: usize) -> Result<(), String> {
+        let pad = (n - self.pos % n) % n;
+        if pad > self.data.len() - self.pos {
+            return Err(format!("alignment padding of {pad} bytes runs past the end of the message"));
+        }
+        self.pos += pad;
+        Ok(())
+    }
+    fn take(&mut self, n: usize) -> Result<&'a [u8], String> {
+        let left = self.data.len() - self.pos;
+        if n > left {
+            return Err(format!("needs {n} bytes but only {left} are left (message truncated or layout mismatch)"));
+        }
+        let s = &self.data[self.pos..self.pos + n];
+        self.pos += n;
+        Ok(s)
+    }
+    fn bytes<const N: usize>(&mut self) -> Result<[u8; N], String> {
+        self.align(N)?;
+        let b = self.take(N)?;
+        let mut a = [0u8; N];
+        a.copy_from_slice(b);
+        if !self.little {
+            a.reverse();
+        }
+        Ok(a)
+    }
+    fn u32(&mut self) -> Result<u32, String> {
+        Ok(u32::from_le_bytes(self.bytes::<4>()?))
+    }
+}
+
+fn cdr_primitive(r: &mut Cdr<'_>, p: Primitive) -> Result<Value, String> {
+    Ok(match p {
+        Primitive::Bool => Value::Bool(r.bytes::<1>()?[0] != 0),
+        Primitive::Int8 => Value::Int(i8::from_le_bytes(r.bytes::<1>()?) as i64),
+        Primitive::UInt8 => Value::UInt(r.bytes::<1>()?[0] as u64),
+        Primitive::Int16 => Value::Int(i16::from_le_bytes(r.bytes::<2>()?) as i64),
+        Primitive::UInt16 => Value::UInt(u16::from_le_bytes(r.bytes::<2>()?) as u64),
+        Primitive::Int32 => Value::Int(i32::from_le_bytes(r.bytes::<4>()?) as i64),
+        Primitive::UInt32 => Value::UInt(u32::from_le_bytes(r.bytes::<4>()?) as u64),
+        Primitive::Int64 => Value::Int(i64::from_le_bytes(r.bytes::<8>()?)),
+        Primitive::UInt64 => Value::UInt(u64::from_le_bytes(r.bytes::<8>()?)),
+        Primitive::Float32 => Value::Float(f32::from_le_bytes(r.bytes::<4>()?) as f64),
+        Primitive::Float64 => Value::Float(f64::from_le_bytes(r.bytes::<8>()?)),
+        Primitive::String => {
+            let n = r.u32()? as usize;
+            let b = r.take(n)?;
+            let b = b.strip_suffix(&[0]).unwrap_or(b);
+            Value::String(String::from_utf8_lossy(b).into_owned())
+        }
+        // ROS2 has no builtin time types (builtin_interfaces/Time is a message); kept for
+        // completeness with the ROS1 layout (two 32-bit words).
+        Primitive::Time => Value::Time { sec: u32::from_le_bytes(r.bytes::<4>()?), nsec: u32::from_le_bytes(r.bytes::<4>()?) },
+        Primitive::Duration => Value::Duration { sec: i32::from_le_bytes(r.bytes::<4>()?), nsec: i32::from_le_bytes(r.bytes::<4>()?) },
+    })
+}
+
+fn cdr_element(schema: &Schema, r: &mut Cdr<'_>, kind: FieldKind, path: &mut Vec<String>) -> Result<Value, DecodeError> {
+    match kind {
+        FieldKind::Primitive(p) => {
+            let at = r.pos;
+            cdr_primitive(r, p).map_err(|e| err(path, at + 4, e))
+        }
+        FieldKind::Message(i) => cdr_message(schema, r, i, path).map(Value::Message),
+    }
+}
+
+fn cdr_array(schema: &Schema, r: &mut Cdr<'_>, kind: FieldKind, n: u64, path: &mut Vec<String>) -> Result<Value, DecodeError> {
+    let elem = match kind {
+        FieldKind::Primitive(p) => p.min_wire_size(),
+        FieldKind::Message(i) => schema.types[i].min_wire_size,
+    } as u64;
+    let left = (r.data.len() - r.pos) as u64;
+    if (elem == 0 && n > MAX_ZERO_SIZE_ARRAY) || n.saturating_mul(elem) > left {
+        return Err(err(path, r.pos + 4, format!("array of {n} elements needs at least {} bytes but only {left} are left", n.saturating_mul(elem))));
+    }
+    let mut out = Vec::with_capacity(n as usize);
+    for k in 0..n {
+        path.push(format!("[{k}]"));
+        out.push(cdr_element(schema, r, kind, path)?);
+        path.pop();
+    }
+    Ok(Value::Array(out))
+}
+
+fn cdr_message(schema: &Schema, r: &mut Cdr<'_>, ty: usize, path: &mut Vec<String>) -> Result<Message, DecodeError> {
+    let t = &schema.types[ty];
+    let mut values = Vec::with_capacity(t.fields.len());
+    for f in &t.fields {
+        path.push(f.name.clone());
+        let v = match f.array {
+            ArrayKind::Scalar => cdr_element(schema, r, f.kind, path)?,
+            ArrayKind::Fixed(n) => cdr_array(schema, r, f.kind, n as u64, path)?,
+            ArrayKind::Variable => {
+                let at = r.pos;
+                let n = r.u32().map_err(|e| err(path, at + 4, format!("sequence length: {e}")))?;
+                cdr_array(schema, r, f.kind, n as u64, path)?
+            }
+        };
+        path.pop();
+        values.push(v);
+    }
+    Ok(Message { type_name: Arc::from(t.name.as_str()), names: t.field_names.clone(), values })
+}
+
+/// Decode one CDR-encoded message (ROS2: a 4-byte encapsulation header, then XCDR1, little- or
+/// big-endian). Up to 7 trailing padding bytes are accepted; more mean the schema does not
+/// describe the data.
+pub fn decode_cdr(schema: &Schema, data: &[u8]) -> Result<Value, DecodeError> {
+    if data.len() < 4 {
+        return Err(DecodeError { field: String::new(), offset: 0, reason: "shorter than the 4-byte CDR encapsulation header".into() });
+    }
+    let little = match (data[0], data[1]) {
+        (0x00, 0x01) => true,
+        (0x00, 0x00) => false,
+        (a, b) => {
+            return Err(DecodeError {
+                field: String::new(),
+                offset: 0,
+                reason: format!("unsupported CDR encapsulation {a:#04x} {b:#04x} (expected plain CDR, 0x00 0x00 or 0x00 0x01)"),
+            })
+        }
+    };
+    let mut r = Cdr { data: &data[4..], pos: 0, little };
+    let mut path = Vec::new();
+    let m = cdr_message(schema, &mut r, schema.root, &mut path)?;
+    let left = r.data.len() - r.pos;
+    if left > 7 {
+        return Err(DecodeError {
+            field: String::new(),
+            offset: r.pos + 4,
+            reason: format!("{left} bytes left over after the last field of `{}` (the schema does not match the data)", schema.root_type().name),
+        });
+    }
+    Ok(Value::Message(m))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn cdr_alignment_strings_sequences_and_endianness() {
+        let text = "uint8 a\nfloat64 b\nstring s\nint16[] q\nInner i\n=====\nMSG: p/Inner\nuint8 c\nfloat32 f\n";
+        let s = Schema::from_definition_in("p/msg/M", text, super::super::msgdef::Dialect::Ros2).unwrap();
+        let mut b = vec![0x00, 0x01, 0, 0];
+        b.push(7); // a at 0
+        b.extend_from_slice(&[0; 7]); // pad to 8
+        b.extend_from_slice(&2.5f64.to_le_bytes()); // b at 8
+        b.extend_from_slice(&3u32.to_le_bytes()); // s length incl. NUL, at 16
+        b.extend_from_slice(b"hi\0"); // 20..23
+        b.push(0); // pad to 24
+        b.extend_from_slice(&2u32.to_le_bytes()); // q count at 24
+        b.extend_from_slice(&(-1i16).to_le_bytes());
+        b.extend_from_slice(&5i16.to_le_bytes()); // ..32
+        b.push(9); // i.c at 32
+        b.extend_from_slice(&[0; 3]);
+        b.extend_from_slice(&1.5f32.to_le_bytes()); // i.f at 36
+        let v = decode_cdr(&s, &b).unwrap();
+        assert_eq!(v.f64_at("a"), Some(7.0));
+        assert_eq!(v.f64_at("b"), Some(2.5));
+        assert_eq!(v.get("s").and_then(Value::as_str), Some("hi"));
+        assert_eq!(v.f64_at("q[0]"), Some(-1.0));
+        assert_eq!(v.f64_at("i.f"), Some(1.5));
+        for cut in 4..b.len() {
+            assert!(decode_cdr(&s, &b[..cut]).is_err(), "cut {cut}");
+        }
+        // Big-endian.
+        let s2 = Schema::from_definition_in("p/msg/B", "uint16 x\nfloat64 y\n", super::super::msgdef::Dialect::Ros2).unwrap();
+        let mut be = vec![0x00, 0x00, 0, 0];
+        be.extend_from_slice(&513u16.to_be_bytes());
+        be.extend_from_slice(&[0; 6]);
+        be.extend_from_slice(&(-4.0f64).to_be_bytes());
+        let v = decode_cdr(&s2, &be).unwrap();
+        assert_eq!(v.f64_at("x"), Some(513.0));
+        assert_eq!(v.f64_at("y"), Some(-4.0));
+        assert!(decode_cdr(&s2, &[0x01, 0x00, 0, 0]).is_err());
+    }
 
     fn schema(ty: &str, text: &str) -> Schema {
         Schema::from_definition(ty, text).unwrap()
