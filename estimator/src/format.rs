@@ -212,7 +212,10 @@ fn decode<T: DeserializeOwned>(v: &Value, path: &str) -> Result<T, FormatError> 
         for prefix in ["unknown field `", "missing field `"] {
             if let Some(rest) = msg.strip_prefix(prefix) {
                 if let Some(end) = rest.find('`') {
-                    full = key(&full, &rest[..end]);
+                    let field = &rest[..end];
+                    if full != field && !full.ends_with(&format!(".{field}")) {
+                        full = key(&full, field);
+                    }
                 }
             }
         }
@@ -252,8 +255,8 @@ fn rows_to_mat(r: &[Vec<f64>], path: &str, rows: Option<usize>, cols: Option<usi
 enum Src {
     /// A full matrix at this path: entry (i, j) is `path[i][j]`.
     Matrix(String),
-    /// `{"diagonal": [...]}` at this path: entry (i, i) is `path.diagonal[i]`.
-    Diagonal(String),
+    /// `{"diagonal": [...]}` at this path, with its entries: entry (i, i) is `path.diagonal[i]`.
+    Diagonal(String, Vec<f64>),
     /// A scalar shorthand or a computed quantity: no finer path.
     Scalar(String),
     /// A matrix whose flat index j (validation's `(j, 0)`) is entry `[j / cols][j % cols]`.
@@ -263,13 +266,13 @@ enum Src {
 impl Src {
     fn path(&self) -> &str {
         match self {
-            Src::Matrix(p) | Src::Diagonal(p) | Src::Scalar(p) | Src::Flat(p, _) => p,
+            Src::Matrix(p) | Src::Diagonal(p, _) | Src::Scalar(p) | Src::Flat(p, _) => p,
         }
     }
     fn at(&self, index: Option<(usize, usize)>) -> String {
         match (self, index) {
             (Src::Matrix(p), Some((i, j))) => format!("{p}[{i}][{j}]"),
-            (Src::Diagonal(p), Some((i, j))) if i == j => format!("{p}.diagonal[{i}]"),
+            (Src::Diagonal(p, _), Some((i, j))) if i == j => format!("{p}.diagonal[{i}]"),
             (Src::Flat(p, c), Some((j, _))) if *c > 0 => format!("{p}[{}][{}]", j / c, j % c),
             (s, _) => s.path().to_string(),
         }
@@ -296,7 +299,7 @@ fn decode_square(v: &Value, path: &str, n: usize) -> Result<(Mat<f64>, Src), For
             if d.len() != n {
                 return Err(FormatError::new(dpath, format!("must have {n} entries, found {}", d.len())));
             }
-            Ok((Mat::from_fn(n, n, |i, j| if i == j { d[i] } else { 0.0 }), Src::Diagonal(path.into())))
+            Ok((Mat::from_fn(n, n, |i, j| if i == j { d[i] } else { 0.0 }), Src::Diagonal(path.into(), d)))
         }
         Value::Array(_) => Ok((decode_rows(v, path, Some(n), Some(n))?, Src::Matrix(path.into()))),
         other => Err(FormatError::new(
@@ -428,6 +431,13 @@ fn locate(e: &ProblemError, origins: &Origins) -> FormatError {
             let src = match step {
                 Some(k) if srcs.len() > 1 => srcs.get(k),
                 _ => srcs.first(),
+            };
+            // A diagonal that is not positive definite: point at its first entry <= 0.
+            let index = match (src, e) {
+                (Some(Src::Diagonal(_, d)), ProblemError::NotPositiveDefinite { .. }) => {
+                    d.iter().position(|x| !(*x > 0.0)).map(|i| (i, i)).or(index)
+                }
+                _ => index,
             };
             match src {
                 Some(s) => FormatError::new(s.at(index), reason),
@@ -1561,5 +1571,140 @@ pub fn solution_to_json(solution: &Solution, problem: &Problem, structure: &Stru
         "structure": to_value(structure),
         "warnings": warnings,
         "parts": parts.iter().map(part_json).collect::<Vec<_>>(),
+    })
+}
+
+// ---------------------------------------------------------------------------------------------
+// Writing problems
+// ---------------------------------------------------------------------------------------------
+
+fn per_step_json(ps: &PerStep<Mat<f64>>) -> Value {
+    match ps {
+        PerStep::Constant(m) => mat_to_json(m),
+        PerStep::Varying(v) => Value::Array(v.iter().map(mat_to_json).collect()),
+    }
+}
+
+/// A problem in the structured form; [`parse_problem`] reads it back to the same [`Problem`]
+/// (bit for bit: serde_json writes the shortest representation that round-trips).
+/// Independent blocks are written as `state_noise.blocks`, the propagated model's transitions as
+/// `system.A` (with the nominal state given explicitly). Errors when the problem has a dense
+/// Σ_x or Σ_v, which only the reference form can hold (use [`problem_to_reference_json`]). (A
+/// one-step propagated problem has no transitions; it is written with `system.A` = I, which
+/// reads back as an equivalent constant transition.)
+pub fn problem_to_structured_json(problem: &Problem) -> Result<Value, FormatError> {
+    let n_t = problem.n_t();
+    let mut out = Map::new();
+    out.insert(
+        "measurements".into(),
+        Value::Array(
+            (0..n_t)
+                .map(|k| {
+                    Value::Array(
+                        (0..problem.n_y())
+                            .map(|i| {
+                                let y = problem.measurements[(k, i)];
+                                if y.is_finite() { num(y) } else { Value::Null }
+                            })
+                            .collect(),
+                    )
+                })
+                .collect(),
+        ),
+    );
+    out.insert("nominal_state".into(), mat_to_json(&problem.nominal_state));
+    let empty = |ps: &PerStep<Mat<f64>>| matches!(ps, PerStep::Varying(v) if v.is_empty());
+    match &problem.state_covariance {
+        StateCovariance::Independent { blocks } => {
+            out.insert("state_noise".into(), json!({ "model": "independent", "blocks": per_step_json(blocks) }));
+        }
+        StateCovariance::Propagated { transition, initial, process_noise } => {
+            let mut sn = Map::new();
+            sn.insert("model".into(), json!("propagated"));
+            sn.insert("initial".into(), mat_to_json(initial));
+            if !empty(process_noise) {
+                sn.insert("process_noise".into(), per_step_json(process_noise));
+            }
+            out.insert("state_noise".into(), Value::Object(sn));
+            let a = if empty(transition) {
+                mat_to_json(&Mat::<f64>::identity(problem.n_x(), problem.n_x()))
+            } else {
+                per_step_json(transition)
+            };
+            out.insert("system".into(), json!({ "A": a }));
+        }
+        StateCovariance::Dense(_) => {
+            return Err(FormatError::new(
+                "state_noise",
+                "a dense Σ_x has no structured form: write the reference form (sigmaX) instead",
+            ));
+        }
+    }
+    match &problem.measurement_noise {
+        MeasurementNoise::Blocks(b) => {
+            out.insert("measurement_noise".into(), per_step_json(b));
+        }
+        MeasurementNoise::Dense(_) => {
+            return Err(FormatError::new(
+                "measurement_noise",
+                "a dense Σ_v has no structured form: write the reference form (sigmaV) instead",
+            ));
+        }
+    }
+    let prior = match &problem.prior {
+        Prior::RandomWalk { mean, initial_cov, step_cov } => {
+            let mut p = Map::new();
+            p.insert("kind".into(), json!("random_walk"));
+            p.insert("mean".into(), mat_to_json(mean));
+            p.insert("initial_cov".into(), mat_to_json(initial_cov));
+            if !empty(step_cov) {
+                p.insert("step_cov".into(), per_step_json(step_cov));
+            }
+            Value::Object(p)
+        }
+        Prior::Dense { mean, cov } => {
+            let n_theta = problem.n_theta();
+            let m = Mat::from_fn(n_t, n_theta, |k, i| mean[k * n_theta + i]);
+            json!({ "kind": "dense", "mean": mat_to_json(&m), "cov": mat_to_json(cov) })
+        }
+    };
+    out.insert("prior".into(), prior);
+    out.insert("estimate_bias".into(), json!(problem.estimate_bias));
+    let mut sdp = Map::new();
+    sdp.insert("desired_snr".into(), num(problem.sdp_scaling.desired_snr));
+    if let Some(m) = &problem.sdp_scaling.matrix_scale {
+        sdp.insert("matrix_scale".into(), mat_to_json(m));
+    }
+    out.insert("sdp".into(), Value::Object(sdp));
+    Ok(Value::Object(out))
+}
+
+/// A problem in the reference form (dense `sigmaX`, `sigmaV`, `sigmaC`, as the MATLAB reference
+/// takes them). Reading it back recognises the structure again (to within [`STRUCTURE_TOL`]).
+pub fn problem_to_reference_json(problem: &Problem) -> Value {
+    let (n_t, n_x, n_y) = (problem.n_t(), problem.n_x(), problem.n_y());
+    let n_theta = n_y * n_x;
+    let flat = |m: &Mat<f64>| -> Value {
+        let mut v = Vec::with_capacity(m.nrows() * m.ncols());
+        for k in 0..m.nrows() {
+            for j in 0..m.ncols() {
+                let x = m[(k, j)];
+                v.push(if x.is_finite() { num(x) } else { Value::Null });
+            }
+        }
+        Value::Array(v)
+    };
+    let (mean, sigma_c) = dense_prior(&problem.prior, n_t, n_theta);
+    json!({
+        "sigmaV": mat_to_json(&dense_measurement_noise(&problem.measurement_noise, n_t, n_y)),
+        "sigmaX": mat_to_json(&dense_state_covariance(&problem.state_covariance, n_t, n_x)),
+        "sigmaC": mat_to_json(&sigma_c),
+        "nominalX": flat(&problem.nominal_state),
+        "measuredY": flat(&problem.measurements),
+        "nominalVecC": mean.iter().map(|&x| num(x)).collect::<Vec<_>>(),
+        "sizeCk": [n_y, n_x],
+        "estimateBias": problem.estimate_bias,
+        "desiredSnr": num(problem.sdp_scaling.desired_snr),
+        "matrixScale": problem.sdp_scaling.matrix_scale.as_ref().map_or(json!(1.0), mat_to_json),
     })
 }
