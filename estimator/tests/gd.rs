@@ -293,3 +293,78 @@ fn dense_laplace_path_agrees_with_block_path() {
         assert!(a.smoothed_std[(k, 0)] >= 0.0 && a.predicted_std[(k, 0)] > 0.0);
     }
 }
+
+// ---------------------------------------------------------------------------------------------
+// Noise scales.
+
+#[test]
+fn laplace_evidence_is_exact_for_a_linear_gaussian_model() {
+    // Σ_x tiny: y = X θ + v with θ ~ N(μ, Σ_θ), so p(y) = N(X μ, X Σ_θ Xᵀ + Σ_v) exactly and the
+    // Laplace approximation (exact for a quadratic J) must reproduce −2 log p(y).
+    use faer::Mat;
+    let spec = RandomProblemSpec { n_t: 6, n_x: 2, n_y: 1, ..Default::default() };
+    let mut p = random_problem(90, spec);
+    let (n_t, n_x) = (p.n_t(), p.n_x());
+    p.state_covariance = estimator::StateCovariance::Independent {
+        blocks: estimator::PerStep::Constant(Mat::from_fn(n_x, n_x, |i, j| if i == j { 1e-12 } else { 0.0 })),
+    };
+    let settings = estimator::SolveSettings { gd: GdSettings { grad_tol: 1e-12, ..Default::default() }, ..Default::default() };
+    let (value, _) = estimator::noise_scale::neg2_log_evidence(&p, prior_start(&p), &settings, &Control::none()).unwrap();
+    let (mu, sigma_theta) = dense::prior_dense(&p);
+    let x = Mat::from_fn(n_t, n_t * n_x, |k, c| if c / n_x == k { p.nominal_state[(k, c % n_x)] } else { 0.0 });
+    let cov = &x * &sigma_theta * x.transpose() + dense::measurement_noise_dense(&p);
+    let mean = &x * Mat::from_fn(n_t * n_x, 1, |i, _| mu[i]);
+    let r = Mat::from_fn(n_t, 1, |k, _| p.measurements[(k, 0)] - mean[(k, 0)]);
+    let llt = cov.llt(faer::Side::Lower).unwrap();
+    let w = faer::linalg::solvers::Solve::solve(&llt, &r);
+    let quad: f64 = (0..n_t).map(|k| r[(k, 0)] * w[(k, 0)]).sum();
+    let ld: f64 = (0..n_t).map(|k| 2.0 * llt.L()[(k, k)].ln()).sum();
+    let exact = n_t as f64 * (2.0 * std::f64::consts::PI).ln() + ld + quad;
+    assert!((value - exact).abs() < 1e-6 * exact.abs().max(1.0), "Laplace {value} vs exact {exact}");
+}
+
+#[test]
+fn noise_scale_recovers_a_misstated_measurement_noise() {
+    // Data simulated with σ_v² = 0.04 while the problem states Σ_v = 1: the evidence should
+    // pick a measurement factor near 0.04, and a higher evidence than the stated scales.
+    use faer::Mat;
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let (n_t, n_x) = (200usize, 2usize);
+    let mut nrm = || -> f64 { StandardNormal.sample(&mut rng) };
+    let xbar = Mat::from_fn(n_t, n_x, |k, j| if j == 0 { 1.0 } else { (k as f64 * 0.1).sin() * 2.0 });
+    let mut c = [1.0, 0.5];
+    let mut y = Mat::zeros(n_t, 1);
+    for k in 0..n_t {
+        for v in c.iter_mut() {
+            *v += 0.02 * nrm();
+        }
+        let x: Vec<f64> = (0..n_x).map(|j| xbar[(k, j)] + 0.1 * nrm()).collect();
+        y[(k, 0)] = c[0] * x[0] + c[1] * x[1] + 0.2 * nrm();
+    }
+    let eye = |n: usize, s: f64| Mat::from_fn(n, n, |i, j| if i == j { s } else { 0.0 });
+    let p = estimator::Problem::new(
+        xbar,
+        y,
+        estimator::MeasurementNoise::Blocks(estimator::PerStep::Constant(eye(1, 1.0))),
+        estimator::StateCovariance::Independent { blocks: estimator::PerStep::Constant(eye(n_x, 0.01)) },
+        estimator::Prior::random_walk(n_t, &[1.0, 0.5], &[0.0, 0.0], eye(2, 1.0), eye(2, 0.02 * 0.02)),
+        false,
+        Default::default(),
+    )
+    .unwrap();
+    let settings = estimator::SolveSettings::default();
+    let (scaled, ns) = estimator::noise_scale::choose(&p, &settings, &Control::none()).unwrap();
+    println!("chosen: {ns:?}");
+    assert!(ns.measurement_factor > 0.01 && ns.measurement_factor < 0.16, "{ns:?}");
+    let (v_given, _) = estimator::noise_scale::neg2_log_evidence(&p, prior_start(&p), &settings, &Control::none()).unwrap();
+    assert!(ns.log_evidence > -0.5 * v_given, "{} vs {}", ns.log_evidence, -0.5 * v_given);
+    let estimator::MeasurementNoise::Blocks(b) = &scaled.measurement_noise else { panic!() };
+    assert!((b.at(0)[(0, 0)] - ns.measurement_factor).abs() < 1e-15);
+    // Cancellation is honoured.
+    let token = CancelToken::new();
+    token.cancel();
+    let ctl = Control::new(&|_: &ProgressEvent| {}, token, None);
+    assert_eq!(estimator::noise_scale::choose(&p, &settings, &ctl).unwrap_err(), EstimatorError::Cancelled);
+}
