@@ -971,3 +971,58 @@ proptest! {
         let _ = parse_problem_str(&s, None);
     }
 }
+
+// ------------------------------------------------------------------------------------------
+// The parsed reference problems give the independent port's J (layout and structure end to end)
+// ------------------------------------------------------------------------------------------
+
+/// The same problem with the dense matrices as given (no structure recognition).
+fn dense_problem(v: &Value, p: &Problem) -> Problem {
+    let c: Vec<f64> = v["nominalVecC"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    Problem::new(
+        p.nominal_state.clone(),
+        p.measurements.clone(),
+        MeasurementNoise::Dense(rows(&v["sigmaV"])),
+        StateCovariance::Dense(rows(&v["sigmaX"])),
+        Prior::Dense { mean: c, cov: rows(&v["sigmaC"]) },
+        p.estimate_bias,
+        p.sdp_scaling.clone(),
+    )
+    .unwrap()
+}
+
+#[test]
+fn parsed_reference_problems_reproduce_the_ports_costs() {
+    let Some(dir) = reference_dir() else { return };
+    let results: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("results.json")).unwrap()).unwrap();
+    let rel = |a: f64, b: f64| (a - b).abs() / b.abs().max(1.0);
+    for (name, runs) in results.as_object().unwrap() {
+        let v = load(&format!("{name}.json")).unwrap();
+        let parsed = parse_problem(&v).unwrap();
+        let structured = estimator::cost::CostModel::new(&parsed.problem).unwrap();
+        let dense_p = dense_problem(&v, &parsed.problem);
+        let dense = estimator::cost::CostModel::new(&dense_p).unwrap();
+        assert_eq!(dense.evaluator(), Evaluator::Dense);
+        let expected_evaluator = if parsed.structure.state_covariance == "propagated" { Evaluator::Propagated } else { Evaluator::Independent };
+        assert_eq!(structured.evaluator(), expected_evaluator, "{name}");
+        // J at the prior mean (the port's `nosdp` warm start).
+        let mu = parsed.problem.prior.mean_vector();
+        let j0 = structured.cost(&mu).unwrap();
+        let j0_port = runs["nosdp"]["cost_at_warm_start"].as_f64().unwrap();
+        assert!(rel(j0, j0_port) < 1e-9, "{name}: J(μ_θ) = {j0}, port {j0_port}");
+        assert!(rel(dense.cost(&mu).unwrap(), j0) < 1e-9, "{name}: dense and structured J differ at μ_θ");
+        for (run, r) in runs.as_object().unwrap() {
+            let theta: Vec<f64> = r["theta"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+            let t = structured.terms(&theta).unwrap();
+            let want = &r["cost_terms_final"];
+            for (got, key) in [(t.logdet, "logdet"), (t.residual, "residual"), (t.prior, "prior")] {
+                let w = want[key].as_f64().unwrap();
+                assert!(rel(got, w) < 1e-8, "{name}/{run}: {key} = {got}, port {w}");
+            }
+            let j = t.total();
+            assert!(rel(j, r["cost_final"].as_f64().unwrap()) < 1e-8, "{name}/{run}: J = {j}");
+            assert!(rel(dense.cost(&theta).unwrap(), j) < 1e-9, "{name}/{run}: dense J differs");
+        }
+        println!("{name}: {:?}, J(μ_θ) = {j0:.12} (port {j0_port:.12})", parsed.structure);
+    }
+}
