@@ -872,3 +872,280 @@ fn every_thesis_bag_imports() {
         assert!(out.run.ground_truth.as_ref().and_then(|g| g.position.as_ref()).is_some_and(|p| p.len() > 900));
     }
 }
+
+// ---------------------------------------------------------------------------------------------
+// MCAP (ROS2): CDR messages with ros2msg schemas, written with the mcap crate's writer.
+
+fn ros2_header_defs() -> String {
+    format!("{SEP}\nMSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\n{SEP}\nMSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec\n")
+}
+
+/// XCDR1 little-endian encoder (alignment from the end of the 4-byte encapsulation header).
+struct CdrEnc(Vec<u8>);
+impl CdrEnc {
+    fn new() -> Self {
+        CdrEnc(vec![0x00, 0x01, 0x00, 0x00])
+    }
+    fn align(mut self, n: usize) -> Self {
+        while !(self.0.len() - 4).is_multiple_of(n) {
+            self.0.push(0);
+        }
+        self
+    }
+    fn u8(mut self, v: u8) -> Self {
+        self.0.push(v);
+        self
+    }
+    fn i32(self, v: i32) -> Self {
+        let mut s = self.align(4);
+        s.0.extend_from_slice(&v.to_le_bytes());
+        s
+    }
+    fn u32(self, v: u32) -> Self {
+        let mut s = self.align(4);
+        s.0.extend_from_slice(&v.to_le_bytes());
+        s
+    }
+    fn f32(self, v: f32) -> Self {
+        let mut s = self.align(4);
+        s.0.extend_from_slice(&v.to_le_bytes());
+        s
+    }
+    fn f64s(self, v: &[f64]) -> Self {
+        let mut s = self;
+        for x in v {
+            s = s.align(8);
+            s.0.extend_from_slice(&x.to_le_bytes());
+        }
+        s
+    }
+    fn str(self, v: &str) -> Self {
+        let mut s = self.u32(v.len() as u32 + 1);
+        s.0.extend_from_slice(v.as_bytes());
+        s.0.push(0);
+        s
+    }
+    fn header(self, stamp: f64, frame: &str) -> Self {
+        let ns = (stamp * 1e9).round() as i64;
+        self.i32((ns / 1_000_000_000) as i32).u32((ns % 1_000_000_000) as u32).str(frame)
+    }
+}
+
+/// A tiny MCAP writer: schema and channel records up front, messages in chunks of `per_chunk`
+/// (compressed with `compression`: "", "lz4" or "zstd"), data end, footer, magic.
+struct McapWriter {
+    head: Vec<u8>,
+    ids: u16,
+}
+
+fn mcap_record(op: u8, content: &[u8]) -> Vec<u8> {
+    let mut r = vec![op];
+    r.extend_from_slice(&(content.len() as u64).to_le_bytes());
+    r.extend_from_slice(content);
+    r
+}
+
+fn mcap_str(s: &str) -> Vec<u8> {
+    let mut b = (s.len() as u32).to_le_bytes().to_vec();
+    b.extend_from_slice(s.as_bytes());
+    b
+}
+
+impl McapWriter {
+    fn new() -> Self {
+        let mut head = b"\x89MCAP0\r\n".to_vec();
+        head.extend(mcap_record(0x01, &[mcap_str("ros2"), mcap_str("sdpgd test")].concat()));
+        McapWriter { head, ids: 0 }
+    }
+    fn channel(&mut self, topic: &str, ty: &str, def: String) -> u16 {
+        self.ids += 1;
+        let id = self.ids;
+        let schema = [id.to_le_bytes().to_vec(), mcap_str(ty), mcap_str("ros2msg"), mcap_str(&def)].concat();
+        self.head.extend(mcap_record(0x03, &schema));
+        let channel = [id.to_le_bytes().to_vec(), id.to_le_bytes().to_vec(), mcap_str(topic), mcap_str("cdr"), 0u32.to_le_bytes().to_vec()].concat();
+        self.head.extend(mcap_record(0x04, &channel));
+        id
+    }
+    fn finish(self, msgs: &[(u16, f64, Vec<u8>)], compression: &str, per_chunk: usize) -> Vec<u8> {
+        let mut out = self.head;
+        for (ci, group) in msgs.chunks(per_chunk).enumerate() {
+            let mut recs = Vec::new();
+            for (k, (c, t, data)) in group.iter().enumerate() {
+                let ns = (t * 1e9).round() as u64;
+                let m = [c.to_le_bytes().to_vec(), ((ci * per_chunk + k) as u32).to_le_bytes().to_vec(), ns.to_le_bytes().to_vec(), ns.to_le_bytes().to_vec(), data.clone()].concat();
+                recs.extend(mcap_record(0x05, &m));
+            }
+            let stored = match compression {
+                "" => recs.clone(),
+                "lz4" => {
+                    use std::io::Write;
+                    let mut e = lz4::EncoderBuilder::new().build(Vec::new()).unwrap();
+                    e.write_all(&recs).unwrap();
+                    let (o, r) = e.finish();
+                    r.unwrap();
+                    o
+                }
+                "zstd" => zstd::encode_all(&recs[..], 3).unwrap(),
+                _ => unreachable!(),
+            };
+            let start = (group[0].1 * 1e9) as u64;
+            let end = (group[group.len() - 1].1 * 1e9) as u64;
+            let chunk = [
+                start.to_le_bytes().to_vec(),
+                end.to_le_bytes().to_vec(),
+                (recs.len() as u64).to_le_bytes().to_vec(),
+                crc32fast::hash(&recs).to_le_bytes().to_vec(),
+                mcap_str(compression),
+                (stored.len() as u64).to_le_bytes().to_vec(),
+                stored,
+            ]
+            .concat();
+            out.extend(mcap_record(0x06, &chunk));
+        }
+        out.extend(mcap_record(0x0F, &0u32.to_le_bytes()));
+        out.extend(mcap_record(0x02, &[0u64.to_le_bytes().to_vec(), 0u64.to_le_bytes().to_vec(), 0u32.to_le_bytes().to_vec()].concat()));
+        out.extend_from_slice(b"\x89MCAP0\r\n");
+        out
+    }
+}
+
+fn synthetic_mcap(corrupt_dvl: bool) -> Vec<u8> {
+    synthetic_mcap_with(corrupt_dvl, "zstd")
+}
+
+fn synthetic_mcap_with(corrupt_dvl: bool, compression: &str) -> Vec<u8> {
+    let mut w = McapWriter::new();
+    let chan = |w: &mut McapWriter, topic: &str, ty: &str, def: String| w.channel(topic, ty, def);
+    let cmd = chan(&mut w, "/desistek_saga/cmd_vel", "geometry_msgs/msg/Twist", twist_def());
+    let dvl = chan(
+        &mut w,
+        "/desistek_saga/dvl",
+        "uuv_sensor_ros_plugins_msgs/msg/DVL",
+        format!("std_msgs/Header header\ngeometry_msgs/Vector3 velocity\nfloat64[9] velocity_covariance\nfloat64 altitude\n{}{}", ros2_header_defs(), vector3_def()),
+    );
+    let range_def2 = format!("std_msgs/Header header\nuint8 ULTRASOUND=0\nuint8 radiation_type\nfloat32 field_of_view\nfloat32 min_range\nfloat32 max_range\nfloat32 range\n{}", ros2_header_defs());
+    let sonar: Vec<u16> = (0..2).map(|i| chan(&mut w, &format!("/desistek_saga/dvl_sonar{i}"), "sensor_msgs/msg/Range", range_def2.clone())).collect();
+    let imu = chan(
+        &mut w,
+        "/desistek_saga/imu",
+        "sensor_msgs/msg/Imu",
+        format!(
+            "std_msgs/Header header\ngeometry_msgs/Quaternion orientation\nfloat64[9] orientation_covariance\ngeometry_msgs/Vector3 angular_velocity\nfloat64[9] angular_velocity_covariance\ngeometry_msgs/Vector3 linear_acceleration\nfloat64[9] linear_acceleration_covariance\n{}{SEP}\nMSG: geometry_msgs/Quaternion\nfloat64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n{}",
+            ros2_header_defs(),
+            vector3_def()
+        ),
+    );
+    let gt = chan(
+        &mut w,
+        "/desistek_saga/pose_gt",
+        "nav_msgs/msg/Odometry",
+        format!(
+            "std_msgs/Header header\nstring child_frame_id\ngeometry_msgs/PoseWithCovariance pose\ngeometry_msgs/TwistWithCovariance twist\n{}{SEP}\nMSG: geometry_msgs/PoseWithCovariance\nPose pose\nfloat64[36] covariance\n{}{SEP}\nMSG: geometry_msgs/TwistWithCovariance\nTwist twist\nfloat64[36] covariance\n{SEP}\nMSG: geometry_msgs/Twist\nVector3 linear\nVector3 angular\n{}",
+            ros2_header_defs(),
+            pose_defs(),
+            vector3_def()
+        ),
+    );
+    let mut msgs: Vec<(u16, f64, Vec<u8>)> = Vec::new();
+    for t in steps(10.0, 0.1) {
+        msgs.push((cmd, t, CdrEnc::new().f64s(&[U, 0.0, 0.0, 0.0, 0.0, 0.0]).0));
+    }
+    for (k, t) in steps(1.0 / SONAR_PERIOD, 0.42).into_iter().enumerate() {
+        let mut e = CdrEnc::new().header(t, "dvl_link").f64s(&[-W_UP, V_LEFT, U]).f64s(&[0.0; 9]).f64s(&[DEPTH0]);
+        if corrupt_dvl && k == 2 {
+            e.0.truncate(e.0.len() - 3);
+        }
+        msgs.push((dvl, t, e.0));
+    }
+    for t in steps(1.0 / SONAR_PERIOD, 0.16) {
+        for (i, &c) in sonar.iter().enumerate() {
+            let r = (DEPTH0 + 0.1 * i as f64 - 0.05 * t) as f32;
+            msgs.push((c, t, CdrEnc::new().header(t - SONAR_PERIOD, "sonar").u8(0).f32(0.06).f32(0.55).f32(81.0).f32(r).0));
+        }
+    }
+    for t in steps(50.0, 0.25) {
+        let e = CdrEnc::new().header(t, "imu_link").f64s(&[0.0, 0.0, 0.0, 1.0]).f64s(&[0.0; 9]).f64s(&[0.0; 3]).f64s(&[0.0; 9]).f64s(&[0.0, 0.0, 9.8]).f64s(&[0.0; 9]);
+        msgs.push((imu, t, e.0));
+    }
+    for t in steps(20.0, 0.26) {
+        let e = CdrEnc::new()
+            .header(t, "world")
+            .str("base_link")
+            .f64s(&[U * t, V_LEFT * t, -DEPTH0 + W_UP * t, 0.0, 0.0, 0.0, 1.0])
+            .f64s(&[0.0; 36])
+            .f64s(&[U, V_LEFT, W_UP, 0.0, 0.0, 0.0])
+            .f64s(&[0.0; 36]);
+        msgs.push((gt, t, e.0));
+    }
+    msgs.sort_by(|a, b| a.1.total_cmp(&b.1));
+    w.finish(&msgs, compression, 97)
+}
+
+#[test]
+fn mcap_ros2_imports_like_the_bag() {
+    let bytes = synthetic_mcap(false);
+    let mut o = ImportOptions::default();
+    o.topics.ranges = vec!["dvl_sonar0".into(), "dvl_sonar1".into()];
+    let out = import::import(&bytes, &o).unwrap();
+    let (run, rep) = (&out.run, &out.report);
+    assert_eq!(rep.format, "mcap");
+    assert_eq!(rep.compression, ["zstd"]);
+    for c in ["", "lz4"] {
+        let other = import::import(&synthetic_mcap_with(false, c), &o).unwrap();
+        assert_eq!(other.run, out.run, "compression `{c}`");
+    }
+    assert_eq!(rep.source_frame, Frame::Enu);
+    assert!(rep.topics.iter().all(|t| t.md5 == Md5Check::NotApplicable), "{:?}", rep.topics);
+    let dvl = stream(&run.dvl_velocity, "dvl");
+    for r in &dvl.values {
+        assert!((r[0].unwrap() - U).abs() < 1e-12 && (r[1].unwrap() + V_LEFT).abs() < 1e-12 && (r[2].unwrap() + W_UP).abs() < 1e-12, "{r:?}");
+    }
+    let ranges = stream(&run.ranges, "ranges");
+    assert_eq!(ranges.columns, ["beam0", "beam1"]);
+    for (k, &t) in ranges.t.iter().enumerate() {
+        assert!((ranges.values[k][0].unwrap() - (DEPTH0 - 0.05 * (t + 0.1))).abs() < 1e-5, "k={k}");
+    }
+    // builtin_interfaces/Time stamps are read: the sonar lag shows in the report.
+    let lag = rep.topics.iter().find(|t| t.topic == "/desistek_saga/dvl_sonar0").unwrap().header_lag_s.unwrap();
+    assert!((lag - SONAR_PERIOD).abs() < 1e-6, "{lag}");
+    let att = stream(&run.attitude, "att");
+    assert!(col(att, "yaw").iter().all(|y| (y - std::f64::consts::FRAC_PI_2).abs() < 1e-12));
+    let pos = stream(&run.ground_truth.as_ref().unwrap().position, "gt");
+    let (y, z) = (col(pos, "y"), col(pos, "z"));
+    let n = pos.len() - 1;
+    assert!(((y[n] - y[0]) / (pos.t[n] - pos.t[0]) - U).abs() < 1e-6);
+    assert!(z.iter().all(|&z| z > 4.9));
+    assert!(rep.notes.iter().any(|n| n.contains("no water current")));
+
+    // A truncated CDR message names the topic and message.
+    match import::import(&synthetic_mcap(true), &o).unwrap_err() {
+        ImportError::Decode { topic, index, chunk_offset, .. } => {
+            assert_eq!((topic.as_str(), index), ("/desistek_saga/dvl", 2));
+            assert!(chunk_offset.is_some());
+        }
+        e => panic!("{e}"),
+    }
+}
+
+#[test]
+fn damaged_mcap_files_are_errors_not_panics() {
+    let b = synthetic_mcap(false);
+    let mut o = ImportOptions::default();
+    o.topics.ranges = vec!["dvl_sonar0".into()];
+    let step = (b.len() / 300).max(1);
+    for cut in (0..b.len()).step_by(step) {
+        assert!(import::import(&b[..cut], &o).is_err(), "cut at {cut} of {}", b.len());
+    }
+    let mut s = 0x9e3779b97f4a7c15u64;
+    for _ in 0..300 {
+        let mut d = b.clone();
+        for _ in 0..4 {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            let pos = (s >> 11) as usize % d.len();
+            d[pos] ^= 1 << ((s >> 3) % 8);
+        }
+        if let Ok(out) = import::import(&d, &o) {
+            assert!(out.run.validate().is_ok());
+        }
+    }
+}

@@ -1,4 +1,5 @@
-//! Import of recordings into runs: ROS1 bags (chunked; uncompressed, bz2 or lz4 chunks).
+//! Import of recordings into runs: ROS1 bags (chunked; uncompressed, bz2 or lz4 chunks) and
+//! MCAP files (ROS2: `cdr` messages with `ros2msg` schemas; chunks none, lz4 or zstd).
 //!
 //! [`import`] reads a bag ([`bag`]), decodes every message the topic mapping needs from the
 //! definitions stored in the bag's connection records ([`msgdef`], [`wire`]: no message layout is
@@ -47,11 +48,13 @@
 //! the report counts each kind per column. Samples at a time already seen on a stream are
 //! dropped and counted.
 //!
-//! MCAP (ROS2) is recognised but not imported yet: it gives [`ImportError::UnsupportedFormat`].
+//! MCAP channels whose encoding is not `cdr` + `ros2msg` (protobuf, JSON, `ros2idl`) are listed
+//! in the report and fail only when a role needs them. ROS2 has no md5sums.
 
 pub mod bag;
 pub mod error;
 pub mod frames;
+pub mod mcap;
 pub mod msgdef;
 pub mod wire;
 
@@ -62,9 +65,9 @@ use serde::{Deserialize, Serialize};
 pub use error::ImportError;
 
 use crate::runs::model::{Frame, GroundTruth, InputKind, Run, Stream};
-use bag::{BagConnection, RawBag};
+use bag::{BagConnection, MessageEncoding, RawBag};
 use frames::Mat3;
-use msgdef::Schema;
+use msgdef::{Dialect, Schema};
 use wire::Value;
 
 /// The MCAP magic bytes.
@@ -80,7 +83,7 @@ pub enum Format {
     /// ROS1 bag, `#ROSBAG V2.0`.
     #[serde(rename = "rosbag", alias = "ros1", alias = "bag")]
     RosBag,
-    /// MCAP (ROS2): recognised, not imported yet.
+    /// MCAP (ROS2, CDR messages with `ros2msg` schemas).
     Mcap,
 }
 
@@ -319,6 +322,8 @@ pub enum Md5Check {
     Mismatch,
     /// The definition could not be parsed (the topic was not needed).
     Unparsed,
+    /// ROS2 / MCAP: there is no md5sum.
+    NotApplicable,
 }
 
 /// One topic of the recording.
@@ -369,7 +374,7 @@ pub struct StreamReport {
 /// What the import found and did.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ImportReport {
-    /// `ros1`.
+    /// `ros1` or `mcap`.
     pub format: String,
     /// Chunk compressions seen.
     pub compression: Vec<String>,
@@ -405,25 +410,21 @@ pub fn import(bytes: &[u8], options: &ImportOptions) -> Result<ImportedRun, Impo
     } else {
         Format::Auto
     };
-    match (options.format, detected) {
-        (Format::Mcap, _) | (Format::Auto, Format::Mcap) => {
-            if detected != Format::Mcap {
-                return Err(ImportError::UnknownFormat { detail: "format `mcap` was requested but the file does not start with the MCAP magic".into() });
-            }
-            Err(ImportError::UnsupportedFormat {
-                format: "MCAP".into(),
-                detail: "ROS2 MCAP import (CDR decoding) is not implemented yet; convert to a ROS1 bag".into(),
-            })
+    let (raw, format) = match (options.format, detected) {
+        (Format::Mcap, Format::Mcap) | (Format::Auto, Format::Mcap) => (mcap::read_mcap(bytes)?, "mcap"),
+        (Format::RosBag, Format::RosBag) | (Format::Auto, Format::RosBag) => (bag::read_ros1(bytes)?, "ros1"),
+        (Format::Mcap, _) => {
+            return Err(ImportError::UnknownFormat { detail: "format `mcap` was requested but the file does not start with the MCAP magic".into() })
         }
-        (_, Format::RosBag) => {
-            let raw = bag::read_ros1(bytes)?;
-            assemble(raw, options)
+        (Format::RosBag, _) => {
+            return Err(ImportError::UnknownFormat { detail: "format `rosbag` was requested but the file does not start with `#ROSBAG V2.0`".into() })
         }
         _ => {
             let head: String = bytes.iter().take(16).map(|b| if b.is_ascii_graphic() { *b as char } else { '.' }).collect();
-            Err(ImportError::UnknownFormat { detail: format!("the file starts with `{head}`, neither `#ROSBAG V2.0` nor the MCAP magic") })
+            return Err(ImportError::UnknownFormat { detail: format!("the file starts with `{head}`, neither `#ROSBAG V2.0` nor the MCAP magic") });
         }
-    }
+    };
+    assemble(raw, format, options)
 }
 
 fn opt_err(field: &str, reason: impl Into<String>) -> ImportError {
@@ -557,7 +558,8 @@ impl<'a> Ctx<'a> {
             return Ok(None);
         };
         let (tname, ttype, indices) = (found.name.clone(), found.type_name.clone(), found.messages.clone());
-        let conn_types: Vec<(u32, String)> = found.conns.iter().map(|c| (c.id, c.type_name.clone())).collect();
+        let conn_types: Vec<(u32, String, bool)> =
+            found.conns.iter().map(|c| (c.id, c.type_name.clone(), c.encoding == MessageEncoding::Cdr)).collect();
         let mut out = Vec::with_capacity(indices.len());
         let mut lag_sum = 0.0;
         let mut lag_n = 0usize;
@@ -575,20 +577,25 @@ impl<'a> Ctx<'a> {
                 }
                 None => return Err(ImportError::UnknownType { topic: tname, type_name: ttype, detail: "no connection record".into() }),
             };
-            let value = wire::decode(schema, &m.data).map_err(|e| ImportError::Decode {
+            let cdr = conn_types.iter().any(|c| c.0 == m.conn && c.2);
+            let decoded = if cdr { wire::decode_cdr(schema, &m.data) } else { wire::decode(schema, &m.data) };
+            let value = decoded.map_err(|e| ImportError::Decode {
                 topic: tname.clone(),
                 index: k,
                 chunk_offset: m.chunk_offset,
                 detail: format!("type `{}`: {e}", schema.root_type().name),
             })?;
             let t_record = (m.time_ns - self.t0_ns) as f64 * 1e-9;
-            let t_header = match value.get("header.stamp") {
-                Some(Value::Time { sec, nsec }) => {
-                    let ns = *sec as i128 * 1_000_000_000 + *nsec as i128;
-                    Some((ns - self.t0_ns as i128) as f64 * 1e-9)
-                }
+            // ROS1 `time`, or ROS2 builtin_interfaces/Time {sec, nanosec}.
+            let stamp_ns = match value.get("header.stamp") {
+                Some(Value::Time { sec, nsec }) => Some(*sec as i128 * 1_000_000_000 + *nsec as i128),
+                Some(v @ Value::Message(_)) => match (v.f64_at("sec"), v.f64_at("nanosec")) {
+                    (Some(s), Some(n)) => Some(s as i128 * 1_000_000_000 + n as i128),
+                    _ => None,
+                },
                 _ => None,
             };
+            let t_header = stamp_ns.map(|ns| (ns - self.t0_ns as i128) as f64 * 1e-9);
             if let Some(th) = t_header {
                 lag_sum += t_record - th;
                 lag_n += 1;
@@ -786,7 +793,7 @@ fn align(b: &mut Builder, series: Vec<Series>) {
     }
 }
 
-fn assemble(raw: RawBag, options: &ImportOptions) -> Result<ImportedRun, ImportError> {
+fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<ImportedRun, ImportError> {
     if raw.messages.is_empty() {
         return Err(ImportError::Corrupt { what: "bag".into(), offset: 0, detail: "the bag holds no messages".into() });
     }
@@ -794,7 +801,17 @@ fn assemble(raw: RawBag, options: &ImportOptions) -> Result<ImportedRun, ImportE
     let mut topics: BTreeMap<String, Topic<'_>> = BTreeMap::new();
     let mut schemas = BTreeMap::new();
     for c in &raw.connections {
-        schemas.insert(c.id, Schema::from_definition(&c.type_name, &c.definition));
+        let schema = match &c.encoding {
+            MessageEncoding::Ros1 => Schema::from_definition(&c.type_name, &c.definition),
+            MessageEncoding::Cdr => Schema::from_definition_in(&c.type_name, &c.definition, Dialect::Ros2),
+            MessageEncoding::Unsupported(why) => Err(msgdef::DefinitionError {
+                type_name: c.type_name.clone(),
+                line: None,
+                reason: format!("cannot be decoded: {why}"),
+                unknown_type: true,
+            }),
+        };
+        schemas.insert(c.id, schema);
         let e = topics.entry(norm_topic(&c.topic).to_string()).or_insert_with(|| Topic {
             name: c.topic.clone(),
             type_name: c.type_name.clone(),
@@ -1130,6 +1147,7 @@ fn assemble(raw: RawBag, options: &ImportOptions) -> Result<ImportedRun, ImportE
         let mut md5 = Md5Check::Ok;
         for c in &t.conns {
             match ctx.schemas.get(&c.id) {
+                Some(Ok(_)) if c.encoding != MessageEncoding::Ros1 => md5 = Md5Check::NotApplicable,
                 Some(Ok(s)) => {
                     if s.md5sum(s.root) != c.md5sum {
                         md5 = Md5Check::Mismatch;
@@ -1153,7 +1171,8 @@ fn assemble(raw: RawBag, options: &ImportOptions) -> Result<ImportedRun, ImportE
     }
 
     run.description = Some(format!(
-        "imported from a ROS1 bag: {} messages on {} topics, {:.1} s; source frame {:?} ({evidence}); run frame {:?}",
+        "imported from {}: {} messages on {} topics, {:.1} s; source frame {:?} ({evidence}); run frame {:?}",
+        if format == "mcap" { "an MCAP file" } else { "a ROS1 bag" },
         raw.messages.len(),
         topic_reports.len(),
         (t_end_ns - t0_ns) as f64 * 1e-9,
@@ -1162,7 +1181,7 @@ fn assemble(raw: RawBag, options: &ImportOptions) -> Result<ImportedRun, ImportE
     ));
     run.validate().map_err(ImportError::InvalidRun)?;
     let report = ImportReport {
-        format: "ros1".into(),
+        format: format.into(),
         compression: raw.compression.clone(),
         start_time: t0_ns as f64 * 1e-9,
         duration: (t_end_ns - t0_ns) as f64 * 1e-9,
@@ -1247,7 +1266,9 @@ mod tests {
         assert_eq!(e.code(), "import.unknown_format");
         let mut mcap = MCAP_MAGIC.to_vec();
         mcap.extend_from_slice(&[0; 32]);
-        assert_eq!(import(&mcap, &ImportOptions::default()).unwrap_err().code(), "import.unsupported_format");
+        assert!(import(&mcap, &ImportOptions::default()).is_err());
+        let o = ImportOptions { format: Format::Mcap, ..Default::default() };
+        assert_eq!(import(b"#ROSBAG V2.0\n", &o).unwrap_err().code(), "import.unknown_format");
         let e = import(b"", &ImportOptions::default()).unwrap_err();
         assert_eq!(e.code(), "import.unknown_format");
     }
