@@ -259,6 +259,56 @@ pub fn synthetic_example(seed: u64, n_t: usize) -> (Problem, Vec<f64>) {
     (problem, true_theta)
 }
 
+/// A seabed-depth-like single-output problem for benchmarks: n_x = 6, n_y = 1, independent
+/// covariance model, random-walk prior (the thesis' structure).
+///
+/// Nominal state x̄_k = [1, 2 sin(0.01k), 2 cos(0.013k), sin(0.05k + 1), 0.5 cos(0.002k), 0.3 sin(0.1k)]
+/// (smooth, like a vehicle track); true C_k a random walk from [20, 1, 1, 1, 1, 1] with step
+/// 0.01·N(0, I); y_k = C_k x̄_k + 0.01·N(0, 1). Model: Σ_x,k = 10⁻³·I, Σ_v = 10⁻⁴,
+/// prior mean [20, 1, 1, 1, 1, 1] at every step, Σ_θ0 = I, Σ_η = 10⁻⁴·I (all constant).
+pub fn depth_like_problem(seed: u64, n_t: usize) -> Problem {
+    assert!(n_t >= 1, "depth_like_problem needs n_t >= 1");
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let n_x = 6;
+    let nominal_state = Mat::from_fn(n_t, n_x, |k, j| {
+        let t = k as f64;
+        match j {
+            0 => 1.0,
+            1 => 2.0 * (0.01 * t).sin(),
+            2 => 2.0 * (0.013 * t).cos(),
+            3 => (0.05 * t + 1.0).sin(),
+            4 => 0.5 * (0.002 * t).cos(),
+            _ => 0.3 * (0.1 * t).sin(),
+        }
+    });
+    let c0 = [20.0, 1.0, 1.0, 1.0, 1.0, 1.0];
+    let mut c = c0;
+    let mut measurements = Mat::zeros(n_t, 1);
+    for k in 0..n_t {
+        if k > 0 {
+            for v in c.iter_mut() {
+                *v += 0.01 * normal(&mut rng);
+            }
+        }
+        let mut s = 0.0;
+        for j in 0..n_x {
+            s += c[j] * nominal_state[(k, j)];
+        }
+        measurements[(k, 0)] = s + 0.01 * normal(&mut rng);
+    }
+    let eye = |n: usize, s: f64| Mat::from_fn(n, n, |i, j| if i == j { s } else { 0.0 });
+    Problem::new(
+        nominal_state,
+        measurements,
+        MeasurementNoise::Blocks(PerStep::Constant(eye(1, 1e-4))),
+        StateCovariance::Independent { blocks: PerStep::Constant(eye(n_x, 1e-3)) },
+        Prior::random_walk(n_t, &c0, &[0.0; 6], eye(n_x, 1.0), eye(n_x, 1e-4)),
+        false,
+        SdpScaling::default(),
+    )
+    .expect("depth_like_problem is valid")
+}
+
 /// Largest error between an analytic gradient `g` of `f` at `x` and central differences.
 ///
 /// For each coordinate i, with h_i = rel_step·max(1, |x_i|),
