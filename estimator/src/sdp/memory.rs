@@ -10,18 +10,26 @@
 //!
 //! The coefficients were fitted to peak-RSS measurements of `examples/sdp_memory.rs` (VmHWM
 //! minus the value before the solve) on the depth-like problem; see that example for the
-//! procedure.
+//! procedure and the measured numbers.
 
 use crate::problem::{Prior, Problem, StateCovariance};
 
 use super::assemble::tri;
 
-/// Bytes per entry of the dense cone blocks, (n(n+1)/2)² summed over the big cones.
-const BYTES_PER_DENSE_ENTRY: f64 = 60.0;
+/// Bytes per entry of the dense cone blocks, (n(n+1)/2)² summed over the two big cones.
+const BYTES_PER_DENSE_ENTRY: f64 = 58.1;
 /// Bytes per constraint row and per structural nonzero of the constraint matrix.
-const BYTES_PER_ROW_OR_NONZERO: f64 = 200.0;
+const BYTES_PER_ROW_OR_NONZERO: f64 = 267.0;
 /// Constant part of one solve (solver structures, workspaces).
-const BYTES_PER_SOLVE: f64 = 2.0e6;
+const BYTES_PER_SOLVE: f64 = 2.17e6;
+/// The propagated model needed 2.1× the independent model's memory at the same size
+/// (more fill in the KKT factor from the block-tridiagonal Σ_x⁻¹), measured for n_T = 20–40.
+const PROPAGATED_FACTOR: f64 = 2.1;
+/// Safety margin on the fitted model (the fit is within ±5 % for n_T ≥ 10, independent model).
+const MARGIN: f64 = 1.1;
+/// Per batch of a batched stage: its result, its marginal model and allocator overhead
+/// (measured ≈ 1 kB per batch at n_T = 10 000, b = 1).
+const BYTES_PER_BATCH: f64 = 1024.0;
 
 /// The estimated memory of an SDP stage.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -38,14 +46,15 @@ pub struct MemoryEstimate {
 fn one_sdp(problem: &Problem, steps: usize, n_obs: usize) -> f64 {
     let n_x = problem.n_x();
     let n_theta = problem.n_theta();
-    let coupled = match &problem.state_covariance {
-        StateCovariance::Independent { .. } => 0,
-        StateCovariance::Propagated { .. } => 2 * n_x,
-        StateCovariance::Dense(_) => steps * n_x,
+    let (coupled, factor) = match &problem.state_covariance {
+        StateCovariance::Independent { .. } => (0, 1.0),
+        StateCovariance::Propagated { .. } => (0, PROPAGATED_FACTOR),
+        // a dense Σ_x⁻¹ couples every state to S: one dense clique (not measured; conservative)
+        StateCovariance::Dense(_) => (steps * n_x, 1.0),
     };
     let dense = if n_obs > 0 {
         let a = tri(n_obs + 1) as f64;
-        let b = tri((n_obs + coupled).min(n_obs + steps * n_x)) as f64;
+        let b = tri(n_obs + coupled) as f64;
         a * a + b * b
     } else {
         0.0
@@ -61,7 +70,14 @@ fn one_sdp(problem: &Problem, steps: usize, n_obs: usize) -> f64 {
         StateCovariance::Dense(_) => tri(steps * n_x),
     };
     let rows_nnz = tri(d1) + tri(n_obs + 1) + 2 * tri(n_obs) + 2 * n_obs * n_x + prior_nnz + state_nnz;
-    BYTES_PER_SOLVE + BYTES_PER_DENSE_ENTRY * dense + BYTES_PER_ROW_OR_NONZERO * rows_nnz as f64
+    MARGIN * factor * (BYTES_PER_SOLVE + BYTES_PER_DENSE_ENTRY * dense + BYTES_PER_ROW_OR_NONZERO * rows_nnz as f64)
+}
+
+/// Memory a batched stage keeps per batch besides the running solves: the batch's result
+/// (θ, S, observed list) and its marginal model's initial covariances.
+fn per_batch(problem: &Problem, steps: usize, n_obs: usize) -> f64 {
+    let (n_x, n_theta) = (problem.n_x(), problem.n_theta());
+    BYTES_PER_BATCH + 8.0 * (steps * n_theta + n_obs * n_obs + 2 * n_obs + n_x * n_x + n_theta * n_theta) as f64
 }
 
 fn concurrency(batches: usize, parallel: bool) -> usize {
@@ -76,6 +92,7 @@ pub fn estimate_memory_bytes(problem: &Problem, batch_size: Option<usize>, paral
     let mut worst = 0.0f64;
     let mut k0 = 0;
     let mut batches = 0;
+    let mut kept = 0.0f64;
     while k0 < n_t {
         let len = b.min(n_t - k0);
         let mut n_obs = 0;
@@ -85,12 +102,16 @@ pub fn estimate_memory_bytes(problem: &Problem, batch_size: Option<usize>, paral
             }
         }
         worst = worst.max(one_sdp(problem, len, n_obs));
+        kept += per_batch(problem, len, n_obs);
         batches += 1;
         k0 += len;
     }
     let concurrent = if batch_size.is_some() { concurrency(batches, parallel) } else { 1 };
+    if batch_size.is_none() {
+        kept = 0.0;
+    }
     MemoryEstimate {
-        bytes: (worst * concurrent as f64).ceil() as u64,
+        bytes: (worst * concurrent as f64 + kept).ceil() as u64,
         per_sdp_bytes: worst.ceil() as u64,
         concurrent,
     }
@@ -104,7 +125,12 @@ pub fn largest_fitting_batch(problem: &Problem, budget_bytes: u64, parallel: boo
     let fits = |b: usize| {
         let batches = n_t.div_ceil(b);
         let conc = concurrency(batches, parallel) as f64;
-        one_sdp(problem, b, b * n_y) * conc <= budget_bytes as f64
+        let (full, rest) = (n_t / b, n_t % b);
+        let mut kept = full as f64 * per_batch(problem, b, b * n_y);
+        if rest > 0 {
+            kept += per_batch(problem, rest, rest * n_y);
+        }
+        one_sdp(problem, b, b * n_y) * conc + kept <= budget_bytes as f64
     };
     // not monotone in b (fewer, larger batches run fewer at once): scan from the largest
     (1..=n_t).rev().find(|&b| fits(b)).unwrap_or(0)
