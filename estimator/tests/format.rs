@@ -1026,3 +1026,38 @@ fn parsed_reference_problems_reproduce_the_ports_costs() {
         println!("{name}: {:?}, J(μ_θ) = {j0:.12} (port {j0_port:.12})", parsed.structure);
     }
 }
+
+#[test]
+fn estimate_json_from_a_real_solve() {
+    let Some(v) = load("depth_sigma0.1_nT10.json") else { return };
+    let Some(dir) = reference_dir() else { return };
+    let results: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("results.json")).unwrap()).unwrap();
+    let best = ["clarabel", "batch", "nosdp"]
+        .iter()
+        .filter_map(|w| results["depth_sigma0.1_nT10"][w]["cost_final"].as_f64())
+        .fold(f64::INFINITY, f64::min);
+    let parsed = parse_problem(&v).unwrap();
+    let settings = estimator::SolveSettings {
+        warm_start: estimator::WarmStart::PriorMean,
+        rows: estimator::RowMode::Joint,
+        ..Default::default()
+    };
+    let sol = estimator::solve(&parsed.problem, &settings, &estimator::Control::none(), &|_| {}).unwrap();
+    let j = solution_to_json(&sol, &parsed.problem, &parsed.structure, &parsed.warnings);
+    let cost = j["cost"].as_f64().unwrap();
+    assert_eq!(cost, sol.cost);
+    assert!(cost <= best * (1.0 + 1e-6), "final J {cost} worse than the port's {best}");
+    assert_eq!(j["warm_start"], "prior_mean");
+    assert_eq!(j["evaluator"], "independent");
+    assert_eq!(j["structure"]["state_covariance"], "independent");
+    assert_eq!(j["theta"].as_array().unwrap().len(), 10);
+    assert_eq!(j["output_maps"][9].as_array().unwrap().len(), 1);
+    assert_eq!(j["output_maps"][9][0].as_array().unwrap().len(), 6);
+    assert_eq!(j["predicted"][3].as_array().unwrap().len(), 1);
+    let terms = &j["cost_terms"];
+    let sum = terms["logdet"].as_f64().unwrap() + terms["residual"].as_f64().unwrap() + terms["prior"].as_f64().unwrap();
+    assert!((sum - cost).abs() <= 1e-9 * cost.abs());
+    assert!(j["sdp"].is_null());
+    assert!(j["warnings"].as_array().unwrap().iter().any(|w| w.as_str().unwrap().contains("ignored fields")));
+    println!("depth_sigma0.1_nT10 via the format: J = {cost:.10} (port best {best:.10}), {} iterations", j["iterations"]);
+}
