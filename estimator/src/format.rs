@@ -85,7 +85,10 @@ impl FormatError {
     /// An error at `path`.
     pub fn new(path: impl Into<String>, reason: impl Into<String>) -> Self {
         let path = path.into();
-        FormatError { path: if path.is_empty() { ".".into() } else { path }, reason: reason.into() }
+        FormatError {
+            path: if path.is_empty() { ".".into() } else { path },
+            reason: reason.into(),
+        }
     }
 }
 
@@ -145,9 +148,12 @@ pub fn with_covariance_model(value: &Value, model: CovarianceModel) -> Result<Pa
 ///
 /// A change of model is reported in the warnings.
 pub fn parse_problem_with(value: &Value, covariance: Option<CovarianceModel>) -> Result<ParsedProblem, FormatError> {
-    let obj = value
-        .as_object()
-        .ok_or_else(|| FormatError::new(".", format!("a problem must be a JSON object, found {}", kind_of(value))))?;
+    let obj = value.as_object().ok_or_else(|| {
+        FormatError::new(
+            ".",
+            format!("a problem must be a JSON object, found {}", kind_of(value)),
+        )
+    })?;
     if is_reference_form(value) {
         parse_reference(obj, covariance)
     } else {
@@ -178,7 +184,11 @@ pub fn is_reference_form(value: &Value) -> bool {
 // ---------------------------------------------------------------------------------------------
 
 fn key(path: &str, k: &str) -> String {
-    if path.is_empty() || path == "." { k.to_string() } else { format!("{path}.{k}") }
+    if path.is_empty() || path == "." {
+        k.to_string()
+    } else {
+        format!("{path}.{k}")
+    }
 }
 
 fn idx(path: &str, i: usize) -> String {
@@ -226,7 +236,10 @@ fn decode<T: DeserializeOwned>(v: &Value, path: &str) -> Result<T, FormatError> 
 /// A rectangular matrix given as a list of rows, with its shape checked.
 fn decode_rows(v: &Value, path: &str, rows: Option<usize>, cols: Option<usize>) -> Result<Mat<f64>, FormatError> {
     if !v.is_array() {
-        return Err(FormatError::new(path, format!("expected a matrix (a list of rows), found {}", kind_of(v))));
+        return Err(FormatError::new(
+            path,
+            format!("expected a matrix (a list of rows), found {}", kind_of(v)),
+        ));
     }
     let r: Vec<Vec<f64>> = decode(v, path)?;
     rows_to_mat(&r, path, rows, cols)
@@ -244,7 +257,10 @@ fn rows_to_mat(r: &[Vec<f64>], path: &str, rows: Option<usize>, cols: Option<usi
     let c = cols.unwrap_or(r[0].len());
     for (i, row) in r.iter().enumerate() {
         if row.len() != c {
-            return Err(FormatError::new(idx(path, i), format!("row must have {c} entries, found {}", row.len())));
+            return Err(FormatError::new(
+                idx(path, i),
+                format!("row must have {c} entries, found {}", row.len()),
+            ));
         }
     }
     Ok(Mat::from_fn(r.len(), c, |i, j| r[i][j]))
@@ -284,7 +300,10 @@ fn decode_square(v: &Value, path: &str, n: usize) -> Result<(Mat<f64>, Src), For
     match v {
         Value::Number(_) => {
             let s: f64 = decode(v, path)?;
-            Ok((Mat::from_fn(n, n, |i, j| if i == j { s } else { 0.0 }), Src::Scalar(path.into())))
+            Ok((
+                Mat::from_fn(n, n, |i, j| if i == j { s } else { 0.0 }),
+                Src::Scalar(path.into()),
+            ))
         }
         Value::Object(o) => {
             if let Some(extra) = o.keys().find(|k| k.as_str() != "diagonal") {
@@ -293,13 +312,21 @@ fn decode_square(v: &Value, path: &str, n: usize) -> Result<(Mat<f64>, Src), For
                     format!("unknown field `{extra}`: the only shorthand object is {{\"diagonal\": [...]}}"),
                 ));
             }
-            let dv = o.get("diagonal").ok_or_else(|| FormatError::new(key(path, "diagonal"), "missing field `diagonal`"))?;
+            let dv = o
+                .get("diagonal")
+                .ok_or_else(|| FormatError::new(key(path, "diagonal"), "missing field `diagonal`"))?;
             let dpath = key(path, "diagonal");
             let d: Vec<f64> = decode(dv, &dpath)?;
             if d.len() != n {
-                return Err(FormatError::new(dpath, format!("must have {n} entries, found {}", d.len())));
+                return Err(FormatError::new(
+                    dpath,
+                    format!("must have {n} entries, found {}", d.len()),
+                ));
             }
-            Ok((Mat::from_fn(n, n, |i, j| if i == j { d[i] } else { 0.0 }), Src::Diagonal(path.into(), d)))
+            Ok((
+                Mat::from_fn(n, n, |i, j| if i == j { d[i] } else { 0.0 }),
+                Src::Diagonal(path.into(), d),
+            ))
         }
         Value::Array(_) => Ok((decode_rows(v, path, Some(n), Some(n))?, Src::Matrix(path.into()))),
         other => Err(FormatError::new(
@@ -335,7 +362,10 @@ fn decode_per_step(
 ) -> Result<(PerStep<Mat<f64>>, Vec<Src>), FormatError> {
     if let Value::Array(items) = v {
         if items.is_empty() {
-            return Err(FormatError::new(path, format!("must not be empty: give one matrix, or {steps} per-step ({what})")));
+            return Err(FormatError::new(
+                path,
+                format!("must not be empty: give one matrix, or {steps} per-step ({what})"),
+            ));
         }
     }
     if is_per_step_list(v) {
@@ -343,7 +373,10 @@ fn decode_per_step(
         if items.len() != steps {
             return Err(FormatError::new(
                 path,
-                format!("a per-step list must have {steps} entries ({what}), found {}", items.len()),
+                format!(
+                    "a per-step list must have {steps} entries ({what}), found {}",
+                    items.len()
+                ),
             ));
         }
         let mut mats = Vec::with_capacity(steps);
@@ -377,12 +410,16 @@ fn decode_vector<T: DeserializeOwned + Clone>(v: &Value, path: &str) -> Result<V
             }
         }
         Value::Array(_) => decode(v, path),
-        other => Err(FormatError::new(path, format!("expected a list of numbers, found {}", kind_of(other)))),
+        other => Err(FormatError::new(
+            path,
+            format!("expected a list of numbers, found {}", kind_of(other)),
+        )),
     }
 }
 
 fn checked_mul(a: usize, b: usize, path: &str) -> Result<usize, FormatError> {
-    a.checked_mul(b).ok_or_else(|| FormatError::new(path, "dimensions are too large"))
+    a.checked_mul(b)
+        .ok_or_else(|| FormatError::new(path, "dimensions are too large"))
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -450,7 +487,11 @@ fn locate(e: &ProblemError, origins: &Origins) -> FormatError {
                 Some((i, j)) => FormatError::new(format!("{path}[{}][{}]", b * size + i, b * size + j), reason),
                 None => FormatError::new(
                     path.clone(),
-                    format!("{reason} (diagonal block {b}: rows and columns {}..{})", b * size, (b + 1) * size),
+                    format!(
+                        "{reason} (diagonal block {b}: rows and columns {}..{})",
+                        b * size,
+                        (b + 1) * size
+                    ),
                 ),
             }
         }
@@ -466,7 +507,10 @@ fn locate(e: &ProblemError, origins: &Origins) -> FormatError {
 }
 
 fn steps_origin(list: &str, srcs: Vec<Src>) -> Origin {
-    Origin::Steps { list: list.to_string(), srcs }
+    Origin::Steps {
+        list: list.to_string(),
+        srcs,
+    }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -568,22 +612,34 @@ fn parse_structured(value: &Value, covariance: Option<CovarianceModel>) -> Resul
     }
     let n_y = raw.measurements[0].len();
     if n_y == 0 {
-        return Err(FormatError::new("measurements[0]", "needs at least one output (n_y >= 1)"));
+        return Err(FormatError::new(
+            "measurements[0]",
+            "needs at least one output (n_y >= 1)",
+        ));
     }
     for (k, row) in raw.measurements.iter().enumerate() {
         if row.len() != n_y {
             return Err(FormatError::new(
                 idx("measurements", k),
-                format!("must have {n_y} entries (n_y, the length of measurements[0]), found {}", row.len()),
+                format!(
+                    "must have {n_y} entries (n_y, the length of measurements[0]), found {}",
+                    row.len()
+                ),
             ));
         }
     }
     let measurements = Mat::from_fn(n_t, n_y, |k, i| raw.measurements[k][i].unwrap_or(f64::NAN));
-    origins.insert("measurements", steps_origin("measurements", vec![Src::Matrix("measurements".into())]));
+    origins.insert(
+        "measurements",
+        steps_origin("measurements", vec![Src::Matrix("measurements".into())]),
+    );
 
     if let Some(t) = &raw.time {
         if t.len() != n_t {
-            return Err(FormatError::new("time", format!("must have n_T = {n_t} entries, found {}", t.len())));
+            return Err(FormatError::new(
+                "time",
+                format!("must have n_T = {n_t} entries, found {}", t.len()),
+            ));
         }
     }
 
@@ -601,7 +657,11 @@ fn parse_structured(value: &Value, covariance: Option<CovarianceModel>) -> Resul
         }
     };
     if n_x == 0 {
-        let p = if raw.nominal_state.is_some() { "nominal_state[0]" } else { "initial_state" };
+        let p = if raw.nominal_state.is_some() {
+            "nominal_state[0]"
+        } else {
+            "initial_state"
+        };
         return Err(FormatError::new(p, "needs at least one state (n_x >= 1)"));
     }
     let square_elem = |n: usize| move |v: &Value, p: &str| decode_square(v, p, n);
@@ -619,37 +679,61 @@ fn parse_structured(value: &Value, covariance: Option<CovarianceModel>) -> Resul
     };
     let nominal_state = if let Some(ns) = &raw.nominal_state {
         if raw.inputs.is_some() {
-            return Err(FormatError::new("inputs", "not used when nominal_state is given: give one or the other"));
+            return Err(FormatError::new(
+                "inputs",
+                "not used when nominal_state is given: give one or the other",
+            ));
         }
         if raw.initial_state.is_some() {
-            return Err(FormatError::new("initial_state", "not used when nominal_state is given: give one or the other"));
+            return Err(FormatError::new(
+                "initial_state",
+                "not used when nominal_state is given: give one or the other",
+            ));
         }
         if let Some(sys) = &raw.system {
             if present(&sys.B).is_some() {
                 warnings.push("system.B is not used: nominal_state is given".to_string());
             }
         }
-        let m = rows_to_mat(ns, "nominal_state", Some(n_t), Some(n_x))
-            .map_err(|e| if e.path == "nominal_state" { FormatError::new(e.path, format!("{} (one row per step, n_T = {n_t})", e.reason)) } else { e })?;
-        origins.insert("nominal_state", steps_origin("nominal_state", vec![Src::Matrix("nominal_state".into())]));
+        let m = rows_to_mat(ns, "nominal_state", Some(n_t), Some(n_x)).map_err(|e| {
+            if e.path == "nominal_state" {
+                FormatError::new(e.path, format!("{} (one row per step, n_T = {n_t})", e.reason))
+            } else {
+                e
+            }
+        })?;
+        origins.insert(
+            "nominal_state",
+            steps_origin("nominal_state", vec![Src::Matrix("nominal_state".into())]),
+        );
         m
     } else {
         let x0 = raw.initial_state.as_ref().expect("n_x came from initial_state");
-        let sys = raw
-            .system
-            .as_ref()
-            .ok_or_else(|| FormatError::new("system", "missing: needed to compute the nominal state from inputs and initial_state"))?;
-        let inputs_raw = raw
-            .inputs
-            .as_ref()
-            .ok_or_else(|| FormatError::new("inputs", "missing: needed with system and initial_state (n_T lists of n_u numbers)"))?;
+        let sys = raw.system.as_ref().ok_or_else(|| {
+            FormatError::new(
+                "system",
+                "missing: needed to compute the nominal state from inputs and initial_state",
+            )
+        })?;
+        let inputs_raw = raw.inputs.as_ref().ok_or_else(|| {
+            FormatError::new(
+                "inputs",
+                "missing: needed with system and initial_state (n_T lists of n_u numbers)",
+            )
+        })?;
         let n_u = inputs_raw.first().map_or(0, |r| r.len());
         let inputs = rows_to_mat(inputs_raw, "inputs", Some(n_t), Some(n_u))?;
-        let bv = present(&sys.B).ok_or_else(|| FormatError::new("system.B", "missing: needed to compute the nominal state"))?;
-        let b_elem = |v: &Value, p: &str| decode_rows(v, p, Some(n_x), Some(n_u)).map(|m| (m, Src::Matrix(p.to_string())));
+        let bv = present(&sys.B)
+            .ok_or_else(|| FormatError::new("system.B", "missing: needed to compute the nominal state"))?;
+        let b_elem =
+            |v: &Value, p: &str| decode_rows(v, p, Some(n_x), Some(n_u)).map(|m| (m, Src::Matrix(p.to_string())));
         let (b, b_srcs) = decode_per_step(bv, "system.B", steps1, &per_step_text, &b_elem)?;
         let (a, a_srcs) = transitions.clone().expect("system is present");
-        let ls = LinearSystem { A: a, B: b, dt: sys.dt.unwrap_or(1.0) };
+        let ls = LinearSystem {
+            A: a,
+            B: b,
+            dt: sys.dt.unwrap_or(1.0),
+        };
         let mut sys_origins: Origins = BTreeMap::new();
         sys_origins.insert("system.A", steps_origin("system.A", a_srcs));
         sys_origins.insert("system.B", steps_origin("system.B", b_srcs));
@@ -677,7 +761,10 @@ fn parse_structured(value: &Value, covariance: Option<CovarianceModel>) -> Resul
     let blocks_v = present(&sn.blocks);
     let state_covariance = if let Some(bv) = blocks_v {
         if file_model != CovarianceModel::Independent {
-            return Err(FormatError::new("state_noise.blocks", "explicit blocks are only used with model `independent`"));
+            return Err(FormatError::new(
+                "state_noise.blocks",
+                "explicit blocks are only used with model `independent`",
+            ));
         }
         if model == CovarianceModel::Propagated {
             return Err(FormatError::new(
@@ -687,23 +774,43 @@ fn parse_structured(value: &Value, covariance: Option<CovarianceModel>) -> Resul
         }
         for (name, v) in [("initial", initial_v), ("process_noise", process_v)] {
             if v.is_some() {
-                return Err(FormatError::new(key("state_noise", name), "not allowed together with state_noise.blocks"));
+                return Err(FormatError::new(
+                    key("state_noise", name),
+                    "not allowed together with state_noise.blocks",
+                ));
             }
         }
-        let (blocks, srcs) =
-            decode_per_step(bv, "state_noise.blocks", n_t, &format!("n_T = {n_t}"), &square_elem(n_x))?;
+        let (blocks, srcs) = decode_per_step(
+            bv,
+            "state_noise.blocks",
+            n_t,
+            &format!("n_T = {n_t}"),
+            &square_elem(n_x),
+        )?;
         origins.insert("state_covariance.blocks", steps_origin("state_noise.blocks", srcs));
         StateCovariance::Independent { blocks }
     } else {
         let iv = initial_v.ok_or_else(|| {
-            FormatError::new("state_noise.initial", "missing: the covariance Σ_x0 of the initial state (or give state_noise.blocks)")
+            FormatError::new(
+                "state_noise.initial",
+                "missing: the covariance Σ_x0 of the initial state (or give state_noise.blocks)",
+            )
         })?;
         let (initial, initial_src) = decode_square(iv, "state_noise.initial", n_x)?;
         let process = match process_v {
-            Some(pv) => Some(decode_per_step(pv, "state_noise.process_noise", steps1, &per_step_text, &square_elem(n_x))?),
+            Some(pv) => Some(decode_per_step(
+                pv,
+                "state_noise.process_noise",
+                steps1,
+                &per_step_text,
+                &square_elem(n_x),
+            )?),
             None if n_t == 1 => None,
             None => {
-                return Err(FormatError::new("state_noise.process_noise", "missing: the process-noise covariance Σ_w"));
+                return Err(FormatError::new(
+                    "state_noise.process_noise",
+                    "missing: the process-noise covariance Σ_w",
+                ));
             }
         };
         match model {
@@ -713,11 +820,17 @@ fn parse_structured(value: &Value, covariance: Option<CovarianceModel>) -> Resul
                 if let Some((q, qsrcs)) = &process {
                     for k in 0..steps1 {
                         blocks.push(q.at(k).clone());
-                        srcs.push(if qsrcs.len() > 1 { qsrcs[k].clone() } else { qsrcs[0].clone() });
+                        srcs.push(if qsrcs.len() > 1 {
+                            qsrcs[k].clone()
+                        } else {
+                            qsrcs[0].clone()
+                        });
                     }
                 }
                 origins.insert("state_covariance.blocks", steps_origin("state_noise", srcs));
-                StateCovariance::Independent { blocks: PerStep::Varying(blocks) }
+                StateCovariance::Independent {
+                    blocks: PerStep::Varying(blocks),
+                }
             }
             CovarianceModel::Propagated => {
                 let (transition, a_srcs) = match &transitions {
@@ -730,10 +843,20 @@ fn parse_structured(value: &Value, covariance: Option<CovarianceModel>) -> Resul
                     }
                 };
                 let (process_noise, q_srcs) = process.unwrap_or((PerStep::Varying(Vec::new()), Vec::new()));
-                origins.insert("state_covariance.initial", steps_origin("state_noise.initial", vec![initial_src]));
+                origins.insert(
+                    "state_covariance.initial",
+                    steps_origin("state_noise.initial", vec![initial_src]),
+                );
                 origins.insert("state_covariance.transition", steps_origin("system.A", a_srcs));
-                origins.insert("state_covariance.process_noise", steps_origin("state_noise.process_noise", q_srcs));
-                StateCovariance::Propagated { transition, initial, process_noise }
+                origins.insert(
+                    "state_covariance.process_noise",
+                    steps_origin("state_noise.process_noise", q_srcs),
+                );
+                StateCovariance::Propagated {
+                    transition,
+                    initial,
+                    process_noise,
+                }
             }
         }
     };
@@ -754,19 +877,27 @@ fn parse_structured(value: &Value, covariance: Option<CovarianceModel>) -> Resul
     let pr = &raw.prior;
     let mean = match (&pr.initial_mean, &pr.mean) {
         (Some(_), Some(_)) => {
-            return Err(FormatError::new("prior.mean", "give either prior.initial_mean or prior.mean, not both"));
+            return Err(FormatError::new(
+                "prior.mean",
+                "give either prior.initial_mean or prior.mean, not both",
+            ));
         }
         (None, None) => {
             return Err(FormatError::new(
                 "prior.initial_mean",
-                format!("missing: give prior.initial_mean (n_θ = {n_theta} numbers, vec(C_0) row-major) or prior.mean (n_T lists of n_θ)"),
+                format!(
+                    "missing: give prior.initial_mean (n_θ = {n_theta} numbers, vec(C_0) row-major) or prior.mean (n_T lists of n_θ)"
+                ),
             ));
         }
         (Some(m0), None) => {
             if m0.len() != n_theta {
                 return Err(FormatError::new(
                     "prior.initial_mean",
-                    format!("must have n_θ = n_y·n_x = {n_theta} entries (vec(C_0) row-major), found {}", m0.len()),
+                    format!(
+                        "must have n_θ = n_y·n_x = {n_theta} entries (vec(C_0) row-major), found {}",
+                        m0.len()
+                    ),
                 ));
             }
             let drift = pr.drift.clone().unwrap_or_else(|| vec![0.0; n_theta]);
@@ -776,12 +907,18 @@ fn parse_structured(value: &Value, covariance: Option<CovarianceModel>) -> Resul
                     format!("must have n_θ = {n_theta} entries, found {}", drift.len()),
                 ));
             }
-            origins.insert("prior.mean", steps_origin("prior.initial_mean", vec![Src::Scalar("prior.initial_mean".into())]));
+            origins.insert(
+                "prior.mean",
+                steps_origin("prior.initial_mean", vec![Src::Scalar("prior.initial_mean".into())]),
+            );
             Mat::from_fn(n_t, n_theta, |k, i| m0[i] + k as f64 * drift[i])
         }
         (None, Some(m)) => {
             if pr.drift.is_some() {
-                return Err(FormatError::new("prior.drift", "only used with prior.initial_mean (prior.mean gives every step)"));
+                return Err(FormatError::new(
+                    "prior.drift",
+                    "only used with prior.initial_mean (prior.mean gives every step)",
+                ));
             }
             let mat = rows_to_mat(m, "prior.mean", Some(n_t), Some(n_theta))?;
             mat
@@ -790,10 +927,16 @@ fn parse_structured(value: &Value, covariance: Option<CovarianceModel>) -> Resul
     let prior = match pr.kind.as_str() {
         "random_walk" => {
             if present(&pr.cov).is_some() {
-                return Err(FormatError::new("prior.cov", "not used by kind `random_walk` (give initial_cov and step_cov)"));
+                return Err(FormatError::new(
+                    "prior.cov",
+                    "not used by kind `random_walk` (give initial_cov and step_cov)",
+                ));
             }
             if pr.mean.is_some() {
-                origins.insert("prior.mean", steps_origin("prior.mean", vec![Src::Matrix("prior.mean".into())]));
+                origins.insert(
+                    "prior.mean",
+                    steps_origin("prior.mean", vec![Src::Matrix("prior.mean".into())]),
+                );
             }
             let icv = present(&pr.initial_cov)
                 .ok_or_else(|| FormatError::new("prior.initial_cov", "missing: the covariance Σ_θ0 of θ_0"))?;
@@ -801,29 +944,48 @@ fn parse_structured(value: &Value, covariance: Option<CovarianceModel>) -> Resul
             origins.insert("prior.initial_cov", steps_origin("prior.initial_cov", vec![isrc]));
             let step_cov = match present(&pr.step_cov) {
                 Some(sv) => {
-                    let (s, ssrcs) = decode_per_step(sv, "prior.step_cov", steps1, &per_step_text, &square_elem(n_theta))?;
+                    let (s, ssrcs) =
+                        decode_per_step(sv, "prior.step_cov", steps1, &per_step_text, &square_elem(n_theta))?;
                     origins.insert("prior.step_cov", steps_origin("prior.step_cov", ssrcs));
                     s
                 }
                 None if n_t == 1 => PerStep::Varying(Vec::new()),
-                None => return Err(FormatError::new("prior.step_cov", "missing: the random-walk step covariance Σ_η")),
+                None => {
+                    return Err(FormatError::new(
+                        "prior.step_cov",
+                        "missing: the random-walk step covariance Σ_η",
+                    ));
+                }
             };
-            Prior::RandomWalk { mean, initial_cov, step_cov }
+            Prior::RandomWalk {
+                mean,
+                initial_cov,
+                step_cov,
+            }
         }
         "dense" => {
             for (name, v) in [("initial_cov", &pr.initial_cov), ("step_cov", &pr.step_cov)] {
                 if present(v).is_some() {
-                    return Err(FormatError::new(key("prior", name), "not used by kind `dense` (give cov)"));
+                    return Err(FormatError::new(
+                        key("prior", name),
+                        "not used by kind `dense` (give cov)",
+                    ));
                 }
             }
             let n = checked_mul(n_t, n_theta, "prior.cov")?;
             let cv = present(&pr.cov).ok_or_else(|| {
-                FormatError::new("prior.cov", format!("missing: the dense covariance Σ_θ, {n}x{n} (n_T·n_θ)"))
+                FormatError::new(
+                    "prior.cov",
+                    format!("missing: the dense covariance Σ_θ, {n}x{n} (n_T·n_θ)"),
+                )
             })?;
             let (cov, csrc) = decode_square(cv, "prior.cov", n)?;
             origins.insert("prior.cov", steps_origin("prior.cov", vec![csrc]));
             if pr.mean.is_some() {
-                origins.insert("prior.mean", steps_origin("prior.mean", vec![Src::Flat("prior.mean".into(), n_theta)]));
+                origins.insert(
+                    "prior.mean",
+                    steps_origin("prior.mean", vec![Src::Flat("prior.mean".into(), n_theta)]),
+                );
             }
             let mut flat = Vec::with_capacity(n);
             for k in 0..n_t {
@@ -850,10 +1012,16 @@ fn parse_structured(value: &Value, covariance: Option<CovarianceModel>) -> Resul
         if let Some(mv) = present(&sdp.matrix_scale) {
             let n = checked_mul(n_t, n_y, "sdp.matrix_scale")?;
             sdp_scaling.matrix_scale = decode_matrix_scale(mv, "sdp.matrix_scale", n)?;
-            origins.insert("sdp.matrix_scale", steps_origin("sdp.matrix_scale", vec![Src::Matrix("sdp.matrix_scale".into())]));
+            origins.insert(
+                "sdp.matrix_scale",
+                steps_origin("sdp.matrix_scale", vec![Src::Matrix("sdp.matrix_scale".into())]),
+            );
         }
     }
-    origins.insert("sdp.desired_snr", steps_origin("sdp.desired_snr", vec![Src::Scalar("sdp.desired_snr".into())]));
+    origins.insert(
+        "sdp.desired_snr",
+        steps_origin("sdp.desired_snr", vec![Src::Scalar("sdp.desired_snr".into())]),
+    );
 
     let structure = Structure {
         form: "structured".into(),
@@ -871,7 +1039,12 @@ fn parse_structured(value: &Value, covariance: Option<CovarianceModel>) -> Resul
         sdp_scaling,
     )
     .map_err(|e| locate(&e, &origins))?;
-    Ok(ParsedProblem { problem, structure, warnings, time: raw.time })
+    Ok(ParsedProblem {
+        problem,
+        structure,
+        warnings,
+        time: raw.time,
+    })
 }
 
 /// M: a number s (s·I; exactly 1 means the default identity), `{"diagonal": [...]}` or an n×n
@@ -890,10 +1063,16 @@ fn decode_matrix_scale(v: &Value, path: &str, n: usize) -> Result<Option<Mat<f64
 // Reference form
 // ---------------------------------------------------------------------------------------------
 
-fn parse_reference(obj: &Map<String, Value>, covariance: Option<CovarianceModel>) -> Result<ParsedProblem, FormatError> {
+fn parse_reference(
+    obj: &Map<String, Value>,
+    covariance: Option<CovarianceModel>,
+) -> Result<ParsedProblem, FormatError> {
     let mut warnings = Vec::new();
-    let extra: Vec<&str> =
-        obj.keys().map(String::as_str).filter(|k| !REFERENCE_FIELDS.contains(k)).collect();
+    let extra: Vec<&str> = obj
+        .keys()
+        .map(String::as_str)
+        .filter(|k| !REFERENCE_FIELDS.contains(k))
+        .collect();
     if !extra.is_empty() {
         warnings.push(format!(
             "reference form: ignored fields that are not inputs of the MATLAB reference: {}",
@@ -909,12 +1088,18 @@ fn parse_reference(obj: &Map<String, Value>, covariance: Option<CovarianceModel>
     // sizeCk = [n_y, n_x].
     let size: Vec<f64> = decode_vector(get("sizeCk")?, "sizeCk")?;
     if size.len() != 2 {
-        return Err(FormatError::new("sizeCk", format!("must be [n_y, n_x], found {} entries", size.len())));
+        return Err(FormatError::new(
+            "sizeCk",
+            format!("must be [n_y, n_x], found {} entries", size.len()),
+        ));
     }
     let mut dims = [0usize; 2];
     for (i, &s) in size.iter().enumerate() {
         if !(s >= 1.0 && s.fract() == 0.0 && s <= 1e9) {
-            return Err(FormatError::new(idx("sizeCk", i), format!("must be a positive integer, found {s}")));
+            return Err(FormatError::new(
+                idx("sizeCk", i),
+                format!("must be a positive integer, found {s}"),
+            ));
         }
         dims[i] = s as usize;
     }
@@ -925,7 +1110,10 @@ fn parse_reference(obj: &Map<String, Value>, covariance: Option<CovarianceModel>
     if y.is_empty() || y.len() % n_y != 0 {
         return Err(FormatError::new(
             "measuredY",
-            format!("length {} must be a positive multiple of n_y = sizeCk[0] = {n_y} (n_T·n_y, time-major)", y.len()),
+            format!(
+                "length {} must be a positive multiple of n_y = sizeCk[0] = {n_y} (n_T·n_y, time-major)",
+                y.len()
+            ),
         ));
     }
     let n_t = y.len() / n_y;
@@ -936,7 +1124,10 @@ fn parse_reference(obj: &Map<String, Value>, covariance: Option<CovarianceModel>
     if x.len() != nx_total {
         return Err(FormatError::new(
             "nominalX",
-            format!("must have n_T·n_x = {n_t}·{n_x} = {nx_total} entries (time-major), found {}", x.len()),
+            format!(
+                "must have n_T·n_x = {n_t}·{n_x} = {nx_total} entries (time-major), found {}",
+                x.len()
+            ),
         ));
     }
     let nominal_state = Mat::from_fn(n_t, n_x, |k, j| x[k * n_x + j]);
@@ -946,7 +1137,10 @@ fn parse_reference(obj: &Map<String, Value>, covariance: Option<CovarianceModel>
     if c.len() != nc_total {
         return Err(FormatError::new(
             "nominalVecC",
-            format!("must have n_T·n_θ = {n_t}·{n_theta} = {nc_total} entries (time-major, each C_k row-major), found {}", c.len()),
+            format!(
+                "must have n_T·n_θ = {n_t}·{n_theta} = {nc_total} entries (time-major, each C_k row-major), found {}",
+                c.len()
+            ),
         ));
     }
 
@@ -964,7 +1158,10 @@ fn parse_reference(obj: &Map<String, Value>, covariance: Option<CovarianceModel>
         Some(Value::Number(n)) if n.as_f64() == Some(0.0) => false,
         Some(Value::Number(n)) if n.as_f64() == Some(1.0) => true,
         Some(other) => {
-            return Err(FormatError::new("estimateBias", format!("must be true/false (or 0/1), found {other}")));
+            return Err(FormatError::new(
+                "estimateBias",
+                format!("must be true/false (or 0/1), found {other}"),
+            ));
         }
     };
     let desired_snr = match obj.get("desiredSnr") {
@@ -979,10 +1176,32 @@ fn parse_reference(obj: &Map<String, Value>, covariance: Option<CovarianceModel>
 
     // Structure recognition.
     let mut origins: Origins = BTreeMap::new();
-    origins.insert("measurements", Origin::Flat { path: "measuredY".into(), cols: n_y });
-    origins.insert("nominal_state", Origin::Flat { path: "nominalX".into(), cols: n_x });
-    origins.insert("sdp.desired_snr", Origin::Whole { path: "desiredSnr".into() });
-    origins.insert("sdp.matrix_scale", Origin::Whole { path: "matrixScale".into() });
+    origins.insert(
+        "measurements",
+        Origin::Flat {
+            path: "measuredY".into(),
+            cols: n_y,
+        },
+    );
+    origins.insert(
+        "nominal_state",
+        Origin::Flat {
+            path: "nominalX".into(),
+            cols: n_x,
+        },
+    );
+    origins.insert(
+        "sdp.desired_snr",
+        Origin::Whole {
+            path: "desiredSnr".into(),
+        },
+    );
+    origins.insert(
+        "sdp.matrix_scale",
+        Origin::Whole {
+            path: "matrixScale".into(),
+        },
+    );
 
     let (mut state_covariance, mut state_name) = match recognise_state_covariance(&sx, n_t, n_x) {
         Ok(s) => s,
@@ -997,7 +1216,12 @@ fn parse_reference(obj: &Map<String, Value>, covariance: Option<CovarianceModel>
     if let Some(model) = covariance {
         if model.as_str() != state_name {
             match (&state_covariance, model) {
-                (StateCovariance::Propagated { initial, process_noise, .. }, CovarianceModel::Independent) => {
+                (
+                    StateCovariance::Propagated {
+                        initial, process_noise, ..
+                    },
+                    CovarianceModel::Independent,
+                ) => {
                     let mut blocks = vec![initial.clone()];
                     for k in 0..n_t.saturating_sub(1) {
                         blocks.push(process_noise.at(k).clone());
@@ -1005,7 +1229,9 @@ fn parse_reference(obj: &Map<String, Value>, covariance: Option<CovarianceModel>
                     warnings.push(
                         "state-covariance model overridden: sigmaX is propagated; using the independent model with blocks [Σ_x0, Σ_w,0, …] taken from it".into(),
                     );
-                    state_covariance = StateCovariance::Independent { blocks: PerStep::Varying(blocks) };
+                    state_covariance = StateCovariance::Independent {
+                        blocks: PerStep::Varying(blocks),
+                    };
                     state_name = "independent";
                     derived_blocks = true;
                 }
@@ -1027,12 +1253,40 @@ fn parse_reference(obj: &Map<String, Value>, covariance: Option<CovarianceModel>
             origins.insert("state_covariance.blocks", Origin::Whole { path: "sigmaX".into() });
         }
         StateCovariance::Independent { .. } => {
-            origins.insert("state_covariance.blocks", Origin::Block { path: "sigmaX".into(), size: n_x, first: 0 });
+            origins.insert(
+                "state_covariance.blocks",
+                Origin::Block {
+                    path: "sigmaX".into(),
+                    size: n_x,
+                    first: 0,
+                },
+            );
         }
         StateCovariance::Propagated { .. } => {
-            origins.insert("state_covariance.initial", Origin::Block { path: "sigmaX".into(), size: n_x, first: 0 });
-            origins.insert("state_covariance.transition", Origin::Block { path: "sigmaX".into(), size: n_x, first: 1 });
-            origins.insert("state_covariance.process_noise", Origin::Block { path: "sigmaX".into(), size: n_x, first: 1 });
+            origins.insert(
+                "state_covariance.initial",
+                Origin::Block {
+                    path: "sigmaX".into(),
+                    size: n_x,
+                    first: 0,
+                },
+            );
+            origins.insert(
+                "state_covariance.transition",
+                Origin::Block {
+                    path: "sigmaX".into(),
+                    size: n_x,
+                    first: 1,
+                },
+            );
+            origins.insert(
+                "state_covariance.process_noise",
+                Origin::Block {
+                    path: "sigmaX".into(),
+                    size: n_x,
+                    first: 1,
+                },
+            );
         }
         StateCovariance::Dense(_) => {
             origins.insert("state_covariance", Origin::Whole { path: "sigmaX".into() });
@@ -1041,8 +1295,18 @@ fn parse_reference(obj: &Map<String, Value>, covariance: Option<CovarianceModel>
 
     let (measurement_noise, noise_name) = match block_diagonal(&sv, n_t, n_y) {
         Ok(blocks) => {
-            origins.insert("measurement_noise", Origin::Block { path: "sigmaV".into(), size: n_y, first: 0 });
-            (MeasurementNoise::Blocks(collapse(blocks, STRUCTURE_TOL * max_abs(&sv))), "blocks")
+            origins.insert(
+                "measurement_noise",
+                Origin::Block {
+                    path: "sigmaV".into(),
+                    size: n_y,
+                    first: 0,
+                },
+            );
+            (
+                MeasurementNoise::Blocks(collapse(blocks, STRUCTURE_TOL * max_abs(&sv))),
+                "blocks",
+            )
         }
         Err(why) => {
             warnings.push(format!(
@@ -1055,19 +1319,58 @@ fn parse_reference(obj: &Map<String, Value>, covariance: Option<CovarianceModel>
 
     let (prior, prior_name) = match recognise_random_walk(&sc, n_t, n_theta) {
         Ok((initial_cov, step_cov)) => {
-            origins.insert("prior.mean", Origin::Flat { path: "nominalVecC".into(), cols: n_theta });
-            origins.insert("prior.initial_cov", Origin::Block { path: "sigmaC".into(), size: n_theta, first: 0 });
-            origins.insert("prior.step_cov", Origin::Block { path: "sigmaC".into(), size: n_theta, first: 1 });
+            origins.insert(
+                "prior.mean",
+                Origin::Flat {
+                    path: "nominalVecC".into(),
+                    cols: n_theta,
+                },
+            );
+            origins.insert(
+                "prior.initial_cov",
+                Origin::Block {
+                    path: "sigmaC".into(),
+                    size: n_theta,
+                    first: 0,
+                },
+            );
+            origins.insert(
+                "prior.step_cov",
+                Origin::Block {
+                    path: "sigmaC".into(),
+                    size: n_theta,
+                    first: 1,
+                },
+            );
             let mean = Mat::from_fn(n_t, n_theta, |k, i| c[k * n_theta + i]);
-            (Prior::RandomWalk { mean, initial_cov, step_cov }, "random_walk")
+            (
+                Prior::RandomWalk {
+                    mean,
+                    initial_cov,
+                    step_cov,
+                },
+                "random_walk",
+            )
         }
         Err(why) => {
             warnings.push(format!(
                 "sigmaC is not a random-walk covariance ({why}): the dense prior is used"
             ));
-            origins.insert("prior.mean", Origin::Flat { path: "nominalVecC".into(), cols: 1 });
+            origins.insert(
+                "prior.mean",
+                Origin::Flat {
+                    path: "nominalVecC".into(),
+                    cols: 1,
+                },
+            );
             origins.insert("prior.cov", Origin::Whole { path: "sigmaC".into() });
-            (Prior::Dense { mean: c.clone(), cov: sc.clone() }, "dense")
+            (
+                Prior::Dense {
+                    mean: c.clone(),
+                    cov: sc.clone(),
+                },
+                "dense",
+            )
         }
     };
 
@@ -1084,17 +1387,28 @@ fn parse_reference(obj: &Map<String, Value>, covariance: Option<CovarianceModel>
         state_covariance,
         prior,
         estimate_bias,
-        SdpScaling { desired_snr, matrix_scale },
+        SdpScaling {
+            desired_snr,
+            matrix_scale,
+        },
     )
     .map_err(|e| locate(&e, &origins))?;
-    Ok(ParsedProblem { problem, structure, warnings, time: None })
+    Ok(ParsedProblem {
+        problem,
+        structure,
+        warnings,
+        time: None,
+    })
 }
 
 fn with_size_note(e: FormatError, field: &str, what: &str, n_t: usize, n_y: usize, n_x: usize) -> FormatError {
     if e.path == field {
         FormatError::new(
             e.path,
-            format!("{} ({what} with n_T = {n_t} from measuredY and sizeCk = [{n_y}, {n_x}])", e.reason),
+            format!(
+                "{} ({what} with n_T = {n_t} from measuredY and sizeCk = [{n_y}, {n_x}])",
+                e.reason
+            ),
         )
     } else {
         e
@@ -1136,7 +1450,9 @@ fn max_diff(a: &Mat<f64>, b: &Mat<f64>) -> f64 {
 }
 
 fn matmul(a: &Mat<f64>, b: &Mat<f64>) -> Mat<f64> {
-    Mat::from_fn(a.nrows(), b.ncols(), |i, j| (0..a.ncols()).map(|l| a[(i, l)] * b[(l, j)]).sum())
+    Mat::from_fn(a.nrows(), b.ncols(), |i, j| {
+        (0..a.ncols()).map(|l| a[(i, l)] * b[(l, j)]).sum()
+    })
 }
 
 fn symmetrize(m: &Mat<f64>) -> Mat<f64> {
@@ -1158,7 +1474,9 @@ fn check_symmetric(m: &Mat<f64>, tol: f64) -> Result<(), String> {
         for i in 0..j {
             let d = (m[(i, j)] - m[(j, i)]).abs();
             if !(d <= tol) {
-                return Err(format!("not symmetric: entries [{i}][{j}] and [{j}][{i}] differ by {d:e}"));
+                return Err(format!(
+                    "not symmetric: entries [{i}][{j}] and [{j}][{i}] differ by {d:e}"
+                ));
             }
         }
     }
@@ -1172,7 +1490,10 @@ fn block_diagonal(m: &Mat<f64>, n_t: usize, n: usize) -> Result<Vec<Mat<f64>>, S
     for j in 0..m.ncols() {
         for i in 0..m.nrows() {
             if i / n != j / n && !(m[(i, j)].abs() <= tol) {
-                return Err(format!("entry [{i}][{j}] = {:e} is outside the {n}x{n} diagonal blocks", m[(i, j)]));
+                return Err(format!(
+                    "entry [{i}][{j}] = {:e} is outside the {n}x{n} diagonal blocks",
+                    m[(i, j)]
+                ));
             }
         }
     }
@@ -1195,16 +1516,23 @@ pub fn recognise_state_covariance(
     let tol = STRUCTURE_TOL * scale;
     check_symmetric(sigma_x, tol)?;
     let why_not_blocks = match block_diagonal(sigma_x, n_t, n_x) {
-        Ok(blocks) => return Ok((StateCovariance::Independent { blocks: collapse(blocks, tol) }, "independent")),
+        Ok(blocks) => {
+            return Ok((
+                StateCovariance::Independent {
+                    blocks: collapse(blocks, tol),
+                },
+                "independent",
+            ));
+        }
         Err(why) => why,
     };
     // Propagated: A_k = Σ_{k+1,k} Σ_{k,k}⁻¹, i.e. A_kᵀ = Σ_{k,k}⁻¹ Σ_{k+1,k}ᵀ.
     let mut transitions = Vec::with_capacity(n_t.saturating_sub(1));
     for k in 0..n_t.saturating_sub(1) {
         let s_kk = block(sigma_x, k, k, n_x);
-        let llt = s_kk
-            .llt(Side::Lower)
-            .map_err(|_| format!("not block-diagonal ({why_not_blocks}), and diagonal block {k} is not positive definite"))?;
+        let llt = s_kk.llt(Side::Lower).map_err(|_| {
+            format!("not block-diagonal ({why_not_blocks}), and diagonal block {k} is not positive definite")
+        })?;
         let s_next = block(sigma_x, k + 1, k, n_x);
         let at = llt.solve(s_next.transpose());
         transitions.push(at.transpose().to_owned());
@@ -1243,7 +1571,11 @@ pub fn recognise_state_covariance(
         (PerStep::Varying(Vec::new()), PerStep::Varying(Vec::new()))
     };
     Ok((
-        StateCovariance::Propagated { transition, initial: block(sigma_x, 0, 0, n_x), process_noise },
+        StateCovariance::Propagated {
+            transition,
+            initial: block(sigma_x, 0, 0, n_x),
+            process_noise,
+        },
         "propagated",
     ))
 }
@@ -1287,7 +1619,11 @@ pub fn recognise_random_walk(
         }
         steps.push(s);
     }
-    let step_cov = if steps.is_empty() { PerStep::Varying(Vec::new()) } else { collapse(steps, tol) };
+    let step_cov = if steps.is_empty() {
+        PerStep::Varying(Vec::new())
+    } else {
+        collapse(steps, tol)
+    };
     Ok((diag[0].clone(), step_cov))
 }
 
@@ -1313,7 +1649,11 @@ pub fn dense_state_covariance(sc: &StateCovariance, n_t: usize, n_x: usize) -> M
                 put(&mut out, k, k, blocks.at(k));
             }
         }
-        StateCovariance::Propagated { transition, initial, process_noise } => {
+        StateCovariance::Propagated {
+            transition,
+            initial,
+            process_noise,
+        } => {
             // Diagonal blocks P_{k+1} = A_k P_k A_kᵀ + Q_k; below them Σ_{i,j} = A_{i−1} Σ_{i−1,j}.
             let mut diag = vec![initial.clone()];
             for k in 0..n_t.saturating_sub(1) {
@@ -1359,7 +1699,9 @@ pub fn dense_measurement_noise(mn: &MeasurementNoise, n_t: usize, n_y: usize) ->
 pub fn dense_prior(prior: &Prior, n_t: usize, n_theta: usize) -> (Vec<f64>, Mat<f64>) {
     match prior {
         Prior::Dense { mean, cov } => (mean.clone(), cov.clone()),
-        Prior::RandomWalk { initial_cov, step_cov, .. } => {
+        Prior::RandomWalk {
+            initial_cov, step_cov, ..
+        } => {
             let mut diag = vec![initial_cov.clone()];
             for k in 0..n_t.saturating_sub(1) {
                 let next = &diag[k] + step_cov.at(k);
@@ -1391,7 +1733,11 @@ fn num(x: f64) -> Value {
 
 /// A matrix as a list of rows (non-finite entries become `null`).
 pub fn mat_to_json(m: &Mat<f64>) -> Value {
-    Value::Array((0..m.nrows()).map(|i| Value::Array((0..m.ncols()).map(|j| num(m[(i, j)])).collect())).collect())
+    Value::Array(
+        (0..m.nrows())
+            .map(|i| Value::Array((0..m.ncols()).map(|j| num(m[(i, j)])).collect()))
+            .collect(),
+    )
 }
 
 fn opt_mat(m: &Option<Mat<f64>>) -> Value {
@@ -1494,7 +1840,11 @@ pub fn solution_to_json(solution: &Solution, problem: &Problem, structure: &Stru
                             (0..n_x)
                                 .map(|j| {
                                     let c = i * n_x + j;
-                                    num(if c < solution.theta.ncols() { solution.theta[(k, c)] } else { f64::NAN })
+                                    num(if c < solution.theta.ncols() {
+                                        solution.theta[(k, c)]
+                                    } else {
+                                        f64::NAN
+                                    })
                                 })
                                 .collect(),
                         )
@@ -1532,7 +1882,10 @@ pub fn solution_to_json(solution: &Solution, problem: &Problem, structure: &Stru
     let sdp = if reports.is_empty() {
         Value::Null
     } else {
-        let worst = reports.iter().max_by_key(|r| sdp_status_rank(&r.status)).expect("non-empty");
+        let worst = reports
+            .iter()
+            .max_by_key(|r| sdp_status_rank(&r.status))
+            .expect("non-empty");
         json!({
             "objective": num(reports.iter().map(|r| r.objective).sum()),
             "status": worst.status,
@@ -1616,9 +1969,16 @@ pub fn problem_to_structured_json(problem: &Problem) -> Result<Value, FormatErro
     let empty = |ps: &PerStep<Mat<f64>>| matches!(ps, PerStep::Varying(v) if v.is_empty());
     match &problem.state_covariance {
         StateCovariance::Independent { blocks } => {
-            out.insert("state_noise".into(), json!({ "model": "independent", "blocks": per_step_json(blocks) }));
+            out.insert(
+                "state_noise".into(),
+                json!({ "model": "independent", "blocks": per_step_json(blocks) }),
+            );
         }
-        StateCovariance::Propagated { transition, initial, process_noise } => {
+        StateCovariance::Propagated {
+            transition,
+            initial,
+            process_noise,
+        } => {
             let mut sn = Map::new();
             sn.insert("model".into(), json!("propagated"));
             sn.insert("initial".into(), mat_to_json(initial));
@@ -1652,7 +2012,11 @@ pub fn problem_to_structured_json(problem: &Problem) -> Result<Value, FormatErro
         }
     }
     let prior = match &problem.prior {
-        Prior::RandomWalk { mean, initial_cov, step_cov } => {
+        Prior::RandomWalk {
+            mean,
+            initial_cov,
+            step_cov,
+        } => {
             let mut p = Map::new();
             p.insert("kind".into(), json!("random_walk"));
             p.insert("mean".into(), mat_to_json(mean));

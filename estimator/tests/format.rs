@@ -28,7 +28,10 @@ fn reference_dir() -> Option<PathBuf> {
     if dir.is_dir() {
         Some(dir)
     } else {
-        println!("SKIPPED: reference problems not found at {} (CI lays them out there)", dir.display());
+        println!(
+            "SKIPPED: reference problems not found at {} (CI lays them out there)",
+            dir.display()
+        );
         None
     }
 }
@@ -112,7 +115,10 @@ fn per_step_list(ps: &PerStep<Mat<f64>>, n: usize) -> Vec<Mat<f64>> {
 
 fn expect_err(v: &Value) -> FormatError {
     match parse_problem(v) {
-        Ok(_) => panic!("expected an error for {}", serde_json::to_string(v).unwrap().chars().take(300).collect::<String>()),
+        Ok(_) => panic!(
+            "expected an error for {}",
+            serde_json::to_string(v).unwrap().chars().take(300).collect::<String>()
+        ),
         Err(e) => e,
     }
 }
@@ -123,7 +129,11 @@ fn base_structured(n_t: usize) -> Value {
     let measurements: Vec<Value> = (0..n_t)
         .map(|k| {
             let t = k as f64 * 0.5;
-            if k == 1 { json!([t.sin(), null]) } else { json!([t.sin(), 1.0 + t.cos()]) }
+            if k == 1 {
+                json!([t.sin(), null])
+            } else {
+                json!([t.sin(), 1.0 + t.cos()])
+            }
         })
         .collect();
     let inputs: Vec<Value> = (0..n_t).map(|k| json!([0.1 * (k % 3) as f64])).collect();
@@ -168,25 +178,53 @@ fn random_propagated(seed: u64, n_t: usize, n_x: usize, n_y: usize) -> Problem {
     let eta: Vec<Mat<f64>> = (0..n_t - 1).map(|_| spd(n_theta, 0.1)).collect();
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x9e37);
     let a: Vec<Mat<f64>> = (0..n_t - 1)
-        .map(|_| Mat::from_fn(n_x, n_x, |i, j| if i == j { 0.9 } else { 0.0 } + rng.random_range(-0.2..0.2)))
+        .map(|_| {
+            Mat::from_fn(
+                n_x,
+                n_x,
+                |i, j| if i == j { 0.9 } else { 0.0 } + rng.random_range(-0.2..0.2),
+            )
+        })
         .collect();
     let nominal = Mat::from_fn(n_t, n_x, |_, _| rng.random_range(-2.0..2.0));
-    let y = Mat::from_fn(n_t, n_y, |k, i| if (k + i) % 7 == 3 { f64::NAN } else { rng.random_range(-1.0..1.0) });
+    let y = Mat::from_fn(n_t, n_y, |k, i| {
+        if (k + i) % 7 == 3 {
+            f64::NAN
+        } else {
+            rng.random_range(-1.0..1.0)
+        }
+    });
     let mean = Mat::from_fn(n_t, n_theta, |_, _| rng.random_range(-1.0..1.0));
     Problem::new(
         nominal,
         y,
         MeasurementNoise::Blocks(PerStep::Varying(v)),
-        StateCovariance::Propagated { transition: PerStep::Varying(a), initial, process_noise: PerStep::Varying(q) },
-        Prior::RandomWalk { mean, initial_cov: c0, step_cov: PerStep::Varying(eta) },
+        StateCovariance::Propagated {
+            transition: PerStep::Varying(a),
+            initial,
+            process_noise: PerStep::Varying(q),
+        },
+        Prior::RandomWalk {
+            mean,
+            initial_cov: c0,
+            step_cov: PerStep::Varying(eta),
+        },
         true,
-        SdpScaling { desired_snr: 25.0, matrix_scale: None },
+        SdpScaling {
+            desired_snr: 25.0,
+            matrix_scale: None,
+        },
     )
     .expect("random problem is valid")
 }
 
 fn structure(form: &str, state: &str, noise: &str, prior: &str) -> Structure {
-    Structure { form: form.into(), state_covariance: state.into(), measurement_noise: noise.into(), prior: prior.into() }
+    Structure {
+        form: form.into(),
+        state_covariance: state.into(),
+        measurement_noise: noise.into(),
+        prior: prior.into(),
+    }
 }
 
 // ------------------------------------------------------------------------------------------
@@ -201,16 +239,34 @@ fn check_rebuild(v: &Value, parsed: &ParsedProblem) {
     let sv = rows(&v["sigmaV"]);
     let sc = rows(&v["sigmaC"]);
     let e_x = rel_err(&dense_state_covariance(&p.state_covariance, n_t, n_x), &sx);
-    assert!(e_x <= 1e-12, "dense Σ_x rebuilt from the recognised model differs from sigmaX by {e_x:e} (relative)");
+    assert!(
+        e_x <= 1e-12,
+        "dense Σ_x rebuilt from the recognised model differs from sigmaX by {e_x:e} (relative)"
+    );
     let e_v = rel_err(&dense_measurement_noise(&p.measurement_noise, n_t, n_y), &sv);
     assert!(e_v <= 1e-12, "Σ_v rebuild differs by {e_v:e}");
     let (mean, cov) = dense_prior(&p.prior, n_t, n_y * n_x);
     let e_c = rel_err(&cov, &sc);
     assert!(e_c <= 1e-12, "Σ_θ rebuild differs from sigmaC by {e_c:e}");
-    let c: Vec<f64> = v["nominalVecC"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    let c: Vec<f64> = v["nominalVecC"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
     assert_eq!(mean, c, "prior mean must be nominalVecC");
-    let x: Vec<f64> = v["nominalX"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
-    let y: Vec<f64> = v["measuredY"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    let x: Vec<f64> = v["nominalX"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    let y: Vec<f64> = v["measuredY"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
     for k in 0..n_t {
         for j in 0..n_x {
             assert_eq!(p.nominal_state[(k, j)], x[k * n_x + j]);
@@ -220,7 +276,10 @@ fn check_rebuild(v: &Value, parsed: &ParsedProblem) {
         }
     }
     assert!(
-        parsed.warnings.iter().any(|w| w.contains("ignored fields") && w.contains("generator")),
+        parsed
+            .warnings
+            .iter()
+            .any(|w| w.contains("ignored fields") && w.contains("generator")),
         "extra fields must be reported: {:?}",
         parsed.warnings
     );
@@ -231,50 +290,93 @@ fn synthetic_reference_problems_are_propagated_with_block_noise() {
     for name in ["synthetic_nT10.json", "synthetic_nT30.json"] {
         let Some(v) = load(name) else { return };
         let parsed = parse_problem(&v).unwrap_or_else(|e| panic!("{name}: {e}"));
-        assert_eq!(parsed.structure, structure("reference", "propagated", "blocks", "random_walk"), "{name}");
+        assert_eq!(
+            parsed.structure,
+            structure("reference", "propagated", "blocks", "random_walk"),
+            "{name}"
+        );
         let p = &parsed.problem;
         let n_t = v["nT"].as_u64().unwrap() as usize;
         assert_eq!((p.n_t(), p.n_x(), p.n_y()), (n_t, 3, 2));
-        let StateCovariance::Propagated { transition, initial, process_noise } = &p.state_covariance else {
+        let StateCovariance::Propagated {
+            transition,
+            initial,
+            process_noise,
+        } = &p.state_covariance
+        else {
             unreachable!()
         };
         // The generator's A, constant over time, recovered from Σ_{k+1,k} Σ_{k,k}⁻¹.
         let a_true = rows(&v["generator"]["params"]["matrixAk"]);
-        let PerStep::Constant(a) = transition else { panic!("{name}: A_k should be recognised as constant") };
+        let PerStep::Constant(a) = transition else {
+            panic!("{name}: A_k should be recognised as constant")
+        };
         assert!(rel_err(a, &a_true) < 1e-10, "{name}: A = {a:?}");
         // Σ_w = s·diag(covW) at every step including the first (README), so Σ_w = Σ_x0.
-        let cov_w: Vec<f64> = v["generator"]["params"]["covW"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+        let cov_w: Vec<f64> = v["generator"]["params"]["covW"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
         let s = v["sigmaX"][0][0].as_f64().unwrap() / cov_w[0];
         let q_true = diag(&cov_w.iter().map(|c| s * c).collect::<Vec<_>>());
         assert!(rel_err(initial, &q_true) < 1e-12, "{name}: Σ_x0");
-        let PerStep::Constant(q) = process_noise else { panic!("{name}: Σ_w should be constant") };
+        let PerStep::Constant(q) = process_noise else {
+            panic!("{name}: Σ_w should be constant")
+        };
         assert!(rel_err(q, &q_true) < 1e-9, "{name}: Σ_w = {q:?}");
         // Independent oracle: the lifted 𝒜 Σ_wx 𝒜ᵀ from the recognised parts equals sigmaX.
-        let lifted = lifted_sigma_x(&per_step_list(transition, n_t - 1), initial, &per_step_list(process_noise, n_t - 1), n_t);
+        let lifted = lifted_sigma_x(
+            &per_step_list(transition, n_t - 1),
+            initial,
+            &per_step_list(process_noise, n_t - 1),
+            n_t,
+        );
         let e = rel_err(&lifted, &rows(&v["sigmaX"]));
         assert!(e <= 1e-12, "{name}: 𝒜 Σ_wx 𝒜ᵀ differs from sigmaX by {e:e}");
         let MeasurementNoise::Blocks(PerStep::Constant(sv)) = &p.measurement_noise else {
             panic!("{name}: Σ_v should be constant blocks")
         };
         assert_eq!(sv.nrows(), 2);
-        let Prior::RandomWalk { step_cov: PerStep::Constant(_), .. } = &p.prior else {
+        let Prior::RandomWalk {
+            step_cov: PerStep::Constant(_),
+            ..
+        } = &p.prior
+        else {
             panic!("{name}: the prior should be a random walk with constant Σ_η")
         };
         check_rebuild(&v, &parsed);
-        assert!(!parsed.warnings.iter().any(|w| w.contains("dense")), "{name}: no dense fallback expected: {:?}", parsed.warnings);
+        assert!(
+            !parsed.warnings.iter().any(|w| w.contains("dense")),
+            "{name}: no dense fallback expected: {:?}",
+            parsed.warnings
+        );
         println!("{name}: {:?}, dense Σ_x rebuild error {e:e}", parsed.structure);
     }
 }
 
 #[test]
 fn depth_reference_problems_are_independent() {
-    for name in ["depth_sigma0.1_nT10.json", "depth_sigma0.1_nT30.json", "depth_sigma0.5_nT10.json", "depth_sigma0.5_nT30.json"] {
+    for name in [
+        "depth_sigma0.1_nT10.json",
+        "depth_sigma0.1_nT30.json",
+        "depth_sigma0.5_nT10.json",
+        "depth_sigma0.5_nT30.json",
+    ] {
         let Some(v) = load(name) else { return };
         let parsed = parse_problem(&v).unwrap_or_else(|e| panic!("{name}: {e}"));
-        assert_eq!(parsed.structure, structure("reference", "independent", "blocks", "random_walk"), "{name}");
+        assert_eq!(
+            parsed.structure,
+            structure("reference", "independent", "blocks", "random_walk"),
+            "{name}"
+        );
         let p = &parsed.problem;
         assert_eq!((p.n_x(), p.n_y()), (6, 1));
-        let StateCovariance::Independent { blocks: PerStep::Varying(blocks) } = &p.state_covariance else {
+        let StateCovariance::Independent {
+            blocks: PerStep::Varying(blocks),
+        } = &p.state_covariance
+        else {
             panic!("{name}: expected varying independent blocks (Σ_x0 = 0.01·I, then 5·I)")
         };
         assert_eq!(blocks.len(), p.n_t());
@@ -282,7 +384,12 @@ fn depth_reference_problems_are_independent() {
         for b in &blocks[1..] {
             assert!(rel_err(b, &diag(&[5.0; 6])) < 1e-15);
         }
-        let Prior::RandomWalk { initial_cov, step_cov: PerStep::Constant(eta), .. } = &p.prior else {
+        let Prior::RandomWalk {
+            initial_cov,
+            step_cov: PerStep::Constant(eta),
+            ..
+        } = &p.prior
+        else {
             panic!("{name}: expected a random walk with constant Σ_η")
         };
         assert!(rel_err(initial_cov, &eye(6)) < 1e-15 && rel_err(eta, &eye(6)) < 1e-15);
@@ -293,7 +400,9 @@ fn depth_reference_problems_are_independent() {
 #[test]
 fn perturbed_reference_matrices_fall_back_to_dense() {
     let Some(syn) = load("synthetic_nT10.json") else { return };
-    let Some(depth) = load("depth_sigma0.1_nT10.json") else { return };
+    let Some(depth) = load("depth_sigma0.1_nT10.json") else {
+        return;
+    };
     // sigmaX: perturb a non-adjacent block symmetrically (breaks the Markov structure).
     for (v, r, c) in [(&syn, 9, 0), (&depth, 12, 0)] {
         let mut v = v.clone();
@@ -305,7 +414,14 @@ fn perturbed_reference_matrices_fall_back_to_dense() {
         let parsed = parse_problem(&v).expect("perturbed problem is still valid");
         assert_eq!(parsed.structure.state_covariance, "dense");
         assert!(matches!(parsed.problem.state_covariance, StateCovariance::Dense(_)));
-        assert!(parsed.warnings.iter().any(|w| w.contains("sigmaX has no recognised structure")), "{:?}", parsed.warnings);
+        assert!(
+            parsed
+                .warnings
+                .iter()
+                .any(|w| w.contains("sigmaX has no recognised structure")),
+            "{:?}",
+            parsed.warnings
+        );
     }
     // An adjacent off-diagonal block on a block-diagonal sigmaX is still Markov: propagated.
     let mut v = depth.clone();
@@ -314,7 +430,10 @@ fn perturbed_reference_matrices_fall_back_to_dense() {
     }
     let parsed = parse_problem(&v).unwrap();
     assert_eq!(parsed.structure.state_covariance, "propagated");
-    let e = rel_err(&dense_state_covariance(&parsed.problem.state_covariance, 10, 6), &rows(&v["sigmaX"]));
+    let e = rel_err(
+        &dense_state_covariance(&parsed.problem.state_covariance, 10, 6),
+        &rows(&v["sigmaX"]),
+    );
     assert!(e <= 1e-12, "{e:e}");
     // sigmaV off the diagonal blocks → dense noise.
     let mut v = syn.clone();
@@ -333,7 +452,12 @@ fn perturbed_reference_matrices_fall_back_to_dense() {
     let parsed = parse_problem(&v).unwrap();
     assert_eq!(parsed.structure.prior, "dense");
     assert!(matches!(parsed.problem.prior, Prior::Dense { .. }));
-    assert!(parsed.warnings.iter().any(|w| w.contains("sigmaC is not a random-walk")));
+    assert!(
+        parsed
+            .warnings
+            .iter()
+            .any(|w| w.contains("sigmaC is not a random-walk"))
+    );
     // A perturbation below the tolerance (1e-10 relative) keeps the structure.
     let mut v = depth.clone();
     for (i, j) in [(12, 0), (0, 12)] {
@@ -345,7 +469,9 @@ fn perturbed_reference_matrices_fall_back_to_dense() {
 #[test]
 fn reference_covariance_override() {
     let Some(syn) = load("synthetic_nT10.json") else { return };
-    let Some(depth) = load("depth_sigma0.1_nT10.json") else { return };
+    let Some(depth) = load("depth_sigma0.1_nT10.json") else {
+        return;
+    };
     let e = with_covariance_model(&depth, CovarianceModel::Propagated).unwrap_err();
     assert_eq!(e.path, "sigmaX");
     let same = with_covariance_model(&depth, CovarianceModel::Independent).unwrap();
@@ -353,11 +479,16 @@ fn reference_covariance_override() {
     let p = with_covariance_model(&syn, CovarianceModel::Independent).unwrap();
     assert_eq!(p.structure.state_covariance, "independent");
     assert!(p.warnings.iter().any(|w| w.contains("overridden")));
-    let StateCovariance::Independent { blocks } = &p.problem.state_covariance else { unreachable!() };
+    let StateCovariance::Independent { blocks } = &p.problem.state_covariance else {
+        unreachable!()
+    };
     let sx = rows(&syn["sigmaX"]);
     let s00 = Mat::from_fn(3, 3, |i, j| sx[(i, j)]);
     assert!(rel_err(blocks.at(0), &s00) < 1e-15);
-    assert!(rel_err(blocks.at(5), &s00) < 1e-9, "Σ_w = Σ_x0 in the synthetic example");
+    assert!(
+        rel_err(blocks.at(5), &s00) < 1e-9,
+        "Σ_w = Σ_x0 in the synthetic example"
+    );
 }
 
 // ------------------------------------------------------------------------------------------
@@ -368,13 +499,22 @@ fn reference_covariance_override() {
 fn structured_form_builds_the_problem() {
     let n_t = 6;
     let parsed = parse_problem(&base_structured(n_t)).unwrap();
-    assert_eq!(parsed.structure, structure("structured", "propagated", "blocks", "random_walk"));
+    assert_eq!(
+        parsed.structure,
+        structure("structured", "propagated", "blocks", "random_walk")
+    );
     assert!(parsed.warnings.is_empty(), "{:?}", parsed.warnings);
     assert_eq!(parsed.time.as_deref(), Some(&[0.0, 0.5, 1.0, 1.5, 2.0, 2.5][..]));
     let p = &parsed.problem;
     assert_eq!((p.n_t(), p.n_x(), p.n_y(), p.n_theta()), (n_t, 2, 2, 4));
     assert!(p.estimate_bias);
-    assert_eq!(p.sdp_scaling, SdpScaling { desired_snr: 20.0, matrix_scale: None });
+    assert_eq!(
+        p.sdp_scaling,
+        SdpScaling {
+            desired_snr: 20.0,
+            matrix_scale: None
+        }
+    );
     // x̄_{k+1} = A x̄_k + B u_k by hand.
     let mut x = [0.0, 1.0];
     for k in 0..n_t {
@@ -384,15 +524,35 @@ fn structured_form_builds_the_problem() {
     }
     assert!(p.measurements[(1, 1)].is_nan() && p.measurements[(1, 0)].is_finite());
     assert_eq!(p.n_observed(), 2 * n_t - 1);
-    let StateCovariance::Propagated { transition, initial, process_noise } = &p.state_covariance else { unreachable!() };
-    assert_eq!(transition, &PerStep::Constant(Mat::from_fn(2, 2, |i, j| [[1.0, 0.5], [0.0, 1.0]][i][j])));
+    let StateCovariance::Propagated {
+        transition,
+        initial,
+        process_noise,
+    } = &p.state_covariance
+    else {
+        unreachable!()
+    };
+    assert_eq!(
+        transition,
+        &PerStep::Constant(Mat::from_fn(2, 2, |i, j| [[1.0, 0.5], [0.0, 1.0]][i][j]))
+    );
     assert_eq!(initial, &diag(&[0.01, 0.02]));
     assert_eq!(process_noise, &PerStep::Constant(diag(&[0.001, 0.001])));
     assert_eq!(
         p.measurement_noise,
-        MeasurementNoise::Blocks(PerStep::Constant(Mat::from_fn(2, 2, |i, j| [[0.01, 0.002], [0.002, 0.02]][i][j])))
+        MeasurementNoise::Blocks(PerStep::Constant(Mat::from_fn(2, 2, |i, j| [
+            [0.01, 0.002],
+            [0.002, 0.02]
+        ][i][j])))
     );
-    let Prior::RandomWalk { mean, initial_cov, step_cov } = &p.prior else { unreachable!() };
+    let Prior::RandomWalk {
+        mean,
+        initial_cov,
+        step_cov,
+    } = &p.prior
+    else {
+        unreachable!()
+    };
     assert_eq!(mean[(3, 1)], 0.03);
     assert_eq!(mean[(3, 0)], 1.0);
     assert_eq!(initial_cov, &eye(4));
@@ -405,7 +565,12 @@ fn structured_covariance_model_switch() {
     let ind = with_covariance_model(&v, CovarianceModel::Independent).unwrap();
     assert_eq!(ind.structure.state_covariance, "independent");
     assert!(ind.warnings.iter().any(|w| w.contains("overridden")));
-    let StateCovariance::Independent { blocks: PerStep::Varying(b) } = &ind.problem.state_covariance else { unreachable!() };
+    let StateCovariance::Independent {
+        blocks: PerStep::Varying(b),
+    } = &ind.problem.state_covariance
+    else {
+        unreachable!()
+    };
     assert_eq!(b.len(), 5);
     assert_eq!(b[0], diag(&[0.01, 0.02]));
     assert_eq!(b[4], diag(&[0.001, 0.001]));
@@ -414,7 +579,10 @@ fn structured_covariance_model_switch() {
     vi["state_noise"]["model"] = json!("independent");
     let prop = parse_problem_with(&vi, Some(CovarianceModel::Propagated)).unwrap();
     assert_eq!(prop.structure.state_covariance, "propagated");
-    assert_eq!(prop.problem.state_covariance, parse_problem(&v).unwrap().problem.state_covariance);
+    assert_eq!(
+        prop.problem.state_covariance,
+        parse_problem(&v).unwrap().problem.state_covariance
+    );
     // ... not without it.
     let mut no_a = vi.clone();
     let ns = parse_problem(&v).unwrap().problem.nominal_state;
@@ -429,9 +597,20 @@ fn structured_covariance_model_switch() {
     // Explicit blocks cannot be propagated.
     let mut blocks = no_a.clone();
     blocks["state_noise"] = json!({ "model": "independent", "blocks": 0.5 });
-    assert_eq!(parse_problem(&blocks).unwrap().structure.state_covariance, "independent");
-    assert_eq!(with_covariance_model(&blocks, CovarianceModel::Propagated).unwrap_err().path, "state_noise.blocks");
-    assert_eq!("propagated".parse::<CovarianceModel>().unwrap(), CovarianceModel::Propagated);
+    assert_eq!(
+        parse_problem(&blocks).unwrap().structure.state_covariance,
+        "independent"
+    );
+    assert_eq!(
+        with_covariance_model(&blocks, CovarianceModel::Propagated)
+            .unwrap_err()
+            .path,
+        "state_noise.blocks"
+    );
+    assert_eq!(
+        "propagated".parse::<CovarianceModel>().unwrap(),
+        CovarianceModel::Propagated
+    );
     assert!("markov".parse::<CovarianceModel>().is_err());
 }
 
@@ -444,12 +623,17 @@ fn shorthands_and_per_step_lists() {
     v["system"]["A"] = json!([1.0, [[1.0, 0.1], [0.0, 1.0]], { "diagonal": [0.5, 0.5] }]);
     v["sdp"]["matrix_scale"] = json!(2.0);
     let p = parse_problem(&v).unwrap().problem;
-    let MeasurementNoise::Blocks(PerStep::Varying(mn)) = &p.measurement_noise else { unreachable!() };
+    let MeasurementNoise::Blocks(PerStep::Varying(mn)) = &p.measurement_noise else {
+        unreachable!()
+    };
     assert_eq!(mn[0], diag(&[0.01, 0.01]));
     assert_eq!(mn[1], diag(&[0.02, 0.03]));
     assert_eq!(mn[3], diag(&[0.06, 0.06]));
-    let StateCovariance::Propagated { transition: PerStep::Varying(a), process_noise: PerStep::Varying(q), .. } =
-        &p.state_covariance
+    let StateCovariance::Propagated {
+        transition: PerStep::Varying(a),
+        process_noise: PerStep::Varying(q),
+        ..
+    } = &p.state_covariance
     else {
         unreachable!()
     };
@@ -464,10 +648,13 @@ fn shorthands_and_per_step_lists() {
     assert_eq!(p.nominal_state[(2, 0)], x1[0] + 0.1 * x1[1] + 0.125 * 0.1);
     // Dense prior from initial_mean + drift.
     let mut d = base_structured(3);
-    d["prior"] = json!({ "kind": "dense", "initial_mean": [1.0, 0.0, 0.0, 1.0], "drift": [0.5, 0.0, 0.0, 0.0], "cov": 2.0 });
+    d["prior"] =
+        json!({ "kind": "dense", "initial_mean": [1.0, 0.0, 0.0, 1.0], "drift": [0.5, 0.0, 0.0, 0.0], "cov": 2.0 });
     let p = parse_problem(&d).unwrap();
     assert_eq!(p.structure.prior, "dense");
-    let Prior::Dense { mean, cov } = &p.problem.prior else { unreachable!() };
+    let Prior::Dense { mean, cov } = &p.problem.prior else {
+        unreachable!()
+    };
     assert_eq!(mean[8], 2.0);
     assert_eq!(cov, &diag(&[2.0; 12]));
 }
@@ -478,23 +665,43 @@ fn structured_round_trip_is_exact() {
         let p = random_propagated(seed, n_t, n_x, n_y);
         let text = serde_json::to_string(&problem_to_structured_json(&p).unwrap()).unwrap();
         let back = parse_problem_str(&text, None).unwrap();
-        assert_eq!(back.structure, structure("structured", "propagated", "blocks", "random_walk"));
+        assert_eq!(
+            back.structure,
+            structure("structured", "propagated", "blocks", "random_walk")
+        );
         // NaN != NaN: compare the measurements' missing pattern separately.
         assert_eq!(back.problem.n_observed(), p.n_observed());
         let mut a = back.problem.clone();
         let mut b = p.clone();
-        a.measurements = Mat::from_fn(n_t, n_y, |k, i| if a.measurements[(k, i)].is_nan() { 9e9 } else { a.measurements[(k, i)] });
-        b.measurements = Mat::from_fn(n_t, n_y, |k, i| if b.measurements[(k, i)].is_nan() { 9e9 } else { b.measurements[(k, i)] });
+        a.measurements = Mat::from_fn(n_t, n_y, |k, i| {
+            if a.measurements[(k, i)].is_nan() {
+                9e9
+            } else {
+                a.measurements[(k, i)]
+            }
+        });
+        b.measurements = Mat::from_fn(n_t, n_y, |k, i| {
+            if b.measurements[(k, i)].is_nan() {
+                9e9
+            } else {
+                b.measurements[(k, i)]
+            }
+        });
         assert_eq!(a, b, "seed {seed}");
     }
     // Independent model and dense prior round trip too.
     let mut p = parse_problem(&base_structured(4)).unwrap().problem;
-    p.state_covariance = StateCovariance::Independent { blocks: PerStep::Varying((0..4).map(|k| diag(&[1.0 + k as f64, 2.0])).collect()) };
+    p.state_covariance = StateCovariance::Independent {
+        blocks: PerStep::Varying((0..4).map(|k| diag(&[1.0 + k as f64, 2.0])).collect()),
+    };
     let (mean, cov) = dense_prior(&p.prior, 4, 4);
     p.prior = Prior::Dense { mean, cov };
     p.sdp_scaling.matrix_scale = Some(Mat::from_fn(8, 8, |i, j| (i * 8 + j) as f64 * 0.01));
     let back = parse_problem(&problem_to_structured_json(&p).unwrap()).unwrap();
-    assert_eq!(back.structure, structure("structured", "independent", "blocks", "dense"));
+    assert_eq!(
+        back.structure,
+        structure("structured", "independent", "blocks", "dense")
+    );
     assert_eq!(back.problem.prior, p.prior);
     assert_eq!(back.problem.state_covariance, p.state_covariance);
     assert_eq!(back.problem.sdp_scaling, p.sdp_scaling);
@@ -509,22 +716,52 @@ fn reference_round_trip_recognises_time_varying_structure() {
         let p = random_propagated(seed, n_t, n_x, n_y);
         let v = problem_to_reference_json(&p);
         let back = parse_problem(&v).unwrap();
-        assert_eq!(back.structure, structure("reference", "propagated", "blocks", "random_walk"), "seed {seed}");
+        assert_eq!(
+            back.structure,
+            structure("reference", "propagated", "blocks", "random_walk"),
+            "seed {seed}"
+        );
         assert!(back.warnings.is_empty(), "{:?}", back.warnings);
         let q = &back.problem;
-        let (StateCovariance::Propagated { transition: ta, initial: ia, process_noise: qa }, StateCovariance::Propagated { transition: tb, initial: ib, process_noise: qb }) =
-            (&q.state_covariance, &p.state_covariance)
+        let (
+            StateCovariance::Propagated {
+                transition: ta,
+                initial: ia,
+                process_noise: qa,
+            },
+            StateCovariance::Propagated {
+                transition: tb,
+                initial: ib,
+                process_noise: qb,
+            },
+        ) = (&q.state_covariance, &p.state_covariance)
         else {
             unreachable!()
         };
         assert!(matches!(ta, PerStep::Varying(_)), "time-varying A_k must stay varying");
         for k in 0..n_t - 1 {
-            assert!(rel_err(ta.at(k), tb.at(k)) < 1e-9, "A_{k}: {:e}", rel_err(ta.at(k), tb.at(k)));
+            assert!(
+                rel_err(ta.at(k), tb.at(k)) < 1e-9,
+                "A_{k}: {:e}",
+                rel_err(ta.at(k), tb.at(k))
+            );
             assert!(rel_err(qa.at(k), qb.at(k)) < 1e-9, "Σ_w,{k}");
         }
         assert!(rel_err(ia, ib) < 1e-15);
         assert_eq!(q.measurement_noise, p.measurement_noise);
-        let (Prior::RandomWalk { mean: ma, initial_cov: ca, step_cov: sa }, Prior::RandomWalk { mean: mb, initial_cov: cb, step_cov: sb }) = (&q.prior, &p.prior) else {
+        let (
+            Prior::RandomWalk {
+                mean: ma,
+                initial_cov: ca,
+                step_cov: sa,
+            },
+            Prior::RandomWalk {
+                mean: mb,
+                initial_cov: cb,
+                step_cov: sb,
+            },
+        ) = (&q.prior, &p.prior)
+        else {
             unreachable!()
         };
         assert_eq!(ma, mb);
@@ -552,81 +789,168 @@ fn structured_errors_name_their_path() {
     type Edit = Box<dyn Fn(&mut Value)>;
     let n_t = 20;
     let cases: Vec<(&str, Edit)> = vec![
-        ("measurements[17][0]", Box::new(|v| v["measurements"][17][0] = json!("abc"))),
+        (
+            "measurements[17][0]",
+            Box::new(|v| v["measurements"][17][0] = json!("abc")),
+        ),
         ("measurements[3]", Box::new(|v| v["measurements"][3] = json!([1.0]))),
-        ("measurements", Box::new(|v| v["measurements"] = json!((0..20).map(|_| json!([null, null])).collect::<Vec<_>>()))),
+        (
+            "measurements",
+            Box::new(|v| v["measurements"] = json!((0..20).map(|_| json!([null, null])).collect::<Vec<_>>())),
+        ),
         ("foo", Box::new(|v| v["foo"] = json!(1))),
         ("prior.bogus", Box::new(|v| v["prior"]["bogus"] = json!(1))),
-        ("prior", Box::new(|v| {
-            v.as_object_mut().unwrap().remove("prior");
-        })),
-        ("prior.kind", Box::new(|v| {
-            v["prior"].as_object_mut().unwrap().remove("kind");
-        })),
-        ("prior.initial_cov[2][1]", Box::new(|v| v["prior"]["initial_cov"][2][1] = json!("x"))),
-        ("prior.initial_cov[1][2]", Box::new(|v| v["prior"]["initial_cov"][2][1] = json!(0.5))),
-        ("prior.initial_cov[3]", Box::new(|v| v["prior"]["initial_cov"][3] = json!([0.0, 1.0]))),
-        ("prior.initial_cov.diagonal[2]", Box::new(|v| v["prior"]["initial_cov"] = json!({ "diagonal": [1.0, 1.0, -1.0, 1.0] }))),
-        ("prior.initial_cov.scale", Box::new(|v| v["prior"]["initial_cov"] = json!({ "diagonal": [1.0, 1.0, 1.0, 1.0], "scale": 2 }))),
+        (
+            "prior",
+            Box::new(|v| {
+                v.as_object_mut().unwrap().remove("prior");
+            }),
+        ),
+        (
+            "prior.kind",
+            Box::new(|v| {
+                v["prior"].as_object_mut().unwrap().remove("kind");
+            }),
+        ),
+        (
+            "prior.initial_cov[2][1]",
+            Box::new(|v| v["prior"]["initial_cov"][2][1] = json!("x")),
+        ),
+        (
+            "prior.initial_cov[1][2]",
+            Box::new(|v| v["prior"]["initial_cov"][2][1] = json!(0.5)),
+        ),
+        (
+            "prior.initial_cov[3]",
+            Box::new(|v| v["prior"]["initial_cov"][3] = json!([0.0, 1.0])),
+        ),
+        (
+            "prior.initial_cov.diagonal[2]",
+            Box::new(|v| v["prior"]["initial_cov"] = json!({ "diagonal": [1.0, 1.0, -1.0, 1.0] })),
+        ),
+        (
+            "prior.initial_cov.scale",
+            Box::new(|v| v["prior"]["initial_cov"] = json!({ "diagonal": [1.0, 1.0, 1.0, 1.0], "scale": 2 })),
+        ),
         ("prior.kind", Box::new(|v| v["prior"]["kind"] = json!("gaussian"))),
-        ("prior.initial_mean", Box::new(|v| v["prior"]["initial_mean"] = json!([1.0, 2.0]))),
-        ("prior.initial_mean", Box::new(|v| {
-            v["prior"]["initial_mean"] = json!([1e308, 0.0, 0.0, 0.0]);
-            v["prior"]["drift"] = json!([1e308, 0.0, 0.0, 0.0]);
-        })),
-        ("prior.step_cov", Box::new(|v| v["prior"]["step_cov"] = json!([0.1, 0.1]))),
+        (
+            "prior.initial_mean",
+            Box::new(|v| v["prior"]["initial_mean"] = json!([1.0, 2.0])),
+        ),
+        (
+            "prior.initial_mean",
+            Box::new(|v| {
+                v["prior"]["initial_mean"] = json!([1e308, 0.0, 0.0, 0.0]);
+                v["prior"]["drift"] = json!([1e308, 0.0, 0.0, 0.0]);
+            }),
+        ),
+        (
+            "prior.step_cov",
+            Box::new(|v| v["prior"]["step_cov"] = json!([0.1, 0.1])),
+        ),
         ("prior.cov", Box::new(|v| v["prior"]["cov"] = json!(1.0))),
-        ("measurement_noise[4]", Box::new(|v| {
-            let mut l: Vec<Value> = (0..20).map(|_| json!([[0.01, 0.0], [0.0, 0.01]])).collect();
-            l[4] = json!([[1.0, 2.0], [2.0, 1.0]]);
-            v["measurement_noise"] = json!(l);
-        })),
-        ("measurement_noise[1]", Box::new(|v| v["measurement_noise"] = json!([[0.01, 0.0], [0.0]]))),
+        (
+            "measurement_noise[4]",
+            Box::new(|v| {
+                let mut l: Vec<Value> = (0..20).map(|_| json!([[0.01, 0.0], [0.0, 0.01]])).collect();
+                l[4] = json!([[1.0, 2.0], [2.0, 1.0]]);
+                v["measurement_noise"] = json!(l);
+            }),
+        ),
+        (
+            "measurement_noise[1]",
+            Box::new(|v| v["measurement_noise"] = json!([[0.01, 0.0], [0.0]])),
+        ),
         ("measurement_noise", Box::new(|v| v["measurement_noise"] = json!("big"))),
         ("measurement_noise", Box::new(|v| v["measurement_noise"] = json!(-0.01))),
-        ("state_noise.initial", Box::new(|v| v["state_noise"]["initial"] = json!(-1.0))),
-        ("state_noise.initial.diagonal", Box::new(|v| v["state_noise"]["initial"] = json!({ "diagonal": [0.01] }))),
-        ("state_noise.initial.diagonal[1]", Box::new(|v| v["state_noise"]["initial"] = json!({ "diagonal": [0.01, -1.0] }))),
-        ("state_noise.initial.diagonal[0]", Box::new(|v| v["state_noise"]["initial"] = json!({ "diagonal": [true, 1.0] }))),
-        ("state_noise.model", Box::new(|v| v["state_noise"]["model"] = json!("markov"))),
-        ("state_noise.process_noise", Box::new(|v| v["state_noise"]["process_noise"] = json!([0.1, 0.2, 0.3]))),
-        ("state_noise.process_noise", Box::new(|v| {
-            v["state_noise"].as_object_mut().unwrap().remove("process_noise");
-        })),
-        ("state_noise.process_noise[2]", Box::new(|v| {
-            let mut l: Vec<Value> = (0..19).map(|_| json!(0.1)).collect();
-            l[2] = json!([[0.1, 0.2], [0.2, 0.1]]);
-            v["state_noise"]["process_noise"] = json!(l);
-        })),
+        (
+            "state_noise.initial",
+            Box::new(|v| v["state_noise"]["initial"] = json!(-1.0)),
+        ),
+        (
+            "state_noise.initial.diagonal",
+            Box::new(|v| v["state_noise"]["initial"] = json!({ "diagonal": [0.01] })),
+        ),
+        (
+            "state_noise.initial.diagonal[1]",
+            Box::new(|v| v["state_noise"]["initial"] = json!({ "diagonal": [0.01, -1.0] })),
+        ),
+        (
+            "state_noise.initial.diagonal[0]",
+            Box::new(|v| v["state_noise"]["initial"] = json!({ "diagonal": [true, 1.0] })),
+        ),
+        (
+            "state_noise.model",
+            Box::new(|v| v["state_noise"]["model"] = json!("markov")),
+        ),
+        (
+            "state_noise.process_noise",
+            Box::new(|v| v["state_noise"]["process_noise"] = json!([0.1, 0.2, 0.3])),
+        ),
+        (
+            "state_noise.process_noise",
+            Box::new(|v| {
+                v["state_noise"].as_object_mut().unwrap().remove("process_noise");
+            }),
+        ),
+        (
+            "state_noise.process_noise[2]",
+            Box::new(|v| {
+                let mut l: Vec<Value> = (0..19).map(|_| json!(0.1)).collect();
+                l[2] = json!([[0.1, 0.2], [0.2, 0.1]]);
+                v["state_noise"]["process_noise"] = json!(l);
+            }),
+        ),
         ("system.A", Box::new(|v| v["system"]["A"] = json!([[1.0]]))),
-        ("system.A[2]", Box::new(|v| {
-            let mut l: Vec<Value> = (0..19).map(|_| json!([[1.0, 0.0], [0.0, 1.0]])).collect();
-            l[2] = json!([[1.0, 0.0, 0.0]]);
-            v["system"]["A"] = json!(l);
-        })),
-        ("system.B[0]", Box::new(|v| v["system"]["B"] = json!([[1.0, 2.0], [3.0, 4.0]]))),
+        (
+            "system.A[2]",
+            Box::new(|v| {
+                let mut l: Vec<Value> = (0..19).map(|_| json!([[1.0, 0.0], [0.0, 1.0]])).collect();
+                l[2] = json!([[1.0, 0.0, 0.0]]);
+                v["system"]["A"] = json!(l);
+            }),
+        ),
+        (
+            "system.B[0]",
+            Box::new(|v| v["system"]["B"] = json!([[1.0, 2.0], [3.0, 4.0]])),
+        ),
         ("system.B", Box::new(|v| v["system"]["B"] = json!([[1.0]]))),
-        ("system.B", Box::new(|v| {
-            v["system"].as_object_mut().unwrap().remove("B");
-        })),
+        (
+            "system.B",
+            Box::new(|v| {
+                v["system"].as_object_mut().unwrap().remove("B");
+            }),
+        ),
         ("system.dt", Box::new(|v| v["system"]["dt"] = json!(-0.5))),
         ("system.C", Box::new(|v| v["system"]["C"] = json!(1))),
-        ("inputs", Box::new(|v| {
-            v["inputs"].as_array_mut().unwrap().pop();
-        })),
+        (
+            "inputs",
+            Box::new(|v| {
+                v["inputs"].as_array_mut().unwrap().pop();
+            }),
+        ),
         ("inputs[4]", Box::new(|v| v["inputs"][4] = json!([1.0, 2.0]))),
         ("inputs[4][0]", Box::new(|v| v["inputs"][4][0] = json!(null))),
-        ("inputs", Box::new(|v| v["nominal_state"] = json!((0..20).map(|_| json!([0.0, 0.0])).collect::<Vec<_>>()))),
-        ("nominal_state", Box::new(|v| {
-            let o = v.as_object_mut().unwrap();
-            for k in ["system", "inputs", "initial_state"] {
-                o.remove(k);
-            }
-        })),
+        (
+            "inputs",
+            Box::new(|v| v["nominal_state"] = json!((0..20).map(|_| json!([0.0, 0.0])).collect::<Vec<_>>())),
+        ),
+        (
+            "nominal_state",
+            Box::new(|v| {
+                let o = v.as_object_mut().unwrap();
+                for k in ["system", "inputs", "initial_state"] {
+                    o.remove(k);
+                }
+            }),
+        ),
         ("time", Box::new(|v| v["time"] = json!([0.0, 1.0]))),
         ("estimate_bias", Box::new(|v| v["estimate_bias"] = json!("yes"))),
         ("sdp.desired_snr", Box::new(|v| v["sdp"]["desired_snr"] = json!("x"))),
-        ("sdp.matrix_scale", Box::new(|v| v["sdp"]["matrix_scale"] = json!([[1.0]]))),
+        (
+            "sdp.matrix_scale",
+            Box::new(|v| v["sdp"]["matrix_scale"] = json!([[1.0]])),
+        ),
         ("sdp.tolerance", Box::new(|v| v["sdp"]["tolerance"] = json!(1e-8))),
     ];
     for (expected, edit) in &cases {
@@ -652,40 +976,61 @@ fn reference_errors_name_their_path() {
     type Edit = Box<dyn Fn(&mut Value)>;
     let base = problem_to_reference_json(&parse_problem(&base_structured(5)).unwrap().problem);
     let cases: Vec<(&str, Edit)> = vec![
-        ("measuredY", Box::new(|v| {
-            v["measuredY"].as_array_mut().unwrap().pop();
-        })),
+        (
+            "measuredY",
+            Box::new(|v| {
+                v["measuredY"].as_array_mut().unwrap().pop();
+            }),
+        ),
         ("measuredY[3]", Box::new(|v| v["measuredY"][3] = json!("x"))),
-        ("sigmaX[5]", Box::new(|v| {
-            v["sigmaX"][5].as_array_mut().unwrap().pop();
-        })),
+        (
+            "sigmaX[5]",
+            Box::new(|v| {
+                v["sigmaX"][5].as_array_mut().unwrap().pop();
+            }),
+        ),
         ("sigmaX[2][3]", Box::new(|v| v["sigmaX"][2][3] = json!("s"))),
-        ("sigmaX", Box::new(|v| {
-            v["sigmaX"].as_array_mut().unwrap().pop();
-        })),
-        ("sigmaX[0][1]", Box::new(|v| {
-            let x = v["sigmaX"][0][1].as_f64().unwrap();
-            v["sigmaX"][0][1] = json!(x + 1e-3);
-        })),
-        ("sigmaC", Box::new(|v| {
-            v.as_object_mut().unwrap().remove("sigmaC");
-        })),
+        (
+            "sigmaX",
+            Box::new(|v| {
+                v["sigmaX"].as_array_mut().unwrap().pop();
+            }),
+        ),
+        (
+            "sigmaX[0][1]",
+            Box::new(|v| {
+                let x = v["sigmaX"][0][1].as_f64().unwrap();
+                v["sigmaX"][0][1] = json!(x + 1e-3);
+            }),
+        ),
+        (
+            "sigmaC",
+            Box::new(|v| {
+                v.as_object_mut().unwrap().remove("sigmaC");
+            }),
+        ),
         ("sizeCk[0]", Box::new(|v| v["sizeCk"] = json!([0, 2]))),
         ("sizeCk", Box::new(|v| v["sizeCk"] = json!([2]))),
         ("sigmaV", Box::new(|v| v["sigmaV"][6][6] = json!(-1.0))),
-        ("nominalVecC", Box::new(|v| {
-            v["nominalVecC"].as_array_mut().unwrap().push(json!(1.0));
-        })),
+        (
+            "nominalVecC",
+            Box::new(|v| {
+                v["nominalVecC"].as_array_mut().unwrap().push(json!(1.0));
+            }),
+        ),
         ("nominalX", Box::new(|v| v["nominalX"] = json!(3))),
         ("estimateBias", Box::new(|v| v["estimateBias"] = json!("x"))),
         ("desiredSnr", Box::new(|v| v["desiredSnr"] = json!([1]))),
         ("matrixScale", Box::new(|v| v["matrixScale"] = json!([[1.0]]))),
-        ("sigmaC", Box::new(|v| {
-            // Not positive definite: a negative increment makes the dense Σ_θ indefinite.
-            for i in 0..4 {
-                v["sigmaC"][16 + i][16 + i] = json!(-5.0);
-            }
-        })),
+        (
+            "sigmaC",
+            Box::new(|v| {
+                // Not positive definite: a negative increment makes the dense Σ_θ indefinite.
+                for i in 0..4 {
+                    v["sigmaC"][16 + i][16 + i] = json!(-5.0);
+                }
+            }),
+        ),
     ];
     for (expected, edit) in &cases {
         let mut v = base.clone();
@@ -699,12 +1044,22 @@ fn reference_errors_name_their_path() {
     assert!(expect_err(&v).reason.contains("block 3"), "{}", expect_err(&v).reason);
     // The unedited reference problem parses, with its structure recognised, and no warnings.
     let p = parse_problem(&base).unwrap();
-    assert_eq!(p.structure, structure("reference", "propagated", "blocks", "random_walk"));
+    assert_eq!(
+        p.structure,
+        structure("reference", "propagated", "blocks", "random_walk")
+    );
     assert!(p.warnings.is_empty());
     // Extra fields are warnings; the MATLAB layout of vectors as columns is accepted.
     let mut v = base.clone();
     v["comment"] = json!("hello");
-    v["measuredY"] = json!(v["measuredY"].as_array().unwrap().iter().map(|y| json!([y])).collect::<Vec<_>>());
+    v["measuredY"] = json!(
+        v["measuredY"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|y| json!([y]))
+            .collect::<Vec<_>>()
+    );
     v["estimateBias"] = json!(1);
     let q = parse_problem(&v).unwrap();
     assert_eq!(q.warnings.len(), 1);
@@ -740,15 +1095,22 @@ fn documented_examples_parse() {
     let mut problems = 0;
     let mut forms = std::collections::BTreeSet::new();
     for (i, b) in blocks.iter().enumerate() {
-        let v: Value = serde_json::from_str(b).unwrap_or_else(|e| panic!("```json block {i} is not valid JSON: {e}\n{b}"));
+        let v: Value =
+            serde_json::from_str(b).unwrap_or_else(|e| panic!("```json block {i} is not valid JSON: {e}\n{b}"));
         if v.get("measurements").is_some() || v.get("sigmaV").is_some() {
             let p = parse_problem(&v).unwrap_or_else(|e| panic!("documented example {i} does not parse: {e}\n{b}"));
             forms.insert(format!("{}/{}", p.structure.form, p.structure.state_covariance));
             problems += 1;
         }
     }
-    assert!(problems >= 3, "expected at least 3 complete examples in the doc, found {problems}");
-    assert!(forms.contains("structured/independent") && forms.contains("structured/propagated"), "{forms:?}");
+    assert!(
+        problems >= 3,
+        "expected at least 3 complete examples in the doc, found {problems}"
+    );
+    assert!(
+        forms.contains("structured/independent") && forms.contains("structured/propagated"),
+        "{forms:?}"
+    );
     assert!(forms.iter().any(|f| f.starts_with("reference/")), "{forms:?}");
 }
 
@@ -770,14 +1132,30 @@ fn estimate(rows: Vec<usize>, n_t: usize, n_x: usize, offset: f64, stop: StopRea
         posterior_note: None,
         cost_warm_start: 10.0 + offset,
         cost: 5.0 + offset,
-        cost_terms: CostTerms { logdet: 1.0, residual: 2.0 + offset, prior: 2.0 },
+        cost_terms: CostTerms {
+            logdet: 1.0,
+            residual: 2.0 + offset,
+            prior: 2.0,
+        },
         warm_start: "sdp_batched(10)".into(),
-        sdp: Some(SdpReport { status: status.into(), objective: 3.0, iterations: 20, batch_size: Some(10), batches: 2, solve_time_s: 0.1 }),
+        sdp: Some(SdpReport {
+            status: status.into(),
+            objective: 3.0,
+            iterations: 20,
+            batch_size: Some(10),
+            batches: 2,
+            solve_time_s: 0.1,
+        }),
         evaluator: Evaluator::Propagated,
         iterations: 7,
         stop_reason: stop,
         gradient_norm: 1e-9 * (1.0 + offset),
-        timings: Timings { warm_start_s: 0.1, gd_s: 0.2, posterior_s: 0.3, total_s: 0.6 },
+        timings: Timings {
+            warm_start_s: 0.1,
+            gd_s: 0.2,
+            posterior_s: 0.3,
+            total_s: 0.6,
+        },
         noise_scale: None,
     }
 }
@@ -804,7 +1182,12 @@ fn solution_json_shapes_and_totals() {
         smoothed_std: None,
         cost: parts.iter().map(|e| e.cost).sum(),
         cost_warm_start: parts.iter().map(|e| e.cost_warm_start).sum(),
-        timings: Timings { warm_start_s: 0.2, gd_s: 0.4, posterior_s: 0.6, total_s: 0.7 },
+        timings: Timings {
+            warm_start_s: 0.2,
+            gd_s: 0.4,
+            posterior_s: 0.6,
+            total_s: 0.7,
+        },
         parts,
     };
     let warnings = vec!["a warning".to_string()];
@@ -825,7 +1208,11 @@ fn solution_json_shapes_and_totals() {
     assert_eq!(j["predicted"].as_array().unwrap().len(), n_t);
     assert_eq!(j["smoothed"][3][1].as_f64().unwrap(), 1.0 - 3.0);
     assert!(j["predicted_std"].is_null() && j["smoothed_std"].is_null());
-    assert_eq!(j["theta_std"][0][3].as_f64().unwrap(), 2.0, "row 1's θ std, second state");
+    assert_eq!(
+        j["theta_std"][0][3].as_f64().unwrap(),
+        2.0,
+        "row 1's θ std, second state"
+    );
     assert_eq!(j["bias"], json!([0.0, 1.0]));
     assert_eq!(j["cost"].as_f64().unwrap(), 11.0);
     assert_eq!(j["cost_warm_start"].as_f64().unwrap(), 21.0);
@@ -837,7 +1224,10 @@ fn solution_json_shapes_and_totals() {
     assert_eq!(j["sdp"]["objective"].as_f64().unwrap(), 6.0);
     assert_eq!(j["iterations"], 14);
     assert_eq!(j["stop_reason"], "max_iterations");
-    assert_eq!(j["timings_s"], json!({ "warm_start": 0.2, "gd": 0.4, "posterior": 0.6, "total": 0.7 }));
+    assert_eq!(
+        j["timings_s"],
+        json!({ "warm_start": 0.2, "gd": 0.4, "posterior": 0.6, "total": 0.7 })
+    );
     assert_eq!(j["evaluator"], "propagated");
     assert_eq!(j["warm_start"], "sdp_batched(10)");
     assert_eq!(j["structure"]["state_covariance"], "propagated");
@@ -869,11 +1259,48 @@ fn solution_json_shapes_and_totals() {
 // ------------------------------------------------------------------------------------------
 
 const KEYS: &[&str] = &[
-    "measurements", "time", "nominal_state", "system", "A", "B", "dt", "inputs", "initial_state", "state_noise",
-    "model", "initial", "process_noise", "blocks", "measurement_noise", "prior", "kind", "initial_mean", "mean",
-    "drift", "initial_cov", "step_cov", "cov", "estimate_bias", "sdp", "desired_snr", "matrix_scale", "diagonal",
-    "sigmaV", "sigmaX", "sigmaC", "nominalX", "measuredY", "nominalVecC", "sizeCk", "estimateBias", "desiredSnr",
-    "matrixScale", "random_walk", "dense", "independent", "propagated",
+    "measurements",
+    "time",
+    "nominal_state",
+    "system",
+    "A",
+    "B",
+    "dt",
+    "inputs",
+    "initial_state",
+    "state_noise",
+    "model",
+    "initial",
+    "process_noise",
+    "blocks",
+    "measurement_noise",
+    "prior",
+    "kind",
+    "initial_mean",
+    "mean",
+    "drift",
+    "initial_cov",
+    "step_cov",
+    "cov",
+    "estimate_bias",
+    "sdp",
+    "desired_snr",
+    "matrix_scale",
+    "diagonal",
+    "sigmaV",
+    "sigmaX",
+    "sigmaC",
+    "nominalX",
+    "measuredY",
+    "nominalVecC",
+    "sizeCk",
+    "estimateBias",
+    "desiredSnr",
+    "matrixScale",
+    "random_walk",
+    "dense",
+    "independent",
+    "propagated",
 ];
 
 fn arb_json() -> impl Strategy<Value = Value> {
@@ -978,13 +1405,21 @@ proptest! {
 
 /// The same problem with the dense matrices as given (no structure recognition).
 fn dense_problem(v: &Value, p: &Problem) -> Problem {
-    let c: Vec<f64> = v["nominalVecC"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    let c: Vec<f64> = v["nominalVecC"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
     Problem::new(
         p.nominal_state.clone(),
         p.measurements.clone(),
         MeasurementNoise::Dense(rows(&v["sigmaV"])),
         StateCovariance::Dense(rows(&v["sigmaX"])),
-        Prior::Dense { mean: c, cov: rows(&v["sigmaC"]) },
+        Prior::Dense {
+            mean: c,
+            cov: rows(&v["sigmaC"]),
+        },
         p.estimate_bias,
         p.sdp_scaling.clone(),
     )
@@ -1003,16 +1438,28 @@ fn parsed_reference_problems_reproduce_the_ports_costs() {
         let dense_p = dense_problem(&v, &parsed.problem);
         let dense = estimator::cost::CostModel::new(&dense_p).unwrap();
         assert_eq!(dense.evaluator(), Evaluator::Dense);
-        let expected_evaluator = if parsed.structure.state_covariance == "propagated" { Evaluator::Propagated } else { Evaluator::Independent };
+        let expected_evaluator = if parsed.structure.state_covariance == "propagated" {
+            Evaluator::Propagated
+        } else {
+            Evaluator::Independent
+        };
         assert_eq!(structured.evaluator(), expected_evaluator, "{name}");
         // J at the prior mean (the port's `nosdp` warm start).
         let mu = parsed.problem.prior.mean_vector();
         let j0 = structured.cost(&mu).unwrap();
         let j0_port = runs["nosdp"]["cost_at_warm_start"].as_f64().unwrap();
         assert!(rel(j0, j0_port) < 1e-9, "{name}: J(μ_θ) = {j0}, port {j0_port}");
-        assert!(rel(dense.cost(&mu).unwrap(), j0) < 1e-9, "{name}: dense and structured J differ at μ_θ");
+        assert!(
+            rel(dense.cost(&mu).unwrap(), j0) < 1e-9,
+            "{name}: dense and structured J differ at μ_θ"
+        );
         for (run, r) in runs.as_object().unwrap() {
-            let theta: Vec<f64> = r["theta"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+            let theta: Vec<f64> = r["theta"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|x| x.as_f64().unwrap())
+                .collect();
             let t = structured.terms(&theta).unwrap();
             let want = &r["cost_terms_final"];
             for (got, key) in [(t.logdet, "logdet"), (t.residual, "residual"), (t.prior, "prior")] {
@@ -1020,8 +1467,14 @@ fn parsed_reference_problems_reproduce_the_ports_costs() {
                 assert!(rel(got, w) < 1e-8, "{name}/{run}: {key} = {got}, port {w}");
             }
             let j = t.total();
-            assert!(rel(j, r["cost_final"].as_f64().unwrap()) < 1e-8, "{name}/{run}: J = {j}");
-            assert!(rel(dense.cost(&theta).unwrap(), j) < 1e-9, "{name}/{run}: dense J differs");
+            assert!(
+                rel(j, r["cost_final"].as_f64().unwrap()) < 1e-8,
+                "{name}/{run}: J = {j}"
+            );
+            assert!(
+                rel(dense.cost(&theta).unwrap(), j) < 1e-9,
+                "{name}/{run}: dense J differs"
+            );
         }
         println!("{name}: {:?}, J(μ_θ) = {j0:.12} (port {j0_port:.12})", parsed.structure);
     }
@@ -1029,7 +1482,9 @@ fn parsed_reference_problems_reproduce_the_ports_costs() {
 
 #[test]
 fn estimate_json_from_a_real_solve() {
-    let Some(v) = load("depth_sigma0.1_nT10.json") else { return };
+    let Some(v) = load("depth_sigma0.1_nT10.json") else {
+        return;
+    };
     let Some(dir) = reference_dir() else { return };
     let results: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("results.json")).unwrap()).unwrap();
     let best = ["clarabel", "batch", "nosdp"]
@@ -1046,7 +1501,10 @@ fn estimate_json_from_a_real_solve() {
     let j = solution_to_json(&sol, &parsed.problem, &parsed.structure, &parsed.warnings);
     let cost = j["cost"].as_f64().unwrap();
     assert_eq!(cost, sol.cost);
-    assert!(cost <= best * (1.0 + 1e-6), "final J {cost} worse than the port's {best}");
+    assert!(
+        cost <= best * (1.0 + 1e-6),
+        "final J {cost} worse than the port's {best}"
+    );
     assert_eq!(j["warm_start"], "prior_mean");
     assert_eq!(j["evaluator"], "independent");
     assert_eq!(j["structure"]["state_covariance"], "independent");
@@ -1055,9 +1513,19 @@ fn estimate_json_from_a_real_solve() {
     assert_eq!(j["output_maps"][9][0].as_array().unwrap().len(), 6);
     assert_eq!(j["predicted"][3].as_array().unwrap().len(), 1);
     let terms = &j["cost_terms"];
-    let sum = terms["logdet"].as_f64().unwrap() + terms["residual"].as_f64().unwrap() + terms["prior"].as_f64().unwrap();
+    let sum =
+        terms["logdet"].as_f64().unwrap() + terms["residual"].as_f64().unwrap() + terms["prior"].as_f64().unwrap();
     assert!((sum - cost).abs() <= 1e-9 * cost.abs());
     assert!(j["sdp"].is_null());
-    assert!(j["warnings"].as_array().unwrap().iter().any(|w| w.as_str().unwrap().contains("ignored fields")));
-    println!("depth_sigma0.1_nT10 via the format: J = {cost:.10} (port best {best:.10}), {} iterations", j["iterations"]);
+    assert!(
+        j["warnings"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|w| w.as_str().unwrap().contains("ignored fields"))
+    );
+    println!(
+        "depth_sigma0.1_nT10 via the format: J = {cost:.10} (port best {best:.10}), {} iterations",
+        j["iterations"]
+    );
 }
