@@ -23,7 +23,11 @@ fn twist_def() -> String {
     format!("Vector3  linear\nVector3  angular\n\n{}", vector3_def())
 }
 fn twist_stamped_def() -> String {
-    format!("Header header\nTwist twist\n\n{}{SEP}\nMSG: geometry_msgs/Twist\nVector3  linear\nVector3  angular\n\n{}", header_def(), vector3_def())
+    format!(
+        "Header header\nTwist twist\n\n{}{SEP}\nMSG: geometry_msgs/Twist\nVector3  linear\nVector3  angular\n\n{}",
+        header_def(),
+        vector3_def()
+    )
 }
 fn float_stamped_def() -> String {
     format!("\nHeader header\nfloat64 data\n\n{}", header_def())
@@ -109,7 +113,10 @@ impl Enc {
     }
     fn header(self, seq: u32, stamp: f64, frame: &str) -> Self {
         let ns = (stamp * 1e9).round() as u64;
-        self.u32(seq).u32((ns / 1_000_000_000) as u32).u32((ns % 1_000_000_000) as u32).str(frame)
+        self.u32(seq)
+            .u32((ns / 1_000_000_000) as u32)
+            .u32((ns % 1_000_000_000) as u32)
+            .str(frame)
     }
 }
 
@@ -163,10 +170,18 @@ fn time_bytes(ns: u64) -> Vec<u8> {
 
 impl BagWriter {
     fn new() -> Self {
-        BagWriter { conns: Vec::new(), msgs: Vec::new() }
+        BagWriter {
+            conns: Vec::new(),
+            msgs: Vec::new(),
+        }
     }
     fn conn(&mut self, topic: &str, ty: &str, md5: &str, def: String) -> u32 {
-        self.conns.push(Conn { topic: topic.into(), ty: ty.into(), md5: md5.into(), def });
+        self.conns.push(Conn {
+            topic: topic.into(),
+            ty: ty.into(),
+            md5: md5.into(),
+            def,
+        });
         (self.conns.len() - 1) as u32
     }
     fn msg(&mut self, conn: u32, t: f64, data: Vec<u8>) {
@@ -183,7 +198,14 @@ impl BagWriter {
             field("latching", b"0"),
         ]
         .concat();
-        record(&[field("op", &[0x07]), field("conn", &id.to_le_bytes()), field("topic", c.topic.as_bytes())], &data)
+        record(
+            &[
+                field("op", &[0x07]),
+                field("conn", &id.to_le_bytes()),
+                field("topic", c.topic.as_bytes()),
+            ],
+            &data,
+        )
     }
     /// Write the bag: messages sorted by time, `chunks` chunks.
     fn write(&self, compression: Compression, chunks: usize) -> Vec<u8> {
@@ -204,7 +226,14 @@ impl BagWriter {
                     inner.extend(self.conn_record(conn));
                 }
                 index.entry(conn).or_default().push((t, inner.len() as u32));
-                inner.extend(record(&[field("op", &[0x02]), field("conn", &conn.to_le_bytes()), field("time", &time_bytes(t))], data));
+                inner.extend(record(
+                    &[
+                        field("op", &[0x02]),
+                        field("conn", &conn.to_le_bytes()),
+                        field("time", &time_bytes(t)),
+                    ],
+                    data,
+                ));
             }
             let (name, stored): (&[u8], Vec<u8>) = match compression {
                 Compression::None => (b"none", inner.clone()),
@@ -225,11 +254,18 @@ impl BagWriter {
             };
             let chunk_pos = (header_len + body.len()) as u64;
             body.extend(record(
-                &[field("op", &[0x05]), field("compression", name), field("size", &(inner.len() as u32).to_le_bytes())],
+                &[
+                    field("op", &[0x05]),
+                    field("compression", name),
+                    field("size", &(inner.len() as u32).to_le_bytes()),
+                ],
                 &stored,
             ));
             for (conn, entries) in &index {
-                let data: Vec<u8> = entries.iter().flat_map(|(t, off)| [time_bytes(*t), off.to_le_bytes().to_vec()].concat()).collect();
+                let data: Vec<u8> = entries
+                    .iter()
+                    .flat_map(|(t, off)| [time_bytes(*t), off.to_le_bytes().to_vec()].concat())
+                    .collect();
                 body.extend(record(
                     &[
                         field("op", &[0x04]),
@@ -242,7 +278,10 @@ impl BagWriter {
             }
             let start = group.first().unwrap().1;
             let end = group.last().unwrap().1;
-            let counts: Vec<u8> = index.iter().flat_map(|(c, e)| [c.to_le_bytes(), (e.len() as u32).to_le_bytes()].concat()).collect();
+            let counts: Vec<u8> = index
+                .iter()
+                .flat_map(|(c, e)| [c.to_le_bytes(), (e.len() as u32).to_le_bytes()].concat())
+                .collect();
             chunk_infos.push(record(
                 &[
                     field("op", &[0x06]),
@@ -300,7 +339,12 @@ struct Synthetic {
 
 impl Default for Synthetic {
     fn default() -> Self {
-        Synthetic { include_gt: true, include_dvl_beam_def: true, dvl_md5: MD5_DVL, corrupt_imu: false }
+        Synthetic {
+            include_gt: true,
+            include_dvl_beam_def: true,
+            dvl_md5: MD5_DVL,
+            corrupt_imu: false,
+        }
     }
 }
 
@@ -318,13 +362,24 @@ fn synthetic(s: &Synthetic) -> BagWriter {
         w.msg(cmd, t, Enc::default().f64s(&[U, 0.0, 0.0, 0.0, 0.0, yaw_rate]).0);
     }
     let thr: Vec<u32> = (0..3)
-        .map(|i| w.conn(&format!("{ns}/thrusters/{i}/input"), "uuv_gazebo_ros_plugins_msgs/FloatStamped", MD5_FLOAT_STAMPED, float_stamped_def()))
+        .map(|i| {
+            w.conn(
+                &format!("{ns}/thrusters/{i}/input"),
+                "uuv_gazebo_ros_plugins_msgs/FloatStamped",
+                MD5_FLOAT_STAMPED,
+                float_stamped_def(),
+            )
+        })
         .collect();
     for (k, t) in steps(20.0, 0.36).into_iter().enumerate() {
         for (i, &c) in thr.iter().enumerate() {
             let v = if i == 2 { 300.0 } else { -1000.0 - k as f64 };
             // Thruster 1's messages arrive 10 ms after the others.
-            w.msg(c, t + if i == 1 { 0.01 } else { 0.0 }, Enc::default().header(k as u32, t, "").f64(v).0);
+            w.msg(
+                c,
+                t + if i == 1 { 0.01 } else { 0.0 },
+                Enc::default().header(k as u32, t, "").f64(v).0,
+            );
         }
     }
     let dvl_ty = "uuv_sensor_ros_plugins_msgs/DVL";
@@ -332,12 +387,29 @@ fn synthetic(s: &Synthetic) -> BagWriter {
     for (k, t) in steps(1.0 / SONAR_PERIOD, 0.42).into_iter().enumerate() {
         // DVL frame: z = surge, y = left sway, x = -up heave.
         let cov0 = if k == 5 { -1.0 } else { 0.0 };
-        let mut e = Enc::default().header(k as u32, t, "desistek_saga/dvl_link").f64s(&[-W_UP, V_LEFT, U]).f64(cov0).f64s(&[0.0; 8]).f64(DEPTH0);
+        let mut e = Enc::default()
+            .header(k as u32, t, "desistek_saga/dvl_link")
+            .f64s(&[-W_UP, V_LEFT, U])
+            .f64(cov0)
+            .f64s(&[0.0; 8])
+            .f64(DEPTH0);
         e = e.u32(1); // one beam
-        e = e.f64s(&[DEPTH0, 0.0, U, 0.0]).header(0, t, "beam0").f64s(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+        e = e
+            .f64s(&[DEPTH0, 0.0, U, 0.0])
+            .header(0, t, "beam0")
+            .f64s(&[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
         w.msg(dvl, t, e.0);
     }
-    let sonar: Vec<u32> = (0..4).map(|i| w.conn(&format!("{ns}/dvl_sonar{i}"), "sensor_msgs/Range", MD5_RANGE, range_def())).collect();
+    let sonar: Vec<u32> = (0..4)
+        .map(|i| {
+            w.conn(
+                &format!("{ns}/dvl_sonar{i}"),
+                "sensor_msgs/Range",
+                MD5_RANGE,
+                range_def(),
+            )
+        })
+        .collect();
     for (k, t) in steps(1.0 / SONAR_PERIOD, 0.16).into_iter().enumerate() {
         for (i, &c) in sonar.iter().enumerate() {
             let mut r = (DEPTH0 + 0.1 * i as f64 - 0.05 * t) as f32;
@@ -351,21 +423,45 @@ fn synthetic(s: &Synthetic) -> BagWriter {
                 r = f32::NAN;
             }
             // Header stamps lag the record time by one period, as in the thesis bags.
-            let e = Enc::default().header(k as u32, (t - SONAR_PERIOD).max(0.0), "sonar").u8(0).f32(0.06).f32(0.55).f32(81.0).f32(r);
+            let e = Enc::default()
+                .header(k as u32, (t - SONAR_PERIOD).max(0.0), "sonar")
+                .u8(0)
+                .f32(0.06)
+                .f32(0.55)
+                .f32(81.0)
+                .f32(r);
             w.msg(c, t, e.0);
         }
     }
     let imu = w.conn(&format!("{ns}/imu"), "sensor_msgs/Imu", MD5_IMU, imu_def());
     for (k, t) in steps(50.0, 0.25).into_iter().enumerate() {
-        let q = if k == 10 { [f64::NAN, 0.0, 0.0, 1.0] } else if k == 11 { [0.0, 0.0, 0.0, 2.0] } else { [0.0, 0.0, 0.0, 1.0] };
-        let mut e = Enc::default().header(k as u32, t, "desistek_saga/imu_link").f64s(&q).f64s(&[0.0; 9]).f64s(&[0.0; 3]).f64s(&[0.0; 9]).f64s(&[0.0, 0.0, 9.8]).f64s(&[0.0; 9]);
+        let q = if k == 10 {
+            [f64::NAN, 0.0, 0.0, 1.0]
+        } else if k == 11 {
+            [0.0, 0.0, 0.0, 2.0]
+        } else {
+            [0.0, 0.0, 0.0, 1.0]
+        };
+        let mut e = Enc::default()
+            .header(k as u32, t, "desistek_saga/imu_link")
+            .f64s(&q)
+            .f64s(&[0.0; 9])
+            .f64s(&[0.0; 3])
+            .f64s(&[0.0; 9])
+            .f64s(&[0.0, 0.0, 9.8])
+            .f64s(&[0.0; 9]);
         if s.corrupt_imu && k == 3 {
             e = e.u8(0);
         }
         w.msg(imu, t, e.0);
     }
     if s.include_gt {
-        let gt = w.conn(&format!("{ns}/pose_gt"), "nav_msgs/Odometry", MD5_ODOMETRY, odometry_def());
+        let gt = w.conn(
+            &format!("{ns}/pose_gt"),
+            "nav_msgs/Odometry",
+            MD5_ODOMETRY,
+            odometry_def(),
+        );
         for (k, t) in steps(20.0, 0.26).into_iter().enumerate() {
             let e = Enc::default()
                 .header(k as u32, t, "world")
@@ -376,9 +472,21 @@ fn synthetic(s: &Synthetic) -> BagWriter {
                 .f64s(&[0.0; 36]);
             w.msg(gt, t, e.0);
         }
-        let cur = w.conn("/hydrodynamics/current_velocity", "geometry_msgs/TwistStamped", MD5_TWIST_STAMPED, twist_stamped_def());
+        let cur = w.conn(
+            "/hydrodynamics/current_velocity",
+            "geometry_msgs/TwistStamped",
+            MD5_TWIST_STAMPED,
+            twist_stamped_def(),
+        );
         for (k, t) in steps(20.0, 0.05).into_iter().enumerate() {
-            w.msg(cur, t, Enc::default().header(k as u32, t, "/world").f64s(&[0.2, 0.0, 0.0, 0.0, 0.0, 0.0]).0);
+            w.msg(
+                cur,
+                t,
+                Enc::default()
+                    .header(k as u32, t, "/world")
+                    .f64s(&[0.2, 0.0, 0.0, 0.0, 0.0, 0.0])
+                    .0,
+            );
         }
     }
     w
@@ -393,7 +501,10 @@ fn stream<'a>(s: &'a Option<Stream>, name: &str) -> &'a Stream {
 }
 
 fn col(s: &Stream, name: &str) -> Vec<f64> {
-    s.column(s.column_index(name).unwrap_or_else(|| panic!("column {name} in {:?}", s.columns)))
+    s.column(
+        s.column_index(name)
+            .unwrap_or_else(|| panic!("column {name} in {:?}", s.columns)),
+    )
 }
 
 fn mean_finite(v: &[f64]) -> f64 {
@@ -402,7 +513,11 @@ fn mean_finite(v: &[f64]) -> f64 {
 }
 
 fn flags<'a>(r: &'a import::ImportReport, stream: &str, column: &str) -> &'a import::ColumnFlags {
-    let s = r.streams.iter().find(|s| s.stream == stream).unwrap_or_else(|| panic!("stream report {stream}"));
+    let s = r
+        .streams
+        .iter()
+        .find(|s| s.stream == stream)
+        .unwrap_or_else(|| panic!("stream report {stream}"));
     s.flagged.iter().find(|f| f.column == column).unwrap()
 }
 
@@ -411,7 +526,14 @@ fn flags<'a>(r: &'a import::ImportReport, stream: &str, column: &str) -> &'a imp
 #[test]
 fn synthetic_bag_imports_in_ned_with_flags_and_rates() {
     let bytes = bag(&Synthetic::default(), Compression::None, 3);
-    let out = import::import(&bytes, &ImportOptions { name: Some("synthetic".into()), ..Default::default() }).unwrap();
+    let out = import::import(
+        &bytes,
+        &ImportOptions {
+            name: Some("synthetic".into()),
+            ..Default::default()
+        },
+    )
+    .unwrap();
     let (run, rep) = (&out.run, &out.report);
     run.validate().unwrap();
     assert_eq!(run.frame, Frame::Ned);
@@ -434,11 +556,17 @@ fn synthetic_bag_imports_in_ned_with_flags_and_rates() {
     // Inputs: six columns, FRD; the NaN yaw rate is null, never a number.
     let inputs = stream(&run.inputs, "inputs");
     assert_eq!(run.input_kind, Some(InputKind::VelocityCommand));
-    assert_eq!(inputs.columns, ["surge", "sway", "heave", "roll_rate", "pitch_rate", "yaw_rate"]);
+    assert_eq!(
+        inputs.columns,
+        ["surge", "sway", "heave", "roll_rate", "pitch_rate", "yaw_rate"]
+    );
     assert!(col(inputs, "surge").iter().all(|&u| u == 1.0));
     assert_eq!(inputs.values[7][5], None);
     assert_eq!(flags(rep, "inputs", "yaw_rate").non_finite, 1);
-    assert!((inputs.t[0] - 0.05).abs() < 1e-9, "t = 0 is the first record time (0.05 s, the current)");
+    assert!(
+        (inputs.t[0] - 0.05).abs() < 1e-9,
+        "t = 0 is the first record time (0.05 s, the current)"
+    );
 
     // DVL: FRD body u = surge, v = right sway (= -left), w = down heave (= -up).
     let dvl = stream(&run.dvl_velocity, "dvl");
@@ -446,9 +574,18 @@ fn synthetic_bag_imports_in_ned_with_flags_and_rates() {
     let ok: Vec<&Vec<Option<f64>>> = dvl.values.iter().filter(|r| r[0].is_some()).collect();
     assert_eq!(ok.len(), dvl.len() - 1);
     for r in ok {
-        assert!((r[0].unwrap() - U).abs() < 1e-12 && (r[1].unwrap() + V_LEFT).abs() < 1e-12 && (r[2].unwrap() + W_UP).abs() < 1e-12, "{r:?}");
+        assert!(
+            (r[0].unwrap() - U).abs() < 1e-12
+                && (r[1].unwrap() + V_LEFT).abs() < 1e-12
+                && (r[2].unwrap() + W_UP).abs() < 1e-12,
+            "{r:?}"
+        );
     }
-    assert_eq!(dvl.values[5], vec![None, None, None], "covariance -1 marks the sample invalid");
+    assert_eq!(
+        dvl.values[5],
+        vec![None, None, None],
+        "covariance -1 marks the sample invalid"
+    );
     assert_eq!(flags(rep, "dvl_velocity", "u").invalid, 1);
 
     // Ranges: four beams aligned on beam0's times; +Inf, > max_range and NaN flagged to null.
@@ -460,13 +597,24 @@ fn synthetic_bag_imports_in_ned_with_flags_and_rates() {
     assert_eq!(flags(rep, "ranges", "beam1").non_finite, 1);
     assert_eq!(flags(rep, "ranges", "beam2").out_of_range, 1);
     assert_eq!(flags(rep, "ranges", "beam3").non_finite, 1);
-    assert!(ranges.values.iter().flatten().flatten().all(|&r| r > 0.0 && r.is_finite()));
+    assert!(ranges
+        .values
+        .iter()
+        .flatten()
+        .flatten()
+        .all(|&r| r > 0.0 && r.is_finite()));
     let b0 = col(ranges, "beam0");
     for (k, &t) in ranges.t.iter().enumerate() {
         // Record times (the default): range = 5 - 0.05 t_record (t_record = run t + 0.05 s).
         assert!((b0[k] - (DEPTH0 - 0.05 * (t + 0.05))).abs() < 1e-5, "k={k}");
     }
-    let lag = rep.topics.iter().find(|t| t.topic == "/desistek_saga/dvl_sonar0").unwrap().header_lag_s.unwrap();
+    let lag = rep
+        .topics
+        .iter()
+        .find(|t| t.topic == "/desistek_saga/dvl_sonar0")
+        .unwrap()
+        .header_lag_s
+        .unwrap();
     assert!((lag - SONAR_PERIOD).abs() < 0.01, "sonar header lag {lag}");
 
     // Attitude: level, heading east = yaw +90° in NED; the NaN and the non-unit quaternion null.
@@ -486,9 +634,15 @@ fn synthetic_bag_imports_in_ned_with_flags_and_rates() {
     let dt = pos.t[n] - pos.t[0];
     assert!(((y[n] - y[0]) / dt - U).abs() < 1e-6, "moves east at 1 m/s");
     assert!(((x[n] - x[0]) / dt - V_LEFT).abs() < 1e-6, "left of east is north");
-    assert!((z[0] - (DEPTH0 - W_UP * (pos.t[0] + 0.05))).abs() < 1e-9 && z[0] > 4.9, "depth ≈ 5 m, positive down");
+    assert!(
+        (z[0] - (DEPTH0 - W_UP * (pos.t[0] + 0.05))).abs() < 1e-9 && z[0] > 4.9,
+        "depth ≈ 5 m, positive down"
+    );
     let cur = stream(&gt.current, "current");
-    assert!(col(cur, "cy").iter().all(|&c| (c - 0.2).abs() < 1e-12), "current along ENU x is NED y");
+    assert!(
+        col(cur, "cy").iter().all(|&c| (c - 0.2).abs() < 1e-12),
+        "current along ENU x is NED y"
+    );
     assert!(col(cur, "cx").iter().all(|&c| c == 0.0));
     let gatt = stream(&gt.attitude, "gt attitude");
     assert!((mean_finite(&col(gatt, "yaw")) - std::f64::consts::FRAC_PI_2).abs() < 1e-12);
@@ -498,10 +652,19 @@ fn synthetic_bag_imports_in_ned_with_flags_and_rates() {
     let json = serde_json::to_string(run).unwrap();
     let back: Run = serde_json::from_str(&json).unwrap();
     back.validate().unwrap();
-    for (a, b) in [(&run.inputs, &back.inputs), (&run.dvl_velocity, &back.dvl_velocity), (&run.ranges, &back.ranges), (&run.attitude, &back.attitude)] {
+    for (a, b) in [
+        (&run.inputs, &back.inputs),
+        (&run.dvl_velocity, &back.dvl_velocity),
+        (&run.ranges, &back.ranges),
+        (&run.attitude, &back.attitude),
+    ] {
         let (a, b) = (a.as_ref().unwrap(), b.as_ref().unwrap());
         assert_eq!(a.columns, b.columns);
-        assert!(a.t.iter().zip(&b.t).all(|(x, y)| (x - y).abs() <= 1e-12 * x.abs().max(1.0)));
+        assert!(a
+            .t
+            .iter()
+            .zip(&b.t)
+            .all(|(x, y)| (x - y).abs() <= 1e-12 * x.abs().max(1.0)));
         for (ra, rb) in a.values.iter().zip(&b.values) {
             for (x, y) in ra.iter().zip(rb) {
                 assert_eq!(x.is_some(), y.is_some());
@@ -516,26 +679,41 @@ fn synthetic_bag_imports_in_ned_with_flags_and_rates() {
 #[test]
 fn enu_output_keeps_gazebo_axes() {
     let bytes = bag(&Synthetic::default(), Compression::None, 1);
-    let o = ImportOptions { frame: Frame::Enu, ..Default::default() };
+    let o = ImportOptions {
+        frame: Frame::Enu,
+        ..Default::default()
+    };
     let run = import::import(&bytes, &o).unwrap().run;
     assert_eq!(run.frame, Frame::Enu);
     let pos = stream(&run.ground_truth.as_ref().unwrap().position, "gt");
     let (x, z) = (col(pos, "x"), col(pos, "z"));
     let n = pos.len() - 1;
-    assert!(((x[n] - x[0]) / (pos.t[n] - pos.t[0]) - U).abs() < 1e-6, "moves +x at 1 m/s");
+    assert!(
+        ((x[n] - x[0]) / (pos.t[n] - pos.t[0]) - U).abs() < 1e-6,
+        "moves +x at 1 m/s"
+    );
     assert!(z.iter().all(|&z| z < -4.9), "z up: depth 5 m is z ≈ -5");
     // FLU body: v = left sway, w = up heave.
     let dvl = stream(&run.dvl_velocity, "dvl");
     assert!((dvl.values[0][1].unwrap() - V_LEFT).abs() < 1e-12 && (dvl.values[0][2].unwrap() - W_UP).abs() < 1e-12);
     let att = stream(&run.attitude, "att");
-    assert!(col(att, "yaw").iter().filter(|x| x.is_finite()).all(|y| y.abs() < 1e-12));
+    assert!(col(att, "yaw")
+        .iter()
+        .filter(|x| x.is_finite())
+        .all(|y| y.abs() < 1e-12));
 }
 
 #[test]
 fn compressed_chunks_give_the_same_run() {
     let s = Synthetic::default();
     let reference = import::import(&bag(&s, Compression::None, 1), &ImportOptions::default()).unwrap();
-    for (c, chunks) in [(Compression::Bz2, 1), (Compression::Bz2, 5), (Compression::Lz4, 1), (Compression::Lz4, 7), (Compression::None, 9)] {
+    for (c, chunks) in [
+        (Compression::Bz2, 1),
+        (Compression::Bz2, 5),
+        (Compression::Lz4, 1),
+        (Compression::Lz4, 7),
+        (Compression::None, 9),
+    ] {
         let out = import::import(&bag(&s, c, chunks), &ImportOptions::default()).unwrap();
         assert_eq!(out.run, reference.run, "{c:?} x{chunks}");
         assert_eq!(out.report.streams, reference.report.streams);
@@ -552,7 +730,15 @@ fn compressed_chunks_give_the_same_run() {
 fn header_time_option_uses_the_stamps() {
     let bytes = bag(&Synthetic::default(), Compression::None, 2);
     let rec = import::import(&bytes, &ImportOptions::default()).unwrap().run;
-    let hdr = import::import(&bytes, &ImportOptions { time: TimeSource::Header, ..Default::default() }).unwrap().run;
+    let hdr = import::import(
+        &bytes,
+        &ImportOptions {
+            time: TimeSource::Header,
+            ..Default::default()
+        },
+    )
+    .unwrap()
+    .run;
     let (a, b) = (stream(&rec.ranges, "r"), stream(&hdr.ranges, "r"));
     // Stamps lag by one period; the first stamp is clamped at 0, so compare from the second.
     for k in 2..a.len() {
@@ -596,10 +782,21 @@ fn input_columns_subset() {
 
 #[test]
 fn missing_topics_and_optional_ground_truth() {
-    let no_gt = bag(&Synthetic { include_gt: false, ..Default::default() }, Compression::None, 1);
+    let no_gt = bag(
+        &Synthetic {
+            include_gt: false,
+            ..Default::default()
+        },
+        Compression::None,
+        1,
+    );
     let out = import::import(&no_gt, &ImportOptions::default()).unwrap();
     assert!(out.run.ground_truth.is_none());
-    assert!(out.report.notes.iter().any(|n| n.contains("no ground truth")), "{:?}", out.report.notes);
+    assert!(
+        out.report.notes.iter().any(|n| n.contains("no ground truth")),
+        "{:?}",
+        out.report.notes
+    );
     assert_eq!(out.report.source_frame, Frame::Enu);
     assert!(out.report.source_frame_evidence.contains("assumed ENU"));
 
@@ -623,14 +820,28 @@ fn missing_topics_and_optional_ground_truth() {
     o.topics.attitude = Some("cmd_vel".into());
     let e = import::import(&no_gt, &o).unwrap_err();
     assert_eq!(e.code(), "import.missing_field");
-    assert!(e.to_string().contains("orientation") && e.to_string().contains("/desistek_saga/cmd_vel"), "{e}");
+    assert!(
+        e.to_string().contains("orientation") && e.to_string().contains("/desistek_saga/cmd_vel"),
+        "{e}"
+    );
 }
 
 #[test]
 fn unknown_types_and_bad_messages_name_topic_and_type() {
-    let b = bag(&Synthetic { include_dvl_beam_def: false, ..Default::default() }, Compression::None, 2);
+    let b = bag(
+        &Synthetic {
+            include_dvl_beam_def: false,
+            ..Default::default()
+        },
+        Compression::None,
+        2,
+    );
     match import::import(&b, &ImportOptions::default()).unwrap_err() {
-        ImportError::UnknownType { topic, type_name, detail } => {
+        ImportError::UnknownType {
+            topic,
+            type_name,
+            detail,
+        } => {
             assert_eq!(topic, "/desistek_saga/dvl");
             assert_eq!(type_name, "uuv_sensor_ros_plugins_msgs/DVL");
             assert!(detail.contains("uuv_sensor_ros_plugins_msgs/DVLBeam"), "{detail}");
@@ -642,14 +853,34 @@ fn unknown_types_and_bad_messages_name_topic_and_type() {
     o.topics.dvl = None;
     let out = import::import(&b, &o).unwrap();
     assert!(out.run.dvl_velocity.is_none());
-    assert_eq!(out.report.topics.iter().find(|t| t.topic.ends_with("/dvl")).unwrap().md5, Md5Check::Unparsed);
+    assert_eq!(
+        out.report
+            .topics
+            .iter()
+            .find(|t| t.topic.ends_with("/dvl"))
+            .unwrap()
+            .md5,
+        Md5Check::Unparsed
+    );
 
-    let b = bag(&Synthetic { corrupt_imu: true, ..Default::default() }, Compression::Lz4, 2);
+    let b = bag(
+        &Synthetic {
+            corrupt_imu: true,
+            ..Default::default()
+        },
+        Compression::Lz4,
+        2,
+    );
     match import::import(&b, &ImportOptions::default()).unwrap_err() {
-        ImportError::Decode { topic, index, detail, .. } => {
+        ImportError::Decode {
+            topic, index, detail, ..
+        } => {
             assert_eq!(topic, "/desistek_saga/imu");
             assert_eq!(index, 3);
-            assert!(detail.contains("left over") && detail.contains("sensor_msgs/Imu"), "{detail}");
+            assert!(
+                detail.contains("left over") && detail.contains("sensor_msgs/Imu"),
+                "{detail}"
+            );
         }
         e => panic!("{e}"),
     }
@@ -657,23 +888,62 @@ fn unknown_types_and_bad_messages_name_topic_and_type() {
 
 #[test]
 fn md5_mismatch_is_reported() {
-    let b = bag(&Synthetic { dvl_md5: "00000000000000000000000000000000", ..Default::default() }, Compression::None, 1);
+    let b = bag(
+        &Synthetic {
+            dvl_md5: "00000000000000000000000000000000",
+            ..Default::default()
+        },
+        Compression::None,
+        1,
+    );
     let out = import::import(&b, &ImportOptions::default()).unwrap();
-    assert!(out.report.notes.iter().any(|n| n.contains("/desistek_saga/dvl") && n.contains("md5sum")));
+    assert!(out
+        .report
+        .notes
+        .iter()
+        .any(|n| n.contains("/desistek_saga/dvl") && n.contains("md5sum")));
 }
 
 #[test]
 fn computed_md5sums_of_the_custom_types() {
     // With the md5sums the importer computes written into the bag, every topic checks out.
-    let probe = import::import(&bag(&Synthetic::default(), Compression::None, 1), &ImportOptions::default()).unwrap();
+    let probe = import::import(
+        &bag(&Synthetic::default(), Compression::None, 1),
+        &ImportOptions::default(),
+    )
+    .unwrap();
     let dvl = probe.report.topics.iter().find(|t| t.topic.ends_with("/dvl")).unwrap();
     assert_eq!(dvl.md5, Md5Check::Mismatch);
-    let note = probe.report.notes.iter().find(|n| n.contains("/desistek_saga/dvl`")).unwrap();
+    let note = probe
+        .report
+        .notes
+        .iter()
+        .find(|n| n.contains("/desistek_saga/dvl`"))
+        .unwrap();
     let computed = note.rsplit('(').next().unwrap().trim_end_matches(')').to_string();
     assert_eq!(computed.len(), 32);
     let leaked: &'static str = Box::leak(computed.into_boxed_str());
-    let out = import::import(&bag(&Synthetic { dvl_md5: leaked, ..Default::default() }, Compression::None, 1), &ImportOptions::default()).unwrap();
-    assert_eq!(out.report.topics.iter().find(|t| t.topic.ends_with("/dvl")).unwrap().md5, Md5Check::Ok);
+    let out = import::import(
+        &bag(
+            &Synthetic {
+                dvl_md5: leaked,
+                ..Default::default()
+            },
+            Compression::None,
+            1,
+        ),
+        &ImportOptions::default(),
+    )
+    .unwrap();
+    assert_eq!(
+        out.report
+            .topics
+            .iter()
+            .find(|t| t.topic.ends_with("/dvl"))
+            .unwrap()
+            .md5,
+        Md5Check::Ok
+    );
 }
 
 #[test]
@@ -699,7 +969,10 @@ fn unindexed_bag_is_a_clear_error() {
     // index_pos is the first header field: its value follows `index_pos=` at byte 13 + 4 + 4 + 10.
     let at = 13 + 4 + 4 + "index_pos=".len();
     b[at..at + 8].copy_from_slice(&0u64.to_le_bytes());
-    assert_eq!(import::import(&b, &ImportOptions::default()).unwrap_err(), ImportError::Unindexed);
+    assert_eq!(
+        import::import(&b, &ImportOptions::default()).unwrap_err(),
+        ImportError::Unindexed
+    );
 }
 
 proptest! {
@@ -737,7 +1010,10 @@ fn small_bag(c: Compression) -> Vec<u8> {
     use std::sync::OnceLock;
     static BAGS: OnceLock<Vec<Vec<u8>>> = OnceLock::new();
     BAGS.get_or_init(|| {
-        [Compression::None, Compression::Bz2, Compression::Lz4].iter().map(|&c| bag(&Synthetic::default(), c, 3)).collect()
+        [Compression::None, Compression::Bz2, Compression::Lz4]
+            .iter()
+            .map(|&c| bag(&Synthetic::default(), c, 3))
+            .collect()
     })[c as usize]
         .clone()
 }
@@ -748,7 +1024,9 @@ fn small_bag(c: Compression) -> Vec<u8> {
 fn thesis_runs() -> Option<PathBuf> {
     let ci = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/thesis-runs");
     let local = PathBuf::from("/work/shared/data/thesis-runs");
-    [ci, local].into_iter().find(|p| p.join("S0.22_D10_R0.5_D0_Test1.bag").is_file())
+    [ci, local]
+        .into_iter()
+        .find(|p| p.join("S0.22_D10_R0.5_D0_Test1.bag").is_file())
 }
 
 fn interp(t: &[f64], v: &[f64], at: f64) -> f64 {
@@ -767,15 +1045,36 @@ fn thesis_bag_imports_with_the_readme_rates_and_frames() {
         return;
     };
     let bytes = std::fs::read(dir.join("S0.22_D10_R0.5_D0_Test1.bag")).unwrap();
-    let out = import::import(&bytes, &ImportOptions { name: Some("D0_Test1".into()), ..Default::default() }).unwrap();
+    let out = import::import(
+        &bytes,
+        &ImportOptions {
+            name: Some("D0_Test1".into()),
+            ..Default::default()
+        },
+    )
+    .unwrap();
     let (run, rep) = (&out.run, &out.report);
     assert_eq!(rep.source_frame, Frame::Enu, "Gazebo world");
     // Every stored definition reproduces its declared md5sum (the custom UUV types included).
     for t in &rep.topics {
         assert_eq!(t.md5, Md5Check::Ok, "{}", t.topic);
     }
-    let rate = |topic: &str| rep.topics.iter().find(|t| t.topic == format!("/desistek_saga/{topic}")).unwrap().rate_hz.unwrap();
-    for (topic, want) in [("cmd_vel", 10.0), ("dvl", 6.67), ("dvl_sonar0", 6.67), ("imu", 50.0), ("pose_gt", 20.0), ("thrusters/0/input", 20.0)] {
+    let rate = |topic: &str| {
+        rep.topics
+            .iter()
+            .find(|t| t.topic == format!("/desistek_saga/{topic}"))
+            .unwrap()
+            .rate_hz
+            .unwrap()
+    };
+    for (topic, want) in [
+        ("cmd_vel", 10.0),
+        ("dvl", 6.67),
+        ("dvl_sonar0", 6.67),
+        ("imu", 50.0),
+        ("pose_gt", 20.0),
+        ("thrusters/0/input", 20.0),
+    ] {
         let r = rate(topic);
         assert!((r - want).abs() / want < 0.01, "{topic}: {r} Hz, README says {want}");
     }
@@ -796,7 +1095,12 @@ fn thesis_bag_imports_with_the_readme_rates_and_frames() {
     // Ranges finite and positive (dvl_sonar0 is the thesis' depth measurement).
     let ranges = stream(&run.ranges, "ranges");
     assert!(ranges.values.iter().all(|r| r[0].is_some_and(|x| x > 0.0)));
-    assert!(ranges.values.iter().flatten().flatten().all(|&x| x.is_finite() && x > 0.0));
+    assert!(ranges
+        .values
+        .iter()
+        .flatten()
+        .flatten()
+        .all(|&x| x.is_finite() && x > 0.0));
     assert!(gt.current.is_some() && gt.attitude.is_some());
     // The DVL rotation against ground truth: pose_gt velocity (differentiated, NED), rotated into
     // the FRD body with the ground-truth attitude, vs the converted DVL velocity.
@@ -813,7 +1117,11 @@ fn thesis_bag_imports_with_the_readme_rates_and_frames() {
             (interp(&pos.t, &py, t + h) - interp(&pos.t, &py, t - h)) / (2.0 * h),
             (interp(&pos.t, &pz, t + h) - interp(&pos.t, &pz, t - h)) / (2.0 * h),
         ];
-        let r = import::frames::matrix_zyx([interp(&gatt.t, &gr, t), interp(&gatt.t, &gp, t), interp(&gatt.t, &gy, t)]);
+        let r = import::frames::matrix_zyx([
+            interp(&gatt.t, &gr, t),
+            interp(&gatt.t, &gp, t),
+            interp(&gatt.t, &gy, t),
+        ]);
         // body = Rᵀ world
         let vb: Vec<f64> = (0..3).map(|i| (0..3).map(|j| r[j][i] * vw[j]).sum()).collect();
         if vb.iter().any(|x| !x.is_finite()) || dvl.values[k][0].is_none() {
@@ -841,7 +1149,10 @@ fn thesis_bag_imports_with_the_readme_rates_and_frames() {
         }
     }
     assert!(worst < 0.01, "imu yaw vs pose_gt yaw: {worst}");
-    assert!((mean_finite(&yaw) - std::f64::consts::FRAC_PI_2).abs() < 0.05, "heading east");
+    assert!(
+        (mean_finite(&yaw) - std::f64::consts::FRAC_PI_2).abs() < 0.05,
+        "heading east"
+    );
 }
 
 #[test]
@@ -850,14 +1161,24 @@ fn every_thesis_bag_imports() {
         eprintln!("SKIPPED every_thesis_bag_imports: no thesis runs at ../../shared/data/thesis-runs or /work/shared/data/thesis-runs");
         return;
     };
-    let mut names: Vec<PathBuf> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).filter(|p| p.extension().is_some_and(|e| e == "bag")).collect();
+    let mut names: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|e| e == "bag"))
+        .collect();
     names.sort();
     assert_eq!(names.len(), 14);
     for p in names {
         let bytes = std::fs::read(&p).unwrap();
         let t0 = std::time::Instant::now();
         let out = import::import(&bytes, &ImportOptions::default()).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
-        let flagged: usize = out.report.streams.iter().flat_map(|s| &s.flagged).map(|f| f.non_finite + f.out_of_range + f.invalid + f.unmatched).sum();
+        let flagged: usize = out
+            .report
+            .streams
+            .iter()
+            .flat_map(|s| &s.flagged)
+            .map(|f| f.non_finite + f.out_of_range + f.invalid + f.unmatched)
+            .sum();
         let dropped: usize = out.report.streams.iter().map(|s| s.dropped_duplicate_times).sum();
         eprintln!(
             "{}: {} messages, {:.1} s, {} flagged, {} duplicate times dropped, imported in {:.2} s",
@@ -869,7 +1190,12 @@ fn every_thesis_bag_imports() {
             t0.elapsed().as_secs_f64()
         );
         assert!(out.report.topics.iter().all(|t| t.md5 == Md5Check::Ok));
-        assert!(out.run.ground_truth.as_ref().and_then(|g| g.position.as_ref()).is_some_and(|p| p.len() > 900));
+        assert!(out
+            .run
+            .ground_truth
+            .as_ref()
+            .and_then(|g| g.position.as_ref())
+            .is_some_and(|p| p.len() > 900));
     }
 }
 
@@ -927,7 +1253,9 @@ impl CdrEnc {
     }
     fn header(self, stamp: f64, frame: &str) -> Self {
         let ns = (stamp * 1e9).round() as i64;
-        self.i32((ns / 1_000_000_000) as i32).u32((ns % 1_000_000_000) as u32).str(frame)
+        self.i32((ns / 1_000_000_000) as i32)
+            .u32((ns % 1_000_000_000) as u32)
+            .str(frame)
     }
 }
 
@@ -960,9 +1288,22 @@ impl McapWriter {
     fn channel(&mut self, topic: &str, ty: &str, def: String) -> u16 {
         self.ids += 1;
         let id = self.ids;
-        let schema = [id.to_le_bytes().to_vec(), mcap_str(ty), mcap_str("ros2msg"), mcap_str(&def)].concat();
+        let schema = [
+            id.to_le_bytes().to_vec(),
+            mcap_str(ty),
+            mcap_str("ros2msg"),
+            mcap_str(&def),
+        ]
+        .concat();
         self.head.extend(mcap_record(0x03, &schema));
-        let channel = [id.to_le_bytes().to_vec(), id.to_le_bytes().to_vec(), mcap_str(topic), mcap_str("cdr"), 0u32.to_le_bytes().to_vec()].concat();
+        let channel = [
+            id.to_le_bytes().to_vec(),
+            id.to_le_bytes().to_vec(),
+            mcap_str(topic),
+            mcap_str("cdr"),
+            0u32.to_le_bytes().to_vec(),
+        ]
+        .concat();
         self.head.extend(mcap_record(0x04, &channel));
         id
     }
@@ -972,7 +1313,14 @@ impl McapWriter {
             let mut recs = Vec::new();
             for (k, (c, t, data)) in group.iter().enumerate() {
                 let ns = (t * 1e9).round() as u64;
-                let m = [c.to_le_bytes().to_vec(), ((ci * per_chunk + k) as u32).to_le_bytes().to_vec(), ns.to_le_bytes().to_vec(), ns.to_le_bytes().to_vec(), data.clone()].concat();
+                let m = [
+                    c.to_le_bytes().to_vec(),
+                    ((ci * per_chunk + k) as u32).to_le_bytes().to_vec(),
+                    ns.to_le_bytes().to_vec(),
+                    ns.to_le_bytes().to_vec(),
+                    data.clone(),
+                ]
+                .concat();
                 recs.extend(mcap_record(0x05, &m));
             }
             let stored = match compression {
@@ -1003,7 +1351,15 @@ impl McapWriter {
             out.extend(mcap_record(0x06, &chunk));
         }
         out.extend(mcap_record(0x0F, &0u32.to_le_bytes()));
-        out.extend(mcap_record(0x02, &[0u64.to_le_bytes().to_vec(), 0u64.to_le_bytes().to_vec(), 0u32.to_le_bytes().to_vec()].concat()));
+        out.extend(mcap_record(
+            0x02,
+            &[
+                0u64.to_le_bytes().to_vec(),
+                0u64.to_le_bytes().to_vec(),
+                0u32.to_le_bytes().to_vec(),
+            ]
+            .concat(),
+        ));
         out.extend_from_slice(b"\x89MCAP0\r\n");
         out
     }
@@ -1024,7 +1380,16 @@ fn synthetic_mcap_with(corrupt_dvl: bool, compression: &str) -> Vec<u8> {
         format!("std_msgs/Header header\ngeometry_msgs/Vector3 velocity\nfloat64[9] velocity_covariance\nfloat64 altitude\n{}{}", ros2_header_defs(), vector3_def()),
     );
     let range_def2 = format!("std_msgs/Header header\nuint8 ULTRASOUND=0\nuint8 radiation_type\nfloat32 field_of_view\nfloat32 min_range\nfloat32 max_range\nfloat32 range\n{}", ros2_header_defs());
-    let sonar: Vec<u16> = (0..2).map(|i| chan(&mut w, &format!("/desistek_saga/dvl_sonar{i}"), "sensor_msgs/msg/Range", range_def2.clone())).collect();
+    let sonar: Vec<u16> = (0..2)
+        .map(|i| {
+            chan(
+                &mut w,
+                &format!("/desistek_saga/dvl_sonar{i}"),
+                "sensor_msgs/msg/Range",
+                range_def2.clone(),
+            )
+        })
+        .collect();
     let imu = chan(
         &mut w,
         "/desistek_saga/imu",
@@ -1051,7 +1416,11 @@ fn synthetic_mcap_with(corrupt_dvl: bool, compression: &str) -> Vec<u8> {
         msgs.push((cmd, t, CdrEnc::new().f64s(&[U, 0.0, 0.0, 0.0, 0.0, 0.0]).0));
     }
     for (k, t) in steps(1.0 / SONAR_PERIOD, 0.42).into_iter().enumerate() {
-        let mut e = CdrEnc::new().header(t, "dvl_link").f64s(&[-W_UP, V_LEFT, U]).f64s(&[0.0; 9]).f64s(&[DEPTH0]);
+        let mut e = CdrEnc::new()
+            .header(t, "dvl_link")
+            .f64s(&[-W_UP, V_LEFT, U])
+            .f64s(&[0.0; 9])
+            .f64s(&[DEPTH0]);
         if corrupt_dvl && k == 2 {
             e.0.truncate(e.0.len() - 3);
         }
@@ -1060,11 +1429,29 @@ fn synthetic_mcap_with(corrupt_dvl: bool, compression: &str) -> Vec<u8> {
     for t in steps(1.0 / SONAR_PERIOD, 0.16) {
         for (i, &c) in sonar.iter().enumerate() {
             let r = (DEPTH0 + 0.1 * i as f64 - 0.05 * t) as f32;
-            msgs.push((c, t, CdrEnc::new().header(t - SONAR_PERIOD, "sonar").u8(0).f32(0.06).f32(0.55).f32(81.0).f32(r).0));
+            msgs.push((
+                c,
+                t,
+                CdrEnc::new()
+                    .header(t - SONAR_PERIOD, "sonar")
+                    .u8(0)
+                    .f32(0.06)
+                    .f32(0.55)
+                    .f32(81.0)
+                    .f32(r)
+                    .0,
+            ));
         }
     }
     for t in steps(50.0, 0.25) {
-        let e = CdrEnc::new().header(t, "imu_link").f64s(&[0.0, 0.0, 0.0, 1.0]).f64s(&[0.0; 9]).f64s(&[0.0; 3]).f64s(&[0.0; 9]).f64s(&[0.0, 0.0, 9.8]).f64s(&[0.0; 9]);
+        let e = CdrEnc::new()
+            .header(t, "imu_link")
+            .f64s(&[0.0, 0.0, 0.0, 1.0])
+            .f64s(&[0.0; 9])
+            .f64s(&[0.0; 3])
+            .f64s(&[0.0; 9])
+            .f64s(&[0.0, 0.0, 9.8])
+            .f64s(&[0.0; 9]);
         msgs.push((imu, t, e.0));
     }
     for t in steps(20.0, 0.26) {
@@ -1095,21 +1482,41 @@ fn mcap_ros2_imports_like_the_bag() {
         assert_eq!(other.run, out.run, "compression `{c}`");
     }
     assert_eq!(rep.source_frame, Frame::Enu);
-    assert!(rep.topics.iter().all(|t| t.md5 == Md5Check::NotApplicable), "{:?}", rep.topics);
+    assert!(
+        rep.topics.iter().all(|t| t.md5 == Md5Check::NotApplicable),
+        "{:?}",
+        rep.topics
+    );
     let dvl = stream(&run.dvl_velocity, "dvl");
     for r in &dvl.values {
-        assert!((r[0].unwrap() - U).abs() < 1e-12 && (r[1].unwrap() + V_LEFT).abs() < 1e-12 && (r[2].unwrap() + W_UP).abs() < 1e-12, "{r:?}");
+        assert!(
+            (r[0].unwrap() - U).abs() < 1e-12
+                && (r[1].unwrap() + V_LEFT).abs() < 1e-12
+                && (r[2].unwrap() + W_UP).abs() < 1e-12,
+            "{r:?}"
+        );
     }
     let ranges = stream(&run.ranges, "ranges");
     assert_eq!(ranges.columns, ["beam0", "beam1"]);
     for (k, &t) in ranges.t.iter().enumerate() {
-        assert!((ranges.values[k][0].unwrap() - (DEPTH0 - 0.05 * (t + 0.1))).abs() < 1e-5, "k={k}");
+        assert!(
+            (ranges.values[k][0].unwrap() - (DEPTH0 - 0.05 * (t + 0.1))).abs() < 1e-5,
+            "k={k}"
+        );
     }
     // builtin_interfaces/Time stamps are read: the sonar lag shows in the report.
-    let lag = rep.topics.iter().find(|t| t.topic == "/desistek_saga/dvl_sonar0").unwrap().header_lag_s.unwrap();
+    let lag = rep
+        .topics
+        .iter()
+        .find(|t| t.topic == "/desistek_saga/dvl_sonar0")
+        .unwrap()
+        .header_lag_s
+        .unwrap();
     assert!((lag - SONAR_PERIOD).abs() < 1e-6, "{lag}");
     let att = stream(&run.attitude, "att");
-    assert!(col(att, "yaw").iter().all(|y| (y - std::f64::consts::FRAC_PI_2).abs() < 1e-12));
+    assert!(col(att, "yaw")
+        .iter()
+        .all(|y| (y - std::f64::consts::FRAC_PI_2).abs() < 1e-12));
     let pos = stream(&run.ground_truth.as_ref().unwrap().position, "gt");
     let (y, z) = (col(pos, "y"), col(pos, "z"));
     let n = pos.len() - 1;
@@ -1119,7 +1526,12 @@ fn mcap_ros2_imports_like_the_bag() {
 
     // A truncated CDR message names the topic and message.
     match import::import(&synthetic_mcap(true), &o).unwrap_err() {
-        ImportError::Decode { topic, index, chunk_offset, .. } => {
+        ImportError::Decode {
+            topic,
+            index,
+            chunk_offset,
+            ..
+        } => {
             assert_eq!((topic.as_str(), index), ("/desistek_saga/dvl", 2));
             assert!(chunk_offset.is_some());
         }

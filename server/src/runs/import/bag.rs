@@ -93,7 +93,11 @@ fn u32_at(bytes: &[u8], pos: u64) -> Option<u32> {
 }
 
 fn corrupt(what: &str, offset: u64, detail: impl Into<String>) -> ImportError {
-    ImportError::Corrupt { what: what.to_string(), offset, detail: detail.into() }
+    ImportError::Corrupt {
+        what: what.to_string(),
+        offset,
+        detail: detail.into(),
+    }
 }
 
 /// Read one record (header + data) at `pos`, not past `end`. `section` names it in errors.
@@ -101,9 +105,21 @@ fn read_record(bytes: &[u8], pos: u64, end: u64, section: &str) -> Result<TopRec
     let len = bytes.len() as u64;
     let truncated = |what: &str, at: u64, needed: u64| {
         if at + needed > len {
-            ImportError::Truncated { what: format!("{section} {what}"), offset: at, needed, len }
+            ImportError::Truncated {
+                what: format!("{section} {what}"),
+                offset: at,
+                needed,
+                len,
+            }
         } else {
-            corrupt(&format!("{section} {what}"), at, format!("runs {} bytes past the end of its section at byte {end}", at + needed - end))
+            corrupt(
+                &format!("{section} {what}"),
+                at,
+                format!(
+                    "runs {} bytes past the end of its section at byte {end}",
+                    at + needed - end
+                ),
+            )
         }
     };
     if pos + 4 > end {
@@ -120,12 +136,20 @@ fn read_record(bytes: &[u8], pos: u64, end: u64, section: &str) -> Result<TopRec
     while p < header.len() {
         let at = hstart + p as u64;
         if p + 4 > header.len() {
-            return Err(corrupt(&format!("{section} record header"), at, "a field length runs past the header"));
+            return Err(corrupt(
+                &format!("{section} record header"),
+                at,
+                "a field length runs past the header",
+            ));
         }
         let n = u32::from_le_bytes([header[p], header[p + 1], header[p + 2], header[p + 3]]) as usize;
         p += 4;
         if n > header.len() - p {
-            return Err(corrupt(&format!("{section} record header"), at, format!("a field of {n} bytes runs past the header")));
+            return Err(corrupt(
+                &format!("{section} record header"),
+                at,
+                format!("a field of {n} bytes runs past the header"),
+            ));
         }
         let f = &header[p..p + n];
         p += n;
@@ -134,7 +158,11 @@ fn read_record(bytes: &[u8], pos: u64, end: u64, section: &str) -> Result<TopRec
         };
         let name = &f[..eq];
         if name.is_empty() || !name.iter().all(|b| (0x20..=0x7e).contains(b)) {
-            return Err(corrupt(&format!("{section} record header"), at, "a field name is empty or not printable ASCII"));
+            return Err(corrupt(
+                &format!("{section} record header"),
+                at,
+                "a field name is empty or not printable ASCII",
+            ));
         }
         fields.push((String::from_utf8_lossy(name).into_owned(), f[eq + 1..].to_vec()));
     }
@@ -148,10 +176,21 @@ fn read_record(bytes: &[u8], pos: u64, end: u64, section: &str) -> Result<TopRec
     }
     let op = match fields.iter().find(|(n, _)| n == "op") {
         Some((_, v)) if v.len() == 1 => v[0],
-        Some(_) => return Err(corrupt(&format!("{section} record header"), hstart, "the `op` field must be one byte")),
+        Some(_) => {
+            return Err(corrupt(
+                &format!("{section} record header"),
+                hstart,
+                "the `op` field must be one byte",
+            ))
+        }
         None => return Err(corrupt(&format!("{section} record header"), hstart, "no `op` field")),
     };
-    Ok(TopRecord { offset: pos, op, fields, data_len: dlen })
+    Ok(TopRecord {
+        offset: pos,
+        op,
+        fields,
+        data_len: dlen,
+    })
 }
 
 fn field_u32(r: &TopRecord, name: &str, what: &str) -> Result<u32, ImportError> {
@@ -174,12 +213,18 @@ fn field_u64(r: &TopRecord, name: &str, what: &str) -> Result<u64, ImportError> 
 fn check_structure(bytes: &[u8]) -> Result<Vec<u64>, ImportError> {
     let len = bytes.len() as u64;
     if !bytes.starts_with(ROSBAG_MAGIC) {
-        return Err(ImportError::UnknownFormat { detail: "the file does not start with `#ROSBAG V2.0`".into() });
+        return Err(ImportError::UnknownFormat {
+            detail: "the file does not start with `#ROSBAG V2.0`".into(),
+        });
     }
     let start = ROSBAG_MAGIC.len() as u64;
     let header = read_record(bytes, start, len, "bag header")?;
     if header.op != OP_BAG_HEADER {
-        return Err(corrupt("bag header", start, format!("op {:#04x}, expected the bag header record (0x03)", header.op)));
+        return Err(corrupt(
+            "bag header",
+            start,
+            format!("op {:#04x}, expected the bag header record (0x03)", header.op),
+        ));
     }
     let index_pos = field_u64(&header, "index_pos", "bag header")?;
     let conn_count = field_u32(&header, "conn_count", "bag header")?;
@@ -189,10 +234,19 @@ fn check_structure(bytes: &[u8]) -> Result<Vec<u64>, ImportError> {
         return Err(ImportError::Unindexed);
     }
     if index_pos > len {
-        return Err(ImportError::Truncated { what: "the index section announced by the bag header".into(), offset: index_pos, needed: 1, len });
+        return Err(ImportError::Truncated {
+            what: "the index section announced by the bag header".into(),
+            offset: index_pos,
+            needed: 1,
+            len,
+        });
     }
     if index_pos < chunks_start {
-        return Err(corrupt("bag header", start, format!("index_pos {index_pos} points before the first record at byte {chunks_start}")));
+        return Err(corrupt(
+            "bag header",
+            start,
+            format!("index_pos {index_pos} points before the first record at byte {chunks_start}"),
+        ));
     }
     // Chunk section: chunks and their index-data records.
     let mut chunks = Vec::new();
@@ -206,17 +260,29 @@ fn check_structure(bytes: &[u8]) -> Result<Vec<u64>, ImportError> {
                 match r.field("compression") {
                     Some(b"none") => {
                         if size != r.data_len {
-                            return Err(corrupt(what, r.offset, format!("uncompressed chunk announces {size} bytes but holds {}", r.data_len)));
+                            return Err(corrupt(
+                                what,
+                                r.offset,
+                                format!("uncompressed chunk announces {size} bytes but holds {}", r.data_len),
+                            ));
                         }
                     }
                     Some(b"bz2") | Some(b"lz4") => {}
                     Some(other) => {
-                        return Err(corrupt(what, r.offset, format!("unknown compression `{}`", String::from_utf8_lossy(other))))
+                        return Err(corrupt(
+                            what,
+                            r.offset,
+                            format!("unknown compression `{}`", String::from_utf8_lossy(other)),
+                        ))
                     }
                     None => return Err(corrupt(what, r.offset, "no `compression` field")),
                 }
                 if size > MAX_CHUNK_BYTES {
-                    return Err(corrupt(what, r.offset, format!("announces {size} uncompressed bytes (limit {MAX_CHUNK_BYTES})")));
+                    return Err(corrupt(
+                        what,
+                        r.offset,
+                        format!("announces {size} uncompressed bytes (limit {MAX_CHUNK_BYTES})"),
+                    ));
                 }
                 chunks.push(r.offset);
             }
@@ -225,15 +291,32 @@ fn check_structure(bytes: &[u8]) -> Result<Vec<u64>, ImportError> {
                 let count = field_u32(&r, "count", "index data record")? as u64;
                 field_u32(&r, "conn", "index data record")?;
                 if ver != 1 || r.data_len != count * 12 {
-                    return Err(corrupt("index data record", r.offset, format!("version {ver} with {count} entries in {} bytes", r.data_len)));
+                    return Err(corrupt(
+                        "index data record",
+                        r.offset,
+                        format!("version {ver} with {count} entries in {} bytes", r.data_len),
+                    ));
                 }
             }
-            op => return Err(corrupt("chunk section", r.offset, format!("unexpected record op {op:#04x}"))),
+            op => {
+                return Err(corrupt(
+                    "chunk section",
+                    r.offset,
+                    format!("unexpected record op {op:#04x}"),
+                ))
+            }
         }
         pos = record_end(bytes, &r);
     }
     if chunks.len() as u64 != chunk_count as u64 {
-        return Err(corrupt("bag header", start, format!("announces {chunk_count} chunks, the chunk section holds {}", chunks.len())));
+        return Err(corrupt(
+            "bag header",
+            start,
+            format!(
+                "announces {chunk_count} chunks, the chunk section holds {}",
+                chunks.len()
+            ),
+        ));
     }
     // Index section: connection and chunk-info records.
     let mut pos = index_pos;
@@ -248,26 +331,47 @@ fn check_structure(bytes: &[u8]) -> Result<Vec<u64>, ImportError> {
                 let count = field_u32(&r, "count", "chunk info record")? as u64;
                 let chunk_pos = field_u64(&r, "chunk_pos", "chunk info record")?;
                 if r.data_len != count * 8 {
-                    return Err(corrupt("chunk info record", r.offset, format!("{count} entries in {} bytes", r.data_len)));
+                    return Err(corrupt(
+                        "chunk info record",
+                        r.offset,
+                        format!("{count} entries in {} bytes", r.data_len),
+                    ));
                 }
                 if !chunks.contains(&chunk_pos) {
-                    return Err(corrupt("chunk info record", r.offset, format!("chunk_pos {chunk_pos} is not the offset of a chunk")));
+                    return Err(corrupt(
+                        "chunk info record",
+                        r.offset,
+                        format!("chunk_pos {chunk_pos} is not the offset of a chunk"),
+                    ));
                 }
             }
-            op => return Err(corrupt("index section", r.offset, format!("unexpected record op {op:#04x}"))),
+            op => {
+                return Err(corrupt(
+                    "index section",
+                    r.offset,
+                    format!("unexpected record op {op:#04x}"),
+                ))
+            }
         }
         pos = record_end(bytes, &r);
     }
     if chunk_infos != chunks.len() as u64 {
         return Err(ImportError::Truncated {
-            what: format!("the index section (has {chunk_infos} of {} chunk info records)", chunks.len()),
+            what: format!(
+                "the index section (has {chunk_infos} of {} chunk info records)",
+                chunks.len()
+            ),
             offset: len,
             needed: 1,
             len,
         });
     }
     if conns != conn_count as u64 {
-        return Err(corrupt("bag header", start, format!("announces {conn_count} connections, the index section holds {conns}")));
+        return Err(corrupt(
+            "bag header",
+            start,
+            format!("announces {conn_count} connections, the index section holds {conns}"),
+        ));
     }
     Ok(chunks)
 }
@@ -284,8 +388,11 @@ fn hex(b: &[u8]) -> String {
 /// Read a ROS1 bag's connections and messages.
 pub fn read_ros1(bytes: &[u8]) -> Result<RawBag, ImportError> {
     let chunk_offsets = check_structure(bytes)?;
-    let mut file = tempfile::NamedTempFile::new().map_err(|e| ImportError::Io(format!("creating a temporary file: {e}")))?;
-    file.write_all(bytes).and_then(|_| file.flush()).map_err(|e| ImportError::Io(format!("writing a temporary file: {e}")))?;
+    let mut file =
+        tempfile::NamedTempFile::new().map_err(|e| ImportError::Io(format!("creating a temporary file: {e}")))?;
+    file.write_all(bytes)
+        .and_then(|_| file.flush())
+        .map_err(|e| ImportError::Io(format!("writing a temporary file: {e}")))?;
     let bag = RosBag::new(file.path()).map_err(|e| corrupt("bag header", 0, e.to_string()))?;
 
     let mut out = RawBag::default();
@@ -321,7 +428,10 @@ pub fn read_ros1(bytes: &[u8]) -> Result<RawBag, ImportError> {
                             return Err(corrupt(
                                 "connection record",
                                 offset,
-                                format!("connection {} is declared twice, for `{}` and `{}`", conn.id, k.topic, conn.topic),
+                                format!(
+                                    "connection {} is declared twice, for `{}` and `{}`",
+                                    conn.id, k.topic, conn.topic
+                                ),
                             ))
                         }
                         Some(_) => {}
@@ -329,16 +439,33 @@ pub fn read_ros1(bytes: &[u8]) -> Result<RawBag, ImportError> {
                     }
                 }
                 MessageRecord::MessageData(m) => {
-                    out.messages.push(BagMessage { conn: m.conn_id, time_ns: m.time, chunk_offset: Some(offset), data: m.data.to_vec() });
+                    out.messages.push(BagMessage {
+                        conn: m.conn_id,
+                        time_ns: m.time,
+                        chunk_offset: Some(offset),
+                        data: m.data.to_vec(),
+                    });
                 }
             }
         }
     }
     if chunk_index != chunk_offsets.len() {
-        return Err(corrupt("chunk section", chunk_offsets.get(chunk_index).copied().unwrap_or(0), "the bag reader found fewer chunks than the structure check"));
+        return Err(corrupt(
+            "chunk section",
+            chunk_offsets.get(chunk_index).copied().unwrap_or(0),
+            "the bag reader found fewer chunks than the structure check",
+        ));
     }
-    if let Some(m) = out.messages.iter().find(|m| !out.connections.iter().any(|c| c.id == m.conn)) {
-        return Err(corrupt("message data record", m.chunk_offset.unwrap_or(0), format!("refers to connection {}, which has no connection record", m.conn)));
+    if let Some(m) = out
+        .messages
+        .iter()
+        .find(|m| !out.connections.iter().any(|c| c.id == m.conn))
+    {
+        return Err(corrupt(
+            "message data record",
+            m.chunk_offset.unwrap_or(0),
+            format!("refers to connection {}, which has no connection record", m.conn),
+        ));
     }
     Ok(out)
 }

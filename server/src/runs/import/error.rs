@@ -14,8 +14,15 @@ pub enum ImportError {
     #[error("{format} files are not supported: {detail}")]
     UnsupportedFormat { format: String, detail: String },
     /// The file ends before the structure it announces.
-    #[error("the file is truncated: {what} at byte offset {offset} needs {needed} bytes, but the file has {len} bytes")]
-    Truncated { what: String, offset: u64, needed: u64, len: u64 },
+    #[error(
+        "the file is truncated: {what} at byte offset {offset} needs {needed} bytes, but the file has {len} bytes"
+    )]
+    Truncated {
+        what: String,
+        offset: u64,
+        needed: u64,
+        len: u64,
+    },
     /// The bag has no index (the recorder did not close it): `rosbag reindex` repairs it.
     #[error("the bag is not indexed (index_pos = 0 in the bag header): the recording was not closed cleanly; run `rosbag reindex` on it first")]
     Unindexed,
@@ -24,19 +31,42 @@ pub enum ImportError {
     Corrupt { what: String, offset: u64, detail: String },
     /// A topic's type has no usable definition in the file.
     #[error("topic `{topic}` (type `{type_name}`): {detail}")]
-    UnknownType { topic: String, type_name: String, detail: String },
+    UnknownType {
+        topic: String,
+        type_name: String,
+        detail: String,
+    },
     /// A topic's stored definition cannot be parsed.
     #[error("topic `{topic}` (type `{type_name}`): bad message definition: {detail}")]
-    Definition { topic: String, type_name: String, detail: String },
+    Definition {
+        topic: String,
+        type_name: String,
+        detail: String,
+    },
     /// A message does not decode with its definition.
     #[error("topic `{topic}`, message {index}{}: {detail}", .chunk_offset.map(|o| format!(" (chunk at byte offset {o})")).unwrap_or_default())]
-    Decode { topic: String, index: usize, chunk_offset: Option<u64>, detail: String },
+    Decode {
+        topic: String,
+        index: usize,
+        chunk_offset: Option<u64>,
+        detail: String,
+    },
     /// A topic the mapping requires is not in the recording.
     #[error("topic `{topic}` for {role} is not in the recording (topics present: {available})")]
-    MissingTopic { role: String, topic: String, available: String },
+    MissingTopic {
+        role: String,
+        topic: String,
+        available: String,
+    },
     /// A topic is present but its messages lack a field the role needs.
     #[error("topic `{topic}` (type `{type_name}`) for {role}: field `{field}` {detail}")]
-    MissingField { role: String, topic: String, type_name: String, field: String, detail: String },
+    MissingField {
+        role: String,
+        topic: String,
+        type_name: String,
+        field: String,
+        detail: String,
+    },
     /// An import option is invalid.
     #[error("option `{field}`: {reason}")]
     InvalidOption { field: String, reason: String },

@@ -51,7 +51,11 @@ pub fn is_rotation(a: &Mat3, tol: f64) -> bool {
     if a.iter().flatten().any(|x| !x.is_finite()) {
         return false;
     }
-    let at = [[a[0][0], a[1][0], a[2][0]], [a[0][1], a[1][1], a[2][1]], [a[0][2], a[1][2], a[2][2]]];
+    let at = [
+        [a[0][0], a[1][0], a[2][0]],
+        [a[0][1], a[1][1], a[2][1]],
+        [a[0][2], a[1][2], a[2][2]],
+    ];
     let p = mul(a, &at);
     let ortho = (0..3).all(|i| (0..3).all(|j| (p[i][j] - if i == j { 1.0 } else { 0.0 }).abs() <= tol));
     let det = a[0][0] * (a[1][1] * a[2][2] - a[1][2] * a[2][1]) - a[0][1] * (a[1][0] * a[2][2] - a[1][2] * a[2][0])
@@ -64,9 +68,21 @@ pub fn quat_to_matrix(q: [f64; 4]) -> Mat3 {
     let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]).sqrt();
     let (x, y, z, w) = (q[0] / n, q[1] / n, q[2] / n, q[3] / n);
     [
-        [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - z * w), 2.0 * (x * z + y * w)],
-        [2.0 * (x * y + z * w), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - x * w)],
-        [2.0 * (x * z - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (x * x + y * y)],
+        [
+            1.0 - 2.0 * (y * y + z * z),
+            2.0 * (x * y - z * w),
+            2.0 * (x * z + y * w),
+        ],
+        [
+            2.0 * (x * y + z * w),
+            1.0 - 2.0 * (x * x + z * z),
+            2.0 * (y * z - x * w),
+        ],
+        [
+            2.0 * (x * z - y * w),
+            2.0 * (y * z + x * w),
+            1.0 - 2.0 * (x * x + y * y),
+        ],
     ]
 }
 
@@ -139,6 +155,9 @@ mod tests {
         assert!(is_rotation(&SAGA_DVL_TO_FRD, 1e-12));
         assert!(is_rotation(&FLU_FRD, 1e-12));
         assert_eq!(apply(&SAGA_DVL_TO_FRD, [0.0, 0.0, 1.0]), [1.0, 0.0, 0.0]);
-        assert!(!is_rotation(&[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]], 1e-9), "a reflection is rejected");
+        assert!(
+            !is_rotation(&[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]], 1e-9),
+            "a reflection is rejected"
+        );
     }
 }

@@ -24,7 +24,11 @@ const OP_MESSAGE: u8 = 0x05;
 const OP_CHUNK: u8 = 0x06;
 
 fn corrupt(what: &str, offset: u64, detail: impl Into<String>) -> ImportError {
-    ImportError::Corrupt { what: what.into(), offset, detail: detail.into() }
+    ImportError::Corrupt {
+        what: what.into(),
+        offset,
+        detail: detail.into(),
+    }
 }
 
 /// A bounds-checked little-endian reader over one record's content; `base` is its file offset.
@@ -38,7 +42,11 @@ struct Fields<'a> {
 impl<'a> Fields<'a> {
     fn take(&mut self, n: usize) -> Result<&'a [u8], ImportError> {
         if n > self.b.len() - self.pos {
-            return Err(corrupt(self.what, self.base + self.pos as u64, format!("a field of {n} bytes runs past the end of the record")));
+            return Err(corrupt(
+                self.what,
+                self.base + self.pos as u64,
+                format!("a field of {n} bytes runs past the end of the record"),
+            ));
         }
         let s = &self.b[self.pos..self.pos + n];
         self.pos += n;
@@ -94,7 +102,12 @@ fn walk(buf: &[u8], base: u64, in_chunk: bool, st: &mut State) -> Result<Option<
             return Err(if in_chunk {
                 corrupt("MCAP chunk", at, "a record header runs past the end of the chunk")
             } else {
-                ImportError::Truncated { what: "an MCAP record header".into(), offset: at, needed: 9, len: base + buf.len() as u64 }
+                ImportError::Truncated {
+                    what: "an MCAP record header".into(),
+                    offset: at,
+                    needed: 9,
+                    len: base + buf.len() as u64,
+                }
             });
         }
         let op = buf[pos];
@@ -102,9 +115,18 @@ fn walk(buf: &[u8], base: u64, in_chunk: bool, st: &mut State) -> Result<Option<
         let start = pos + 9;
         if rlen > (buf.len() - start) as u64 {
             return Err(if in_chunk {
-                corrupt("MCAP chunk", at, format!("record (opcode {op:#04x}) of {rlen} bytes runs past the end of the chunk"))
+                corrupt(
+                    "MCAP chunk",
+                    at,
+                    format!("record (opcode {op:#04x}) of {rlen} bytes runs past the end of the chunk"),
+                )
             } else {
-                ImportError::Truncated { what: format!("MCAP record (opcode {op:#04x})"), offset: start as u64 + base, needed: rlen, len: base + buf.len() as u64 }
+                ImportError::Truncated {
+                    what: format!("MCAP record (opcode {op:#04x})"),
+                    offset: start as u64 + base,
+                    needed: rlen,
+                    len: base + buf.len() as u64,
+                }
             });
         }
         let content = &buf[start..start + rlen as usize];
@@ -112,7 +134,12 @@ fn walk(buf: &[u8], base: u64, in_chunk: bool, st: &mut State) -> Result<Option<
         match op {
             OP_SCHEMA => {
                 let cbase = if in_chunk { base } else { cbase };
-                let mut f = Fields { b: content, pos: 0, base: cbase, what: "MCAP schema record" };
+                let mut f = Fields {
+                    b: content,
+                    pos: 0,
+                    base: cbase,
+                    what: "MCAP schema record",
+                };
                 let id = f.u16()?;
                 let name = f.string()?;
                 let encoding = f.string()?;
@@ -121,42 +148,87 @@ fn walk(buf: &[u8], base: u64, in_chunk: bool, st: &mut State) -> Result<Option<
             }
             OP_CHANNEL => {
                 let cbase = if in_chunk { base } else { cbase };
-                let mut f = Fields { b: content, pos: 0, base: cbase, what: "MCAP channel record" };
+                let mut f = Fields {
+                    b: content,
+                    pos: 0,
+                    base: cbase,
+                    what: "MCAP channel record",
+                };
                 let id = f.u16()? as u32;
                 let schema_id = f.u16()?;
                 let topic = f.string()?;
                 let message_encoding = f.string()?;
                 if !st.out.connections.iter().any(|c| c.id == id) {
                     let (type_name, definition, encoding) = match st.schemas.get(&schema_id) {
-                        None if schema_id == 0 => (String::new(), String::new(), MessageEncoding::Unsupported(format!("channel `{topic}` has no schema"))),
-                        None => return Err(corrupt("MCAP channel record", at, format!("channel `{topic}` refers to schema {schema_id}, which is not defined before it"))),
+                        None if schema_id == 0 => (
+                            String::new(),
+                            String::new(),
+                            MessageEncoding::Unsupported(format!("channel `{topic}` has no schema")),
+                        ),
+                        None => {
+                            return Err(corrupt(
+                                "MCAP channel record",
+                                at,
+                                format!(
+                                    "channel `{topic}` refers to schema {schema_id}, which is not defined before it"
+                                ),
+                            ))
+                        }
                         Some(s) => {
                             let enc = if message_encoding != "cdr" {
-                                MessageEncoding::Unsupported(format!("message encoding `{message_encoding}` (only `cdr` is decoded)"))
+                                MessageEncoding::Unsupported(format!(
+                                    "message encoding `{message_encoding}` (only `cdr` is decoded)"
+                                ))
                             } else if s.encoding != "ros2msg" {
-                                MessageEncoding::Unsupported(format!("schema encoding `{}` (only `ros2msg` is read)", s.encoding))
+                                MessageEncoding::Unsupported(format!(
+                                    "schema encoding `{}` (only `ros2msg` is read)",
+                                    s.encoding
+                                ))
                             } else {
                                 MessageEncoding::Cdr
                             };
                             (s.name.clone(), s.data.clone(), enc)
                         }
                     };
-                    st.out.connections.push(BagConnection { id, topic, type_name, md5sum: String::new(), definition, caller_id: String::new(), encoding });
+                    st.out.connections.push(BagConnection {
+                        id,
+                        topic,
+                        type_name,
+                        md5sum: String::new(),
+                        definition,
+                        caller_id: String::new(),
+                        encoding,
+                    });
                 }
             }
             OP_MESSAGE => {
                 let cbase = if in_chunk { base } else { cbase };
-                let mut f = Fields { b: content, pos: 0, base: cbase, what: "MCAP message record" };
+                let mut f = Fields {
+                    b: content,
+                    pos: 0,
+                    base: cbase,
+                    what: "MCAP message record",
+                };
                 let conn = f.u16()? as u32;
                 let _sequence = f.u32()?;
                 let log_time = f.u64()?;
                 let _publish_time = f.u64()?;
                 let data = f.rest().to_vec();
-                st.out.messages.push(BagMessage { conn, time_ns: log_time, chunk_offset: in_chunk.then_some(base), data });
+                st.out.messages.push(BagMessage {
+                    conn,
+                    time_ns: log_time,
+                    chunk_offset: in_chunk.then_some(base),
+                    data,
+                });
             }
             OP_CHUNK if in_chunk => return Err(corrupt("MCAP chunk", at, "a chunk inside a chunk")),
             OP_CHUNK => {
-                let mut f = Fields { b: content, pos: 0, base: cbase, what: "MCAP chunk record" };
+                let mut f = Fields {
+                    b: content,
+                    pos: 0,
+                    base: cbase,
+                    what: "MCAP chunk record",
+                };
                 let _start = f.u64()?;
                 let _end = f.u64()?;
                 let size = f.u64()?;
@@ -164,17 +236,33 @@ fn walk(buf: &[u8], base: u64, in_chunk: bool, st: &mut State) -> Result<Option<
                 let compression = f.string()?;
                 let n = f.u64()?;
                 if n > (content.len() - f.pos) as u64 {
-                    return Err(corrupt("MCAP chunk record", at, format!("its records ({n} bytes) run past the end of the record")));
+                    return Err(corrupt(
+                        "MCAP chunk record",
+                        at,
+                        format!("its records ({n} bytes) run past the end of the record"),
+                    ));
                 }
                 let stored = f.take(n as usize)?;
                 if size > MAX_CHUNK_BYTES {
-                    return Err(corrupt("MCAP chunk record", at, format!("announces {size} uncompressed bytes (limit {MAX_CHUNK_BYTES})")));
+                    return Err(corrupt(
+                        "MCAP chunk record",
+                        at,
+                        format!("announces {size} uncompressed bytes (limit {MAX_CHUNK_BYTES})"),
+                    ));
                 }
                 let data = decompress(&compression, stored, size, at)?;
                 if crc != 0 && crc32fast::hash(&data) != crc {
-                    return Err(corrupt("MCAP chunk record", at, "the uncompressed records do not match the chunk's CRC"));
+                    return Err(corrupt(
+                        "MCAP chunk record",
+                        at,
+                        "the uncompressed records do not match the chunk's CRC",
+                    ));
                 }
-                let kind = if compression.is_empty() { "none".to_string() } else { compression.clone() };
+                let kind = if compression.is_empty() {
+                    "none".to_string()
+                } else {
+                    compression.clone()
+                };
                 if !st.out.compression.contains(&kind) {
                     st.out.compression.push(kind);
                 }
@@ -197,12 +285,30 @@ fn decompress(compression: &str, stored: &[u8], size: u64, at: u64) -> Result<Ve
             Ok(())
         }
         "lz4" => lz4::Decoder::new(stored).and_then(|d| d.take(limit).read_to_end(&mut out).map(|_| ())),
-        "zstd" => zstd::stream::read::Decoder::new(stored).and_then(|d| d.take(limit).read_to_end(&mut out).map(|_| ())),
-        other => return Err(corrupt("MCAP chunk record", at, format!("unknown compression `{other}` (none, lz4 or zstd)"))),
+        "zstd" => {
+            zstd::stream::read::Decoder::new(stored).and_then(|d| d.take(limit).read_to_end(&mut out).map(|_| ()))
+        }
+        other => {
+            return Err(corrupt(
+                "MCAP chunk record",
+                at,
+                format!("unknown compression `{other}` (none, lz4 or zstd)"),
+            ))
+        }
     };
-    r.map_err(|e| corrupt("MCAP chunk record", at, format!("{compression} decompression failed: {e}")))?;
+    r.map_err(|e| {
+        corrupt(
+            "MCAP chunk record",
+            at,
+            format!("{compression} decompression failed: {e}"),
+        )
+    })?;
     if out.len() as u64 != size {
-        return Err(corrupt("MCAP chunk record", at, format!("decompresses to {} bytes, the chunk announces {size}", out.len())));
+        return Err(corrupt(
+            "MCAP chunk record",
+            at,
+            format!("decompresses to {} bytes, the chunk announces {size}", out.len()),
+        ));
     }
     Ok(out)
 }
@@ -211,19 +317,39 @@ fn decompress(compression: &str, stored: &[u8], size: u64, at: u64) -> Result<Ve
 pub fn read_mcap(bytes: &[u8]) -> Result<RawBag, ImportError> {
     let magic = super::MCAP_MAGIC;
     if !bytes.starts_with(magic) {
-        return Err(ImportError::UnknownFormat { detail: "the file does not start with the MCAP magic".into() });
+        return Err(ImportError::UnknownFormat {
+            detail: "the file does not start with the MCAP magic".into(),
+        });
     }
     let mut st = State::default();
     let body = &bytes[magic.len()..];
     let end = walk(body, magic.len() as u64, false, &mut st)?;
     let Some(end) = end else {
-        return Err(ImportError::Truncated { what: "the MCAP file (no footer record)".into(), offset: bytes.len() as u64, needed: 1, len: bytes.len() as u64 });
+        return Err(ImportError::Truncated {
+            what: "the MCAP file (no footer record)".into(),
+            offset: bytes.len() as u64,
+            needed: 1,
+            len: bytes.len() as u64,
+        });
     };
     if &body[end..] != magic {
-        return Err(corrupt("MCAP file", (magic.len() + end) as u64, "the footer record is not followed by exactly the closing magic bytes"));
+        return Err(corrupt(
+            "MCAP file",
+            (magic.len() + end) as u64,
+            "the footer record is not followed by exactly the closing magic bytes",
+        ));
     }
-    if let Some(m) = st.out.messages.iter().find(|m| !st.out.connections.iter().any(|c| c.id == m.conn)) {
-        return Err(corrupt("MCAP message record", 0, format!("refers to channel {}, which is not defined", m.conn)));
+    if let Some(m) = st
+        .out
+        .messages
+        .iter()
+        .find(|m| !st.out.connections.iter().any(|c| c.id == m.conn))
+    {
+        return Err(corrupt(
+            "MCAP message record",
+            0,
+            format!("refers to channel {}, which is not defined", m.conn),
+        ));
     }
     Ok(st.out)
 }

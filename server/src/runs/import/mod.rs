@@ -237,7 +237,10 @@ pub struct Limits {
 
 impl Default for Limits {
     fn default() -> Self {
-        Limits { max_speed: default_max_speed(), quaternion_norm_tolerance: default_quat_tol() }
+        Limits {
+            max_speed: default_max_speed(),
+            quaternion_norm_tolerance: default_quat_tol(),
+        }
     }
 }
 
@@ -277,7 +280,16 @@ impl ImportOptions {
         let v = value.trim();
         let off = v.is_empty() || v == "none" || v == "null";
         let topic = || if off { None } else { Some(v.to_string()) };
-        let list = || if off { Vec::new() } else { v.split(',').map(|s| s.trim().to_string()).filter(|s| !s.is_empty()).collect() };
+        let list = || {
+            if off {
+                Vec::new()
+            } else {
+                v.split(',')
+                    .map(|s| s.trim().to_string())
+                    .filter(|s| !s.is_empty())
+                    .collect()
+            }
+        };
         fn parse<T: serde::de::DeserializeOwned>(field: &str, v: &str) -> Result<T, ImportError> {
             serde_json::from_value(serde_json::Value::String(v.to_string())).map_err(|e| opt_err(field, e.to_string()))
         }
@@ -414,21 +426,34 @@ pub fn import(bytes: &[u8], options: &ImportOptions) -> Result<ImportedRun, Impo
         (Format::Mcap, Format::Mcap) | (Format::Auto, Format::Mcap) => (mcap::read_mcap(bytes)?, "mcap"),
         (Format::RosBag, Format::RosBag) | (Format::Auto, Format::RosBag) => (bag::read_ros1(bytes)?, "ros1"),
         (Format::Mcap, _) => {
-            return Err(ImportError::UnknownFormat { detail: "format `mcap` was requested but the file does not start with the MCAP magic".into() })
+            return Err(ImportError::UnknownFormat {
+                detail: "format `mcap` was requested but the file does not start with the MCAP magic".into(),
+            })
         }
         (Format::RosBag, _) => {
-            return Err(ImportError::UnknownFormat { detail: "format `rosbag` was requested but the file does not start with `#ROSBAG V2.0`".into() })
+            return Err(ImportError::UnknownFormat {
+                detail: "format `rosbag` was requested but the file does not start with `#ROSBAG V2.0`".into(),
+            })
         }
         _ => {
-            let head: String = bytes.iter().take(16).map(|b| if b.is_ascii_graphic() { *b as char } else { '.' }).collect();
-            return Err(ImportError::UnknownFormat { detail: format!("the file starts with `{head}`, neither `#ROSBAG V2.0` nor the MCAP magic") });
+            let head: String = bytes
+                .iter()
+                .take(16)
+                .map(|b| if b.is_ascii_graphic() { *b as char } else { '.' })
+                .collect();
+            return Err(ImportError::UnknownFormat {
+                detail: format!("the file starts with `{head}`, neither `#ROSBAG V2.0` nor the MCAP magic"),
+            });
         }
     };
     assemble(raw, format, options)
 }
 
 fn opt_err(field: &str, reason: impl Into<String>) -> ImportError {
-    ImportError::InvalidOption { field: field.to_string(), reason: reason.into() }
+    ImportError::InvalidOption {
+        field: field.to_string(),
+        reason: reason.into(),
+    }
 }
 
 fn validate_options(o: &ImportOptions) -> Result<(), ImportError> {
@@ -439,7 +464,10 @@ fn validate_options(o: &ImportOptions) -> Result<(), ImportError> {
     }
     let t = &o.topics;
     if !frames::is_rotation(&t.dvl_to_body, 1e-6) {
-        return Err(opt_err("topics.dvl_to_body", "must be a proper rotation matrix (orthonormal rows, determinant +1)"));
+        return Err(opt_err(
+            "topics.dvl_to_body",
+            "must be a proper rotation matrix (orthonormal rows, determinant +1)",
+        ));
     }
     let check_topic = |field: &str, s: &str| -> Result<(), ImportError> {
         if s.trim().is_empty() || s.chars().any(|c| c.is_whitespace()) {
@@ -467,10 +495,16 @@ fn validate_options(o: &ImportOptions) -> Result<(), ImportError> {
     }
     match t.input {
         InputKind::VelocityCommand if t.velocity_command.is_none() => {
-            return Err(opt_err("topics.velocity_command", "is required when `topics.input` is `velocity_command`"))
+            return Err(opt_err(
+                "topics.velocity_command",
+                "is required when `topics.input` is `velocity_command`",
+            ))
         }
         InputKind::ThrusterCommand if t.thruster_commands.is_empty() => {
-            return Err(opt_err("topics.thruster_commands", "is required when `topics.input` is `thruster_command`"))
+            return Err(opt_err(
+                "topics.thruster_commands",
+                "is required when `topics.input` is `thruster_command`",
+            ))
         }
         _ => {}
     }
@@ -480,7 +514,10 @@ fn validate_options(o: &ImportOptions) -> Result<(), ImportError> {
         }
         for (i, c) in cols.iter().enumerate() {
             if !VELOCITY_COMMAND_COLUMNS.contains(&c.as_str()) {
-                return Err(opt_err(&format!("topics.input_columns.named[{i}]"), format!("`{c}` is not one of {VELOCITY_COMMAND_COLUMNS:?}")));
+                return Err(opt_err(
+                    &format!("topics.input_columns.named[{i}]"),
+                    format!("`{c}` is not one of {VELOCITY_COMMAND_COLUMNS:?}"),
+                ));
             }
         }
     }
@@ -545,7 +582,11 @@ impl<'a> Ctx<'a> {
     }
 
     fn available(&self) -> String {
-        self.topics.values().map(|t| t.name.as_str()).collect::<Vec<_>>().join(", ")
+        self.topics
+            .values()
+            .map(|t| t.name.as_str())
+            .collect::<Vec<_>>()
+            .join(", ")
     }
 
     /// Decode every message of a topic for `role`; `Ok(None)` when optional and absent.
@@ -553,13 +594,20 @@ impl<'a> Ctx<'a> {
         let topic_name = resolve_topic(&self.options.topics.namespace, name);
         let Some(found) = self.find(&topic_name) else {
             if required {
-                return Err(ImportError::MissingTopic { role: role.into(), topic: topic_name, available: self.available() });
+                return Err(ImportError::MissingTopic {
+                    role: role.into(),
+                    topic: topic_name,
+                    available: self.available(),
+                });
             }
             return Ok(None);
         };
         let (tname, ttype, indices) = (found.name.clone(), found.type_name.clone(), found.messages.clone());
-        let conn_types: Vec<(u32, String, bool)> =
-            found.conns.iter().map(|c| (c.id, c.type_name.clone(), c.encoding == MessageEncoding::Cdr)).collect();
+        let conn_types: Vec<(u32, String, bool)> = found
+            .conns
+            .iter()
+            .map(|c| (c.id, c.type_name.clone(), c.encoding == MessageEncoding::Cdr))
+            .collect();
         let mut out = Vec::with_capacity(indices.len());
         let mut lag_sum = 0.0;
         let mut lag_n = 0usize;
@@ -568,17 +616,39 @@ impl<'a> Ctx<'a> {
             let schema = match self.schemas.get(&m.conn) {
                 Some(Ok(s)) => s,
                 Some(Err(e)) => {
-                    let conn = conn_types.iter().find(|c| c.0 == m.conn).map(|c| c.1.clone()).unwrap_or_default();
+                    let conn = conn_types
+                        .iter()
+                        .find(|c| c.0 == m.conn)
+                        .map(|c| c.1.clone())
+                        .unwrap_or_default();
                     return Err(if e.unknown_type {
-                        ImportError::UnknownType { topic: tname, type_name: conn, detail: e.to_string() }
+                        ImportError::UnknownType {
+                            topic: tname,
+                            type_name: conn,
+                            detail: e.to_string(),
+                        }
                     } else {
-                        ImportError::Definition { topic: tname, type_name: conn, detail: e.to_string() }
+                        ImportError::Definition {
+                            topic: tname,
+                            type_name: conn,
+                            detail: e.to_string(),
+                        }
                     });
                 }
-                None => return Err(ImportError::UnknownType { topic: tname, type_name: ttype, detail: "no connection record".into() }),
+                None => {
+                    return Err(ImportError::UnknownType {
+                        topic: tname,
+                        type_name: ttype,
+                        detail: "no connection record".into(),
+                    })
+                }
             };
             let cdr = conn_types.iter().any(|c| c.0 == m.conn && c.2);
-            let decoded = if cdr { wire::decode_cdr(schema, &m.data) } else { wire::decode(schema, &m.data) };
+            let decoded = if cdr {
+                wire::decode_cdr(schema, &m.data)
+            } else {
+                wire::decode(schema, &m.data)
+            };
             let value = decoded.map_err(|e| ImportError::Decode {
                 topic: tname.clone(),
                 index: k,
@@ -600,7 +670,11 @@ impl<'a> Ctx<'a> {
                 lag_sum += t_record - th;
                 lag_n += 1;
             }
-            out.push(Decoded { t_record, t_header, value });
+            out.push(Decoded {
+                t_record,
+                t_header,
+                value,
+            });
         }
         if lag_n > 0 {
             self.lags.insert(tname.clone(), lag_sum / lag_n as f64);
@@ -640,13 +714,22 @@ fn pick_vector(v: &Value, candidates: &[&str], quat: bool) -> Option<String> {
         .iter()
         .find(|p| {
             let keys: &[&str] = if quat { &["x", "y", "z", "w"] } else { &["x", "y", "z"] };
-            keys.iter().all(|k| v.f64_at(&if p.is_empty() { k.to_string() } else { format!("{p}.{k}") }).is_some())
+            keys.iter().all(|k| {
+                v.f64_at(&if p.is_empty() {
+                    k.to_string()
+                } else {
+                    format!("{p}.{k}")
+                })
+                .is_some()
+            })
         })
         .map(|s| s.to_string())
 }
 
 fn vec_at(v: &Value, path: &str, keys: &[&str]) -> Vec<f64> {
-    keys.iter().map(|k| v.f64_at(&format!("{path}.{k}")).unwrap_or(f64::NAN)).collect()
+    keys.iter()
+        .map(|k| v.f64_at(&format!("{path}.{k}")).unwrap_or(f64::NAN))
+        .collect()
 }
 
 /// A stream under construction with its flag counts.
@@ -668,7 +751,13 @@ impl Builder {
             columns: columns.iter().map(|c| c.to_string()).collect(),
             t: Vec::new(),
             rows: Vec::new(),
-            flags: columns.iter().map(|c| ColumnFlags { column: c.to_string(), ..Default::default() }).collect(),
+            flags: columns
+                .iter()
+                .map(|c| ColumnFlags {
+                    column: c.to_string(),
+                    ..Default::default()
+                })
+                .collect(),
             dropped: 0,
         }
     }
@@ -700,7 +789,14 @@ impl Builder {
             dropped_duplicate_times: self.dropped,
             flagged: self.flags,
         };
-        (Stream { columns: self.columns, t, values: rows }, report)
+        (
+            Stream {
+                columns: self.columns,
+                t,
+                values: rows,
+            },
+            report,
+        )
     }
 }
 
@@ -773,7 +869,10 @@ fn align(b: &mut Builder, series: Vec<Series>) {
             let i = t.partition_point(|&x| x < tb);
             let mut best: Option<usize> = None;
             for c in [i.wrapping_sub(1), i] {
-                if c < t.len() && (t[c] - tb).abs() <= *half + 1e-9 && best.is_none_or(|bi| (t[c] - tb).abs() < (t[bi] - tb).abs()) {
+                if c < t.len()
+                    && (t[c] - tb).abs() <= *half + 1e-9
+                    && best.is_none_or(|bi| (t[c] - tb).abs() < (t[bi] - tb).abs())
+                {
                     best = Some(c);
                 }
             }
@@ -795,7 +894,11 @@ fn align(b: &mut Builder, series: Vec<Series>) {
 
 fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<ImportedRun, ImportError> {
     if raw.messages.is_empty() {
-        return Err(ImportError::Corrupt { what: "bag".into(), offset: 0, detail: "the bag holds no messages".into() });
+        return Err(ImportError::Corrupt {
+            what: "bag".into(),
+            offset: 0,
+            detail: "the bag holds no messages".into(),
+        });
     }
     // Topics and schemas.
     let mut topics: BTreeMap<String, Topic<'_>> = BTreeMap::new();
@@ -822,12 +925,19 @@ fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<Import
             return Err(ImportError::Corrupt {
                 what: "connection records".into(),
                 offset: 0,
-                detail: format!("topic `{}` is recorded with two types, `{}` and `{}`", c.topic, e.type_name, c.type_name),
+                detail: format!(
+                    "topic `{}` is recorded with two types, `{}` and `{}`",
+                    c.topic, e.type_name, c.type_name
+                ),
             });
         }
         e.conns.push(c);
     }
-    let conn_topic: BTreeMap<u32, String> = raw.connections.iter().map(|c| (c.id, norm_topic(&c.topic).to_string())).collect();
+    let conn_topic: BTreeMap<u32, String> = raw
+        .connections
+        .iter()
+        .map(|c| (c.id, norm_topic(&c.topic).to_string()))
+        .collect();
     for (i, m) in raw.messages.iter().enumerate() {
         if let Some(t) = conn_topic.get(&m.conn).and_then(|k| topics.get_mut(k)) {
             t.messages.push(i);
@@ -835,7 +945,15 @@ fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<Import
     }
     let t0_ns = raw.messages.iter().map(|m| m.time_ns).min().unwrap_or(0);
     let t_end_ns = raw.messages.iter().map(|m| m.time_ns).max().unwrap_or(0);
-    let mut ctx = Ctx { raw: &raw, topics, schemas, t0_ns, options, roles: BTreeMap::new(), lags: BTreeMap::new() };
+    let mut ctx = Ctx {
+        raw: &raw,
+        topics,
+        schemas,
+        t0_ns,
+        options,
+        roles: BTreeMap::new(),
+        lags: BTreeMap::new(),
+    };
     let o = options;
     let tm = &o.topics;
     let mut notes = Vec::new();
@@ -851,30 +969,58 @@ fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<Import
         None => None,
     };
     let frame_of = |d: &Option<Vec<Decoded>>| -> Option<String> {
-        d.as_ref().and_then(|v| v.first()).and_then(|m| m.value.get("header.frame_id")).and_then(Value::as_str).map(str::to_string)
+        d.as_ref()
+            .and_then(|v| v.first())
+            .and_then(|m| m.value.get("header.frame_id"))
+            .and_then(Value::as_str)
+            .map(str::to_string)
     };
     let (source, evidence) = match o.source_frame {
         SourceFrame::Enu => (Frame::Enu, "set by the request (`source_frame: enu`)".to_string()),
         SourceFrame::Ned => (Frame::Ned, "set by the request (`source_frame: ned`)".to_string()),
         SourceFrame::Auto => {
-            let from = frame_of(&gt).map(|f| ("ground truth", f)).or_else(|| frame_of(&current).map(|f| ("current", f)));
+            let from = frame_of(&gt)
+                .map(|f| ("ground truth", f))
+                .or_else(|| frame_of(&current).map(|f| ("current", f)));
             match from {
                 Some((what, f)) => {
                     let ned = f.trim_start_matches('/').ends_with("ned");
                     (
                         if ned { Frame::Ned } else { Frame::Enu },
-                        format!("the {what}'s header.frame_id is `{f}`: {}", if ned { "NED (REP-105 `*_ned`)" } else { "ENU (REP-103, Gazebo world)" }),
+                        format!(
+                            "the {what}'s header.frame_id is `{f}`: {}",
+                            if ned {
+                                "NED (REP-105 `*_ned`)"
+                            } else {
+                                "ENU (REP-103, Gazebo world)"
+                            }
+                        ),
                     )
                 }
-                None => (Frame::Enu, "no ground truth or current with a frame_id: assumed ENU (REP-103 default)".to_string()),
+                None => (
+                    Frame::Enu,
+                    "no ground truth or current with a frame_id: assumed ENU (REP-103 default)".to_string(),
+                ),
             }
         }
     };
-    let world: Mat3 = if source == o.frame { frames::IDENTITY } else { frames::ENU_NED };
+    let world: Mat3 = if source == o.frame {
+        frames::IDENTITY
+    } else {
+        frames::ENU_NED
+    };
     // body_dst → body_src (and back: it is an involution).
-    let body: Mat3 = if source == o.frame { frames::IDENTITY } else { frames::FLU_FRD };
+    let body: Mat3 = if source == o.frame {
+        frames::IDENTITY
+    } else {
+        frames::FLU_FRD
+    };
     // DVL → run body: the option maps to FRD; an ENU run's body is FLU.
-    let dvl_to_run: Mat3 = if o.frame == Frame::Ned { tm.dvl_to_body } else { frames::mul(&frames::FLU_FRD, &tm.dvl_to_body) };
+    let dvl_to_run: Mat3 = if o.frame == Frame::Ned {
+        tm.dvl_to_body
+    } else {
+        frames::mul(&frames::FLU_FRD, &tm.dvl_to_body)
+    };
     let attitude_rpy = |q: [f64; 4]| -> [f64; 3] {
         let r = frames::quat_to_matrix(q);
         frames::euler_zyx(&frames::mul(&world, &frames::mul(&r, &body)))
@@ -908,7 +1054,8 @@ fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<Import
             let topic = ctx.topic_name(name);
             let mut b = Builder::new("inputs", vec![topic.clone()], &VELOCITY_COMMAND_COLUMNS);
             if let Some(first) = msgs.first() {
-                let lin = pick_vector(&first.value, &["linear", "twist.linear"], false).ok_or_else(|| missing_field("inputs (velocity command)", &topic, &first.value, "linear"))?;
+                let lin = pick_vector(&first.value, &["linear", "twist.linear"], false)
+                    .ok_or_else(|| missing_field("inputs (velocity command)", &topic, &first.value, "linear"))?;
                 let ang = lin.replace("linear", "angular");
                 for m in &msgs {
                     let l = vec_at(&m.value, &lin, &["x", "y", "z"]);
@@ -916,7 +1063,11 @@ fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<Import
                     let l = frames::apply(&body, [l[0], l[1], l[2]]);
                     let a = frames::apply(&body, [a[0], a[1], a[2]]);
                     let vals = [l[0], l[1], l[2], a[0], a[1], a[2]];
-                    let row = vals.iter().zip(b.flags.iter_mut()).map(|(&x, f)| finite(x, f)).collect();
+                    let row = vals
+                        .iter()
+                        .zip(b.flags.iter_mut())
+                        .map(|(&x, f)| finite(x, f))
+                        .collect();
                     b.t.push(ctx.time_of(m));
                     b.rows.push(row);
                 }
@@ -924,10 +1075,13 @@ fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<Import
             let (mut s, r) = b.finish();
             let keep: Vec<usize> = match &tm.input_columns {
                 InputColumns::All => (0..6).collect(),
-                InputColumns::Nonzero => {
-                    (0..6).filter(|&j| s.values.iter().any(|row| row[j].is_some_and(|x| x != 0.0))).collect()
-                }
-                InputColumns::Named(names) => names.iter().filter_map(|n| VELOCITY_COMMAND_COLUMNS.iter().position(|c| c == n)).collect(),
+                InputColumns::Nonzero => (0..6)
+                    .filter(|&j| s.values.iter().any(|row| row[j].is_some_and(|x| x != 0.0)))
+                    .collect(),
+                InputColumns::Named(names) => names
+                    .iter()
+                    .filter_map(|n| VELOCITY_COMMAND_COLUMNS.iter().position(|c| c == n))
+                    .collect(),
             };
             if keep.is_empty() {
                 return Err(ImportError::MissingField {
@@ -939,7 +1093,11 @@ fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<Import
                 });
             }
             s.columns = keep.iter().map(|&j| s.columns[j].clone()).collect();
-            s.values = s.values.into_iter().map(|row| keep.iter().map(|&j| row[j]).collect()).collect();
+            s.values = s
+                .values
+                .into_iter()
+                .map(|row| keep.iter().map(|&j| row[j]).collect())
+                .collect();
             let mut r = r;
             r.flagged = keep.iter().map(|&j| r.flagged[j].clone()).collect();
             run.inputs = Some(s);
@@ -960,7 +1118,11 @@ fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<Import
                     msgs.iter()
                         .map(|m| {
                             let x = m.value.f64_at("data").unwrap_or(f64::NAN);
-                            if x.is_finite() { (ctx.time_of(m), Some(x), Reason::Ok) } else { (ctx.time_of(m), None, Reason::NonFinite) }
+                            if x.is_finite() {
+                                (ctx.time_of(m), Some(x), Reason::Ok)
+                            } else {
+                                (ctx.time_of(m), None, Reason::NonFinite)
+                            }
                         })
                         .collect(),
                 );
@@ -1024,7 +1186,11 @@ fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<Import
                     .map(|m| {
                         let x = m.value.f64_at("range").unwrap_or(f64::NAN);
                         let lo = m.value.f64_at("min_range").filter(|v| v.is_finite()).unwrap_or(0.0);
-                        let hi = m.value.f64_at("max_range").filter(|v| v.is_finite() && *v > 0.0).unwrap_or(f64::INFINITY);
+                        let hi = m
+                            .value
+                            .f64_at("max_range")
+                            .filter(|v| v.is_finite() && *v > 0.0)
+                            .unwrap_or(f64::INFINITY);
                         let (v, why) = if !x.is_finite() {
                             (None, Reason::NonFinite)
                         } else if x <= 0.0 || x < lo || x > hi {
@@ -1053,8 +1219,12 @@ fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<Import
         let topic = ctx.topic_name(name);
         let mut b = Builder::new("attitude", vec![topic.clone()], &["roll", "pitch", "yaw"]);
         if let Some(first) = msgs.first() {
-            let qp = pick_vector(&first.value, &["orientation", "pose.pose.orientation", "pose.orientation"], true)
-                .ok_or_else(|| missing_field("attitude", &topic, &first.value, "orientation"))?;
+            let qp = pick_vector(
+                &first.value,
+                &["orientation", "pose.pose.orientation", "pose.orientation"],
+                true,
+            )
+            .ok_or_else(|| missing_field("attitude", &topic, &first.value, "orientation"))?;
             for m in &msgs {
                 let q = vec_at(&m.value, &qp, &["x", "y", "z", "w"]);
                 let row = match quat_flags(&q, &mut b.flags) {
@@ -1077,16 +1247,27 @@ fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<Import
         let mut bp = Builder::new("ground_truth.position", vec![topic.clone()], &["x", "y", "z"]);
         let mut ba = Builder::new("ground_truth.attitude", vec![topic.clone()], &["roll", "pitch", "yaw"]);
         if let Some(first) = msgs.first() {
-            let pp = pick_vector(&first.value, &["pose.pose.position", "pose.position", "position"], false)
-                .ok_or_else(|| missing_field("ground truth", &topic, &first.value, "pose.pose.position"))?;
-            let qp = pick_vector(&first.value, &["pose.pose.orientation", "pose.orientation", "orientation"], true);
+            let pp = pick_vector(
+                &first.value,
+                &["pose.pose.position", "pose.position", "position"],
+                false,
+            )
+            .ok_or_else(|| missing_field("ground truth", &topic, &first.value, "pose.pose.position"))?;
+            let qp = pick_vector(
+                &first.value,
+                &["pose.pose.orientation", "pose.orientation", "orientation"],
+                true,
+            );
             for m in msgs {
                 let p = vec_at(&m.value, &pp, &["x", "y", "z"]);
                 let row = if p.iter().any(|x| !x.is_finite()) {
                     bp.flags.iter_mut().for_each(|f| f.non_finite += 1);
                     vec![None; 3]
                 } else {
-                    frames::apply(&world, [p[0], p[1], p[2]]).iter().map(|&x| Some(x)).collect()
+                    frames::apply(&world, [p[0], p[1], p[2]])
+                        .iter()
+                        .map(|&x| Some(x))
+                        .collect()
                 };
                 bp.t.push(ctx.time_of(m));
                 bp.rows.push(row);
@@ -1110,7 +1291,10 @@ fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<Import
             }
         }
     } else if let Some(name) = &tm.ground_truth {
-        notes.push(format!("no ground truth: topic `{}` is not in the recording", resolve_topic(&tm.namespace, name)));
+        notes.push(format!(
+            "no ground truth: topic `{}` is not in the recording",
+            resolve_topic(&tm.namespace, name)
+        ));
     }
     if let (Some(name), Some(msgs)) = (&tm.current, &current) {
         let topic = ctx.topic_name(name);
@@ -1124,7 +1308,10 @@ fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<Import
                     b.flags.iter_mut().for_each(|f| f.non_finite += 1);
                     vec![None; 3]
                 } else {
-                    frames::apply(&world, [c[0], c[1], c[2]]).iter().map(|&x| Some(x)).collect()
+                    frames::apply(&world, [c[0], c[1], c[2]])
+                        .iter()
+                        .map(|&x| Some(x))
+                        .collect()
                 };
                 b.t.push(ctx.time_of(m));
                 b.rows.push(row);
@@ -1134,7 +1321,10 @@ fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<Import
             reports.push(r);
         }
     } else if let Some(name) = &tm.current {
-        notes.push(format!("no water current: topic `{}` is not in the recording", resolve_topic(&tm.namespace, name)));
+        notes.push(format!(
+            "no water current: topic `{}` is not in the recording",
+            resolve_topic(&tm.namespace, name)
+        ));
     }
     if truth != GroundTruth::default() {
         run.ground_truth = Some(truth);
@@ -1143,7 +1333,11 @@ fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<Import
     // Report on every topic.
     let mut topic_reports = Vec::new();
     for t in ctx.topics.values() {
-        let times: Vec<f64> = t.messages.iter().map(|&i| (raw.messages[i].time_ns - t0_ns) as f64 * 1e-9).collect();
+        let times: Vec<f64> = t
+            .messages
+            .iter()
+            .map(|&i| (raw.messages[i].time_ns - t0_ns) as f64 * 1e-9)
+            .collect();
         let mut md5 = Md5Check::Ok;
         for c in &t.conns {
             match ctx.schemas.get(&c.id) {
@@ -1206,7 +1400,10 @@ mod tests {
         let o: ImportOptions = serde_json::from_str("{}").unwrap();
         assert_eq!(o, ImportOptions::default());
         assert_eq!(o.topics.ranges.len(), 4);
-        let o: ImportOptions = serde_json::from_str(r#"{"topics": {"attitude": null, "input_columns": {"named": ["surge", "yaw_rate"]}}, "format": "rosbag"}"#).unwrap();
+        let o: ImportOptions = serde_json::from_str(
+            r#"{"topics": {"attitude": null, "input_columns": {"named": ["surge", "yaw_rate"]}}, "format": "rosbag"}"#,
+        )
+        .unwrap();
         assert_eq!(o.topics.attitude, None);
         assert_eq!(o.format, Format::RosBag);
         assert!(serde_json::from_str::<ImportOptions>(r#"{"topic": {}}"#).is_err());
@@ -1221,13 +1418,22 @@ mod tests {
         assert_eq!(e.field().as_deref(), Some("topics.dvl_to_body"));
         let mut o = ImportOptions::default();
         o.topics.input_columns = InputColumns::Named(vec!["surge".into(), "speed".into()]);
-        assert_eq!(validate_options(&o).unwrap_err().field().as_deref(), Some("topics.input_columns.named[1]"));
+        assert_eq!(
+            validate_options(&o).unwrap_err().field().as_deref(),
+            Some("topics.input_columns.named[1]")
+        );
         let mut o = ImportOptions::default();
         o.topics.velocity_command = None;
-        assert_eq!(validate_options(&o).unwrap_err().field().as_deref(), Some("topics.velocity_command"));
+        assert_eq!(
+            validate_options(&o).unwrap_err().field().as_deref(),
+            Some("topics.velocity_command")
+        );
         let mut o = ImportOptions::default();
         o.limits.max_speed = f64::NAN;
-        assert_eq!(validate_options(&o).unwrap_err().field().as_deref(), Some("limits.max_speed"));
+        assert_eq!(
+            validate_options(&o).unwrap_err().field().as_deref(),
+            Some("limits.max_speed")
+        );
     }
 
     #[test]
@@ -1245,17 +1451,36 @@ mod tests {
         assert_eq!(o.topics.attitude, None);
         assert_eq!(o.topics.input, InputKind::ThrusterCommand);
         assert_eq!(o.frame, Frame::Enu);
-        assert_eq!(o.topics.input_columns, InputColumns::Named(vec!["surge".into(), "yaw_rate".into()]));
-        assert_eq!(o.apply_override("frame", "up").unwrap_err().field().as_deref(), Some("frame"));
-        assert_eq!(o.apply_override("dvll", "x").unwrap_err().field().as_deref(), Some("dvll"));
-        assert_eq!(o.apply_override("input_columns", "surge,speed").unwrap_err().code(), "import.invalid_option");
-        assert_eq!(o.topics.input_columns, InputColumns::Named(vec!["surge".into(), "yaw_rate".into()]), "a rejected override changes nothing");
+        assert_eq!(
+            o.topics.input_columns,
+            InputColumns::Named(vec!["surge".into(), "yaw_rate".into()])
+        );
+        assert_eq!(
+            o.apply_override("frame", "up").unwrap_err().field().as_deref(),
+            Some("frame")
+        );
+        assert_eq!(
+            o.apply_override("dvll", "x").unwrap_err().field().as_deref(),
+            Some("dvll")
+        );
+        assert_eq!(
+            o.apply_override("input_columns", "surge,speed").unwrap_err().code(),
+            "import.invalid_option"
+        );
+        assert_eq!(
+            o.topics.input_columns,
+            InputColumns::Named(vec!["surge".into(), "yaw_rate".into()]),
+            "a rejected override changes nothing"
+        );
     }
 
     #[test]
     fn topic_names_resolve_under_the_namespace() {
         assert_eq!(resolve_topic("/desistek_saga", "dvl"), "/desistek_saga/dvl");
-        assert_eq!(resolve_topic("/desistek_saga/", "/hydrodynamics/current_velocity"), "/hydrodynamics/current_velocity");
+        assert_eq!(
+            resolve_topic("/desistek_saga/", "/hydrodynamics/current_velocity"),
+            "/hydrodynamics/current_velocity"
+        );
         assert_eq!(resolve_topic("", "imu"), "/imu");
         assert_eq!(resolve_topic("rov", "imu"), "/rov/imu");
     }
@@ -1267,8 +1492,14 @@ mod tests {
         let mut mcap = MCAP_MAGIC.to_vec();
         mcap.extend_from_slice(&[0; 32]);
         assert!(import(&mcap, &ImportOptions::default()).is_err());
-        let o = ImportOptions { format: Format::Mcap, ..Default::default() };
-        assert_eq!(import(b"#ROSBAG V2.0\n", &o).unwrap_err().code(), "import.unknown_format");
+        let o = ImportOptions {
+            format: Format::Mcap,
+            ..Default::default()
+        };
+        assert_eq!(
+            import(b"#ROSBAG V2.0\n", &o).unwrap_err().code(),
+            "import.unknown_format"
+        );
         let e = import(b"", &ImportOptions::default()).unwrap_err();
         assert_eq!(e.code(), "import.unknown_format");
     }

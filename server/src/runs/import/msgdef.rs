@@ -187,7 +187,12 @@ fn valid_type_name(name: &str) -> bool {
 
 /// Parse one type's body (lines `first_line..`), named `name`.
 fn parse_body(name: &str, lines: &[(usize, &str)], dialect: Dialect) -> Result<MsgDef, DefinitionError> {
-    let err = |line: usize, reason: String| DefinitionError { type_name: name.to_string(), line: Some(line), reason, unknown_type: false };
+    let err = |line: usize, reason: String| DefinitionError {
+        type_name: name.to_string(),
+        line: Some(line),
+        reason,
+        unknown_type: false,
+    };
     let mut fields = Vec::new();
     let mut constants = Vec::new();
     for &(lineno, raw) in lines {
@@ -217,14 +222,21 @@ fn parse_body(name: &str, lines: &[(usize, &str)], dialect: Dialect) -> Result<M
             };
             match Primitive::from_name(type_tok) {
                 Some(Primitive::Time | Primitive::Duration) | None => {
-                    return Err(err(lineno, format!("constant `{cname}` has type `{type_tok}`, which cannot be a constant")))
+                    return Err(err(
+                        lineno,
+                        format!("constant `{cname}` has type `{type_tok}`, which cannot be a constant"),
+                    ))
                 }
                 Some(_) => {}
             }
             if !valid_name(&cname) {
                 return Err(err(lineno, format!("invalid constant name `{cname}`")));
             }
-            constants.push(ConstantDef { type_text: type_tok.to_string(), name: cname, value_text: value });
+            constants.push(ConstantDef {
+                type_text: type_tok.to_string(),
+                name: cname,
+                value_text: value,
+            });
             continue;
         }
         // ROS2 allows a default value after the name (`int32 x 5`); it does not change the wire.
@@ -245,7 +257,10 @@ fn parse_body(name: &str, lines: &[(usize, &str)], dialect: Dialect) -> Result<M
                 _ => base,
             };
             if base == "wstring" {
-                return Err(err(lineno, format!("field `{fname}`: wstring (UTF-16) fields are not supported")));
+                return Err(err(
+                    lineno,
+                    format!("field `{fname}`: wstring (UTF-16) fields are not supported"),
+                ));
             }
             let arr = if arr.starts_with("[<=") { "[]" } else { arr };
             owned_tok = format!("{}{arr}", normalize_type_name(base));
@@ -269,7 +284,12 @@ fn parse_body(name: &str, lines: &[(usize, &str)], dialect: Dialect) -> Result<M
                 } else {
                     match inner.parse::<usize>() {
                         Ok(n) if n <= MAX_FIXED_ARRAY => ArrayKind::Fixed(n),
-                        Ok(n) => return Err(err(lineno, format!("fixed array length {n} is too large (limit {MAX_FIXED_ARRAY})"))),
+                        Ok(n) => {
+                            return Err(err(
+                                lineno,
+                                format!("fixed array length {n} is too large (limit {MAX_FIXED_ARRAY})"),
+                            ))
+                        }
                         Err(_) => return Err(err(lineno, format!("malformed array length in `{type_tok}`"))),
                     }
                 };
@@ -281,9 +301,19 @@ fn parse_body(name: &str, lines: &[(usize, &str)], dialect: Dialect) -> Result<M
             None if valid_type_name(base) => TypeRef::Named(base.to_string()),
             None => return Err(err(lineno, format!("invalid type name `{base}`"))),
         };
-        fields.push(FieldDef { name: fname.to_string(), type_text: base.to_string(), array_text: array_text.to_string(), ty, array });
+        fields.push(FieldDef {
+            name: fname.to_string(),
+            type_text: base.to_string(),
+            array_text: array_text.to_string(),
+            ty,
+            array,
+        });
     }
-    Ok(MsgDef { name: name.to_string(), fields, constants })
+    Ok(MsgDef {
+        name: name.to_string(),
+        fields,
+        constants,
+    })
 }
 
 /// Parse a connection's `message_definition` for the main type `main_type` (`pkg/Type`): the
@@ -294,7 +324,11 @@ pub fn parse_definition(main_type: &str, text: &str) -> Result<Vec<MsgDef>, Defi
 
 /// [`parse_definition`] for a given IDL dialect.
 pub fn parse_definition_in(main_type: &str, text: &str, dialect: Dialect) -> Result<Vec<MsgDef>, DefinitionError> {
-    let main_owned = if dialect == Dialect::Ros2 { normalize_type_name(main_type) } else { main_type.to_string() };
+    let main_owned = if dialect == Dialect::Ros2 {
+        normalize_type_name(main_type)
+    } else {
+        main_type.to_string()
+    };
     let main_type = main_owned.as_str();
     if !main_type.contains('/') || !valid_type_name(main_type) {
         return Err(DefinitionError {
@@ -325,7 +359,11 @@ pub fn parse_definition_in(main_type: &str, text: &str, dialect: Dialect) -> Res
                     unknown_type: false,
                 });
             };
-            let name_owned = if dialect == Dialect::Ros2 { normalize_type_name(name.trim()) } else { name.trim().to_string() };
+            let name_owned = if dialect == Dialect::Ros2 {
+                normalize_type_name(name.trim())
+            } else {
+                name.trim().to_string()
+            };
             let name = name_owned.as_str();
             if !name.contains('/') || !valid_type_name(name) {
                 return Err(DefinitionError {
@@ -406,7 +444,11 @@ impl Schema {
             index.entry(d.name.as_str()).or_insert(i);
         }
         let short_index = |short: &str| -> Vec<usize> {
-            defs.iter().enumerate().filter(|(_, d)| d.name.rsplit('/').next() == Some(short)).map(|(i, _)| i).collect()
+            defs.iter()
+                .enumerate()
+                .filter(|(_, d)| d.name.rsplit('/').next() == Some(short))
+                .map(|(i, _)| i)
+                .collect()
         };
         let mut types = Vec::with_capacity(defs.len());
         for d in &defs {
@@ -433,20 +475,36 @@ impl Schema {
                                     type_name: d.name.clone(),
                                     line: None,
                                     reason: format!(
-                                        "field `{}` has type `{n}`, which is not defined in the file (no `MSG: {}` block)",
-                                        f.name,
-                                        if n.contains('/') { n.clone() } else if n == "Header" { "std_msgs/Header".into() } else { format!("{}/{n}", d.package()) }
-                                    ),
+                                    "field `{}` has type `{n}`, which is not defined in the file (no `MSG: {}` block)",
+                                    f.name,
+                                    if n.contains('/') {
+                                        n.clone()
+                                    } else if n == "Header" {
+                                        "std_msgs/Header".into()
+                                    } else {
+                                        format!("{}/{n}", d.package())
+                                    }
+                                ),
                                     unknown_type: true,
                                 })
                             }
                         }
                     }
                 };
-                fields.push(ResolvedField { name: f.name.clone(), kind, array: f.array });
+                fields.push(ResolvedField {
+                    name: f.name.clone(),
+                    kind,
+                    array: f.array,
+                });
             }
-            let field_names: std::sync::Arc<[String]> = fields.iter().map(|f| f.name.clone()).collect::<Vec<_>>().into();
-            types.push(ResolvedType { name: d.name.clone(), fields, field_names, min_wire_size: 0 });
+            let field_names: std::sync::Arc<[String]> =
+                fields.iter().map(|f| f.name.clone()).collect::<Vec<_>>().into();
+            types.push(ResolvedType {
+                name: d.name.clone(),
+                fields,
+                field_names,
+                min_wire_size: 0,
+            });
         }
         // Recursion check (DFS with colours) and minimal sizes in post-order.
         let n = types.len();
@@ -564,7 +622,7 @@ mod tests {
         assert_eq!(s.md5sum(1), "2176decaecbce78abc3b96ef049fabed"); // std_msgs/Header
         assert_eq!(s.md5sum(2), "9f195f881246fdfa2798d1d3eebca84a"); // geometry_msgs/Twist
         assert_eq!(s.md5sum(0), "98d34b0043a2093cf9d9345ab6eef12e"); // geometry_msgs/TwistStamped
-        // Constants count; comments on numeric constants do not.
+                                                                     // Constants count; comments on numeric constants do not.
         let range = "Header header\nuint8 ULTRASOUND=0 # c\nuint8 INFRARED=1\nuint8 radiation_type\nfloat32 field_of_view\nfloat32 min_range\nfloat32 max_range\nfloat32 range\n==========\nMSG: std_msgs/Header\nuint32 seq\ntime stamp\nstring frame_id\n";
         let r = Schema::from_definition("sensor_msgs/Range", range).unwrap();
         assert_eq!(r.md5sum(0), "c005c34273dc426c67a020a87bc24148");
@@ -573,7 +631,8 @@ mod tests {
 
     #[test]
     fn arrays_and_aliases() {
-        let s = Schema::from_definition("p/A", "float64[9] c\nuint8[] data\nchar c2\nbyte b\nstring[3] names\n").unwrap();
+        let s =
+            Schema::from_definition("p/A", "float64[9] c\nuint8[] data\nchar c2\nbyte b\nstring[3] names\n").unwrap();
         let f = &s.root_type().fields;
         assert_eq!(f[0].array, ArrayKind::Fixed(9));
         assert_eq!(f[1].array, ArrayKind::Variable);
@@ -608,8 +667,14 @@ mod tests {
         assert_eq!(r.fields[2].array, ArrayKind::Variable);
         assert_eq!(r.fields[3].array, ArrayKind::Fixed(3));
         assert_eq!(r.fields[4].name, "count");
-        assert!(Schema::from_definition("p/Thing", text).is_err(), "ROS1 rejects ROS2 syntax");
-        assert!(Schema::from_definition_in("p/msg/W", "wstring w\n", Dialect::Ros2).unwrap_err().reason.contains("wstring"));
+        assert!(
+            Schema::from_definition("p/Thing", text).is_err(),
+            "ROS1 rejects ROS2 syntax"
+        );
+        assert!(Schema::from_definition_in("p/msg/W", "wstring w\n", Dialect::Ros2)
+            .unwrap_err()
+            .reason
+            .contains("wstring"));
     }
 
     #[test]
@@ -618,6 +683,9 @@ mod tests {
         let s = Schema::from_definition("a/Top", text).unwrap();
         assert_eq!(s.root_type().fields[0].kind, FieldKind::Message(1));
         let s = Schema::from_definition("c/Top", text);
-        assert!(s.unwrap_err().unknown_type, "ambiguous short names in another package are not guessed");
+        assert!(
+            s.unwrap_err().unknown_type,
+            "ambiguous short names in another package are not guessed"
+        );
     }
 }

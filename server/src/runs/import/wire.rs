@@ -18,9 +18,15 @@ pub enum Value {
     Float(f64),
     String(String),
     /// `time`: seconds and nanoseconds since the epoch (or since the simulator's start).
-    Time { sec: u32, nsec: u32 },
+    Time {
+        sec: u32,
+        nsec: u32,
+    },
     /// `duration`.
-    Duration { sec: i32, nsec: i32 },
+    Duration {
+        sec: i32,
+        nsec: i32,
+    },
     Array(Vec<Value>),
     Message(Message),
 }
@@ -130,7 +136,11 @@ impl std::fmt::Display for DecodeError {
         if self.field.is_empty() {
             write!(f, "at byte {} of the message: {}", self.offset, self.reason)
         } else {
-            write!(f, "field `{}` at byte {} of the message: {}", self.field, self.offset, self.reason)
+            write!(
+                f,
+                "field `{}` at byte {} of the message: {}",
+                self.field, self.offset, self.reason
+            )
         }
     }
 }
@@ -144,7 +154,9 @@ impl<'a> Reader<'a> {
     fn take(&mut self, n: usize) -> Result<&'a [u8], String> {
         let left = self.data.len() - self.pos;
         if n > left {
-            return Err(format!("needs {n} bytes but only {left} are left (message truncated or layout mismatch)"));
+            return Err(format!(
+                "needs {n} bytes but only {left} are left (message truncated or layout mismatch)"
+            ));
         }
         let s = &self.data[self.pos..self.pos + n];
         self.pos += n;
@@ -160,7 +172,11 @@ impl<'a> Reader<'a> {
 }
 
 fn err(path: &[String], offset: usize, reason: String) -> DecodeError {
-    DecodeError { field: join_path(path), offset, reason }
+    DecodeError {
+        field: join_path(path),
+        offset,
+        reason,
+    }
 }
 
 fn join_path(path: &[String]) -> String {
@@ -199,8 +215,14 @@ fn primitive(r: &mut Reader<'_>, p: Primitive) -> Result<Value, String> {
             let n = r.u32()? as usize;
             Value::String(String::from_utf8_lossy(r.take(n)?).into_owned())
         }
-        Primitive::Time => Value::Time { sec: le!(u32, 4), nsec: le!(u32, 4) },
-        Primitive::Duration => Value::Duration { sec: le!(i32, 4), nsec: le!(i32, 4) },
+        Primitive::Time => Value::Time {
+            sec: le!(u32, 4),
+            nsec: le!(u32, 4),
+        },
+        Primitive::Duration => Value::Duration {
+            sec: le!(i32, 4),
+            nsec: le!(i32, 4),
+        },
     })
 }
 
@@ -231,10 +253,20 @@ fn message(schema: &Schema, r: &mut Reader<'_>, ty: usize, path: &mut Vec<String
         path.pop();
         values.push(v);
     }
-    Ok(Message { type_name: Arc::from(t.name.as_str()), names: t.field_names.clone(), values })
+    Ok(Message {
+        type_name: Arc::from(t.name.as_str()),
+        names: t.field_names.clone(),
+        values,
+    })
 }
 
-fn array(schema: &Schema, r: &mut Reader<'_>, kind: FieldKind, n: u64, path: &mut Vec<String>) -> Result<Value, DecodeError> {
+fn array(
+    schema: &Schema,
+    r: &mut Reader<'_>,
+    kind: FieldKind,
+    n: u64,
+    path: &mut Vec<String>,
+) -> Result<Value, DecodeError> {
     let elem = match kind {
         FieldKind::Primitive(p) => p.min_wire_size(),
         FieldKind::Message(i) => schema.types[i].min_wire_size,
@@ -244,7 +276,10 @@ fn array(schema: &Schema, r: &mut Reader<'_>, kind: FieldKind, n: u64, path: &mu
         return Err(err(
             path,
             r.pos,
-            format!("array of {n} elements needs at least {} bytes but only {left} are left", n.saturating_mul(elem)),
+            format!(
+                "array of {n} elements needs at least {} bytes but only {left} are left",
+                n.saturating_mul(elem)
+            ),
         ));
     }
     let mut out = Vec::with_capacity(n as usize);
@@ -266,7 +301,11 @@ pub fn decode(schema: &Schema, data: &[u8]) -> Result<Value, DecodeError> {
         return Err(DecodeError {
             field: String::new(),
             offset: r.pos,
-            reason: format!("{} bytes left over after the last field of `{}` (the definition does not match the data)", r.left(), schema.root_type().name),
+            reason: format!(
+                "{} bytes left over after the last field of `{}` (the definition does not match the data)",
+                r.left(),
+                schema.root_type().name
+            ),
         });
     }
     Ok(Value::Message(m))
@@ -284,7 +323,9 @@ impl<'a> Cdr<'a> {
     fn align(&mut self, n: usize) -> Result<(), String> {
         let pad = (n - self.pos % n) % n;
         if pad > self.data.len() - self.pos {
-            return Err(format!("alignment padding of {pad} bytes runs past the end of the message"));
+            return Err(format!(
+                "alignment padding of {pad} bytes runs past the end of the message"
+            ));
         }
         self.pos += pad;
         Ok(())
@@ -292,7 +333,9 @@ impl<'a> Cdr<'a> {
     fn take(&mut self, n: usize) -> Result<&'a [u8], String> {
         let left = self.data.len() - self.pos;
         if n > left {
-            return Err(format!("needs {n} bytes but only {left} are left (message truncated or layout mismatch)"));
+            return Err(format!(
+                "needs {n} bytes but only {left} are left (message truncated or layout mismatch)"
+            ));
         }
         let s = &self.data[self.pos..self.pos + n];
         self.pos += n;
@@ -334,12 +377,23 @@ fn cdr_primitive(r: &mut Cdr<'_>, p: Primitive) -> Result<Value, String> {
         }
         // ROS2 has no builtin time types (builtin_interfaces/Time is a message); kept for
         // completeness with the ROS1 layout (two 32-bit words).
-        Primitive::Time => Value::Time { sec: u32::from_le_bytes(r.bytes::<4>()?), nsec: u32::from_le_bytes(r.bytes::<4>()?) },
-        Primitive::Duration => Value::Duration { sec: i32::from_le_bytes(r.bytes::<4>()?), nsec: i32::from_le_bytes(r.bytes::<4>()?) },
+        Primitive::Time => Value::Time {
+            sec: u32::from_le_bytes(r.bytes::<4>()?),
+            nsec: u32::from_le_bytes(r.bytes::<4>()?),
+        },
+        Primitive::Duration => Value::Duration {
+            sec: i32::from_le_bytes(r.bytes::<4>()?),
+            nsec: i32::from_le_bytes(r.bytes::<4>()?),
+        },
     })
 }
 
-fn cdr_element(schema: &Schema, r: &mut Cdr<'_>, kind: FieldKind, path: &mut Vec<String>) -> Result<Value, DecodeError> {
+fn cdr_element(
+    schema: &Schema,
+    r: &mut Cdr<'_>,
+    kind: FieldKind,
+    path: &mut Vec<String>,
+) -> Result<Value, DecodeError> {
     match kind {
         FieldKind::Primitive(p) => {
             let at = r.pos;
@@ -349,14 +403,27 @@ fn cdr_element(schema: &Schema, r: &mut Cdr<'_>, kind: FieldKind, path: &mut Vec
     }
 }
 
-fn cdr_array(schema: &Schema, r: &mut Cdr<'_>, kind: FieldKind, n: u64, path: &mut Vec<String>) -> Result<Value, DecodeError> {
+fn cdr_array(
+    schema: &Schema,
+    r: &mut Cdr<'_>,
+    kind: FieldKind,
+    n: u64,
+    path: &mut Vec<String>,
+) -> Result<Value, DecodeError> {
     let elem = match kind {
         FieldKind::Primitive(p) => p.min_wire_size(),
         FieldKind::Message(i) => schema.types[i].min_wire_size,
     } as u64;
     let left = (r.data.len() - r.pos) as u64;
     if (elem == 0 && n > MAX_ZERO_SIZE_ARRAY) || n.saturating_mul(elem) > left {
-        return Err(err(path, r.pos + 4, format!("array of {n} elements needs at least {} bytes but only {left} are left", n.saturating_mul(elem))));
+        return Err(err(
+            path,
+            r.pos + 4,
+            format!(
+                "array of {n} elements needs at least {} bytes but only {left} are left",
+                n.saturating_mul(elem)
+            ),
+        ));
     }
     let mut out = Vec::with_capacity(n as usize);
     for k in 0..n {
@@ -377,14 +444,20 @@ fn cdr_message(schema: &Schema, r: &mut Cdr<'_>, ty: usize, path: &mut Vec<Strin
             ArrayKind::Fixed(n) => cdr_array(schema, r, f.kind, n as u64, path)?,
             ArrayKind::Variable => {
                 let at = r.pos;
-                let n = r.u32().map_err(|e| err(path, at + 4, format!("sequence length: {e}")))?;
+                let n = r
+                    .u32()
+                    .map_err(|e| err(path, at + 4, format!("sequence length: {e}")))?;
                 cdr_array(schema, r, f.kind, n as u64, path)?
             }
         };
         path.pop();
         values.push(v);
     }
-    Ok(Message { type_name: Arc::from(t.name.as_str()), names: t.field_names.clone(), values })
+    Ok(Message {
+        type_name: Arc::from(t.name.as_str()),
+        names: t.field_names.clone(),
+        values,
+    })
 }
 
 /// Decode one CDR-encoded message (ROS2: a 4-byte encapsulation header, then XCDR1, little- or
@@ -392,7 +465,11 @@ fn cdr_message(schema: &Schema, r: &mut Cdr<'_>, ty: usize, path: &mut Vec<Strin
 /// describe the data.
 pub fn decode_cdr(schema: &Schema, data: &[u8]) -> Result<Value, DecodeError> {
     if data.len() < 4 {
-        return Err(DecodeError { field: String::new(), offset: 0, reason: "shorter than the 4-byte CDR encapsulation header".into() });
+        return Err(DecodeError {
+            field: String::new(),
+            offset: 0,
+            reason: "shorter than the 4-byte CDR encapsulation header".into(),
+        });
     }
     let little = match (data[0], data[1]) {
         (0x00, 0x01) => true,
@@ -401,11 +478,17 @@ pub fn decode_cdr(schema: &Schema, data: &[u8]) -> Result<Value, DecodeError> {
             return Err(DecodeError {
                 field: String::new(),
                 offset: 0,
-                reason: format!("unsupported CDR encapsulation {a:#04x} {b:#04x} (expected plain CDR, 0x00 0x00 or 0x00 0x01)"),
+                reason: format!(
+                    "unsupported CDR encapsulation {a:#04x} {b:#04x} (expected plain CDR, 0x00 0x00 or 0x00 0x01)"
+                ),
             })
         }
     };
-    let mut r = Cdr { data: &data[4..], pos: 0, little };
+    let mut r = Cdr {
+        data: &data[4..],
+        pos: 0,
+        little,
+    };
     let mut path = Vec::new();
     let m = cdr_message(schema, &mut r, schema.root, &mut path)?;
     let left = r.data.len() - r.pos;
@@ -413,7 +496,10 @@ pub fn decode_cdr(schema: &Schema, data: &[u8]) -> Result<Value, DecodeError> {
         return Err(DecodeError {
             field: String::new(),
             offset: r.pos + 4,
-            reason: format!("{left} bytes left over after the last field of `{}` (the schema does not match the data)", schema.root_type().name),
+            reason: format!(
+                "{left} bytes left over after the last field of `{}` (the schema does not match the data)",
+                schema.root_type().name
+            ),
         });
     }
     Ok(Value::Message(m))
@@ -450,7 +536,8 @@ mod tests {
             assert!(decode_cdr(&s, &b[..cut]).is_err(), "cut {cut}");
         }
         // Big-endian.
-        let s2 = Schema::from_definition_in("p/msg/B", "uint16 x\nfloat64 y\n", super::super::msgdef::Dialect::Ros2).unwrap();
+        let s2 = Schema::from_definition_in("p/msg/B", "uint16 x\nfloat64 y\n", super::super::msgdef::Dialect::Ros2)
+            .unwrap();
         let mut be = vec![0x00, 0x00, 0, 0];
         be.extend_from_slice(&513u16.to_be_bytes());
         be.extend_from_slice(&[0; 6]);
@@ -507,7 +594,10 @@ mod tests {
 
     #[test]
     fn truncated_and_oversized_data_are_errors_naming_the_field() {
-        let s = schema("p/Beams", &format!("Header header\nBeam[] beams\n=====\nMSG: p/Beam\nfloat64 range\n{HEADER}"));
+        let s = schema(
+            "p/Beams",
+            &format!("Header header\nBeam[] beams\n=====\nMSG: p/Beam\nfloat64 range\n{HEADER}"),
+        );
         let mut b = header_bytes(1, 2, 3, "f");
         b.extend_from_slice(&2u32.to_le_bytes());
         b.extend_from_slice(&1.0f64.to_le_bytes());
@@ -529,7 +619,10 @@ mod tests {
 
     #[test]
     fn every_truncation_of_a_valid_message_is_an_error() {
-        let s = schema("p/M", &format!("Header header\nstring[] names\nfloat64[3] v\nduration d\n{HEADER}"));
+        let s = schema(
+            "p/M",
+            &format!("Header header\nstring[] names\nfloat64[3] v\nduration d\n{HEADER}"),
+        );
         let mut b = header_bytes(1, 2, 3, "abc");
         b.extend_from_slice(&2u32.to_le_bytes());
         for n in ["x", "yz"] {
