@@ -124,6 +124,15 @@ fn batch_from_json(text: &str, field: &str) -> Result<RunBatch, ApiError> {
     decode_json(parse_json_text(text.as_bytes(), field)?, "")
 }
 
+/// Refuse a JSON payload over the body limit (RESOURCE_EXHAUSTED, as REST's 413). The transport
+/// limit is set higher so that this precise error is what clients see.
+fn check_size(len: usize, limit: usize, field: &str) -> Result<(), ApiError> {
+    if len > limit {
+        return Err(ApiError::TooLarge { field: field.into(), reason: format!("{len} bytes, over the limit of {limit} bytes (SDPGD_MAX_BODY_BYTES)") });
+    }
+    Ok(())
+}
+
 fn record<T>(rpc: &'static str, r: Result<T, ApiError>) -> Result<Response<T>, Status> {
     let code = match &r {
         Ok(_) => "OK".to_string(),
@@ -157,7 +166,9 @@ impl Sdpgd for GrpcService {
 
     async fn execute(&self, req: Request<pb::ExecuteRequest>) -> Result<Response<pb::JobStatus>, Status> {
         let rid = request_id(&req).or_else(|| Some(uuid::Uuid::new_v4().to_string()));
+        let limit = self.ctx.config.max_body_bytes;
         let r = async {
+            check_size(req.get_ref().request_json.len(), limit, "request_json")?;
             let mut sub = SubmitRequest::try_from(req.into_inner())?;
             sub.request_id = rid;
             let s = ops::submit_job(&self.ctx, sub).await?;
@@ -212,6 +223,7 @@ impl Sdpgd for GrpcService {
     async fn create_run(&self, req: Request<pb::CreateRunRequest>) -> Result<Response<pb::RunSummary>, Status> {
         let r = async {
             let r = req.into_inner();
+            check_size(r.run_json.len(), self.ctx.config.max_body_bytes, "run_json")?;
             let run = run_from_json(&r.run_json, "run_json")?;
             let s = ops::create_run(&self.ctx, run, r.open).await?;
             Ok(pb::RunSummary::from(&s))
@@ -248,6 +260,7 @@ impl Sdpgd for GrpcService {
                 n += 1;
                 match m.item {
                     Some(pb::upload_run_request::Item::BatchJson(b)) => {
+                        check_size(b.len(), self.ctx.config.max_body_bytes, &format!("batch_json[{n}]"))?;
                         let batch = batch_from_json(&b, &format!("batch_json[{n}]"))?;
                         ops::append_run_batch(&self.ctx, &id, batch).await?;
                     }

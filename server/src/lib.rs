@@ -121,7 +121,7 @@ pub async fn serve(
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()?;
     let svc = sdpgd_proto::v1::sdpgd_server::SdpgdServer::new(grpc::GrpcService::new(ctx.clone()))
-        .max_decoding_message_size(config.max_body_bytes)
+        .max_decoding_message_size(config.max_body_bytes.saturating_mul(2).saturating_add(1 << 20))
         .max_encoding_message_size(usize::MAX);
     let svc = tonic::service::interceptor::InterceptedService::new(svc, grpc::auth_interceptor(config.auth_token.clone()));
     let mut gs = http_stop_rx.clone();

@@ -275,9 +275,9 @@ async fn job_events(
     Ok(Sse::new(stream).keep_alive(KeepAlive::default()))
 }
 
-/// The SSE `data:` of an event: `{"sequence", "type", "time", "data"}` on one line.
+/// The SSE `data:` of an event: its data as one line of JSON (`id:` is the sequence, `event:` the type).
 pub fn sse_data(ev: &JobEvent) -> String {
-    serde_json::to_string(ev).unwrap_or_default()
+    ev.data.to_string()
 }
 
 #[derive(Deserialize, utoipa::IntoParams)]

@@ -517,17 +517,32 @@ pub fn build_problem(run: &Run, spec: &ProblemSpec) -> Result<BuiltProblem, RunE
     }
     let span_list: Vec<(f64, f64)> = spans.iter().map(|s| s.1).collect();
     let latest_start = spans.iter().max_by(|a, b| a.1.0.total_cmp(&b.1.0)).unwrap();
-    let (mut t0, mut t1) = preprocess::common_span(&span_list).ok_or_else(|| {
+    let earliest_end = spans.iter().min_by(|a, b| a.1.1.total_cmp(&b.1.1)).unwrap();
+    let (c0, c1) = preprocess::common_span(&span_list).ok_or_else(|| {
         RunError::new(format!("{}.t", latest_start.0), "does not overlap in time with the other streams the problem needs")
     })?;
+    let (mut t0, mut t1) = (c0, c1);
     if let Some(s) = spec.start_s {
         t0 = t0.max(s);
     }
     if let Some(e) = spec.end_s {
         t1 = t1.min(e);
     }
+    // Which field to blame for a span that is too short: the user's window when it cut the
+    // span, else the stream that ends first (or starts last).
+    let blame = || -> String {
+        if spec.end_s.is_some_and(|e| e < c1) {
+            "problem.end_s".into()
+        } else if spec.start_s.is_some_and(|s| s > c0) {
+            "problem.start_s".into()
+        } else if earliest_end.1.1 - earliest_end.1.0 <= latest_start.1.1 - latest_start.1.0 {
+            format!("{}.t", earliest_end.0)
+        } else {
+            format!("{}.t", latest_start.0)
+        }
+    };
     if t1 < t0 {
-        return Err(spec_err("start_s", format!("the window [{t0}, {t1}] s is outside the streams' common span")));
+        return Err(RunError::new(blame(), format!("the window [{t0}, {t1}] s is outside the streams' common span [{c0}, {c1}] s")));
     }
     let mut times = preprocess::uniform_times(t0, t1, spec.rate_hz).map_err(pre_err("problem.rate_hz"))?;
     if let Some(n) = spec.max_steps {
@@ -536,8 +551,8 @@ pub fn build_problem(run: &Run, spec: &ProblemSpec) -> Result<BuiltProblem, RunE
     let n_t = times.len();
     if n_t < 3 {
         return Err(RunError::new(
-            format!("{}.t", latest_start.0),
-            format!("the streams overlap over [{t0:.3}, {t1:.3}] s: {n_t} samples at {} Hz, need at least 3", spec.rate_hz),
+            blame(),
+            format!("the streams the problem needs overlap over [{t0:.3}, {t1:.3}] s: {n_t} samples at {} Hz, need at least 3", spec.rate_hz),
         ));
     }
     let opts = ResampleOptions { max_gap_s: spec.max_gap_s, ..ResampleOptions::new(spec.rate_hz) };

@@ -1,0 +1,181 @@
+//! Test helpers: an in-process server on port 0, small problems, an SSE reader.
+#![allow(dead_code)]
+
+use std::time::{Duration, Instant};
+
+use futures::StreamExt;
+use sdpgd_proto::v1 as pb;
+use sdpgd_server::Config;
+use serde_json::{Value, json};
+
+/// A server running in this process.
+pub struct TestServer {
+    pub http: String,
+    pub grpc: String,
+    pub dir: tempfile::TempDir,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    handle: Option<tokio::task::JoinHandle<anyhow::Result<()>>>,
+}
+
+impl TestServer {
+    /// Start with the embedded store in a fresh temp dir; `tune` adjusts the config.
+    pub async fn start(tune: impl FnOnce(&mut Config)) -> TestServer {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let mut cfg = Config::embedded(dir.path().to_path_buf());
+        cfg.workers = 2;
+        cfg.lease_s = 3.0;
+        cfg.shutdown_grace_s = 5.0;
+        tune(&mut cfg);
+        let http = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let grpc = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let http_addr = format!("http://{}", http.local_addr().unwrap());
+        let grpc_addr = format!("http://{}", grpc.local_addr().unwrap());
+        let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+        let handle = tokio::spawn(sdpgd_server::serve(cfg, http, grpc, async move {
+            let _ = rx.await;
+        }));
+        let s = TestServer { http: http_addr, grpc: grpc_addr, dir, stop: Some(tx), handle: Some(handle) };
+        s.wait_ready().await;
+        s
+    }
+
+    async fn wait_ready(&self) {
+        let c = reqwest::Client::new();
+        let t0 = Instant::now();
+        loop {
+            if let Ok(r) = c.get(format!("{}/readyz", self.http)).send().await {
+                if r.status() == 200 {
+                    return;
+                }
+            }
+            assert!(t0.elapsed() < Duration::from_secs(20), "server not ready");
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+    }
+
+    pub async fn grpc_client(&self) -> pb::sdpgd_client::SdpgdClient<tonic::transport::Channel> {
+        pb::sdpgd_client::SdpgdClient::connect(self.grpc.clone()).await.expect("grpc connect").max_decoding_message_size(usize::MAX)
+    }
+
+    /// Stop gracefully and wait.
+    pub async fn stop(mut self) {
+        if let Some(tx) = self.stop.take() {
+            let _ = tx.send(());
+        }
+        if let Some(h) = self.handle.take() {
+            let _ = tokio::time::timeout(Duration::from_secs(30), h).await;
+        }
+    }
+}
+
+/// The structured-form JSON of the synthetic example (n_x = 3, n_y = 2) over `n_t` steps.
+pub fn synthetic_problem(seed: u64, n_t: usize) -> Value {
+    let (p, _) = estimator::testing::synthetic_example(seed, n_t);
+    estimator::format::problem_to_structured_json(&p).expect("structured json")
+}
+
+/// A random problem (independent covariance, random-walk prior) as structured JSON.
+pub fn random_problem(seed: u64, n_t: usize, n_x: usize, n_y: usize) -> Value {
+    let spec = estimator::testing::RandomProblemSpec { n_t, n_x, n_y, ..Default::default() };
+    let p = estimator::testing::random_problem(seed, spec);
+    estimator::format::problem_to_structured_json(&p).expect("structured json")
+}
+
+/// Settings that keep a test solve small: batched SDP, no posterior.
+pub fn quick_settings() -> Value {
+    json!({"warm_start": {"kind": "sdp_batched", "batch_size": 5}, "posterior": false})
+}
+
+/// POST an execute request; returns (status, headers, body).
+pub async fn submit(http: &str, process: &str, body: &Value, key: Option<&str>) -> (u16, reqwest::header::HeaderMap, Value) {
+    let c = reqwest::Client::new();
+    let mut r = c.post(format!("{http}/processes/{process}/execution")).json(body);
+    if let Some(k) = key {
+        r = r.header("Idempotency-Key", k);
+    }
+    let resp = r.send().await.expect("submit");
+    let status = resp.status().as_u16();
+    let headers = resp.headers().clone();
+    let body = resp.json::<Value>().await.unwrap_or(Value::Null);
+    (status, headers, body)
+}
+
+pub async fn get_json(url: &str) -> (u16, Value) {
+    let resp = reqwest::get(url).await.expect("get");
+    let s = resp.status().as_u16();
+    (s, resp.json::<Value>().await.unwrap_or(Value::Null))
+}
+
+/// Poll a job until it is terminal (or panic after `timeout`).
+pub async fn wait_terminal(http: &str, job: &str, timeout: Duration) -> Value {
+    let t0 = Instant::now();
+    loop {
+        let (s, v) = get_json(&format!("{http}/jobs/{job}")).await;
+        assert_eq!(s, 200, "job {job}: {v}");
+        if matches!(v["status"].as_str(), Some("successful" | "failed" | "dismissed")) {
+            return v;
+        }
+        assert!(t0.elapsed() < timeout, "job {job} not finished after {timeout:?}: {v}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+/// One SSE event.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Sse {
+    pub id: u64,
+    pub event: String,
+    pub data: Value,
+}
+
+/// Read SSE events until the stream ends (the server ends it after the terminal event).
+pub async fn read_sse(url: &str, last_event_id: Option<u64>, timeout: Duration) -> Vec<Sse> {
+    let c = reqwest::Client::new();
+    let mut r = c.get(url);
+    if let Some(id) = last_event_id {
+        r = r.header("Last-Event-ID", id.to_string());
+    }
+    let resp = r.send().await.expect("sse");
+    assert_eq!(resp.status(), 200);
+    let mut stream = resp.bytes_stream();
+    let mut buf = String::new();
+    let mut out = Vec::new();
+    let deadline = Instant::now() + timeout;
+    loop {
+        let next = tokio::time::timeout_at(deadline.into(), stream.next()).await.expect("sse timed out");
+        let Some(chunk) = next else { break };
+        buf.push_str(&String::from_utf8_lossy(&chunk.expect("chunk")));
+        while let Some(pos) = buf.find("\n\n") {
+            let block: String = buf[..pos].to_string();
+            buf.drain(..pos + 2);
+            let (mut id, mut event, mut data) = (None, String::new(), String::new());
+            for line in block.lines() {
+                if let Some(v) = line.strip_prefix("id:") {
+                    id = v.trim().parse().ok();
+                } else if let Some(v) = line.strip_prefix("event:") {
+                    event = v.trim().to_string();
+                } else if let Some(v) = line.strip_prefix("data:") {
+                    data.push_str(v.trim_start());
+                }
+            }
+            if let Some(id) = id {
+                out.push(Sse { id, event, data: serde_json::from_str(&data).expect("sse data json") });
+            }
+        }
+    }
+    out
+}
+
+/// The result JSON without wall-clock fields (timings differ between two runs of one job).
+pub fn without_timings(v: &Value) -> Value {
+    match v {
+        Value::Object(m) => Value::Object(
+            m.iter()
+                .filter(|(k, _)| !matches!(k.as_str(), "timings" | "timings_s" | "solve_time_s" | "seconds" | "time_s"))
+                .map(|(k, v)| (k.clone(), without_timings(v)))
+                .collect(),
+        ),
+        Value::Array(a) => Value::Array(a.iter().map(without_timings).collect()),
+        other => other.clone(),
+    }
+}
