@@ -98,6 +98,39 @@ async fn rest_check(operation: &str, resp: reqwest::Response) -> anyhow::Result<
     }))
 }
 
+/// One SSE block (lines up to a blank line) as a job event: `id:` is the sequence, `event:`
+/// the type, `data:` the event's data (or, from servers that send it, the whole
+/// `{"sequence", "type", "time", "data"}` envelope). `None` for a comment / keep-alive block.
+pub fn parse_sse_block(block: &str) -> anyhow::Result<Option<JobEvent>> {
+    let mut id = None;
+    let mut kind = None;
+    let mut data = Vec::new();
+    for line in block.lines() {
+        let (field, value) = match line.split_once(':') {
+            Some((f, v)) => (f, v.strip_prefix(' ').unwrap_or(v)),
+            None => (line, ""),
+        };
+        match field {
+            "id" => id = value.trim().parse::<u64>().ok(),
+            "event" => kind = Some(value.to_string()),
+            "data" => data.push(value),
+            _ => {}
+        }
+    }
+    if data.is_empty() {
+        return Ok(None);
+    }
+    let text = data.join("\n");
+    let v: Value = serde_json::from_str(&text).with_context(|| format!("SSE event data is not JSON: {text}"))?;
+    if let (Some(seq), Some(k), Some(d)) = (v.get("sequence").and_then(|s| s.as_u64()), v.get("type").and_then(|s| s.as_str()), v.get("data")) {
+        if id.is_none() || id == Some(seq) {
+            return Ok(Some(JobEvent { sequence: seq, kind: k.to_string(), data: d.clone(), time: v.get("time").and_then(|t| t.as_str()).unwrap_or("").to_string() }));
+        }
+    }
+    let sequence = id.ok_or_else(|| anyhow!("SSE event without an `id:` line: {block}"))?;
+    Ok(Some(JobEvent { sequence, kind: kind.unwrap_or_else(|| "message".into()), data: v, time: String::new() }))
+}
+
 impl Api {
     /// Connect to `url` (`http://host:port`) with `protocol`.
     pub async fn connect(url: &str, protocol: Protocol) -> anyhow::Result<Api> {
@@ -220,22 +253,17 @@ impl Api {
                         bail!("event stream refused");
                     }
                     let mut body = resp.bytes_stream();
-                    let mut buf = String::new();
+                    let mut buf: Vec<u8> = Vec::new();
                     let mut terminal = false;
                     'read: while let Some(chunk) = body.next().await {
                         let Ok(chunk) = chunk else { break };
-                        buf.push_str(&String::from_utf8_lossy(&chunk));
-                        while let Some(end) = buf.find("\n\n") {
-                            let block: String = buf.drain(..end + 2).collect();
-                            let data: String = block
-                                .lines()
-                                .filter_map(|l| l.strip_prefix("data:").map(|d| d.strip_prefix(' ').unwrap_or(d)))
-                                .collect::<Vec<_>>()
-                                .join("\n");
-                            if data.is_empty() {
+                        buf.extend_from_slice(&chunk);
+                        while let Some(end) = buf.windows(2).position(|w| w == b"\n\n") {
+                            let raw: Vec<u8> = buf.drain(..end + 2).collect();
+                            let block = String::from_utf8_lossy(&raw).replace("\r\n", "\n");
+                            let Some(ev) = parse_sse_block(&block)? else {
                                 continue; // keep-alive comment
-                            }
-                            let ev: JobEvent = serde_json::from_str(&data).with_context(|| format!("bad SSE event data: {data}"))?;
+                            };
                             if ev.sequence > last {
                                 last = ev.sequence;
                                 on_event(&ev);
@@ -299,5 +327,22 @@ impl Api {
             Inner::Rest { base, http } => http.get(format!("{base}/readyz")).send().await.map(|r| r.status().is_success()).unwrap_or(false),
             Inner::Grpc { client } => client.list_processes(pb::ListProcessesRequest {}).await.is_ok(),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sse_blocks() {
+        let ev = parse_sse_block("id: 7\nevent: progress\ndata: {\"row\":1}\n\n").unwrap().unwrap();
+        assert_eq!((ev.sequence, ev.kind.as_str()), (7, "progress"));
+        assert_eq!(ev.data["row"], 1);
+        let ev = parse_sse_block("id:3\nevent:status\ndata:{\"sequence\":3,\"type\":\"status\",\"time\":\"t\",\"data\":{\"status\":\"successful\"}}\n").unwrap().unwrap();
+        assert!(ev.is_terminal());
+        assert!(parse_sse_block(": keep-alive\n\n").unwrap().is_none());
+        assert!(parse_sse_block("event: x\ndata: {}\n").is_err(), "no id");
+        assert!(parse_sse_block("id: 1\ndata: not json\n").is_err());
     }
 }

@@ -5,4 +5,8 @@
 #![allow(non_snake_case)]
 
 pub mod api;
+pub mod demo;
+pub mod jobs;
+pub mod plot;
+pub mod score;
 pub mod sim;

@@ -14,7 +14,10 @@ use clap::{Parser, Subcommand, ValueEnum};
 use sdpgd_client::sim::current::CurrentParams;
 use sdpgd_client::sim::mission::Mission;
 use sdpgd_client::sim::{SimConfig, simulate, write_csv};
-use sdpgd_server::runs::InputKind;
+use sdpgd_client::api::{Api, Protocol};
+use sdpgd_client::demo::{DemoOptions, run_demo};
+use sdpgd_client::{jobs, jobs::JobSpec, score};
+use sdpgd_server::runs::{InputKind, Run};
 
 #[derive(Parser)]
 #[command(name = "sdpgd", version, about = "Simulate vehicle runs, send them to an sdpgd server, follow the jobs")]
@@ -82,10 +85,210 @@ struct SimulateArgs {
     csv: Option<PathBuf>,
 }
 
+#[derive(clap::Args)]
+struct ServerArgs {
+    /// Server URL (`http://host:port`: the REST address, or the gRPC address with `--grpc`).
+    #[arg(long, default_value = "http://127.0.0.1:8080")]
+    server: String,
+    /// Use gRPC instead of REST.
+    #[arg(long)]
+    grpc: bool,
+}
+
+impl ServerArgs {
+    fn protocol(&self) -> Protocol {
+        if self.grpc { Protocol::Grpc } else { Protocol::Rest }
+    }
+}
+
+#[derive(clap::Args)]
+struct SubmitArgs {
+    /// The run to submit (JSON, as written by `sdpgd simulate`).
+    run: PathBuf,
+    #[command(flatten)]
+    server: ServerArgs,
+    /// A second run over the same seabed to map from (enables `--compare sonar-slam`).
+    #[arg(long)]
+    map_run: Option<PathBuf>,
+    /// Output rows.
+    #[arg(long, value_delimiter = ',', default_value = "x,y,depth")]
+    rows: Vec<String>,
+    /// Input variant.
+    #[arg(long, value_enum, default_value = "reference")]
+    input: InputVariant,
+    /// Problem sample rate, Hz.
+    #[arg(long, default_value_t = 2.0)]
+    rate_hz: f64,
+    /// Methods to compare with (e.g. `sonar-slam`, `smoother`).
+    #[arg(long, value_delimiter = ',')]
+    compare: Vec<String>,
+    /// Solver settings (JSON file, `estimator::SolveSettings`).
+    #[arg(long)]
+    settings: Option<PathBuf>,
+    /// Solve only the first N steps.
+    #[arg(long)]
+    max_steps: Option<usize>,
+    /// Write the results document here.
+    #[arg(short, long)]
+    output: Option<PathBuf>,
+    /// Submit and print the job id without following it.
+    #[arg(long)]
+    detach: bool,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[derive(clap::Args)]
+struct WatchArgs {
+    /// Job id.
+    job: String,
+    #[command(flatten)]
+    server: ServerArgs,
+    /// Resume after this event sequence number.
+    #[arg(long, default_value_t = 0)]
+    from: u64,
+    /// Print every event as a JSON line instead of a progress bar.
+    #[arg(long)]
+    events: bool,
+}
+
+#[derive(clap::Args)]
+struct DemoArgs {
+    /// Use this server instead of starting an embedded one.
+    #[arg(long)]
+    server: Option<String>,
+    /// Use gRPC (with `--server`: its gRPC address).
+    #[arg(long)]
+    grpc: bool,
+    /// Output folder.
+    #[arg(long, default_value = "demo-out")]
+    out: PathBuf,
+    /// Length of each pass, s.
+    #[arg(long, default_value_t = 40.0)]
+    duration: f64,
+    /// Seabed distortion level.
+    #[arg(long, default_value_t = 4)]
+    distortion: u8,
+    /// Range noise σ, m.
+    #[arg(long, default_value_t = 0.1)]
+    noise: f64,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Problem sample rate, Hz.
+    #[arg(long, default_value_t = 2.0)]
+    rate_hz: f64,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Simulate a run and write it as JSON (and CSV).
     Simulate(SimulateArgs),
+    /// Create a run on a server, submit an `sdpgd` job on it and follow it live.
+    Submit(SubmitArgs),
+    /// Follow a job's events (SSE or WatchJob) until it ends.
+    Watch(WatchArgs),
+    /// Start an embedded server (unless `--server`), simulate a survey, submit it, follow it,
+    /// print the accuracy table and write plots into `./demo-out`.
+    Demo(DemoArgs),
+}
+
+fn read_run(path: &PathBuf) -> anyhow::Result<Run> {
+    let bytes = std::fs::read(path).map_err(|e| anyhow::anyhow!("reading {}: {e}", path.display()))?;
+    let run: Run = serde_json::from_slice(&bytes).map_err(|e| anyhow::anyhow!("{}: not a run: {e}", path.display()))?;
+    run.validate().map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    Ok(run)
+}
+
+async fn cmd_submit(a: &SubmitArgs) -> anyhow::Result<()> {
+    let run = read_run(&a.run)?;
+    let map = a.map_run.as_ref().map(read_run).transpose()?;
+    let settings = match &a.settings {
+        Some(p) => Some(serde_json::from_str::<serde_json::Value>(&std::fs::read_to_string(p)?).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?),
+        None => None,
+    };
+    let mut api = Api::connect(&a.server.server, a.server.protocol()).await?;
+    let run_id = jobs::upload(&mut api, &run).await?;
+    eprintln!("run {} created as {run_id}", run.name);
+    let map_id = match &map {
+        Some(m) => {
+            let id = jobs::upload(&mut api, m).await?;
+            eprintln!("map run {} created as {id}", m.name);
+            Some(id)
+        }
+        None => None,
+    };
+    let spec = JobSpec {
+        rows: a.rows.clone(),
+        input: match a.input {
+            InputVariant::Reference => "reference".into(),
+            InputVariant::Control => "control".into(),
+        },
+        rate_hz: a.rate_hz,
+        compare: a.compare.clone(),
+        settings,
+        horizon: a.max_steps.map(|n| serde_json::json!({"mode": "truncate", "max_steps": n})),
+    };
+    let body = jobs::execute_body(&run_id, map_id.as_deref(), &spec);
+    let job = jobs::submit(&mut api, "sdpgd", &body).await?;
+    println!("{job}");
+    if a.detach {
+        return Ok(());
+    }
+    jobs::follow(&mut api, &job, a.quiet).await?;
+    let results = api.results(&job).await?;
+    if let Some(p) = &a.output {
+        std::fs::write(p, serde_json::to_vec(&results)?)?;
+        eprintln!("results written to {}", p.display());
+    }
+    if run.ground_truth.is_some() {
+        match score::score_results(&run, &results, 0) {
+            Ok((scores, _)) => print!("{}", score::table(&scores)),
+            Err(e) => eprintln!("could not score against ground truth: {e:#}"),
+        }
+    }
+    Ok(())
+}
+
+async fn cmd_watch(a: &WatchArgs) -> anyhow::Result<()> {
+    let mut api = Api::connect(&a.server.server, a.server.protocol()).await?;
+    if a.events {
+        api.watch(&a.job, a.from, |ev| println!("{}", serde_json::to_string(ev).unwrap_or_default())).await?;
+        let st = api.job(&a.job).await?;
+        eprintln!("job {} {}", a.job, st.get("status").and_then(|s| s.as_str()).unwrap_or("?"));
+        return Ok(());
+    }
+    let st = jobs::follow(&mut api, &a.job, false).await?;
+    println!("{}", serde_json::to_string_pretty(&st)?);
+    Ok(())
+}
+
+async fn cmd_demo(a: &DemoArgs) -> anyhow::Result<()> {
+    let o = DemoOptions {
+        server: a.server.clone(),
+        protocol: if a.grpc { Protocol::Grpc } else { Protocol::Rest },
+        out: a.out.clone(),
+        duration: a.duration,
+        distortion: a.distortion,
+        noise: a.noise,
+        seed: a.seed,
+        rate_hz: a.rate_hz,
+        quiet: a.quiet,
+    };
+    let t0 = std::time::Instant::now();
+    let out = run_demo(&o).await?;
+    println!("\naccuracy on the test pass, scored against the simulator's ground truth (m):\n{}", out.table);
+    for n in &out.notes {
+        println!("note: {n}");
+    }
+    println!("job {} took {:.1} s; demo {:.1} s; files in {}:", out.job, out.job_seconds, t0.elapsed().as_secs_f64(), o.out.display());
+    for f in &out.files {
+        println!("  {}", f.display());
+    }
+    Ok(())
 }
 
 fn sim_config(a: &SimulateArgs) -> anyhow::Result<SimConfig> {
@@ -143,6 +346,17 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Simulate(a) => cmd_simulate(a),
+        other => match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+            Ok(rt) => rt.block_on(async {
+                match other {
+                    Command::Submit(a) => cmd_submit(a).await,
+                    Command::Watch(a) => cmd_watch(a).await,
+                    Command::Demo(a) => cmd_demo(a).await,
+                    Command::Simulate(_) => unreachable!(),
+                }
+            }),
+            Err(e) => Err(e.into()),
+        },
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

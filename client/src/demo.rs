@@ -1,0 +1,238 @@
+//! `sdpgd demo`: a self-contained tour of the service.
+//!
+//! With no server given it starts one in-process (`sdpgd_server::serve` on random loopback
+//! ports, SQLite store in a temporary folder), simulates two straight passes over the same seabed
+//! (map from one, test on the other), submits an `sdpgd` job on the test pass with the
+//! sonar-SLAM baseline for comparison, follows it live, scores both against the simulator's
+//! ground truth and writes the table, plots and the seabed image into the output folder.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, anyhow};
+use serde_json::{Value, json};
+
+use crate::api::{Api, Protocol};
+use crate::jobs::{self, JobSpec};
+use crate::plot;
+use crate::score::{self, MethodScores};
+use crate::sim::{SimConfig, simulate};
+use crate::sim::seabed::SeabedParams;
+use crate::sim::sensors::SensorParams;
+
+/// Demo options.
+#[derive(Clone, Debug)]
+pub struct DemoOptions {
+    /// A running server (`http://host:port`; the gRPC address when `protocol` is gRPC); `None`
+    /// starts an embedded one.
+    pub server: Option<String>,
+    pub protocol: Protocol,
+    /// Output folder.
+    pub out: PathBuf,
+    /// Length of each pass, s.
+    pub duration: f64,
+    pub distortion: u8,
+    /// Range noise σ, m.
+    pub noise: f64,
+    pub seed: u64,
+    /// Problem sample rate, Hz.
+    pub rate_hz: f64,
+    /// No progress bar.
+    pub quiet: bool,
+}
+
+impl Default for DemoOptions {
+    fn default() -> Self {
+        DemoOptions { server: None, protocol: Protocol::Rest, out: PathBuf::from("demo-out"), duration: 40.0, distortion: 4, noise: 0.1, seed: 1, rate_hz: 2.0, quiet: false }
+    }
+}
+
+/// What the demo produced.
+#[derive(Debug)]
+pub struct DemoOutcome {
+    pub job: String,
+    pub scores: Vec<MethodScores>,
+    pub table: String,
+    pub files: Vec<PathBuf>,
+    /// Wall time of the job from submission to its end, s.
+    pub job_seconds: f64,
+    pub notes: Vec<String>,
+}
+
+/// An embedded server on loopback ports; stops when dropped or on [`EmbeddedServer::stop`].
+pub struct EmbeddedServer {
+    pub http_url: String,
+    pub grpc_url: String,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
+    task: Option<tokio::task::JoinHandle<anyhow::Result<()>>>,
+    _dir: tempfile::TempDir,
+}
+
+impl EmbeddedServer {
+    /// Start `sdpgd_server::serve` with `Config::embedded` in a temporary folder.
+    pub async fn start() -> anyhow::Result<EmbeddedServer> {
+        let dir = tempfile::tempdir().context("creating a temporary folder for the embedded store")?;
+        let config = sdpgd_server::Config::embedded(dir.path().to_path_buf());
+        let http = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+        let grpc = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
+        let http_url = format!("http://{}", http.local_addr()?);
+        let grpc_url = format!("http://{}", grpc.local_addr()?);
+        let (tx, rx) = tokio::sync::oneshot::channel::<()>();
+        let task = tokio::spawn(sdpgd_server::serve(config, http, grpc, async move {
+            let _ = rx.await;
+        }));
+        let server = EmbeddedServer { http_url, grpc_url, stop: Some(tx), task: Some(task), _dir: dir };
+        let mut api = Api::connect(&server.http_url, Protocol::Rest).await?;
+        let t0 = Instant::now();
+        while !api.ready().await {
+            if t0.elapsed() > Duration::from_secs(30) {
+                return Err(anyhow!("the embedded server did not become ready within 30 s"));
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        Ok(server)
+    }
+
+    /// Stop the server and wait (at most 30 s) for it to finish.
+    pub async fn stop(mut self) -> anyhow::Result<()> {
+        if let Some(tx) = self.stop.take() {
+            let _ = tx.send(());
+        }
+        if let Some(task) = self.task.take() {
+            match tokio::time::timeout(Duration::from_secs(30), task).await {
+                Ok(Ok(r)) => r?,
+                Ok(Err(e)) => return Err(anyhow!("the embedded server task failed: {e}")),
+                Err(_) => return Err(anyhow!("the embedded server did not stop within 30 s")),
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Drop for EmbeddedServer {
+    fn drop(&mut self) {
+        if let Some(tx) = self.stop.take() {
+            let _ = tx.send(());
+        }
+    }
+}
+
+/// The two passes of the demo: (map run, test run) over one seabed.
+pub fn demo_runs(o: &DemoOptions) -> anyhow::Result<(crate::sim::Simulation, crate::sim::Simulation)> {
+    let base = SimConfig {
+        duration: o.duration,
+        seabed: SeabedParams { distortion: o.distortion, seed: o.seed as u32, ..Default::default() },
+        sensors: SensorParams { range_std: o.noise, ..Default::default() },
+        ..Default::default()
+    };
+    let map = simulate(&SimConfig { seed: o.seed, name: Some(format!("demo-map-D{}-sigma{}", o.distortion, o.noise)), ..base.clone() })?;
+    let test = simulate(&SimConfig { seed: o.seed + 1, name: Some(format!("demo-test-D{}-sigma{}", o.distortion, o.noise)), ..base })?;
+    Ok((map, test))
+}
+
+/// Run the demo.
+pub async fn run_demo(o: &DemoOptions) -> anyhow::Result<DemoOutcome> {
+    let mut notes = Vec::new();
+    std::fs::create_dir_all(&o.out).with_context(|| format!("creating {}", o.out.display()))?;
+    let embedded = match &o.server {
+        Some(_) => None,
+        None => Some(EmbeddedServer::start().await?),
+    };
+    let url = match (&o.server, &embedded) {
+        (Some(u), _) => u.clone(),
+        (None, Some(e)) => if o.protocol == Protocol::Grpc { e.grpc_url.clone() } else { e.http_url.clone() },
+        _ => unreachable!(),
+    };
+    if let Some(e) = &embedded {
+        eprintln!("embedded server: REST {} gRPC {}", e.http_url, e.grpc_url);
+    }
+    let result = async {
+        let (map, test) = demo_runs(o)?;
+        eprintln!(
+            "simulated two {:.0} s passes over seabed {} (range σ = {} m, SNR {} dB)",
+            o.duration,
+            test.run.seabed_id.as_deref().unwrap_or("?"),
+            o.noise,
+            test.report.snr_db.map(|s| format!("{s:.1}")).unwrap_or_else(|| "∞".into())
+        );
+        let mut api = Api::connect(&url, o.protocol).await?;
+        let map_id = jobs::upload(&mut api, &map.run).await.context("uploading the map run")?;
+        let test_id = jobs::upload(&mut api, &test.run).await.context("uploading the test run")?;
+        let spec = JobSpec { rate_hz: o.rate_hz, compare: vec!["sonar-slam".into()], ..Default::default() };
+        let body = jobs::execute_body(&test_id, Some(&map_id), &spec);
+        let t0 = Instant::now();
+        let job = jobs::submit(&mut api, "sdpgd", &body).await.context("submitting the sdpgd job")?;
+        eprintln!("job {job} submitted; following it");
+        jobs::follow(&mut api, &job, o.quiet).await?;
+        let job_seconds = t0.elapsed().as_secs_f64();
+        let results = api.results(&job).await?;
+        let (scores, profiles) = score::score_results(&test.run, &results, 0)?;
+        let table = score::table(&scores);
+        let mut files = Vec::new();
+        let mut write = |name: &str, bytes: &[u8]| -> anyhow::Result<()> {
+            let p = o.out.join(name);
+            std::fs::File::create(&p)?.write_all(bytes)?;
+            files.push(p);
+            Ok(())
+        };
+        write("results.json", serde_json::to_string(&results)?.as_bytes())?;
+        write("scores.json", serde_json::to_string_pretty(&json!({"job": job, "scored_against": "simulator ground truth", "scores": scores, "job_seconds": job_seconds}))?.as_bytes())?;
+        write("table.txt", table.as_bytes())?;
+        let mut csv = String::from("t,true_x,true_y,true_range,measured_range");
+        for m in &profiles.methods {
+            csv.push_str(&format!(",{0}_x,{0}_y,{0}_range", m.0.replace([' ', ',', '(', ')'], "_")));
+        }
+        csv.push('\n');
+        let cell = |v: f64| if v.is_finite() { v.to_string() } else { String::new() };
+        for k in 0..profiles.times.len() {
+            csv.push_str(&format!("{},{},{},{},{}", profiles.times[k], cell(profiles.true_x[k]), cell(profiles.true_y[k]), cell(profiles.true_range[k]), cell(profiles.measured_range[k])));
+            for m in &profiles.methods {
+                csv.push_str(&format!(",{},{},{}", cell(m.1[k]), cell(m.2[k]), cell(m.3[k])));
+            }
+            csv.push('\n');
+        }
+        write("profiles.csv", csv.as_bytes())?;
+        if !plot::font_available() {
+            notes.push("no TTF font found (set SDPGD_FONT): plots are drawn without text".into());
+        }
+        let title = format!("seabed range, distortion {}, σ = {} m", o.distortion, o.noise);
+        let p = o.out.join("profile.png");
+        plot::profile_png(&p, &profiles, &title).map_err(|e| anyhow!("profile plot: {e}"))?;
+        files.push(p);
+        let p = o.out.join("track.png");
+        plot::track_png(&p, &profiles, "track: truth (black) and estimates").map_err(|e| anyhow!("track plot: {e}"))?;
+        files.push(p);
+        let mut tracks = vec![profiles.true_x.iter().zip(&profiles.true_y).filter(|(a, b)| a.is_finite() && b.is_finite()).map(|(a, b)| (*a, *b)).collect::<Vec<_>>()];
+        for m in &profiles.methods {
+            tracks.push(m.1.iter().zip(&m.2).filter(|(a, b)| a.is_finite() && b.is_finite()).map(|(a, b)| (*a, *b)).collect());
+        }
+        let p = o.out.join("seabed_truth.png");
+        plot::seabed_png(&p, &test.seabed, &tracks, 900).map_err(|e| anyhow!("seabed image: {e}"))?;
+        files.push(p);
+        match api.grid_png(&job).await {
+            Ok(Some(png)) => {
+                let p = o.out.join("grid.png");
+                std::fs::write(&p, png)?;
+                files.push(p);
+            }
+            _ => notes.push("the server made no seabed grid image for this job (grid not requested or not available); seabed_truth.png is the simulator's ground truth".into()),
+        }
+        Ok::<_, anyhow::Error>(DemoOutcome { job, scores, table, files, job_seconds, notes: std::mem::take(&mut notes) })
+    }
+    .await;
+    if let Some(e) = embedded {
+        let stopped = e.stop().await;
+        match (&result, stopped) {
+            (Err(_), Err(s)) => eprintln!("also: {s:#}"),
+            (Ok(_), Err(s)) => return Err(s),
+            _ => {}
+        }
+    }
+    result
+}
+
+/// Convenience for callers that print: the outcome as JSON.
+pub fn outcome_json(o: &DemoOutcome) -> Value {
+    json!({"job": o.job, "scores": o.scores, "files": o.files, "job_seconds": o.job_seconds, "notes": o.notes})
+}
