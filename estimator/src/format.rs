@@ -437,6 +437,8 @@ enum Origin {
     Block { path: String, size: usize, first: usize },
     /// Reference form: the dense matrix at `path`, indexed directly.
     Whole { path: String },
+    /// A value derived from the field at `path` (no finer path).
+    Field { path: String },
     /// Reference form: a flat vector at `path`; validation index (r, c) is entry r·cols + c.
     Flat { path: String, cols: usize },
 }
@@ -499,6 +501,7 @@ fn locate(e: &ProblemError, origins: &Origins) -> FormatError {
             Some((i, j)) => FormatError::new(format!("{path}[{i}][{j}]"), reason),
             None => FormatError::new(path.clone(), reason),
         },
+        Origin::Field { path } => FormatError::new(path.clone(), reason),
         Origin::Flat { path, cols } => match index {
             Some((r, c)) => FormatError::new(format!("{path}[{}]", r * cols + c), reason),
             None => FormatError::new(path.clone(), reason),
@@ -1250,7 +1253,7 @@ fn parse_reference(
     match &state_covariance {
         StateCovariance::Independent { .. } if derived_blocks => {
             // Blocks derived from the propagated parts of sigmaX: no finer path than sigmaX.
-            origins.insert("state_covariance.blocks", Origin::Whole { path: "sigmaX".into() });
+            origins.insert("state_covariance.blocks", Origin::Field { path: "sigmaX".into() });
         }
         StateCovariance::Independent { .. } => {
             origins.insert(
