@@ -122,7 +122,10 @@ fn scores_named(field: &str, estimate: &[f64], reference: &[f64]) -> Result<Scor
     })
 }
 
-fn columns(estimate: &Mat<f64>, reference: &Mat<f64>) -> Result<Vec<(Vec<f64>, Vec<f64>)>, MetricError> {
+/// (estimate column, reference column) per output.
+type ColumnPairs = Vec<(Vec<f64>, Vec<f64>)>;
+
+fn columns(estimate: &Mat<f64>, reference: &Mat<f64>) -> Result<ColumnPairs, MetricError> {
     if estimate.nrows() != reference.nrows() || estimate.ncols() != reference.ncols() {
         return Err(MetricError::LengthMismatch {
             field: format!(

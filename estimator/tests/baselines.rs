@@ -287,16 +287,16 @@ fn kalman_filter_is_consistent_and_beats_dead_reckoning() {
                 nees_count += 1;
             }
             let measured = sim.run.world_velocity(k).unwrap();
-            for j in 0..3 {
+            for (j, m) in measured.iter().enumerate() {
                 vel_kf += (track.velocities[(k, j)] - sim.velocity[(k, j)]).powi(2);
-                vel_dvl += (measured[j] - sim.velocity[(k, j)]).powi(2);
+                vel_dvl += (m - sim.velocity[(k, j)]).powi(2);
             }
         }
     }
     // 1000 samples per axis (10 steps of each of 100 independent runs, correlated within a run)
     // of a χ²₁: mean 1; ±0.3 is over 3 standard errors even if each run counted only once.
-    for j in 0..3 {
-        let mean = nees[j] / nees_count as f64;
+    for (j, total) in nees.iter().enumerate() {
+        let mean = total / nees_count as f64;
         assert!((mean - 1.0).abs() < 0.3, "axis {j}: mean NEES {mean}, expected ≈ 1");
     }
     assert!(mse_kf[2] < 0.05 * mse_dr[2], "depth axis: KF {} vs DR {}", mse_kf[2], mse_dr[2]);

@@ -163,13 +163,7 @@ mod tests {
         let out = f.filtfilt(&data);
         assert!(out[30].is_nan() && out[45].is_nan());
         // The runs are filtered separately, so the step at the gap does not leak across it.
-        for k in 0..30 {
-            assert!((out[k] - 1.0).abs() < 1e-12);
-        }
-        for k in 31..60 {
-            if k != 45 {
-                assert!((out[k] - 5.0).abs() < 1e-12);
-            }
-        }
+        assert!(out[..30].iter().all(|v| (v - 1.0).abs() < 1e-12));
+        assert!(out[31..60].iter().enumerate().all(|(i, v)| i + 31 == 45 || (v - 5.0).abs() < 1e-12));
     }
 }

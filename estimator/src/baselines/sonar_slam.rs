@@ -284,8 +284,8 @@ pub fn kalman_track(nav: &Navigation, settings: &KalmanSettings) -> Result<Kalma
         // Measurements at sample k: rows of H select state components.
         let mut rows: Vec<(usize, f64, f64)> = Vec::with_capacity(4); // (state index, value, variance)
         if let Some(v) = nav.world_velocity(k) {
-            for j in 0..3 {
-                rows.push((3 + j, v[j], settings.dvl_noise_std.powi(2)));
+            for (j, vj) in v.into_iter().enumerate() {
+                rows.push((3 + j, vj, settings.dvl_noise_std.powi(2)));
             }
         }
         if let Some(d) = nav.depth.as_ref().map(|d| d[k]).filter(|d| d.is_finite()) {
