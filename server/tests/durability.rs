@@ -1,0 +1,159 @@
+//! Durability: the `sdpgd-server` binary as a separate process, killed with SIGKILL while jobs
+//! are queued and running, then restarted on the same data directory. Every accepted job must
+//! end exactly once, successfully, with its result and its attempts recorded.
+
+mod common;
+
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use common::*;
+use sdpgd_server::model::{JobStatus, NewJob, now_ms};
+use sdpgd_server::store::JobStore;
+use sdpgd_server::store::sqlite::SqliteStore;
+use serde_json::{Value, json};
+
+struct Proc {
+    child: Child,
+    http: String,
+}
+
+fn start(dir: &std::path::Path) -> Proc {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_sdpgd-server"))
+        .arg("serve")
+        .env("SDPGD_DATA_DIR", dir)
+        .env("SDPGD_HTTP_ADDR", "127.0.0.1:0")
+        .env("SDPGD_GRPC_ADDR", "127.0.0.1:0")
+        .env("SDPGD_WORKERS", "1")
+        .env("SDPGD_LEASE_S", "2")
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .expect("start sdpgd-server");
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).expect("address line");
+    let addrs: Value = serde_json::from_str(&line).unwrap_or_else(|e| panic!("bad address line {line:?}: {e}"));
+    Proc { child, http: format!("http://{}", addrs["http"].as_str().unwrap()) }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn kill_9_while_queued_and_running_then_every_job_ends_exactly_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut p = start(dir.path());
+    // One long job (full-horizon SDP, then GD with the Laplace posterior) holds the only worker; the rest queue.
+    let long = json!({"inputs": {"problem": random_problem(11, 40, 3, 2)}, "settings": {"warm_start": {"kind": "sdp_full_horizon"}}});
+    let (st, _, v) = submit(&p.http, "sdpgd", &long, Some("long")).await;
+    assert_eq!(st, 201, "{v}");
+    let long_id = v["jobID"].as_str().unwrap().to_string();
+    let mut ids = vec![long_id.clone()];
+    for i in 0..4 {
+        let (process, body) = if i % 2 == 0 {
+            ("smoother", json!({"inputs": {"problem": synthetic_problem(i, 15)}}))
+        } else {
+            ("sdpgd", json!({"inputs": {"problem": synthetic_problem(i, 10)}, "settings": quick_settings()}))
+        };
+        let (st, _, v) = submit(&p.http, process, &body, Some(&format!("q{i}"))).await;
+        assert_eq!(st, 201, "{v}");
+        ids.push(v["jobID"].as_str().unwrap().to_string());
+    }
+    // Wait until the long job runs, then kill -9.
+    let t0 = Instant::now();
+    loop {
+        let (_, j) = get_json(&format!("{}/jobs/{long_id}", p.http)).await;
+        if j["status"] == "running" {
+            break;
+        }
+        assert_eq!(j["status"], "accepted", "{j}");
+        assert!(t0.elapsed() < Duration::from_secs(30));
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let (_, queued) = get_json(&format!("{}/jobs?status=accepted", p.http)).await;
+    assert!(!queued["jobs"].as_array().unwrap().is_empty(), "some jobs must still be queued at the kill");
+    p.child.kill().expect("SIGKILL");
+    p.child.wait().unwrap();
+
+    // Restart on the same data directory.
+    let mut p = start(dir.path());
+    for id in &ids {
+        let done = wait_terminal(&p.http, id, Duration::from_secs(300)).await;
+        assert_eq!(done["status"], "successful", "{done}");
+        let (st, r) = get_json(&format!("{}/jobs/{id}/results", p.http)).await;
+        assert_eq!(st, 200, "{r}");
+        assert!(r.get("theta").is_some());
+    }
+    let (_, long_view) = get_json(&format!("{}/jobs/{long_id}", p.http)).await;
+    assert_eq!(long_view["attempts"], 2, "the interrupted job ran twice: {long_view}");
+    // The idempotency keys survived: resubmitting returns the same job.
+    let (st, _, v) = submit(&p.http, "sdpgd", &long, Some("long")).await;
+    assert_eq!((st, v["jobID"].as_str()), (200, Some(long_id.as_str())));
+    p.child.kill().unwrap();
+    p.child.wait().unwrap();
+
+    // Exactly one terminal status event per job, in a gap-free sequence.
+    let store = SqliteStore::open_dir(dir.path()).await.unwrap();
+    for id in &ids {
+        let evs = store.list_events(id, 0).await.unwrap();
+        for (i, e) in evs.iter().enumerate() {
+            assert_eq!(e.sequence, i as u64 + 1);
+        }
+        let terminal = evs.iter().filter(|e| e.is_terminal()).count();
+        assert_eq!(terminal, 1, "job {id} ended {terminal} times");
+        assert!(evs.last().unwrap().is_terminal());
+        let statuses: Vec<&str> = evs.iter().filter(|e| e.kind == "status").map(|e| e.data["status"].as_str().unwrap()).collect();
+        if id == &long_id {
+            assert_eq!(statuses, ["accepted", "running", "accepted", "running", "successful"]);
+        } else {
+            assert_eq!(statuses, ["accepted", "running", "successful"]);
+        }
+    }
+}
+
+#[tokio::test]
+async fn interrupted_jobs_over_the_attempt_limit_fail_with_the_reason() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = SqliteStore::open_dir(dir.path()).await.unwrap();
+    let job = |id: &str| NewJob {
+        id: id.into(),
+        process_id: "smoother".into(),
+        request: json!({}),
+        request_hash: "h".into(),
+        idempotency_key: None,
+        runs: vec![],
+        created_ms: now_ms(),
+        request_id: None,
+    };
+    store.insert_job(job("a"), 10).await.unwrap();
+    store.insert_job(job("b"), 10).await.unwrap();
+    let (a, _) = store.claim_next("dead-worker", 60_000).await.unwrap().unwrap();
+    assert_eq!((a.id.as_str(), a.attempts, a.status), ("a", 1, JobStatus::Running));
+    // A live lease is not touched by the periodic (expired-only) recovery …
+    assert!(store.recover(1, false).await.unwrap().failed.is_empty());
+    // … but at start-up every running job is interrupted: over the limit of 1 → failed.
+    let r = store.recover(1, true).await.unwrap();
+    assert_eq!(r.failed, vec!["a".to_string()]);
+    let a = store.get_job("a").await.unwrap().unwrap();
+    assert_eq!(a.status, JobStatus::Failed);
+    let err = a.error.unwrap();
+    assert_eq!(err.code, "attempts_exhausted");
+    assert!(err.message.contains("attempt 1 of at most 1"), "{}", err.message);
+    // Under the limit → re-queued, and the next claim is attempt 2.
+    let (b, _) = store.claim_next("w", 60_000).await.unwrap().unwrap();
+    assert_eq!(b.id, "b");
+    let r = store.recover(3, true).await.unwrap();
+    assert_eq!(r.requeued, vec!["b".to_string()]);
+    let (b, _) = store.claim_next("w2", 60_000).await.unwrap().unwrap();
+    assert_eq!(b.attempts, 2);
+    // Only the lease owner can finish it.
+    let fin = |status| sdpgd_server::store::Finish { status, message: String::new(), error: None, result: Some(json!({"x": 1})) };
+    assert!(store.finish("b", "w", fin(JobStatus::Successful)).await.unwrap().is_none());
+    assert!(store.finish("b", "w2", fin(JobStatus::Successful)).await.unwrap().is_some());
+    assert!(store.finish("b", "w2", fin(JobStatus::Successful)).await.unwrap().is_none(), "a result is stored once");
+    assert_eq!(store.get_result("b").await.unwrap(), Some(json!({"x": 1})));
+    // A full queue refuses without writing.
+    store.insert_job(job("c"), 1).await.unwrap();
+    assert!(matches!(store.insert_job(job("d"), 1).await.unwrap(), sdpgd_server::store::InsertOutcome::QueueFull));
+    assert!(store.get_job("d").await.unwrap().is_none());
+}
