@@ -194,8 +194,10 @@ pub fn interpolate(t: &[f64], values: &[f64], targets: &[f64], max_gap_s: f64) -
 /// Zero-phase low-pass (Butterworth of `order`, forward and backward, as MATLAB's `filtfilt`)
 /// with cutoff `cutoff_hz`, applied separately to each run of consecutive valid samples whose
 /// spacing stays within 1.5× the median spacing (the sample rate is 1/median spacing). Missing
-/// values stay missing. Runs of 3·order + 1 samples or fewer are too short for the filter's edge
-/// padding and are returned unfiltered. A cutoff at or above 0.95 of the Nyquist frequency
+/// values stay missing. Each run has the line through its end points removed before filtering
+/// (and added back), and is padded by odd reflection over max(3·order, 3·fs/cutoff) samples
+/// (at most its length − 2), which keeps ramps exact and edge transients small. Runs of
+/// 3·order + 1 samples or fewer are too short for the padding and are returned unfiltered. A cutoff at or above 0.95 of the Nyquist frequency
 /// returns the input unchanged.
 pub fn lowpass_zero_phase(t: &[f64], values: &[f64], cutoff_hz: f64, order: usize) -> Result<Vec<f64>, PreprocessError> {
     check_len("values", t.len(), values.len())?;
@@ -228,12 +230,22 @@ pub fn lowpass_zero_phase(t: &[f64], values: &[f64], cutoff_hz: f64, order: usiz
         while e < t.len() && values[e].is_finite() && t[e] - t[e - 1] <= 1.5 * dt {
             e += 1;
         }
-        if e - k > pad + 1 {
-            let seg = values[k..e].to_vec();
+        let len = e - k;
+        if len > pad + 1 {
+            // Remove the line through the run's end points (a line passes a zero-phase low-pass
+            // unchanged, so this only removes the edge transients) and pad by odd reflection
+            // over about three time constants of the filter.
+            let (a, b) = (values[k], values[e - 1]);
+            let (ta, tb) = (t[k], t[e - 1]);
+            let line = |i: usize| a + (b - a) * (t[k + i] - ta) / (tb - ta);
+            let seg: Vec<f64> = (0..len).map(|i| values[k + i] - line(i)).collect();
+            let long_pad = ((3.0 * fs / cutoff_hz).ceil() as usize).max(pad).min(len - 2);
             let f = filter
-                .bidirectional_with_padding(&seg, pad)
+                .bidirectional_with_padding(&seg, long_pad)
                 .map_err(|e| PreprocessError::invalid("values", format!("{e:?}")))?;
-            out[k..e].copy_from_slice(&f);
+            for i in 0..len {
+                out[k + i] = f[i] + line(i);
+            }
         }
         k = e;
     }
@@ -262,9 +274,9 @@ impl ResampleOptions {
     }
 }
 
-/// Resample one signal to `targets` (a grid at `options.rate_hz`): the anti-aliasing
-/// zero-phase low-pass at `cutoff_fraction·rate_hz/2` when that is below the stream's own
-/// Nyquist frequency ([`lowpass_zero_phase`]), then [`interpolate`].
+/// Resample one signal to `targets` (a grid at `options.rate_hz`): when decimating (the
+/// stream's rate, 1/median spacing, above 1.05·rate_hz) the anti-aliasing zero-phase low-pass
+/// at `cutoff_fraction·rate_hz/2` ([`lowpass_zero_phase`]), then [`interpolate`].
 pub fn resample(t: &[f64], values: &[f64], targets: &[f64], options: &ResampleOptions) -> Result<Vec<f64>, PreprocessError> {
     if !(options.rate_hz.is_finite() && options.rate_hz > 0.0) {
         return Err(PreprocessError::invalid("rate_hz", "must be a positive number of Hz"));
@@ -275,7 +287,9 @@ pub fn resample(t: &[f64], values: &[f64], targets: &[f64], options: &ResampleOp
     if !(options.cutoff_fraction > 0.0 && options.cutoff_fraction <= 1.0) {
         return Err(PreprocessError::invalid("cutoff_fraction", "must be in (0, 1]"));
     }
-    let filtered = if options.anti_alias {
+    // Only when decimating: a stream at (about) the target rate or slower is not filtered.
+    let source_rate = 1.0 / median_interval(t);
+    let filtered = if options.anti_alias && source_rate.is_finite() && source_rate > 1.05 * options.rate_hz {
         lowpass_zero_phase(t, values, options.cutoff_fraction * options.rate_hz / 2.0, options.filter_order)?
     } else {
         values.to_vec()

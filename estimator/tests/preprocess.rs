@@ -251,3 +251,15 @@ fn unwrap_keeps_angles_continuous() {
     assert!((u[4] - 3.1).abs() < 1e-12, "3.1 is near the unwrapped −2.9 + 2π");
     assert!((wrap_angle(3.0 * PI) - PI).abs() < 1e-12);
 }
+
+#[test]
+fn resampling_at_the_stream_rate_does_not_filter() {
+    // A 2 Hz stream resampled to its own 2 Hz grid: samples come back exactly (no low-pass
+    // when not decimating), including content near the Nyquist frequency.
+    let t = grid(0.0, 2.0, 100);
+    let v: Vec<f64> = t.iter().map(|&t| (2.0 * PI * 0.9 * t).sin() + 0.1 * t).collect();
+    let out = resample(&t, &v, &t, &ResampleOptions::new(2.0)).unwrap();
+    for k in 0..100 {
+        assert!((out[k] - v[k]).abs() < 1e-12);
+    }
+}

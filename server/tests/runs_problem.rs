@@ -1,0 +1,432 @@
+//! Tests of `sdpgd_server::runs::problem::build_problem` on synthetic runs built here: a vehicle
+//! at constant velocity over a known seabed profile, with and without gaps, the variants, model
+//! identification from the run, the errors, and one end-to-end solve.
+
+use faer::Mat;
+
+use estimator::sysid;
+use sdpgd_server::runs::problem::*;
+use sdpgd_server::runs::{Frame, GroundTruth, InputKind, Run, Stream, VehicleModel};
+
+const DEPTH: f64 = 5.0;
+const SPEED: f64 = 1.0;
+
+/// Seabed z (NED, down) under x; the beam is vertical, so range = seabed − vehicle depth.
+fn seabed(x: f64) -> f64 {
+    10.0 + 0.5 * (0.3 * x).sin() + 0.02 * x
+}
+fn range_at(t: f64) -> f64 {
+    seabed(SPEED * t) - DEPTH
+}
+
+fn times(rate: f64, duration: f64) -> Vec<f64> {
+    let n = (duration * rate).round() as usize;
+    (0..n).map(|k| k as f64 / rate).collect()
+}
+
+/// The closed-loop grey-box model at dt: v_{k+1} = 0.8 v_k + 0.2 u (steady state v = u).
+fn model(dt: f64) -> VehicleModel {
+    let mut a = vec![vec![0.0; 6]; 6];
+    let mut b = vec![vec![0.0; 3]; 6];
+    for i in 0..3 {
+        a[i][i] = 1.0;
+        a[i][3 + i] = dt;
+        a[3 + i][3 + i] = 0.8;
+    }
+    b[3][0] = 0.2; // surge command → vx (heading north)
+    b[5][1] = 0.2; // heave command → vz
+    VehicleModel {
+        states: ["x", "y", "z", "vx", "vy", "vz"].iter().map(|s| s.to_string()).collect(),
+        inputs: vec!["surge".into(), "heave".into(), "yaw_rate".into()],
+        dt,
+        A: a,
+        B: b,
+        source: Some("given".into()),
+    }
+}
+
+/// A 30 s straight run north at 1 m/s, 5 m deep: DVL 5 Hz, attitude 10 Hz, commands 10 Hz,
+/// ranges 5 Hz (4 beams, beam 0 vertical), depth 5 Hz, ground truth 20 Hz.
+fn straight_run() -> Run {
+    let dur = 30.0;
+    let t_dvl = times(5.0, dur);
+    let t_att = times(10.0, dur);
+    let t_gt = times(20.0, dur);
+    let ranges: Vec<Vec<f64>> = t_dvl.iter().map(|&t| vec![range_at(t), 1.2 * range_at(t), 1.2 * range_at(t), 1.2 * range_at(t)]).collect();
+    Run {
+        name: "synthetic straight".into(),
+        frame: Frame::Ned,
+        input_kind: Some(InputKind::VelocityCommand),
+        inputs: Some(Stream::new(&["surge", "heave", "yaw_rate"], t_att.clone(), t_att.iter().map(|_| vec![SPEED, 0.0, 0.0]).collect())),
+        dvl_velocity: Some(Stream::new(&["u", "v", "w"], t_dvl.clone(), t_dvl.iter().map(|_| vec![SPEED, 0.0, 0.0]).collect())),
+        ranges: Some(Stream::new(&["beam0", "beam1", "beam2", "beam3"], t_dvl.clone(), ranges.clone())),
+        attitude: Some(Stream::new(&["roll", "pitch", "yaw"], t_att.clone(), t_att.iter().map(|_| vec![0.0, 0.0, 0.0]).collect())),
+        depth: Some(Stream::new(&["depth"], t_dvl.clone(), t_dvl.iter().map(|_| vec![DEPTH]).collect())),
+        ground_truth: Some(GroundTruth {
+            position: Some(Stream::new(&["x", "y", "z"], t_gt.clone(), t_gt.iter().map(|&t| vec![SPEED * t, 0.0, DEPTH]).collect())),
+            ranges: Some(Stream::new(&["beam0", "beam1", "beam2", "beam3"], t_dvl.clone(), ranges)),
+            ..GroundTruth::default()
+        }),
+        model: Some(model(0.5)),
+        ..Run::default()
+    }
+}
+
+#[test]
+fn straight_run_gives_the_known_problem() {
+    let run = straight_run();
+    let b = build_problem(&run, &ProblemSpec::default()).unwrap();
+    let p = &b.problem;
+    assert_eq!(b.row_names, vec!["x", "y", "depth"]);
+    assert_eq!((p.n_x(), p.n_y()), (6, 3));
+    // 2 Hz over the common span [0, 29.8] s.
+    assert_eq!(b.times.len(), 60);
+    for (k, t) in b.times.iter().enumerate() {
+        assert!((t - 0.5 * k as f64).abs() < 1e-12);
+    }
+    assert_eq!(b.model.source.as_deref(), Some("given"), "auto uses the run's model at the right dt");
+    assert!(b.identification.is_none());
+    let offset = b.depth_offset.unwrap();
+    // The first valid range on the sample times (after the anti-aliasing low-pass).
+    assert!((offset - range_at(0.0)).abs() < 1e-4, "offset = the first valid range: {offset}");
+    assert_eq!(p.measurements[(0, 2)], 0.0);
+    for k in 0..b.times.len() {
+        let t = b.times[k];
+        // Nominal state follows the model: x̄ = [t, 0, 5, 1, 0, 0].
+        let expect = [SPEED * t, 0.0, DEPTH, SPEED, 0.0, 0.0];
+        for j in 0..6 {
+            assert!((p.nominal_state[(k, j)] - expect[j]).abs() < 1e-9, "x̄[{k}][{j}] = {}", p.nominal_state[(k, j)]);
+        }
+        // Measurements: dead-reckoned x, y and the range minus the first.
+        assert!((p.measurements[(k, 0)] - SPEED * t).abs() < 1e-9, "x[{k}]");
+        assert!(p.measurements[(k, 1)].abs() < 1e-12);
+        let d = p.measurements[(k, 2)];
+        assert!((d - (range_at(t) - range_at(0.0))).abs() < 2e-3, "depth[{k}] = {d}, expected {}", range_at(t) - range_at(0.0));
+        assert!((b.to_range(d).unwrap() - range_at(t)).abs() < 2e-3);
+        assert!((b.seabed_z(k, d).unwrap() - seabed(SPEED * t)).abs() < 2e-3);
+        // Ground truth at the sample times.
+        let gt = b.ground_truth.as_ref().unwrap();
+        assert!((gt.outputs[(k, 0)] - SPEED * t).abs() < 1e-9);
+        assert!((gt.outputs[(k, 2)] - (range_at(t) - offset)).abs() < 2e-3);
+        assert!((gt.range[k] - range_at(t)).abs() < 2e-3);
+        // Baseline input on the same samples.
+        assert!((b.navigation.time[k] - t).abs() < 1e-12);
+        assert!((b.navigation.ranges[k] - range_at(t)).abs() < 2e-3);
+        assert!((b.navigation.body_velocity[(k, 0)] - SPEED).abs() < 1e-12);
+    }
+    // The nominal state is the model simulated from the first measured state.
+    let a = Mat::from_fn(6, 6, |i, j| b.model.A[i][j]);
+    let bm = Mat::from_fn(6, 3, |i, j| b.model.B[i][j]);
+    let x0: Vec<f64> = (0..6).map(|j| b.measured_state[(0, j)]).collect();
+    let sim = sysid::simulate(&a, &bm, &x0, &b.inputs);
+    for k in 0..b.times.len() {
+        for j in 0..6 {
+            assert_eq!(sim[(k, j)], p.nominal_state[(k, j)]);
+        }
+    }
+    assert!(b.navigation.validate("navigation").is_ok());
+    let s = b.summary();
+    assert_eq!(s.n_t, 60);
+    assert_eq!(s.missing_measurements, 0);
+}
+
+#[test]
+fn gaps_and_invalid_ranges_stay_missing() {
+    let mut run = straight_run();
+    {
+        let r = run.ranges.as_mut().unwrap();
+        for (k, t) in r.t.clone().iter().enumerate() {
+            if *t > 10.0 && *t < 14.0 {
+                r.values[k][0] = None; // a 4 s dropout of beam 0
+            }
+        }
+        // Isolated invalid values: range 0 and a range beyond max_range_m; flagged, then
+        // interpolated across (0.4 s gaps ≤ max_gap_s).
+        r.values[100][0] = Some(0.0); // t = 20.0
+        r.values[126][0] = Some(500.0); // t = 25.2
+        // A short DVL dropout (0.4 s) is bridged by dead reckoning.
+        let d = run.dvl_velocity.as_mut().unwrap();
+        d.values[30] = vec![None, None, None];
+    }
+    let b = build_problem(&run, &ProblemSpec::default()).unwrap();
+    let p = &b.problem;
+    for (k, &t) in b.times.iter().enumerate() {
+        let d = p.measurements[(k, 2)];
+        if t > 10.0 && t < 14.0 {
+            assert!(d.is_nan(), "t = {t}: inside the 4 s gap the depth is missing, found {d}");
+        } else {
+            assert!(d.is_finite(), "t = {t}: valid");
+            // Near the gap edges the low-pass sees a shorter run; interior samples are exact.
+            if (t - 10.0).abs() > 2.0 && (t - 14.0).abs() > 2.0 {
+                assert!((d - (range_at(t) - range_at(0.0))).abs() < 2e-3, "t = {t}: {d}");
+            }
+        }
+        assert!((p.measurements[(k, 0)] - SPEED * t).abs() < 1e-9, "dead reckoning bridged the DVL dropout");
+    }
+    // t = 20.0 had range 0 (invalid): its value is interpolated from valid neighbours, not 0.
+    let k20 = 40;
+    assert!((p.measurements[(k20, 2)] - (range_at(20.0) - range_at(0.0))).abs() < 5e-3);
+    assert!(b.navigation.ranges[22].is_nan() && b.navigation.ranges[20].is_finite());
+    assert_eq!(b.summary().missing_measurements, 7);
+    // A missing first range: the offset is the first valid one.
+    let mut run2 = straight_run();
+    for k in 0..5 {
+        run2.ranges.as_mut().unwrap().values[k][0] = None;
+    }
+    let b2 = build_problem(&run2, &ProblemSpec { max_gap_s: 0.5, ..ProblemSpec::default() }).unwrap();
+    let first_valid = b2.problem.measurements.col(2).iter().position(|v| v.is_finite()).unwrap();
+    assert!(first_valid > 0, "the first samples are missing");
+    assert_eq!(b2.problem.measurements[(first_valid, 2)], 0.0);
+    assert!((b2.depth_offset.unwrap() - range_at(b2.times[first_valid])).abs() < 2e-3);
+}
+
+#[test]
+fn spec_json_has_documented_defaults_and_rejects_unknown_fields() {
+    let s: ProblemSpec = serde_json::from_str("{}").unwrap();
+    assert_eq!(s, ProblemSpec::default());
+    assert_eq!(s.rows, vec![OutputRow::X, OutputRow::Y, OutputRow::Depth]);
+    assert_eq!(s.rate_hz, 2.0);
+    let s: ProblemSpec = serde_json::from_str(
+        r#"{"rows": ["depth"], "input": "control", "rate_hz": 6, "variant": "two_stage", "noise": "thesis", "model": {"identify": "black_box"}}"#,
+    )
+    .unwrap();
+    assert_eq!(s.model, ModelChoice::Identify(sysid::ModelStructure::BlackBox));
+    assert_eq!(s.noise, NoisePreset::Thesis);
+    assert_eq!(s.input, InputChoice::Control);
+    let e = serde_json::from_str::<ProblemSpec>(r#"{"rows": ["x"], "rate": 2}"#).unwrap_err();
+    assert!(e.to_string().contains("rate"), "{e}");
+    let s: ProblemSpec = serde_json::from_str(r#"{"model": "run"}"#).unwrap();
+    assert_eq!(s.model, ModelChoice::Run);
+}
+
+#[test]
+fn bad_runs_and_specs_give_errors_naming_the_field() {
+    let run = straight_run();
+    let spec = ProblemSpec::default();
+    let field = |r: &Run, s: &ProblemSpec| build_problem(r, s).unwrap_err().field;
+
+    let mut r = run.clone();
+    r.dvl_velocity = None;
+    assert_eq!(field(&r, &spec), "dvl_velocity");
+    let mut r = run.clone();
+    r.ranges = None;
+    assert_eq!(field(&r, &spec), "ranges");
+    // Without the depth row the ranges are not needed.
+    assert!(build_problem(&r, &ProblemSpec { rows: vec![OutputRow::X, OutputRow::Y], ..spec.clone() }).is_ok());
+    let mut r = run.clone();
+    r.ranges.as_mut().unwrap().t[5] = r.ranges.as_ref().unwrap().t[4];
+    assert_eq!(field(&r, &spec), "ranges.t[5]", "non-monotonic times");
+    assert_eq!(field(&run, &ProblemSpec { variant: Variant::VisualSlam, ..spec.clone() }), "positions");
+    assert_eq!(field(&run, &ProblemSpec { input: InputChoice::Control, ..spec.clone() }), "input_kind");
+    assert_eq!(field(&run, &ProblemSpec { end_s: Some(0.6), ..spec.clone() }), "problem.end_s", "window too short");
+    let mut r = run.clone();
+    let rs = r.ranges.as_mut().unwrap();
+    rs.t.truncate(4);
+    rs.values.truncate(4);
+    assert_eq!(field(&r, &spec), "ranges.t", "a stream too short: too few samples");
+    assert_eq!(field(&run, &ProblemSpec { rate_hz: 0.0, ..spec.clone() }), "problem.rate_hz");
+    assert_eq!(field(&run, &ProblemSpec { rows: vec![OutputRow::X, OutputRow::X], ..spec.clone() }), "problem.rows[1]");
+    assert_eq!(field(&run, &ProblemSpec { range_beam: 4, ..spec.clone() }), "problem.range_beam");
+    assert_eq!(field(&run, &ProblemSpec { rate_hz: 4.0, model: ModelChoice::Run, ..spec.clone() }), "model.dt");
+    assert_eq!(field(&run, &ProblemSpec { measurement_std: Some(vec![0.1]), ..spec.clone() }), "problem.measurement_std");
+    assert_eq!(field(&run, &ProblemSpec { rows: vec![OutputRow::Depth], variant: Variant::TwoStage, ..spec.clone() }), "problem.variant");
+    let mut r = run.clone();
+    r.model = None;
+    assert_eq!(field(&r, &ProblemSpec { model: ModelChoice::Run, ..spec.clone() }), "model");
+    let mut r = run.clone();
+    let u = r.inputs.as_mut().unwrap();
+    for k in 100..140 {
+        u.values[k][0] = None; // 4 s without commands
+    }
+    assert_eq!(field(&r, &spec), "inputs.values[0]");
+    let mut r = run.clone();
+    for v in r.ranges.as_mut().unwrap().values.iter_mut() {
+        v[0] = Some(-1.0);
+    }
+    assert_eq!(field(&r, &spec), "ranges.values[0]", "no valid range at all");
+}
+
+/// A run driven by varied commands through a known grey-box model at the problem's rate, for
+/// identification from the run itself.
+fn excited_run() -> (Run, VehicleModel) {
+    let dt = 0.5;
+    let m = {
+        let mut m = model(dt);
+        m.A[3][3] = 0.85;
+        m.A[4][4] = 0.8;
+        m.A[5][5] = 0.75;
+        m.A[3][4] = 0.03;
+        m.B[3][0] = 0.15;
+        m.B[4][2] = 0.3;
+        m.B[5][1] = 0.25;
+        m
+    };
+    let n = 400;
+    let t: Vec<f64> = (0..n).map(|k| k as f64 * dt).collect();
+    let mut u = vec![[0.0; 3]; n];
+    for (k, uk) in u.iter_mut().enumerate() {
+        let s = k as f64;
+        *uk = [1.0 + 0.5 * (0.07 * s).sin() + 0.3 * ((k / 9) % 3) as f64, 0.2 * (0.11 * s).cos(), 0.4 * (0.05 * s + 0.002 * s * s).sin()];
+    }
+    let mut x = vec![[0.0, 0.0, DEPTH, 1.0, 0.0, 0.0]];
+    for k in 0..n - 1 {
+        let mut nx = [0.0; 6];
+        for i in 0..6 {
+            nx[i] = (0..6).map(|j| m.A[i][j] * x[k][j]).sum::<f64>() + (0..3).map(|j| m.B[i][j] * u[k][j]).sum::<f64>();
+        }
+        x.push(nx);
+    }
+    // Level attitude, yaw 0: body velocity = world velocity.
+    let run = Run {
+        name: "synthetic excited".into(),
+        input_kind: Some(InputKind::VelocityCommand),
+        inputs: Some(Stream::new(&["surge", "heave", "yaw_rate"], t.clone(), u.iter().map(|u| u.to_vec()).collect())),
+        dvl_velocity: Some(Stream::new(&["u", "v", "w"], t.clone(), x.iter().map(|x| vec![x[3], x[4], x[5]]).collect())),
+        attitude: Some(Stream::new(&["roll", "pitch", "yaw"], t.clone(), t.iter().map(|_| vec![0.0; 3]).collect())),
+        ranges: Some(Stream::new(&["beam0"], t.clone(), x.iter().map(|x| vec![seabed(x[0]) - x[2]]).collect())),
+        ground_truth: Some(GroundTruth {
+            position: Some(Stream::new(&["x", "y", "z"], t.clone(), x.iter().map(|x| vec![x[0], x[1], x[2]]).collect())),
+            ..GroundTruth::default()
+        }),
+        ..Run::default()
+    };
+    (run, m)
+}
+
+#[test]
+fn models_identified_from_the_run_recover_the_generating_model() {
+    let (run, truth) = excited_run();
+    for structure in [sysid::ModelStructure::GreyBox, sysid::ModelStructure::BlackBox] {
+        let spec = ProblemSpec { model: ModelChoice::Identify(structure), ..ProblemSpec::default() };
+        let b = build_problem(&run, &spec).unwrap();
+        let rep = b.identification.as_ref().unwrap();
+        assert_eq!(rep.parameters, if structure == sysid::ModelStructure::GreyBox { 18 } else { 72 });
+        let val = rep.validation.as_ref().expect("a validation split");
+        assert!(val.fit_percent.iter().all(|f| *f > 99.0), "{structure:?} validation fit {:?}", val.fit_percent);
+        for i in 0..6 {
+            for j in 0..6 {
+                assert!((b.model.A[i][j] - truth.A[i][j]).abs() < 1e-4, "{structure:?} A[{i}][{j}] {} vs {}", b.model.A[i][j], truth.A[i][j]);
+            }
+            for j in 0..3 {
+                assert!((b.model.B[i][j] - truth.B[i][j]).abs() < 1e-4, "{structure:?} B[{i}][{j}]");
+            }
+        }
+        assert!(b.model.source.as_deref().unwrap().starts_with("identified from the run"));
+        // Auto without a run model identifies a grey box too.
+        if structure == sysid::ModelStructure::GreyBox {
+            let auto = build_problem(&run, &ProblemSpec::default()).unwrap();
+            assert_eq!(auto.identification.as_ref().unwrap().structure, sysid::ModelStructure::GreyBox);
+        }
+    }
+}
+
+#[test]
+fn thesis_and_data_noise_presets() {
+    let run = straight_run();
+    let thesis = build_problem(&run, &ProblemSpec { noise: NoisePreset::Thesis, ..ProblemSpec::default() }).unwrap();
+    use estimator::problem::{MeasurementNoise, Prior, StateCovariance};
+    match &thesis.problem.state_covariance {
+        StateCovariance::Independent { blocks } => assert_eq!(blocks.at(0)[(2, 2)], 5.0),
+        other => panic!("thesis: independent Σ_x, got {other:?}"),
+    }
+    match &thesis.problem.measurement_noise {
+        MeasurementNoise::Blocks(b) => assert!((b.at(0)[(2, 2)] - 1e-4).abs() < 1e-15),
+        other => panic!("{other:?}"),
+    }
+    match &thesis.problem.prior {
+        Prior::RandomWalk { mean, step_cov, .. } => {
+            assert!(mean.col(5).iter().all(|v| *v == 1.0));
+            assert_eq!(step_cov.at(0)[(0, 0)], 1.0);
+        }
+        other => panic!("{other:?}"),
+    }
+    let data = build_problem(&run, &ProblemSpec::default()).unwrap();
+    match &data.problem.state_covariance {
+        StateCovariance::Propagated { process_noise, .. } => {
+            let q = process_noise.at(0);
+            assert!(q[(0, 0)] < 1e-3 && q[(3, 3)] < 1e-3, "Σ_w from the model's (tiny) one-step error: {q:?}");
+        }
+        other => panic!("data: propagated Σ_x, got {other:?}"),
+    }
+    // σ_v floors at 1 mm on noise-free data; the prior for x is centred on e_x.
+    match &data.problem.measurement_noise {
+        MeasurementNoise::Blocks(b) => assert!((b.at(0)[(0, 0)] - 1e-6).abs() < 1e-12),
+        other => panic!("{other:?}"),
+    }
+    match &data.problem.prior {
+        Prior::RandomWalk { mean, .. } => assert!((mean[(0, 0)] - 1.0).abs() < 1e-6 && mean[(0, 1)].abs() < 1e-6),
+        other => panic!("{other:?}"),
+    }
+    assert!(data.noise_note.contains("from the data"));
+    // Overrides.
+    let o = build_problem(&run, &ProblemSpec { measurement_std: Some(vec![0.5, 0.5, 0.05]), state_std: Some(vec![0.1; 6]), ..ProblemSpec::default() }).unwrap();
+    match (&o.problem.measurement_noise, &o.problem.state_covariance) {
+        (MeasurementNoise::Blocks(b), StateCovariance::Independent { blocks }) => {
+            assert!((b.at(0)[(2, 2)] - 0.0025).abs() < 1e-15);
+            assert!((blocks.at(0)[(4, 4)] - 0.01).abs() < 1e-15);
+        }
+        other => panic!("{other:?}"),
+    }
+}
+
+#[test]
+fn two_stage_and_visual_slam_variants() {
+    let run = straight_run();
+    let b = build_problem(&run, &ProblemSpec { variant: Variant::TwoStage, ..ProblemSpec::default() }).unwrap();
+    assert_eq!(b.row_names, vec!["x", "y"], "stage 1: the positions");
+    assert!(b.depth_measurement.is_some());
+    // Stage 2 on "estimated" positions shifted by 0.25 m in x.
+    let est = Mat::from_fn(b.times.len(), 2, |k, i| if i == 0 { b.times[k] + 0.25 } else { 0.0 });
+    let p2 = b.depth_stage(&est).unwrap();
+    assert_eq!(p2.n_y(), 1);
+    for k in 0..b.times.len() {
+        assert!((p2.nominal_state[(k, 0)] - (b.times[k] + 0.25)).abs() < 1e-12);
+        assert_eq!(p2.nominal_state[(k, 2)], b.problem.nominal_state[(k, 2)]);
+        assert_eq!(p2.measurements[(k, 0)].to_bits(), b.depth_measurement.as_ref().unwrap()[k].to_bits());
+    }
+    assert_eq!(b.depth_stage(&Mat::zeros(3, 2)).unwrap_err().field, "estimated");
+
+    // Visual SLAM: the `positions` stream is the x / y measurement.
+    let mut r = run.clone();
+    let t = times(10.0, 30.0);
+    r.positions = Some(Stream::new(&["x", "y", "z"], t.clone(), t.iter().map(|&t| vec![SPEED * t + 0.3, -0.1, DEPTH]).collect()));
+    let v = build_problem(&r, &ProblemSpec { variant: Variant::VisualSlam, ..ProblemSpec::default() }).unwrap();
+    for k in 0..v.times.len() {
+        assert!((v.problem.measurements[(k, 0)] - (SPEED * v.times[k] + 0.3)).abs() < 1e-9);
+        assert!((v.problem.measurements[(k, 1)] + 0.1).abs() < 1e-9);
+        // The dead-reckoned track is still there, anchored at the ground truth.
+        assert!((v.dead_reckoned[(k, 0)] - SPEED * v.times[k]).abs() < 1e-9);
+    }
+}
+
+#[test]
+fn windows_and_rates() {
+    let run = straight_run();
+    let b = build_problem(&run, &ProblemSpec { rate_hz: 6.0, start_s: Some(5.0), end_s: Some(15.0), ..ProblemSpec::default() }).unwrap();
+    assert_eq!(b.times.len(), 61);
+    assert!((b.times[0] - 5.0).abs() < 1e-12 && (b.times[60] - 15.0).abs() < 1e-9);
+    assert_eq!(b.model.source.as_deref().map(|s| s.starts_with("identified")), Some(true), "run model is at 2 Hz; auto identifies at 6 Hz");
+    assert!((b.depth_offset.unwrap() - range_at(5.0)).abs() < 2e-3, "offset by the window's first valid range");
+    let b = build_problem(&run, &ProblemSpec { max_steps: Some(10), ..ProblemSpec::default() }).unwrap();
+    assert_eq!(b.problem.n_t(), 10);
+}
+
+#[test]
+fn a_built_problem_solves_end_to_end() {
+    use estimator::{Control, SolveSettings, WarmStart};
+    let run = straight_run();
+    let spec = ProblemSpec { rows: vec![OutputRow::Depth], max_steps: Some(30), ..ProblemSpec::default() };
+    let b = build_problem(&run, &spec).unwrap();
+    let settings = SolveSettings { warm_start: WarmStart::PriorMean, posterior: false, ..SolveSettings::default() };
+    let sol = estimator::solve(&b.problem, &settings, &Control::none(), &|_| {}).unwrap();
+    let gt = b.ground_truth.as_ref().unwrap();
+    let mut se = 0.0;
+    for k in 0..b.times.len() {
+        se += (sol.predicted[(k, 0)] - gt.outputs[(k, 0)]).powi(2);
+    }
+    let rmse = (se / b.times.len() as f64).sqrt();
+    eprintln!("end to end: {} steps, depth RMSE vs ground truth {rmse:.2e} m, J = {:.3}", b.times.len(), sol.cost);
+    // The seabed varies by about 1 m over the window; the reconstruction must track it.
+    assert!(rmse < 0.05, "depth reconstruction RMSE vs ground truth {rmse}");
+    assert!(sol.cost.is_finite());
+}
