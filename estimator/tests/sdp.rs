@@ -212,6 +212,15 @@ fn constraints_hold_independent_model() {
 }
 
 #[test]
+fn constraints_hold_single_output_independent_model() {
+    // one output per step: the first LMI is solved in its exact split form, checked here whole
+    for (seed, bias, missing) in [(5, false, 0.0), (6, true, 0.3)] {
+        let p = random_problem(seed, RandomProblemSpec { n_y: 1, ..spec(8, CovarianceKind::Independent, bias, missing) });
+        check_solution(&p, &full(&p));
+    }
+}
+
+#[test]
 fn constraints_hold_propagated_model() {
     for (seed, bias, missing) in [(11, false, 0.0), (12, true, 0.0), (13, true, 0.25), (14, false, 0.25)] {
         let p = random_problem(seed, spec(6, CovarianceKind::Propagated, bias, missing));
@@ -242,6 +251,9 @@ fn missing_samples_are_dropped_from_s() {
 fn desired_snr_is_a_congruence() {
     for cov in [CovarianceKind::Independent, CovarianceKind::Propagated] {
         let mut p = random_problem(31, spec(5, cov, true, 0.0));
+        if cov == CovarianceKind::Independent {
+            p = p.row(1); // one output: the split form of the first LMI
+        }
         let base = full(&p);
         for snr in [5.0, 30.0] {
             p.sdp_scaling.desired_snr = snr;

@@ -8,6 +8,8 @@
 //! observed at least once, only with `estimate_bias`); S (N(N+1)/2 entries S_ac, a ≤ c, in
 //! Clarabel's svec order: column c, rows a = 0..=c); γ; β].
 //!
+//! (In split form, see [`assemble_with`], N more entries t follow S.)
+//!
 //! Cones (all in Clarabel's convention: the PSD cone holds the scaled upper-triangular svec,
 //! column by column, entry (a, c) at index c(c+1)/2 + a, off-diagonals multiplied by √2):
 //! 1. PSD, D₁ = N + n_T·n_x:  [ 10^p (S − Σ_v)  −C(θ) ; −C(θ)ᵀ  10^{−p} Σ_x⁻¹ ] ⪰ 0;
@@ -28,9 +30,9 @@ use clarabel::solver::SupportedConeT;
 use faer::Mat;
 
 use crate::error::EstimatorError;
-use crate::problem::{MeasurementNoise, Problem};
+use crate::problem::{MeasurementNoise, PerStep, Problem, StateCovariance};
 
-use super::structure::{prior_whitening, state_information, SymUpper, Whitening};
+use super::structure::{cholesky_lower, prior_whitening, state_information, SymUpper, Whitening};
 
 /// √2, the svec scale of an off-diagonal entry.
 pub(crate) const SQRT2: f64 = std::f64::consts::SQRT_2;
@@ -162,6 +164,8 @@ pub(crate) struct Layout {
     pub bias_var: Vec<Option<usize>>,
     /// Index of S_00; S_ac (a ≤ c) is at `s_offset + svec_index(a, c)`.
     pub s_offset: usize,
+    /// Whether the first LMI is in split form (t_a at `s_offset + N(N+1)/2 + a`).
+    pub split: bool,
     pub gamma: usize,
     pub beta: usize,
     pub n_vars: usize,
@@ -249,8 +253,36 @@ fn observed_noise(problem: &Problem, observed: &[(usize, usize)]) -> Vec<(usize,
     out
 }
 
-/// Build the conic program for `problem` (full horizon of that problem).
+/// Whether the first LMI can be split exactly into an N × N PSD cone and one small
+/// second-order cone per measurement: independent model and at most one observed output per
+/// step (the separate-rows case). See [`assemble_with`].
+pub(crate) fn splits(problem: &Problem, observed: &[(usize, usize)]) -> bool {
+    matches!(problem.state_covariance, StateCovariance::Independent { .. })
+        && observed.windows(2).all(|w| w[0].0 != w[1].0)
+}
+
+/// Build the conic program for `problem` (full horizon of that problem), splitting the first
+/// LMI when [`splits`] allows it.
 pub(crate) fn assemble(problem: &Problem) -> Result<Conic, EstimatorError> {
+    assemble_with(problem, true)
+}
+
+/// Build the conic program; `allow_split = false` always writes the first LMI whole.
+///
+/// **Split form** of the first LMI (independent model, one observed output per step): its
+/// sparsity graph is chordal with cliques {S} and {measurement a, states of its step}, so by the
+/// chordal decomposition theorem (what Clarabel's decomposition would do) and a Schur complement
+/// on each 1 × 1 clique block,
+///
+/// ```text
+/// [ 10^p (S − Σ_v)  −C ; −Cᵀ  10^{−p} Σ_x⁻¹ ] ⪰ 0
+///   ⇔  ∃ t:  10^p (S − Σ_v − diag(t)) ⪰ 0  and  t_a ≥ c_aᵀ Σ_x,k c_a = ‖L_kᵀ c_a‖²  (each a)
+/// ```
+///
+/// with c_a = C_k[i, :]ᵀ for measurement a = (k, i) and L_k Lᵀ_k = Σ_x,k. Each t_a bound is the
+/// second-order cone ‖(t_a − 1, 2 L_kᵀ c_a)‖ ≤ t_a + 1. Same optimum (θ, b, S, γ, β); Clarabel
+/// then handles n_x + 2-sized second-order cones instead of n_T tiny PSD cones.
+pub(crate) fn assemble_with(problem: &Problem, allow_split: bool) -> Result<Conic, EstimatorError> {
     let (n_t, n_x, n_y) = (problem.n_t(), problem.n_x(), problem.n_y());
     let n_theta = n_x * n_y;
     let observed = observed_list(problem);
@@ -271,6 +303,11 @@ pub(crate) fn assemble(problem: &Problem) -> Result<Conic, EstimatorError> {
     }
     let s_offset = next;
     next += tri(N);
+    let split = allow_split && N > 0 && splits(problem, &observed);
+    let t_offset = next;
+    if split {
+        next += N;
+    }
     let gamma = next;
     let beta = next + 1;
     let n_vars = next + 2;
@@ -279,9 +316,16 @@ pub(crate) fn assemble(problem: &Problem) -> Result<Conic, EstimatorError> {
     let whitening = prior_whitening(problem)?;
     let n_w = whitening.rows.len();
 
-    let (lmi1_dim, lmi2_dim) = if N > 0 { (N + n_t * n_x, N + 1) } else { (0, 0) };
+    let (lmi1_dim, lmi2_dim) = if N == 0 {
+        (0, 0)
+    } else if split {
+        (N, N + 1)
+    } else {
+        (N + n_t * n_x, N + 1)
+    };
     let base2 = tri(lmi1_dim);
-    let base3 = base2 + if N > 0 { tri(lmi2_dim) } else { 1 };
+    let base_t = base2 + if N > 0 { tri(lmi2_dim) } else { 1 };
+    let base3 = base_t + if split { N * (n_x + 2) } else { 0 };
     let n_rows = base3 + 2 + n_w;
 
     let mut A = Triplets::default();
@@ -299,14 +343,44 @@ pub(crate) fn assemble(problem: &Problem) -> Result<Conic, EstimatorError> {
         for (a, c, v) in observed_noise(problem, &observed) {
             b[svec_index(a, c)] -= f1 * svec_scale(a, c) * v;
         }
-        for (a, &(k, i)) in observed.iter().enumerate() {
-            for j in 0..n_x {
-                // entry (a, N + k n_x + j) of the matrix is −θ_{k,i,j}: s = −√2 θ ⇒ A = +√2
-                A.push(svec_index(a, N + k * n_x + j), theta_var(k, i, j), SQRT2);
+        if split {
+            // 10^p (S − Σ_v − diag(t)) ⪰ 0 and ‖(t_a − 1, 2 L_kᵀ c_a)‖ ≤ t_a + 1
+            let StateCovariance::Independent { blocks } = &problem.state_covariance else { unreachable!() };
+            let chol = match blocks {
+                PerStep::Constant(m) => PerStep::Constant(cholesky_lower(m, "state_covariance.blocks")?),
+                PerStep::Varying(v) => PerStep::Varying(
+                    v.iter()
+                        .enumerate()
+                        .map(|(k, m)| cholesky_lower(m, &format!("state_covariance.blocks[{k}]")))
+                        .collect::<Result<_, _>>()?,
+                ),
+            };
+            let width = n_x + 2;
+            for (a, &(k, i)) in observed.iter().enumerate() {
+                A.push(svec_index(a, a), t_offset + a, f1);
+                let row0 = base_t + a * width;
+                b[row0] = 1.0;
+                A.push(row0, t_offset + a, -1.0);
+                b[row0 + 1] = -1.0;
+                A.push(row0 + 1, t_offset + a, -1.0);
+                let l = chol.at(k);
+                for m in 0..n_x {
+                    // (L_kᵀ c)_m = Σ_{j ≥ m} L[j, m] θ_{k,i,j}
+                    for j in m..n_x {
+                        A.push(row0 + 2 + m, theta_var(k, i, j), -2.0 * l[(j, m)]);
+                    }
+                }
             }
-        }
-        for &(u, v, val) in &information.entries {
-            b[svec_index(N + u, N + v)] += f2 * svec_scale(u, v) * val;
+        } else {
+            for (a, &(k, i)) in observed.iter().enumerate() {
+                for j in 0..n_x {
+                    // entry (a, N + k n_x + j) of the matrix is −θ_{k,i,j}: s = −√2 θ ⇒ A = +√2
+                    A.push(svec_index(a, N + k * n_x + j), theta_var(k, i, j), SQRT2);
+                }
+            }
+            for &(u, v, val) in &information.entries {
+                b[svec_index(N + u, N + v)] += f2 * svec_scale(u, v) * val;
+            }
         }
 
         // ---- cone 2: [ S  r ; rᵀ  γ ] ⪰ 0
@@ -370,6 +444,9 @@ pub(crate) fn assemble(problem: &Problem) -> Result<Conic, EstimatorError> {
     if N > 0 {
         cones.push(SupportedConeT::PSDTriangleConeT(lmi1_dim));
         cones.push(SupportedConeT::PSDTriangleConeT(lmi2_dim));
+        if split {
+            cones.extend((0..N).map(|_| SupportedConeT::SecondOrderConeT(n_x + 2)));
+        }
     } else {
         cones.push(SupportedConeT::NonnegativeConeT(1));
     }
@@ -382,6 +459,7 @@ pub(crate) fn assemble(problem: &Problem) -> Result<Conic, EstimatorError> {
         observed,
         bias_var,
         s_offset,
+        split,
         gamma,
         beta,
         n_vars,

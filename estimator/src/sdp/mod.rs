@@ -90,11 +90,13 @@ pub struct SdpSolution {
 
 /// Per-solve options that are not user settings.
 #[derive(Clone, Copy, Debug)]
-struct RunOptions {
+pub(crate) struct RunOptions {
     /// Clarabel's `max_threads` (faer's sparse LDL): 1 = sequential.
-    max_threads: u32,
+    pub max_threads: u32,
     /// Report progress per interior-point iteration.
-    report_iterations: bool,
+    pub report_iterations: bool,
+    /// Allow the exact split form of the first LMI (see `assemble::assemble_with`).
+    pub allow_split: bool,
 }
 
 unsafe extern "C" {
@@ -159,13 +161,13 @@ fn severity(status: &str) -> u8 {
 
 /// Solve one SDP over the whole horizon of `problem` (no memory check: see
 /// [`solve_full_horizon`]).
-fn solve_one(problem: &Problem, settings: &SdpSettings, ctl: &Control, opts: RunOptions) -> Result<SdpSolution, EstimatorError> {
+pub(crate) fn solve_one(problem: &Problem, settings: &SdpSettings, ctl: &Control, opts: RunOptions) -> Result<SdpSolution, EstimatorError> {
     let t0 = Instant::now();
     if ctl.cancelled() {
         return Err(EstimatorError::Cancelled);
     }
     single_threaded_blas();
-    let conic = assemble::assemble(problem)?;
+    let conic = assemble::assemble_with(problem, opts.allow_split)?;
     let layout = &conic.layout;
     let n_obs = layout.n_obs();
 
@@ -264,7 +266,7 @@ pub fn solve_full_horizon(problem: &Problem, settings: &SdpSettings, ctl: &Contr
     check_settings(None, settings)?;
     problem.validate()?;
     check_memory(problem, None, settings)?;
-    solve_one(problem, settings, ctl, RunOptions { max_threads: 0, report_iterations: true })
+    solve_one(problem, settings, ctl, RunOptions { max_threads: 0, report_iterations: true, allow_split: true })
 }
 
 /// The marginal model of steps `start .. start + len` of `problem` (the batch's own SDP is the
@@ -301,7 +303,7 @@ pub fn solve_batches(
     let plan = structure::BatchPlan::new(problem, batch_size);
     let done = AtomicUsize::new(0);
     let done_cost = Mutex::new(0.0f64);
-    let opts = RunOptions { max_threads: 1, report_iterations: false };
+    let opts = RunOptions { max_threads: 1, report_iterations: false, allow_split: true };
     let run = |i: usize| -> Result<SdpSolution, EstimatorError> {
         if ctl.cancelled() {
             return Err(EstimatorError::Cancelled);

@@ -8,7 +8,7 @@ use faer::{Mat, Side};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use super::assemble::{Triplets, assemble, packed_to_sym, svec_index, svec_scale, svec_to_mat, tri};
+use super::assemble::{Triplets, assemble_with, packed_to_sym, svec_index, svec_scale, svec_to_mat, tri};
 use super::structure::{BatchPlan, prior_whitening, spd_inverse, state_information};
 use crate::problem::{MeasurementNoise, PerStep, Prior, Problem, SdpScaling, StateCovariance};
 
@@ -273,7 +273,7 @@ fn batch_marginals_match_dense_covariances() {
 
 /// The assembled program, evaluated at a random point, equals the LMIs written densely.
 fn check_assembly_against_dense(p: &Problem, seed: u64) {
-    let conic = assemble(p).unwrap();
+    let conic = assemble_with(p, false).unwrap();
     let l = &conic.layout;
     let (n_t, n_x, n_y) = (p.n_t(), p.n_x(), p.n_y());
     let n_theta = n_x * n_y;
@@ -396,4 +396,33 @@ fn csc_from_triplets_sorts_and_sums() {
     assert_eq!(m.colptr, vec![0, 1, 3]);
     assert_eq!(m.rowval, vec![1, 0, 2]);
     assert_eq!(m.nzval, vec![3.0, 2.0, 1.5]);
+}
+
+/// The split form of the first LMI (independent model, one output) gives the same solution as
+/// the LMI written whole.
+#[test]
+fn split_first_lmi_gives_the_same_solution() {
+    use super::{RunOptions, SdpSettings, solve_one};
+    use crate::control::Control;
+    for (seed, bias, missing, snr) in [(31, false, false, 15.0), (32, true, true, 15.0), (33, true, false, 25.0)] {
+        let mut p = random_problem(seed, 6, 3, 1, false, bias, missing);
+        p.sdp_scaling.desired_snr = snr;
+        assert!(super::assemble::splits(&p, &super::assemble::observed_list(&p)));
+        let ctl = Control::none();
+        let s = SdpSettings::default();
+        let run = |split| solve_one(&p, &s, &ctl, RunOptions { max_threads: 1, report_iterations: false, allow_split: split }).unwrap();
+        let (a, b) = (run(true), run(false));
+        assert_eq!(a.status, "Solved");
+        assert_eq!(b.status, "Solved");
+        let dt = a.theta.iter().zip(&b.theta).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+        // gap tolerance 1e-8 bounds θ errors by about its square root where the objective is flat
+        assert!(dt < 2e-4, "seed {seed}: θ differs by {dt:e}");
+        assert!((a.objective - b.objective).abs() < 1e-6 * b.objective.abs().max(1.0), "{} vs {}", a.objective, b.objective);
+        let ds = (&a.s_matrix - &b.s_matrix).norm_max();
+        assert!(ds < 1e-3 * b.s_matrix.norm_max().max(1.0), "seed {seed}: S differs by {ds:e}");
+        assert!((a.gamma - b.gamma).abs() < 1e-4 * b.gamma.abs().max(1.0), "seed {seed}: γ {} vs {}", a.gamma, b.gamma);
+    }
+    // two outputs observed at a step: not splittable
+    let p = random_problem(34, 4, 3, 2, false, false, false);
+    assert!(!super::assemble::splits(&p, &super::assemble::observed_list(&p)));
 }
