@@ -368,3 +368,40 @@ fn noise_scale_recovers_a_misstated_measurement_noise() {
     let ctl = Control::new(&|_: &ProgressEvent| {}, token, None);
     assert_eq!(estimator::noise_scale::choose(&p, &settings, &ctl).unwrap_err(), EstimatorError::Cancelled);
 }
+
+#[test]
+fn pipeline_with_prior_mean_warm_start_gives_error_bars() {
+    // End to end through `solve` (GD, smoothed reconstruction, Laplace), both noise modes.
+    let p = estimator::testing::depth_like_problem(4, 300);
+    for noise_scale in [estimator::NoiseScaleMode::AsGiven, estimator::NoiseScaleMode::Evidence] {
+        let settings = estimator::SolveSettings {
+            warm_start: estimator::settings::WarmStart::PriorMean,
+            noise_scale: noise_scale.clone(),
+            ..Default::default()
+        };
+        let sol = estimator::solve(&p, &settings, &Control::none(), &|_| {}).unwrap();
+        let part = &sol.parts[0];
+        assert_eq!(part.evaluator, estimator::Evaluator::Independent);
+        assert!(part.cost <= part.cost_warm_start);
+        assert!(part.posterior_note.is_none(), "{:?}", part.posterior_note);
+        let std = sol.predicted_std.as_ref().unwrap();
+        let sstd = sol.smoothed_std.as_ref().unwrap();
+        for k in 0..p.n_t() {
+            assert!(std[(k, 0)] > 0.0 && std[(k, 0)].is_finite());
+            assert!(sstd[(k, 0)] > 0.0 && sstd[(k, 0)].is_finite());
+        }
+        // Σ_x,k = 10⁻³ I with C ≈ 20 puts C Σ_x Cᵀ ≈ 0.4 far above Σ_v = 10⁻⁴: the nominal
+        // reconstruction C_k x̄_k may miss the data (the thesis' effect, method note §8), while
+        // the smoothed one C_k E[x_k|y] must fit it closely.
+        let rms = |m: &faer::Mat<f64>| ((0..p.n_t()).map(|k| (m[(k, 0)] - p.measurements[(k, 0)]).powi(2)).sum::<f64>() / p.n_t() as f64).sqrt();
+        let (r_pred, r_smooth) = (rms(&sol.predicted), rms(&sol.smoothed));
+        println!("{noise_scale:?}: rms misfit predicted {r_pred:.4}, smoothed {r_smooth:.4}, scales {:?}", part.noise_scale);
+        assert!(r_smooth < 0.02 && r_smooth <= r_pred, "{noise_scale:?}: {r_smooth} vs {r_pred}");
+        assert!(r_pred < 0.5, "{noise_scale:?}: {r_pred}");
+        if noise_scale == estimator::NoiseScaleMode::Evidence {
+            // The chosen scales make the nominal reconstruction fit (true noise 0.01).
+            assert!(r_pred < 0.03, "evidence scales: predicted misfit {r_pred}");
+        }
+        assert_eq!(part.noise_scale.is_some(), noise_scale == estimator::NoiseScaleMode::Evidence);
+    }
+}
