@@ -242,10 +242,7 @@ mod tests {
         let r2 = r_squared_per_output(&e, &r).unwrap();
         assert!((r2[0] - 1.0).abs() < 1e-15 && (r2[1] - 1.0).abs() < 1e-15);
         let bad = Mat::from_fn(4, 2, |k, j| if j == 1 && k > 0 { f64::NAN } else { 1.0 + k as f64 });
-        assert_eq!(
-            rmse_per_output(&bad, &r),
-            Err(MetricError::TooFewPairs { field: "output[1]".into(), found: 1 })
-        );
+        assert_eq!(rmse_per_output(&bad, &r), Err(MetricError::TooFewPairs { field: "output[1]".into(), found: 1 }));
         let s = scores_per_output(&bad, &r).unwrap();
         assert_eq!(s[1].n, 1);
         assert!(s[0].rmse.is_some());

@@ -205,9 +205,9 @@ fn rts(problem: &Problem, noise: &[Mat<f64>], ctl: &Control) -> Result<Vec<f64>,
             });
             let pht = &p * h.transpose();
             let s = symmetrized(&(&h * &pht + &r_o));
-            let llt = s.llt(Side::Lower).map_err(|_| {
-                numerical(format!("innovation covariance at step {k} is not positive definite"))
-            })?;
+            let llt = s
+                .llt(Side::Lower)
+                .map_err(|_| numerical(format!("innovation covariance at step {k} is not positive definite")))?;
             // Kᵀ = S⁻¹ H P.
             let kt = llt.solve(pht.transpose());
             m = &m + kt.transpose() * &innov;
@@ -238,9 +238,9 @@ fn rts(problem: &Problem, noise: &[Mat<f64>], ctl: &Control) -> Result<Vec<f64>,
         if (n_t - 1 - k) % STEP_BATCH == 0 && ctl.cancelled() {
             return Err(EstimatorError::Cancelled);
         }
-        let llt = p_pred[k + 1].llt(Side::Lower).map_err(|_| {
-            numerical(format!("predicted covariance at step {} is not positive definite", k + 1))
-        })?;
+        let llt = p_pred[k + 1]
+            .llt(Side::Lower)
+            .map_err(|_| numerical(format!("predicted covariance at step {} is not positive definite", k + 1)))?;
         // Gᵀ = P_pred[k+1]⁻¹ P_f[k].
         let gt = llt.solve(&p_filt[k]);
         let diff = &m_s[k + 1] - &m_filt[k];
@@ -265,7 +265,12 @@ fn rts(problem: &Problem, noise: &[Mat<f64>], ctl: &Control) -> Result<Vec<f64>,
 
 /// b̂ from the profiled quadratic: (Σ_k E_kᵀ R_k⁻¹ M_k + I/σ_b²) b = Σ_k E_kᵀ R_k⁻¹ r0_k, with
 /// r0_k = y_k − H_k(μ_k + D0_k) and M_k = H_k D_k + E_k (observed rows only).
-fn solve_bias_rts(problem: &Problem, noise: &[Mat<f64>], m_s: &[Mat<f64>], mu: &Mat<f64>) -> Result<Vec<f64>, EstimatorError> {
+fn solve_bias_rts(
+    problem: &Problem,
+    noise: &[Mat<f64>],
+    m_s: &[Mat<f64>],
+    mu: &Mat<f64>,
+) -> Result<Vec<f64>, EstimatorError> {
     let (n_t, n_x, n_y) = (problem.n_t(), problem.n_x(), problem.n_y());
     let x_bar = &problem.nominal_state;
     let sb = bias_prior_std(problem);
@@ -296,9 +301,9 @@ fn solve_bias_rts(problem: &Problem, noise: &[Mat<f64>], m_s: &[Mat<f64>], mu: &
         });
         let mk = Mat::from_fn(n_o, n_y, |r, i| h_of(1 + i, r) + if obs[r] == i { 1.0 } else { 0.0 });
         let r_o = Mat::from_fn(n_o, n_o, |r, s| noise[k][(obs[r], obs[s])]);
-        let llt = r_o.llt(Side::Lower).map_err(|_| {
-            numerical(format!("output covariance R_k at step {k} is not positive definite"))
-        })?;
+        let llt = r_o
+            .llt(Side::Lower)
+            .map_err(|_| numerical(format!("output covariance R_k at step {k} is not positive definite")))?;
         let w_r0 = llt.solve(&r0);
         let w_m = llt.solve(&mk);
         for (r, &i) in obs.iter().enumerate() {
@@ -309,9 +314,8 @@ fn solve_bias_rts(problem: &Problem, noise: &[Mat<f64>], m_s: &[Mat<f64>], mu: &
         }
     }
     let lhs = symmetrized(&lhs);
-    let llt = lhs
-        .llt(Side::Lower)
-        .map_err(|_| numerical("the bias normal equations are not positive definite".into()))?;
+    let llt =
+        lhs.llt(Side::Lower).map_err(|_| numerical("the bias normal equations are not positive definite".into()))?;
     let b = llt.solve(&rhs);
     Ok((0..n_y).map(|i| b[(i, 0)]).collect())
 }

@@ -6,11 +6,11 @@
 use std::f64::consts::PI;
 
 use estimator::baselines::BaselineError;
-use estimator::baselines::filter::{filtfilt_gain, lowpass_filtfilt, LowPassFilter};
+use estimator::baselines::filter::{LowPassFilter, filtfilt_gain, lowpass_filtfilt};
 use estimator::baselines::sonar_slam::{
-    body_to_world, dead_reckoning, kalman_track, sonar_slam, KalmanSettings, Navigation, SonarMap, SonarSlamSettings,
+    KalmanSettings, Navigation, SonarMap, SonarSlamSettings, body_to_world, dead_reckoning, kalman_track, sonar_slam,
 };
-use estimator::metrics::{r_squared, rmse, scores, Scores};
+use estimator::metrics::{Scores, r_squared, rmse, scores};
 use faer::Mat;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -108,7 +108,14 @@ fn filter_gaps_and_settings() {
 // Sonar SLAM
 // ---------------------------------------------------------------------------------------------
 
-fn nav(time: Vec<f64>, vel: impl Fn(usize) -> [f64; 3], att: impl Fn(usize) -> [f64; 3], depth: Option<Vec<f64>>, ranges: Vec<f64>, p0: [f64; 3]) -> Navigation {
+fn nav(
+    time: Vec<f64>,
+    vel: impl Fn(usize) -> [f64; 3],
+    att: impl Fn(usize) -> [f64; 3],
+    depth: Option<Vec<f64>>,
+    ranges: Vec<f64>,
+    p0: [f64; 3],
+) -> Navigation {
     let n = time.len();
     Navigation {
         body_velocity: Mat::from_fn(n, 3, |k, j| vel(k)[j]),
@@ -166,7 +173,14 @@ fn dead_reckoning_of_constant_body_velocity_is_the_analytic_line() {
 fn curved_run(n: usize) -> Navigation {
     let t: Vec<f64> = (0..n).map(|k| k as f64).collect();
     let yaw = |k: usize| 0.3 * (k as f64 / 40.0).sin() + 0.002 * k as f64;
-    let mut run = nav(t, |k| [1.0 + 0.2 * (k as f64 / 25.0).cos(), 0.05, 0.0], move |k| [0.01, 0.02, yaw(k)], Some(vec![0.0; n]), vec![0.0; n], [0.0, 0.0, 5.0]);
+    let mut run = nav(
+        t,
+        |k| [1.0 + 0.2 * (k as f64 / 25.0).cos(), 0.05, 0.0],
+        move |k| [0.01, 0.02, yaw(k)],
+        Some(vec![0.0; n]),
+        vec![0.0; n],
+        [0.0, 0.0, 5.0],
+    );
     let dr = dead_reckoning(&run).unwrap();
     run.depth = Some((0..n).map(|k| dr[(k, 2)]).collect());
     run.ranges = (0..n).map(|k| 20.0 + (dr[(k, 0)] / 10.0).sin() + (dr[(k, 1)] / 7.0).cos()).collect();
@@ -261,7 +275,13 @@ fn simulate(rng: &mut ChaCha8Rng, n: usize, dt: f64, ks: &KalmanSettings) -> Sim
 /// can only tie or win); (iii) estimate the velocity much better than the raw DVL measures it.
 #[test]
 fn kalman_filter_is_consistent_and_beats_dead_reckoning() {
-    let ks = KalmanSettings { acceleration_noise: 0.05, dvl_noise_std: 0.1, depth_noise_std: 0.2, initial_position_std: 0.0, initial_velocity_std: 0.5 };
+    let ks = KalmanSettings {
+        acceleration_noise: 0.05,
+        dvl_noise_std: 0.1,
+        depth_noise_std: 0.2,
+        initial_position_std: 0.0,
+        initial_velocity_std: 0.5,
+    };
     let mut rng = ChaCha8Rng::seed_from_u64(2007);
     let (runs, n, dt) = (100, 200, 1.0);
     let mut mse_kf = [0.0; 3];
@@ -318,7 +338,14 @@ fn prefilter_reduces_rmse_against_the_noise_free_profile() {
     let map_ranges: Vec<f64> = (0..n).map(|k| profile(k as f64) + noise.sample(&mut rng)).collect();
     let map_run = nav(t.clone(), |_| [1.0, 0.0, 0.0], |_| [0.0, 0.0, 0.0], None, map_ranges, [0.0, 0.0, 5.0]);
     // The test line runs 0.5 m to starboard, half a sample out of step.
-    let test_run = nav(t.iter().map(|v| v + 0.5).collect(), |_| [1.0, 0.0, 0.0], |_| [0.0, 0.0, 0.0], None, vec![f64::NAN; n], [0.5, 0.5, 5.0]);
+    let test_run = nav(
+        t.iter().map(|v| v + 0.5).collect(),
+        |_| [1.0, 0.0, 0.0],
+        |_| [0.0, 0.0, 0.0],
+        None,
+        vec![f64::NAN; n],
+        [0.5, 0.5, 5.0],
+    );
     let plain = SonarSlamSettings::default();
     let filtered = SonarSlamSettings { prefilter: true, prefilter_cutoff_hz: 0.05, ..Default::default() };
     let a = sonar_slam(&map_run, &test_run, &plain).unwrap();
@@ -343,7 +370,14 @@ fn map_lookup_weights_and_duplicates() {
 
     // A stationary vehicle puts many samples at one position: merged (mean range), no panic.
     let n = 100;
-    let still = nav((0..n).map(|k| k as f64).collect(), |_| [0.0; 3], |_| [0.0; 3], None, (0..n).map(|k| k as f64).collect(), [1.0, 2.0, 3.0]);
+    let still = nav(
+        (0..n).map(|k| k as f64).collect(),
+        |_| [0.0; 3],
+        |_| [0.0; 3],
+        None,
+        (0..n).map(|k| k as f64).collect(),
+        [1.0, 2.0, 3.0],
+    );
     let map = SonarMap::build(&still, &SonarSlamSettings::default()).unwrap();
     assert_eq!(map.len(), 1);
     assert!((map.range_at(0.0, 0.0, 1) - 49.5).abs() < 1e-12);
@@ -357,11 +391,26 @@ fn invalid_settings_and_inputs_are_typed_errors() {
     let run = curved_run(50);
     let cases: Vec<(SonarSlamSettings, &str)> = vec![
         (SonarSlamSettings { neighbours: 0, ..Default::default() }, "neighbours"),
-        (SonarSlamSettings { kalman: KalmanSettings { dvl_noise_std: 0.0, ..Default::default() }, ..Default::default() }, "kalman.dvl_noise_std"),
-        (SonarSlamSettings { kalman: KalmanSettings { acceleration_noise: f64::NAN, ..Default::default() }, ..Default::default() }, "kalman.acceleration_noise"),
+        (
+            SonarSlamSettings {
+                kalman: KalmanSettings { dvl_noise_std: 0.0, ..Default::default() },
+                ..Default::default()
+            },
+            "kalman.dvl_noise_std",
+        ),
+        (
+            SonarSlamSettings {
+                kalman: KalmanSettings { acceleration_noise: f64::NAN, ..Default::default() },
+                ..Default::default()
+            },
+            "kalman.acceleration_noise",
+        ),
         // Derived sample rate 1 Hz: a cutoff of 0.6 Hz is above Nyquist.
         (SonarSlamSettings { prefilter: true, prefilter_cutoff_hz: 0.6, ..Default::default() }, "prefilter_cutoff_hz"),
-        (SonarSlamSettings { prefilter: true, prefilter_sample_rate_hz: Some(0.0), ..Default::default() }, "prefilter_sample_rate_hz"),
+        (
+            SonarSlamSettings { prefilter: true, prefilter_sample_rate_hz: Some(0.0), ..Default::default() },
+            "prefilter_sample_rate_hz",
+        ),
     ];
     for (settings, field) in cases {
         let e = sonar_slam(&run, &run, &settings).unwrap_err();
@@ -370,7 +419,14 @@ fn invalid_settings_and_inputs_are_typed_errors() {
     let mut bad = run.clone();
     bad.time[10] = bad.time[9];
     let e = sonar_slam(&bad, &run, &SonarSlamSettings::default()).unwrap_err();
-    assert_eq!(e, BaselineError::Input { field: "map_run.time".into(), index: Some(10), reason: e.to_string().split(": ").nth(1).unwrap().into() });
+    assert_eq!(
+        e,
+        BaselineError::Input {
+            field: "map_run.time".into(),
+            index: Some(10),
+            reason: e.to_string().split(": ").nth(1).unwrap().into()
+        }
+    );
     let mut bad = run.clone();
     bad.attitude = Mat::zeros(49, 3);
     assert_eq!(sonar_slam(&run, &bad, &SonarSlamSettings::default()).unwrap_err().field(), "test_run.attitude");

@@ -3,11 +3,11 @@
 //! prior's definition, dense 𝒜 Σ_wx 𝒜ᵀ for the propagated state covariance, dense H).
 #![allow(non_snake_case)]
 
+use estimator::EstimatorError;
 use estimator::control::{CancelToken, Control};
 use estimator::problem::{PerStep, Prior, Problem, StateCovariance};
 use estimator::smoother::{bias_prior_std, dual_kalman_smoother, marginal_state_covariances, output_noise_covariances};
-use estimator::testing::{random_problem, CovarianceKind, PriorKind, RandomProblemSpec};
-use estimator::EstimatorError;
+use estimator::testing::{CovarianceKind, PriorKind, RandomProblemSpec, random_problem};
 use faer::linalg::solvers::Solve;
 use faer::{Mat, Side};
 
@@ -87,8 +87,10 @@ fn oracle(p: &Problem) -> Vec<f64> {
             &c * &px[k] * c.transpose() + p.measurement_noise.block(k, n_y)
         })
         .collect();
-    let obs: Vec<(usize, usize)> =
-        (0..n_t).flat_map(|k| (0..n_y).map(move |i| (k, i))).filter(|&(k, i)| p.measurements[(k, i)].is_finite()).collect();
+    let obs: Vec<(usize, usize)> = (0..n_t)
+        .flat_map(|k| (0..n_y).map(move |i| (k, i)))
+        .filter(|&(k, i)| p.measurements[(k, i)].is_finite())
+        .collect();
     let n_o = obs.len();
     let h = Mat::from_fn(n_o, n, |row, a| {
         let (k, i) = obs[row];
@@ -262,7 +264,15 @@ fn constant_step_covariance() {
 #[ignore]
 fn timing_long_horizon() {
     for (covariance, n_y, bias) in [(CovarianceKind::Independent, 1, false), (CovarianceKind::Propagated, 3, true)] {
-        let spec = RandomProblemSpec { n_t: 10_000, n_x: 3, n_y, covariance, prior: PriorKind::RandomWalk, bias, missing_fraction: 0.1 };
+        let spec = RandomProblemSpec {
+            n_t: 10_000,
+            n_x: 3,
+            n_y,
+            covariance,
+            prior: PriorKind::RandomWalk,
+            bias,
+            missing_fraction: 0.1,
+        };
         let p = random_problem(1, spec);
         let t = std::time::Instant::now();
         let z = dual_kalman_smoother(&p, &Control::none()).unwrap();

@@ -97,9 +97,7 @@ impl LowPassFilter {
             return run.to_vec();
         }
         let padding = (3 * ORDER).min(run.len() - 1);
-        self.filter
-            .bidirectional_with_padding(&run.to_vec(), padding)
-            .expect("padding < run length is always accepted")
+        self.filter.bidirectional_with_padding(&run.to_vec(), padding).expect("padding < run length is always accepted")
     }
 
     /// The theoretical filtfilt gain at `frequency_hz` ([`filtfilt_gain`] for this filter).

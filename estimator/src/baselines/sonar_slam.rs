@@ -218,7 +218,10 @@ impl KalmanSettings {
         }
         for (field, v) in [("dvl_noise_std", self.dvl_noise_std), ("depth_noise_std", self.depth_noise_std)] {
             if !(v.is_finite() && v > 0.0) {
-                return Err(BaselineError::setting(&name(field), format!("must be a positive finite number, found {v}")));
+                return Err(BaselineError::setting(
+                    &name(field),
+                    format!("must be a positive finite number, found {v}"),
+                ));
             }
         }
         Ok(())
@@ -254,7 +257,8 @@ pub fn kalman_track(nav: &Navigation, settings: &KalmanSettings) -> Result<Kalma
         p[(3 + j, 3 + j)] = settings.initial_velocity_std.powi(2);
     }
     let q = settings.acceleration_noise.powi(2);
-    let mut track = KalmanTrack { positions: Mat::zeros(n, 3), velocities: Mat::zeros(n, 3), position_std: Mat::zeros(n, 3) };
+    let mut track =
+        KalmanTrack { positions: Mat::zeros(n, 3), velocities: Mat::zeros(n, 3), position_std: Mat::zeros(n, 3) };
     for k in 0..n {
         if k > 0 {
             let dt = nav.time[k] - nav.time[k - 1];
@@ -357,7 +361,12 @@ impl SonarSlamSettings {
         if self.prefilter {
             match self.prefilter_sample_rate_hz {
                 Some(fs) => {
-                    LowPassFilter::with_field_names(fs, self.prefilter_cutoff_hz, "prefilter_sample_rate_hz", "prefilter_cutoff_hz")?;
+                    LowPassFilter::with_field_names(
+                        fs,
+                        self.prefilter_cutoff_hz,
+                        "prefilter_sample_rate_hz",
+                        "prefilter_cutoff_hz",
+                    )?;
                 }
                 None => {
                     let fc = self.prefilter_cutoff_hz;
@@ -455,12 +464,18 @@ impl SonarMap {
                 Some(fs) => fs,
                 None => 1.0 / median_interval(&map_run.time)?,
             };
-            LowPassFilter::with_field_names(fs, settings.prefilter_cutoff_hz, "prefilter_sample_rate_hz", "prefilter_cutoff_hz")?
-                .filtfilt(&map_run.ranges)
+            LowPassFilter::with_field_names(
+                fs,
+                settings.prefilter_cutoff_hz,
+                "prefilter_sample_rate_hz",
+                "prefilter_cutoff_hz",
+            )?
+            .filtfilt(&map_run.ranges)
         } else {
             map_run.ranges.clone()
         };
-        let xy: Vec<[f64; 2]> = (0..map_run.len()).map(|k| [track.positions[(k, 0)], track.positions[(k, 1)]]).collect();
+        let xy: Vec<[f64; 2]> =
+            (0..map_run.len()).map(|k| [track.positions[(k, 0)], track.positions[(k, 1)]]).collect();
         SonarMap::from_points(&xy, &ranges, settings.prefilter)
     }
 
@@ -513,7 +528,11 @@ fn median_interval(time: &[f64]) -> Result<f64, BaselineError> {
 
 /// Run the baseline: build the map from `map_run`, filter the test run's positions, and look up
 /// each position's range in the map.
-pub fn sonar_slam(map_run: &Navigation, test_run: &Navigation, settings: &SonarSlamSettings) -> Result<SonarSlamResult, BaselineError> {
+pub fn sonar_slam(
+    map_run: &Navigation,
+    test_run: &Navigation,
+    settings: &SonarSlamSettings,
+) -> Result<SonarSlamResult, BaselineError> {
     settings.validate()?;
     test_run.validate("test_run")?;
     let map = SonarMap::build(map_run, settings)?;
