@@ -616,3 +616,131 @@ fn smoother_json(problem: &Problem, z: &[f64], seconds: f64) -> Result<Value, Jo
         "timings": {"total": seconds},
     }))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use estimator::format::{dense_measurement_noise, dense_prior, dense_state_covariance};
+    use estimator::testing::{CovarianceKind, PriorKind, RandomProblemSpec, random_problem};
+    use proptest::prelude::*;
+
+    fn max_diff(a: &Mat<f64>, b: &Mat<f64>) -> f64 {
+        assert_eq!((a.nrows(), a.ncols()), (b.nrows(), b.ncols()));
+        let mut m: f64 = 0.0;
+        for i in 0..a.nrows() {
+            for j in 0..a.ncols() {
+                m = m.max((a[(i, j)] - b[(i, j)]).abs());
+            }
+        }
+        m
+    }
+
+    /// The window's dense Σ_x, Σ_v and prior are exactly the full problem's dense matrices
+    /// restricted to the window (the marginals), for every covariance and prior model.
+    #[test]
+    fn windows_are_the_marginals_of_the_full_problem() {
+        let (n_t, n_x, n_y) = (9, 3, 2);
+        let n_theta = n_x * n_y;
+        for covariance in [CovarianceKind::Independent, CovarianceKind::Propagated, CovarianceKind::Dense] {
+            for prior in [PriorKind::RandomWalk, PriorKind::Dense] {
+                let p = random_problem(7, RandomProblemSpec { n_t, n_x, n_y, covariance, prior, bias: true, missing_fraction: 0.1 });
+                let full_sx = dense_state_covariance(&p.state_covariance, n_t, n_x);
+                let full_sv = dense_measurement_noise(&p.measurement_noise, n_t, n_y);
+                let (full_mu, full_st) = dense_prior(&p.prior, n_t, n_theta);
+                for (start, len) in [(0, n_t), (0, 4), (3, 4), (5, 4), (8, 1)] {
+                    let w = slice_problem(&p, start, len);
+                    w.validate().unwrap_or_else(|e| panic!("{covariance:?}/{prior:?} window {start}+{len}: {e}"));
+                    let sx = dense_state_covariance(&w.state_covariance, len, n_x);
+                    let want = sub(&full_sx, start * n_x, start * n_x, len * n_x, len * n_x);
+                    assert!(max_diff(&sx, &want) < 1e-12, "{covariance:?} Σ_x window {start}+{len}: {}", max_diff(&sx, &want));
+                    let sv = dense_measurement_noise(&w.measurement_noise, len, n_y);
+                    assert!(max_diff(&sv, &sub(&full_sv, start * n_y, start * n_y, len * n_y, len * n_y)) == 0.0);
+                    let (mu, st) = dense_prior(&w.prior, len, n_theta);
+                    assert_eq!(mu, full_mu[start * n_theta..(start + len) * n_theta].to_vec());
+                    let want = sub(&full_st, start * n_theta, start * n_theta, len * n_theta, len * n_theta);
+                    assert!(max_diff(&st, &want) < 1e-12, "{prior:?} Σ_θ window {start}+{len}: {}", max_diff(&st, &want));
+                    for k in 0..len {
+                        for i in 0..n_y {
+                            assert_eq!(w.measurements[(k, i)].to_bits(), p.measurements[(start + k, i)].to_bits());
+                        }
+                    }
+                }
+                assert_eq!(slice_problem(&p, 0, n_t), p, "the whole horizon is the problem itself");
+            }
+        }
+    }
+
+    #[test]
+    fn the_request_hash_ignores_key_order_but_not_values() {
+        let a: Value = serde_json::from_str(r#"{"inputs": {"problem": {"x": 1, "y": [1, 2]}}, "settings": {"posterior": false}}"#).unwrap();
+        let b: Value = serde_json::from_str(r#"{"settings": {"posterior": false}, "inputs": {"problem": {"y": [1, 2], "x": 1}}}"#).unwrap();
+        let c: Value = serde_json::from_str(r#"{"settings": {"posterior": true}, "inputs": {"problem": {"y": [1, 2], "x": 1}}}"#).unwrap();
+        assert_eq!(request_hash("sdpgd", &a), request_hash("sdpgd", &b));
+        assert_ne!(request_hash("sdpgd", &a), request_hash("sdpgd", &c));
+        assert_ne!(request_hash("sdpgd", &a), request_hash("smoother", &a));
+    }
+
+    fn arb_json() -> impl Strategy<Value = Value> {
+        let leaf = prop_oneof![
+            Just(Value::Null),
+            any::<bool>().prop_map(Value::Bool),
+            any::<i64>().prop_map(|i| json!(i)),
+            (-1e300f64..1e300).prop_map(|f| json!(f)),
+            "[a-z_]{0,12}".prop_map(Value::String),
+        ];
+        leaf.prop_recursive(4, 48, 6, |inner| {
+            prop_oneof![
+                prop::collection::vec(inner.clone(), 0..6).prop_map(Value::Array),
+                prop::collection::hash_map(
+                    prop_oneof![
+                        Just("inputs".to_string()), Just("problem".to_string()), Just("settings".to_string()),
+                        Just("run".to_string()), Just("horizon".to_string()), Just("mode".to_string()),
+                        Just("compare".to_string()), Just("grid".to_string()), Just("measurements".to_string()),
+                        Just("warm_start".to_string()), Just("kind".to_string()), "[a-z]{1,8}"
+                    ],
+                    inner,
+                    0..6
+                )
+                .prop_map(|m| Value::Object(m.into_iter().collect())),
+            ]
+        })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 400, ..ProptestConfig::default() })]
+
+        /// Garbage never panics the decoders: it is accepted or refused with a field and reason.
+        #[test]
+        fn execute_decoder_survives_garbage(body in arb_json(), process in prop_oneof![Just("sdpgd"), Just("smoother"), Just("sonar-slam"), Just("x")]) {
+            match decode_execute(process, &body) {
+                Ok(req) => {
+                    if let JobInputs::Inline { problem } = &req.inputs {
+                        let _ = check_inline_problem(problem);
+                    }
+                }
+                Err(e) => {
+                    prop_assert!(!e.to_string().is_empty());
+                    prop_assert!(e.http_status().is_client_error(), "{e:?}");
+                }
+            }
+        }
+
+        /// Random bytes into the JSON front door: an error naming `body`, never a panic.
+        #[test]
+        fn json_text_decoder_survives_bytes(bytes in prop::collection::vec(any::<u8>(), 0..200)) {
+            if let Ok(v) = crate::error::parse_json_text(&bytes, "body") {
+                let _ = decode_execute("sdpgd", &v);
+            }
+        }
+
+        /// Problems with one entry corrupted are refused with a path inside the problem.
+        #[test]
+        fn corrupted_problems_name_the_field(seed in 0u64..50, row in 0usize..5, col in 0usize..2, junk in prop_oneof![Just(json!("x")), Just(json!([1, 2])), Just(json!({})), Just(json!(true))]) {
+            let (p, _) = estimator::testing::synthetic_example(seed, 5);
+            let mut v = estimator::format::problem_to_structured_json(&p).unwrap();
+            v["measurements"][row][col] = junk;
+            let e = check_inline_problem(&v).unwrap_err();
+            prop_assert!(e.field().unwrap_or("").starts_with("inputs.problem.measurements"), "{e:?}");
+        }
+    }
+}
