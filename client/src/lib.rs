@@ -7,6 +7,7 @@
 pub mod api;
 pub mod demo;
 pub mod jobs;
+pub mod load;
 pub mod plot;
 pub mod score;
 pub mod sim;

@@ -183,8 +183,45 @@ struct DemoArgs {
     quiet: bool,
 }
 
+#[derive(clap::Args)]
+struct LoadArgs {
+    #[command(flatten)]
+    server: ServerArgs,
+    /// Closed loop: workers; open loop: the in-flight limit.
+    #[arg(long, default_value_t = 2)]
+    concurrency: usize,
+    /// Total jobs.
+    #[arg(long, default_value_t = 10)]
+    jobs: usize,
+    /// Stop submitting after this many seconds.
+    #[arg(long, default_value_t = 300.0)]
+    duration: f64,
+    /// Open loop at this many jobs per second (default: closed loop).
+    #[arg(long)]
+    rate: Option<f64>,
+    /// Run lengths of the mix, s.
+    #[arg(long, value_delimiter = ',', default_value = "40")]
+    mix: Vec<f64>,
+    /// Process to run.
+    #[arg(long, default_value = "sdpgd")]
+    process: String,
+    /// Problem sample rate, Hz.
+    #[arg(long, default_value_t = 2.0)]
+    rate_hz: f64,
+    /// Write the JSON report here.
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// Start an embedded server on loopback and load it instead of `--server`.
+    #[arg(long)]
+    embedded: bool,
+    #[arg(long)]
+    quiet: bool,
+}
+
 #[derive(Subcommand)]
 enum Command {
+    /// Drive a server with jobs and report throughput and latency percentiles.
+    Load(LoadArgs),
     /// Simulate a run and write it as JSON (and CSV).
     Simulate(SimulateArgs),
     /// Create a run on a server, submit an `sdpgd` job on it and follow it live.
@@ -263,6 +300,44 @@ async fn cmd_watch(a: &WatchArgs) -> anyhow::Result<()> {
     }
     let st = jobs::follow(&mut api, &a.job, false).await?;
     println!("{}", serde_json::to_string_pretty(&st)?);
+    Ok(())
+}
+
+async fn cmd_load(a: &LoadArgs) -> anyhow::Result<()> {
+    let embedded = if a.embedded { Some(sdpgd_client::demo::EmbeddedServer::start().await?) } else { None };
+    let server = match &embedded {
+        Some(e) => if a.server.grpc { e.grpc_url.clone() } else { e.http_url.clone() },
+        None => a.server.server.clone(),
+    };
+    let o = sdpgd_client::load::LoadOptions {
+        server,
+        protocol: a.server.protocol(),
+        concurrency: a.concurrency,
+        jobs: a.jobs,
+        duration_s: a.duration,
+        rate: a.rate,
+        run_lengths: a.mix.clone(),
+        process: a.process.clone(),
+        rate_hz: a.rate_hz,
+        quiet: a.quiet,
+    };
+    let r = sdpgd_client::load::run_load(&o).await;
+    if let Some(e) = embedded {
+        e.stop().await?;
+    }
+    let r = r?;
+    let f = |v: Option<f64>| v.map(|x| format!("{x:.3}")).unwrap_or_else(|| "—".into());
+    println!("{} {} concurrency {}: {} submitted, {} succeeded in {:.1} s ({:.3} jobs/s)", r.protocol, r.mode, r.concurrency, r.submitted, r.succeeded, r.wall_s, r.throughput_per_s);
+    for (name, p) in [("submit", &r.submit_latency_s), ("completion", &r.completion_latency_s)] {
+        println!("  {name:<10} p50 {} p90 {} p99 {} max {} s (n = {})", f(p.p50), f(p.p90), f(p.p99), f(p.max), p.n);
+    }
+    if !r.errors.is_empty() {
+        println!("  errors: {:?}", r.errors);
+    }
+    if let Some(p) = &a.report {
+        std::fs::write(p, serde_json::to_vec_pretty(&r)?)?;
+        eprintln!("report written to {}", p.display());
+    }
     Ok(())
 }
 
@@ -352,6 +427,7 @@ fn main() -> ExitCode {
                     Command::Submit(a) => cmd_submit(a).await,
                     Command::Watch(a) => cmd_watch(a).await,
                     Command::Demo(a) => cmd_demo(a).await,
+                    Command::Load(a) => cmd_load(a).await,
                     Command::Simulate(_) => unreachable!(),
                 }
             }),

@@ -1,0 +1,290 @@
+//! `sdpgd load`: drive a server with simulated jobs and measure it.
+//!
+//! A pool of runs (one per size in the mix) is uploaded first; then jobs on them are submitted
+//! either **closed loop** (`concurrency` workers, each submitting its next job when the last one
+//! ended) or **open loop** (submissions at `rate` per second, at most `concurrency` in flight).
+//! Every loop is bounded by `jobs` and by `duration_s` (whichever ends first) and stops by itself.
+//! Reported: throughput, p50/p90/p99/max of the submit latency (the execute call) and of the
+//! completion latency (submit to terminal event), error counts by kind, and (REST) the queue
+//! depth sampled once a second.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::{Duration, Instant};
+
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::{Deserialize, Serialize};
+use tokio::sync::Mutex;
+
+use crate::api::{Api, ApiRefusal, Protocol};
+use crate::jobs::{self, JobSpec};
+use crate::sim::seabed::SeabedParams;
+use crate::sim::sensors::SensorParams;
+use crate::sim::{SimConfig, simulate};
+
+/// Load-test options.
+#[derive(Clone, Debug)]
+pub struct LoadOptions {
+    pub server: String,
+    pub protocol: Protocol,
+    /// Workers (closed loop) or the in-flight limit (open loop).
+    pub concurrency: usize,
+    /// Total jobs to submit.
+    pub jobs: usize,
+    /// Stop submitting after this many seconds.
+    pub duration_s: f64,
+    /// Open loop at this many submissions per second; `None` = closed loop.
+    pub rate: Option<f64>,
+    /// Run lengths in the mix, s (each job picks the next one round-robin).
+    pub run_lengths: Vec<f64>,
+    /// Process to run (`sdpgd`, `smoother`).
+    pub process: String,
+    /// Problem sample rate, Hz.
+    pub rate_hz: f64,
+    pub quiet: bool,
+}
+
+/// Latency percentiles, s.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Percentiles {
+    pub n: usize,
+    pub p50: Option<f64>,
+    pub p90: Option<f64>,
+    pub p99: Option<f64>,
+    pub max: Option<f64>,
+    pub mean: Option<f64>,
+}
+
+/// Nearest-rank percentiles of `v`.
+pub fn percentiles(v: &[f64]) -> Percentiles {
+    let mut s: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
+    s.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    if s.is_empty() {
+        return Percentiles::default();
+    }
+    let rank = |p: f64| s[((p * s.len() as f64).ceil() as usize).clamp(1, s.len()) - 1];
+    Percentiles {
+        n: s.len(),
+        p50: Some(rank(0.5)),
+        p90: Some(rank(0.9)),
+        p99: Some(rank(0.99)),
+        max: s.last().copied(),
+        mean: Some(s.iter().sum::<f64>() / s.len() as f64),
+    }
+}
+
+/// The load-test report.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct LoadReport {
+    pub protocol: String,
+    pub mode: String,
+    pub concurrency: usize,
+    pub submitted: usize,
+    pub succeeded: usize,
+    pub wall_s: f64,
+    /// Successful jobs per second of wall time.
+    pub throughput_per_s: f64,
+    pub submit_latency_s: Percentiles,
+    pub completion_latency_s: Percentiles,
+    pub errors: BTreeMap<String, usize>,
+    /// (seconds since start, jobs accepted but not started) samples (REST only).
+    pub queue_depth: Vec<(f64, usize)>,
+}
+
+#[derive(Default)]
+struct Tally {
+    submit: Vec<f64>,
+    complete: Vec<f64>,
+    errors: BTreeMap<String, usize>,
+    succeeded: usize,
+}
+
+fn error_kind(e: &anyhow::Error) -> String {
+    if let Some(r) = e.downcast_ref::<ApiRefusal>() {
+        return format!("refused_{}", r.status);
+    }
+    let s = format!("{e:#}");
+    if s.contains("ended failed") {
+        "job_failed".into()
+    } else if s.contains("ended dismissed") {
+        "job_dismissed".into()
+    } else {
+        "transport".into()
+    }
+}
+
+async fn one_job(opts: &LoadOptions, run_id: &str, tally: &Mutex<Tally>) {
+    let result = async {
+        let mut api = Api::connect(&opts.server, opts.protocol).await?;
+        let spec = JobSpec { rate_hz: opts.rate_hz, ..Default::default() };
+        let body = jobs::execute_body(run_id, None, &spec);
+        let t0 = Instant::now();
+        let st = api.execute(&opts.process, &body, None).await?;
+        let t_submit = t0.elapsed().as_secs_f64();
+        tally.lock().await.submit.push(t_submit);
+        let job = st.get("jobID").and_then(|v| v.as_str()).unwrap_or_default().to_string();
+        jobs::follow(&mut api, &job, true).await?;
+        Ok::<f64, anyhow::Error>(t0.elapsed().as_secs_f64())
+    }
+    .await;
+    let mut t = tally.lock().await;
+    match result {
+        Ok(c) => {
+            t.complete.push(c);
+            t.succeeded += 1;
+        }
+        Err(e) => *t.errors.entry(error_kind(&e)).or_default() += 1,
+    }
+}
+
+/// Run the load test.
+pub async fn run_load(opts: &LoadOptions) -> anyhow::Result<LoadReport> {
+    if opts.concurrency == 0 || opts.concurrency > 1024 {
+        anyhow::bail!("concurrency: must be 1..=1024");
+    }
+    if opts.jobs == 0 || opts.jobs > 100_000 {
+        anyhow::bail!("jobs: must be 1..=100000");
+    }
+    if !(opts.duration_s.is_finite() && opts.duration_s > 0.0) {
+        anyhow::bail!("duration: must be a positive number of seconds");
+    }
+    if let Some(r) = opts.rate {
+        if !(r.is_finite() && r > 0.0) {
+            anyhow::bail!("rate: must be a positive number of jobs per second");
+        }
+    }
+    if opts.run_lengths.is_empty() || opts.run_lengths.iter().any(|l| !(l.is_finite() && *l >= 5.0 && *l <= 3600.0)) {
+        anyhow::bail!("mix: run lengths must be 5..=3600 s");
+    }
+    // The pool of runs.
+    let mut api = Api::connect(&opts.server, opts.protocol).await?;
+    let mut run_ids = Vec::new();
+    for (i, len) in opts.run_lengths.iter().enumerate() {
+        let cfg = SimConfig {
+            seed: 100 + i as u64,
+            duration: *len,
+            name: Some(format!("load-{len}s")),
+            seabed: SeabedParams { distortion: 4, seed: 7, ..Default::default() },
+            sensors: SensorParams { range_std: 0.1, ..Default::default() },
+            ..Default::default()
+        };
+        let sim = simulate(&cfg)?;
+        run_ids.push(jobs::upload(&mut api, &sim.run).await?);
+    }
+    let tally = Arc::new(Mutex::new(Tally::default()));
+    let bar = if opts.quiet { ProgressBar::hidden() } else { ProgressBar::new(opts.jobs as u64) };
+    bar.set_style(ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} jobs {msg}").unwrap_or_else(|_| ProgressStyle::default_bar()));
+    let start = Instant::now();
+    let deadline = start + Duration::from_secs_f64(opts.duration_s);
+    let next = Arc::new(AtomicUsize::new(0));
+    let opts_arc = Arc::new(opts.clone());
+    let run_ids = Arc::new(run_ids);
+
+    // Queue-depth sampler (REST only), bounded by the deadline plus the drain.
+    let depth = Arc::new(Mutex::new(Vec::new()));
+    let (stop_tx, mut stop_rx) = tokio::sync::watch::channel(false);
+    let sampler = if opts.protocol == Protocol::Rest {
+        let (url, depth) = (opts.server.clone(), depth.clone());
+        Some(tokio::spawn(async move {
+            let http = reqwest::Client::new();
+            loop {
+                if let Ok(r) = http.get(format!("{url}/jobs?status=accepted&limit=1000")).send().await {
+                    if let Ok(v) = r.json::<serde_json::Value>().await {
+                        let n = v.get("jobs").and_then(|j| j.as_array()).map(|a| a.len()).unwrap_or(0);
+                        depth.lock().await.push((start.elapsed().as_secs_f64(), n));
+                    }
+                }
+                tokio::select! {
+                    _ = tokio::time::sleep(Duration::from_secs(1)) => {}
+                    _ = stop_rx.changed() => return,
+                }
+            }
+        }))
+    } else {
+        None
+    };
+
+    let mut handles = Vec::new();
+    match opts.rate {
+        None => {
+            for _ in 0..opts.concurrency {
+                let (next, tally, opts, run_ids, bar) = (next.clone(), tally.clone(), opts_arc.clone(), run_ids.clone(), bar.clone());
+                handles.push(tokio::spawn(async move {
+                    loop {
+                        let i = next.fetch_add(1, Ordering::SeqCst);
+                        if i >= opts.jobs || Instant::now() >= deadline {
+                            return;
+                        }
+                        one_job(&opts, &run_ids[i % run_ids.len()], &tally).await;
+                        bar.inc(1);
+                    }
+                }));
+            }
+        }
+        Some(rate) => {
+            let sem = Arc::new(tokio::sync::Semaphore::new(opts.concurrency));
+            let period = Duration::from_secs_f64(1.0 / rate);
+            let mut tick = tokio::time::interval(period);
+            for i in 0..opts.jobs {
+                tick.tick().await;
+                if Instant::now() >= deadline {
+                    break;
+                }
+                let Ok(permit) = sem.clone().try_acquire_owned() else {
+                    *tally.lock().await.errors.entry("client_in_flight_limit".into()).or_default() += 1;
+                    continue;
+                };
+                let (tally, opts, run_ids, bar) = (tally.clone(), opts_arc.clone(), run_ids.clone(), bar.clone());
+                next.fetch_add(1, Ordering::SeqCst);
+                handles.push(tokio::spawn(async move {
+                    one_job(&opts, &run_ids[i % run_ids.len()], &tally).await;
+                    bar.inc(1);
+                    drop(permit);
+                }));
+            }
+        }
+    }
+    for h in handles {
+        let _ = h.await;
+    }
+    let _ = stop_tx.send(true);
+    if let Some(s) = sampler {
+        let _ = s.await;
+    }
+    bar.finish_and_clear();
+    let wall = start.elapsed().as_secs_f64();
+    let t = tally.lock().await;
+    let submitted = next.load(Ordering::SeqCst).min(opts.jobs);
+    Ok(LoadReport {
+        protocol: format!("{:?}", opts.protocol).to_lowercase(),
+        mode: match opts.rate {
+            None => "closed".into(),
+            Some(r) => format!("open@{r}/s"),
+        },
+        concurrency: opts.concurrency,
+        submitted,
+        succeeded: t.succeeded,
+        wall_s: wall,
+        throughput_per_s: t.succeeded as f64 / wall,
+        submit_latency_s: percentiles(&t.submit),
+        completion_latency_s: percentiles(&t.complete),
+        errors: t.errors.clone(),
+        queue_depth: depth.lock().await.clone(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nearest_rank_percentiles() {
+        let v: Vec<f64> = (1..=100).map(|x| x as f64).collect();
+        let p = percentiles(&v);
+        assert_eq!((p.p50, p.p90, p.p99, p.max), (Some(50.0), Some(90.0), Some(99.0), Some(100.0)));
+        assert_eq!(percentiles(&[]).n, 0);
+        let p = percentiles(&[3.0, f64::NAN, 1.0]);
+        assert_eq!((p.n, p.p50, p.max), (2, Some(1.0), Some(3.0)));
+    }
+}
