@@ -157,3 +157,73 @@ async fn interrupted_jobs_over_the_attempt_limit_fail_with_the_reason() {
     assert!(matches!(store.insert_job(job("d"), 1).await.unwrap(), sdpgd_server::store::InsertOutcome::QueueFull));
     assert!(store.get_job("d").await.unwrap().is_none());
 }
+
+#[test]
+fn estimate_subcommand_solves_a_file_and_exits_2_on_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = dir.path().join("good.json");
+    std::fs::write(&good, synthetic_problem(3, 8).to_string()).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_sdpgd-server")).args(["estimate"]).arg(&good).args(["--batch-size", "4"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: Value = serde_json::from_slice(&out.stdout).expect("one JSON object on stdout");
+    assert_eq!(v["method"], "sdpgd");
+    assert_eq!(v["structure"]["form"], "structured");
+    assert_eq!(v["theta"].as_array().unwrap().len(), 8);
+    assert_eq!(v["warm_start"], "sdp_batched(4)");
+    let out = Command::new(env!("CARGO_BIN_EXE_sdpgd-server")).args(["estimate"]).arg(&good).args(["--method", "smoother"]).output().unwrap();
+    assert!(out.status.success());
+    let mut bad = synthetic_problem(3, 8);
+    bad["measurements"][4] = json!([1.0]);
+    let badf = dir.path().join("bad.json");
+    std::fs::write(&badf, bad.to_string()).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_sdpgd-server")).args(["estimate"]).arg(&badf).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("measurements"), "the message names the field: {err}");
+    let out = Command::new(env!("CARGO_BIN_EXE_sdpgd-server")).args(["estimate"]).arg(&good).args(["--batch-size", "0"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("warm_start.batch_size"));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn graceful_shutdown_requeues_running_jobs_after_the_grace_period() {
+    let s = TestServer::start(|c| {
+        c.workers = 1;
+        c.shutdown_grace_s = 0.2;
+    })
+    .await;
+    let long = json!({"inputs": {"problem": random_problem(12, 40, 3, 2)}, "settings": {"warm_start": {"kind": "sdp_full_horizon"}}});
+    let (_, _, v) = submit(&s.http, "sdpgd", &long, None).await;
+    let id = v["jobID"].as_str().unwrap().to_string();
+    let t0 = Instant::now();
+    loop {
+        let (_, j) = get_json(&format!("{}/jobs/{id}", s.http)).await;
+        if j["status"] == "running" {
+            break;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(30));
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let dir = s.dir.path().to_path_buf();
+    let stopping = Instant::now();
+    // Keep the temp dir alive past `stop`.
+    let TestServerParts { dir: tmp, server } = split(s);
+    server.stop().await;
+    assert!(stopping.elapsed() < Duration::from_secs(10), "shutdown took {:?}", stopping.elapsed());
+    let store = SqliteStore::open_dir(&dir).await.unwrap();
+    let j = store.get_job(&id).await.unwrap().unwrap();
+    assert_eq!(j.status, JobStatus::Accepted, "re-queued at shutdown: {j:?}");
+    assert_eq!(j.message, "re-queued at shutdown");
+    assert_eq!(j.attempts, 1);
+    drop(tmp);
+}
+
+struct TestServerParts {
+    dir: tempfile::TempDir,
+    server: TestServer,
+}
+
+fn split(mut s: TestServer) -> TestServerParts {
+    let dir = std::mem::replace(&mut s.dir, tempfile::tempdir().unwrap());
+    TestServerParts { dir, server: s }
+}

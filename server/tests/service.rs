@@ -526,3 +526,28 @@ fn proto_services_match_the_core_operations() {
         }
     }
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn horizon_truncate_and_windows() {
+    let s = TestServer::start(|_| {}).await;
+    let problem = synthetic_problem(8, 12);
+    let (_, _, v) = submit(&s.http, "sdpgd", &json!({"inputs": {"problem": problem}, "settings": quick_settings(), "horizon": {"mode": "truncate", "max_steps": 7}}), None).await;
+    let id = v["jobID"].as_str().unwrap().to_string();
+    assert_eq!(wait_terminal(&s.http, &id, Duration::from_secs(120)).await["status"], "successful");
+    let (_, r) = get_json(&format!("{}/jobs/{id}/results", s.http)).await;
+    assert_eq!(r["theta"].as_array().unwrap().len(), 7);
+    let (_, _, v) = submit(&s.http, "sdpgd", &json!({"inputs": {"problem": problem}, "settings": quick_settings(), "horizon": {"mode": "windows", "window": 5}}), None).await;
+    let id = v["jobID"].as_str().unwrap().to_string();
+    assert_eq!(wait_terminal(&s.http, &id, Duration::from_secs(120)).await["status"], "successful");
+    let (_, r) = get_json(&format!("{}/jobs/{id}/results", s.http)).await;
+    let w = r["windows"].as_array().unwrap();
+    assert_eq!(w.iter().map(|x| x["theta"].as_array().unwrap().len()).collect::<Vec<_>>(), [5, 5, 2]);
+    assert_eq!(w.iter().map(|x| x["start_step"].as_u64().unwrap()).collect::<Vec<_>>(), [0, 5, 10]);
+    // Compare: the smoother's θ alongside.
+    let (_, _, v) = submit(&s.http, "sdpgd", &json!({"inputs": {"problem": problem}, "settings": quick_settings(), "compare": ["smoother"]}), None).await;
+    let id = v["jobID"].as_str().unwrap().to_string();
+    assert_eq!(wait_terminal(&s.http, &id, Duration::from_secs(120)).await["status"], "successful");
+    let (_, r) = get_json(&format!("{}/jobs/{id}/results", s.http)).await;
+    assert_eq!(r["compare"]["smoother"]["theta"].as_array().unwrap().len(), 12);
+    s.stop().await;
+}
