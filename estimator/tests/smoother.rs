@@ -280,3 +280,36 @@ fn timing_long_horizon() {
         assert!(z.iter().all(|v| v.is_finite()));
     }
 }
+
+/// As a warm start on the authors' synthetic example: the pipeline reports it, J at the smoother
+/// point is what the cost model gives there, and the smoother point is closer to the true output
+/// maps than the prior mean it starts from.
+#[test]
+fn warm_start_on_the_synthetic_example() {
+    use estimator::cost::CostModel;
+    use estimator::settings::{SolveSettings, WarmStart};
+    let (p, truth) = estimator::testing::synthetic_example(7, 40);
+    let z = dual_kalman_smoother(&p, &Control::none()).unwrap();
+    let prior = p.prior.mean_vector();
+    let rms = |v: &[f64]| (v.iter().zip(&truth).map(|(a, b)| (a - b).powi(2)).sum::<f64>() / truth.len() as f64).sqrt();
+    let (e_smoother, e_prior) = (rms(&z), rms(&prior));
+    eprintln!("θ RMS error: smoother {e_smoother:.4}, prior mean {e_prior:.4}");
+    assert!(e_smoother < e_prior, "smoother {e_smoother} vs prior mean {e_prior}");
+    let model = CostModel::new(&p).unwrap();
+    let j_smoother = model.cost(&z).expect("Σ_y PD at the smoother point");
+    let settings = SolveSettings { warm_start: WarmStart::Smoother, posterior: false, ..Default::default() };
+    let sol = estimator::solve(&p, &settings, &Control::none(), &|_| {}).unwrap();
+    assert!(sol.parts.iter().all(|e| e.warm_start == "smoother"));
+    // Rows are solved separately: the sum of the row problems' warm-start costs is reported.
+    assert!(sol.cost <= sol.cost_warm_start + 1e-9 * sol.cost_warm_start.abs().max(1.0));
+    eprintln!(
+        "J(smoother, joint) = {j_smoother:.4}; pipeline: warm start {:.4} -> {:.4}",
+        sol.cost_warm_start, sol.cost
+    );
+    // On a single-row problem the pipeline starts exactly at the smoother point.
+    let row = p.row(0);
+    let z_row = dual_kalman_smoother(&row, &Control::none()).unwrap();
+    let j_row = CostModel::new(&row).unwrap().cost(&z_row).unwrap();
+    let sol = estimator::solve(&row, &settings, &Control::none(), &|_| {}).unwrap();
+    assert!((sol.cost_warm_start - j_row).abs() <= 1e-9 * j_row.abs().max(1.0), "{} vs {j_row}", sol.cost_warm_start);
+}
