@@ -4,6 +4,7 @@
 //! ([`sim`]), sends them to a server over REST or gRPC, and measures what comes back.
 #![allow(non_snake_case)]
 
+pub mod accuracy;
 pub mod api;
 pub mod demo;
 pub mod jobs;

@@ -218,8 +218,41 @@ struct LoadArgs {
     quiet: bool,
 }
 
+#[derive(clap::Args)]
+struct AccuracyArgs {
+    #[command(flatten)]
+    server: ServerArgs,
+    /// Start an embedded server on loopback instead of using `--server`.
+    #[arg(long)]
+    embedded: bool,
+    /// Distortion levels (default: the thesis' 0,1,2,3,4,6,7,8,10,12).
+    #[arg(long, value_delimiter = ',')]
+    distortions: Vec<u8>,
+    /// Noise levels σ, m (default: the thesis' 0,0.01,0.1,0.5,1.0).
+    #[arg(long, value_delimiter = ',')]
+    noises: Vec<f64>,
+    /// Input variants.
+    #[arg(long, value_delimiter = ',', default_value = "reference,control")]
+    inputs: Vec<String>,
+    /// Pass length, s.
+    #[arg(long, default_value_t = 55.0)]
+    duration: f64,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Problem sample rate, Hz.
+    #[arg(long, default_value_t = 2.0)]
+    rate_hz: f64,
+    /// Output folder.
+    #[arg(long, default_value = "accuracy-out")]
+    out: PathBuf,
+    #[arg(long)]
+    quiet: bool,
+}
+
 #[derive(Subcommand)]
 enum Command {
+    /// The thesis' accuracy grid (distortion × noise × input) through a server.
+    Accuracy(AccuracyArgs),
     /// Drive a server with jobs and report throughput and latency percentiles.
     Load(LoadArgs),
     /// Simulate a run and write it as JSON (and CSV).
@@ -341,6 +374,35 @@ async fn cmd_load(a: &LoadArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+async fn cmd_accuracy(a: &AccuracyArgs) -> anyhow::Result<()> {
+    use sdpgd_client::accuracy::{AccuracyOptions, THESIS_DISTORTIONS, THESIS_NOISES, run_accuracy, tables};
+    let embedded = if a.embedded { Some(sdpgd_client::demo::EmbeddedServer::start().await?) } else { None };
+    let server = match &embedded {
+        Some(e) => if a.server.grpc { e.grpc_url.clone() } else { e.http_url.clone() },
+        None => a.server.server.clone(),
+    };
+    let o = AccuracyOptions {
+        server,
+        protocol: a.server.protocol(),
+        distortions: if a.distortions.is_empty() { THESIS_DISTORTIONS.to_vec() } else { a.distortions.clone() },
+        noises: if a.noises.is_empty() { THESIS_NOISES.to_vec() } else { a.noises.clone() },
+        inputs: a.inputs.clone(),
+        duration: a.duration,
+        seed: a.seed,
+        rate_hz: a.rate_hz,
+        out: a.out.clone(),
+        quiet: a.quiet,
+    };
+    let r = run_accuracy(&o).await;
+    if let Some(e) = embedded {
+        e.stop().await?;
+    }
+    let cases = r?;
+    print!("{}", tables(&cases));
+    println!("\nwritten to {}", o.out.display());
+    Ok(())
+}
+
 async fn cmd_demo(a: &DemoArgs) -> anyhow::Result<()> {
     let o = DemoOptions {
         server: a.server.clone(),
@@ -428,6 +490,7 @@ fn main() -> ExitCode {
                     Command::Watch(a) => cmd_watch(a).await,
                     Command::Demo(a) => cmd_demo(a).await,
                     Command::Load(a) => cmd_load(a).await,
+                    Command::Accuracy(a) => cmd_accuracy(a).await,
                     Command::Simulate(_) => unreachable!(),
                 }
             }),
