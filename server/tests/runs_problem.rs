@@ -342,11 +342,12 @@ fn thesis_and_data_noise_presets() {
     }
     let data = build_problem(&run, &ProblemSpec::default()).unwrap();
     match &data.problem.state_covariance {
-        StateCovariance::Propagated { process_noise, .. } => {
-            let q = process_noise.at(0);
-            assert!(q[(0, 0)] < 1e-3 && q[(3, 3)] < 1e-3, "Σ_w from the model's (tiny) one-step error: {q:?}");
+        StateCovariance::Independent { blocks } => {
+            let q = blocks.at(0);
+            // The nominal state equals the measured one on this run: Σ_x at its floor.
+            assert!((0..6).all(|j| (q[(j, j)] - 1e-8).abs() < 1e-12), "Σ_x from the (zero) deviation: {q:?}");
         }
-        other => panic!("data: propagated Σ_x, got {other:?}"),
+        other => panic!("data: independent Σ_x, got {other:?}"),
     }
     // σ_v floors at 1 mm on noise-free data; the prior for x is centred on e_x.
     match &data.problem.measurement_noise {
@@ -429,4 +430,75 @@ fn a_built_problem_solves_end_to_end() {
     // The seabed varies by about 1 m over the window; the reconstruction must track it.
     assert!(rmse < 0.05, "depth reconstruction RMSE vs ground truth {rmse}");
     assert!(sol.cost.is_finite());
+}
+
+#[test]
+fn range_spectrum_is_reported() {
+    let b = build_problem(&straight_run(), &ProblemSpec::default()).unwrap();
+    let s = b.range_spectrum.as_ref().expect("a depth row has a spectrum");
+    assert!((s.sample_rate_hz - 5.0).abs() < 1e-9);
+    // The seabed profile along the track: 0.3 rad/m at 1 m/s ≈ 0.048 Hz; 99 % of the energy
+    // lies well below 1 Hz.
+    assert!(s.cutoff_hz > 0.0 && s.cutoff_hz < 0.5, "{s:?}");
+    assert!((s.min_sample_rate_hz - 2.0 * s.cutoff_hz).abs() < 1e-12);
+    let xy = build_problem(&straight_run(), &ProblemSpec { rows: vec![OutputRow::X], ..ProblemSpec::default() }).unwrap();
+    assert!(xy.range_spectrum.is_none());
+}
+
+/// The shared thesis recordings (`../shared/data/thesis-runs/` next to the repository), or
+/// `SDPGD_THESIS_RUNS`.
+fn thesis_runs() -> Option<std::path::PathBuf> {
+    let p = std::env::var_os("SDPGD_THESIS_RUNS")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/thesis-runs"));
+    p.join("S0.22_D10_R0.5_D0_Test1.bag").exists().then_some(p)
+}
+
+#[test]
+fn a_recorded_thesis_run_builds_and_solves() {
+    use estimator::{Control, SolveSettings, WarmStart};
+    use sdpgd_server::runs::import::{ImportOptions, import};
+    let Some(dir) = thesis_runs() else {
+        eprintln!("SKIPPED a_recorded_thesis_run_builds_and_solves: ../shared/data/thesis-runs not found (set SDPGD_THESIS_RUNS)");
+        return;
+    };
+    let bytes = std::fs::read(dir.join("S0.22_D10_R0.5_D0_Test1.bag")).unwrap();
+    let run = import(&bytes, &ImportOptions::default()).unwrap().run;
+    let b = build_problem(&run, &ProblemSpec::default()).unwrap();
+    let n_t = b.times.len();
+    assert!(n_t > 80, "50-60 s at 2 Hz, found {n_t}");
+    let gt = b.ground_truth.as_ref().expect("pose_gt is in the bag");
+    // Dead reckoning (DVL + IMU) against pose_gt, and the range against itself (noise-free).
+    let dr_err = (0..n_t)
+        .filter(|&k| b.dead_reckoned[(k, 0)].is_finite() && gt.position[(k, 0)].is_finite())
+        .map(|k| ((b.dead_reckoned[(k, 0)] - gt.position[(k, 0)]).powi(2) + (b.dead_reckoned[(k, 1)] - gt.position[(k, 1)]).powi(2)).sqrt())
+        .fold(0.0f64, f64::max);
+    let rep = b.identification.as_ref().unwrap();
+    let spec = b.range_spectrum.as_ref().unwrap();
+    eprintln!(
+        "D0_Test1: n_T = {n_t}, depth offset {:.3} m, max dead-reckoning error {dr_err:.3} m, identified grey box fit % {:?} (validation {:?}), \
+         range spectrum: 99 % below {:.3} Hz → min rate {:.3} Hz (beam at {:.2} Hz)",
+        b.depth_offset.unwrap(),
+        rep.identification.fit_percent,
+        rep.validation.as_ref().map(|v| v.fit_percent.clone()),
+        spec.cutoff_hz,
+        spec.min_sample_rate_hz,
+        spec.sample_rate_hz
+    );
+    assert!(dr_err < 5.0, "dead reckoning {dr_err} m off pose_gt");
+    assert_eq!(b.problem.measurements[(b.problem.measurements.col(2).iter().position(|v| v.is_finite()).unwrap(), 2)], 0.0);
+    // Depth row only, solved end to end from the prior mean.
+    let depth = build_problem(&run, &ProblemSpec { rows: vec![OutputRow::Depth], ..ProblemSpec::default() }).unwrap();
+    let settings = SolveSettings { warm_start: WarmStart::PriorMean, posterior: false, ..SolveSettings::default() };
+    let sol = estimator::solve(&depth.problem, &settings, &Control::none(), &|_| {}).unwrap();
+    // The bag's beam ranges are noise-free (README), and the importer stores no separate
+    // ground-truth ranges, so the recorded range − offset is the reference here.
+    let truth = depth.depth_measurement.as_ref().unwrap();
+    let pairs: Vec<(f64, f64)> = (0..depth.times.len())
+        .map(|k| (sol.predicted[(k, 0)], truth[k]))
+        .filter(|(a, b)| a.is_finite() && b.is_finite())
+        .collect();
+    let rmse = (pairs.iter().map(|(a, b)| (a - b).powi(2)).sum::<f64>() / pairs.len() as f64).sqrt();
+    eprintln!("D0_Test1 depth row: {} steps, RMSE of C_k x̄_k vs the recorded range − offset {rmse:.3e} m", depth.times.len());
+    assert!(rmse.is_finite() && rmse < 0.05, "depth RMSE {rmse}");
 }

@@ -88,13 +88,17 @@ pub enum Variant {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum NoisePreset {
-    /// Derived from the data (default): σ_v per row from the residual of a smooth (local
-    /// quadratic) fit of the measurement, floored at 1 mm; the propagated state covariance with
-    /// Σ_w = the model's one-step prediction-error covariance (diagonal) on the run and Σ_x0 from
-    /// the same; a random-walk prior centred on the least-squares constant output map with a
-    /// step covariance matched to the measurement's rate of change. Method note §8 explains why:
-    /// a Σ_x much larger than the model's real error lets the model explain the data as state
-    /// deviation instead of fitting it.
+    /// Derived from the data (default): σ_v per row from the residual of a smooth (7-point local
+    /// quadratic) fit of the measurement, floored at 1 mm; an independent Σ_x = diag of the mean
+    /// squared deviation of the measured state (dead reckoning, depth sensor, DVL velocities)
+    /// from the nominal state x̄ on this run, i.e. Cov(x_k − x̄_k) as the run shows it (floor
+    /// 1e-8); a random-walk prior centred on the least-squares constant output map, with Σ_θ0
+    /// and Σ_η scaled to that map's misfit and its step-to-step change. Why: method note §8, a
+    /// Σ_x much larger than the model's real error lets the model explain the data as state
+    /// deviation instead of fitting it. (A propagated Σ_x with Σ_w from the one-step prediction
+    /// error was tried first: on the recorded thesis runs the DVL noise inflates Σ_w, the
+    /// propagated position variance grows like k³, and C_k x̄_k drifted 1.3 m RMS from the
+    /// range while the smoothed reconstruction stayed on it.)
     #[default]
     Data,
     /// The thesis' settings: independent Σ_x = 5·I per step, σ_v = 0.01 (Σ_v = 1e-4),
@@ -233,6 +237,11 @@ pub struct BuiltProblem {
     pub navigation: Navigation,
     /// What was chosen for the noise scales and why (human-readable).
     pub noise_note: String,
+    /// The spectral check of the depth beam's raw range in the window (longest run of valid
+    /// samples, at most the last 8192, at the beam's own rate, linear trend removed, 99 % of
+    /// the energy): the minimum sample rate that keeps the seabed's band (the thesis
+    /// justified 6 Hz this way). `None` without a depth row or with too few samples.
+    pub range_spectrum: Option<preprocess::SpectralReport>,
     /// The spec it was built from.
     pub spec: ProblemSpec,
 }
@@ -253,6 +262,7 @@ pub struct BuiltSummary {
     pub model: VehicleModel,
     pub identification: Option<IdentificationReport>,
     pub noise_note: String,
+    pub range_spectrum: Option<preprocess::SpectralReport>,
 }
 
 impl BuiltProblem {
@@ -279,6 +289,7 @@ impl BuiltProblem {
             model: self.model.clone(),
             identification: self.identification.clone(),
             noise_note: self.noise_note.clone(),
+            range_spectrum: self.range_spectrum.clone(),
         }
     }
 
@@ -328,10 +339,8 @@ impl BuiltProblem {
                 nominal[(k, j)] = v;
             }
         }
-        let A = rows_to_mat(&self.model.A);
-        let B = rows_to_mat(&self.model.B);
         let y = Mat::from_fn(n_t, 1, |k, _| depth[k]);
-        let (noise, _) = noise_model(&self.spec, &[OutputRow::Depth], &y, &nominal, &self.measured_state, &self.inputs, &A, &B)?;
+        let (noise, _) = noise_model(&self.spec, &[OutputRow::Depth], &y, &nominal, &self.measured_state)?;
         assemble(nominal, y, noise, self.spec.estimate_bias)
     }
 }
@@ -739,10 +748,12 @@ pub fn build_problem(run: &Run, spec: &ProblemSpec) -> Result<BuiltProblem, RunE
         }
         None => [pos[0].clone(), pos[1].clone()],
     };
+    let mut range_spectrum = None;
     let (range_raw, depth_offset, depth_measurement) = match ranges {
         Some(r) => {
             let mut c = r.column(spec.range_beam);
             preprocess::flag_ranges(&mut c, spec.max_range_m);
+            range_spectrum = spectrum_in_window(&r.t, &c, times[0], *times.last().unwrap());
             let res = preprocess::resample(&r.t, &c, &times, &opts).map_err(pre_err("ranges"))?;
             let offset = res.iter().copied().find(|v| v.is_finite()).ok_or_else(|| {
                 RunError::new(format!("ranges.values[{}]", spec.range_beam), "no valid range (all ≤ 0, above max_range_m or missing) in the window")
@@ -801,7 +812,7 @@ pub fn build_problem(run: &Run, spec: &ProblemSpec) -> Result<BuiltProblem, RunE
     };
 
     // --- noise, prior, problem -------------------------------------------------------------
-    let (noise, noise_note) = noise_model(spec, &rows, &y, &nominal, &measured_state, &u, &A, &B)?;
+    let (noise, noise_note) = noise_model(spec, &rows, &y, &nominal, &measured_state)?;
     let problem = assemble(nominal, y, noise, spec.estimate_bias)?;
 
     // --- the sonar-SLAM baseline's input (NED) ------------------------------------------------
@@ -847,8 +858,23 @@ pub fn build_problem(run: &Run, spec: &ProblemSpec) -> Result<BuiltProblem, RunE
         identification,
         navigation,
         noise_note,
+        range_spectrum,
         spec: spec.clone(),
     })
+}
+
+/// The spectral check of a signal restricted to [t0, t1] (see [`BuiltProblem::range_spectrum`]).
+fn spectrum_in_window(t: &[f64], v: &[f64], t0: f64, t1: f64) -> Option<preprocess::SpectralReport> {
+    let idx: Vec<usize> = (0..t.len()).filter(|&k| t[k] >= t0 && t[k] <= t1).collect();
+    let (a, b) = (*idx.first()?, *idx.last()? + 1);
+    let (s, e) = preprocess::longest_valid_run(&v[a..b]);
+    let (s, e) = (a + s, a + e);
+    let s = s.max(e.saturating_sub(8192));
+    if e - s < 16 {
+        return None;
+    }
+    let rate = 1.0 / preprocess::median_interval(&t[s..e]);
+    preprocess::spectral_check(&v[s..e], rate, 0.99, preprocess::Detrend::Linear).ok()
 }
 
 /// The noise scales and prior of a problem.
@@ -901,16 +927,12 @@ pub fn smooth_fit_noise_std(y: &[f64]) -> f64 {
 /// Measurement-noise floor (m): below the resolution of a beam range.
 const SIGMA_V_FLOOR: f64 = 1e-3;
 
-#[allow(clippy::too_many_arguments)]
 fn noise_model(
     spec: &ProblemSpec,
     rows: &[OutputRow],
     y: &Mat<f64>,
     nominal: &Mat<f64>,
     measured: &Mat<f64>,
-    u: &Mat<f64>,
-    A: &Mat<f64>,
-    B: &Mat<f64>,
 ) -> Result<(NoiseModel, String), RunError> {
     let (n_t, n_y, n_x) = (y.nrows(), y.ncols(), 6);
     let n_theta = n_y * n_x;
@@ -950,32 +972,23 @@ fn noise_model(
                     })
                     .collect(),
             };
-            // Σ_w from the model's one-step prediction error on the measured state.
-            let mut sw = [0.0f64; 6];
-            let mut cnt = 0usize;
-            for k in 0..n_t - 1 {
-                if (0..6).all(|j| measured[(k, j)].is_finite() && measured[(k + 1, j)].is_finite()) {
-                    cnt += 1;
-                    for (i, swi) in sw.iter_mut().enumerate() {
-                        let mut p = 0.0;
-                        for j in 0..6 {
-                            p += A[(i, j)] * measured[(k, j)];
-                        }
-                        for j in 0..u.ncols() {
-                            p += B[(i, j)] * u[(k, j)];
-                        }
-                        *swi += (measured[(k + 1, i)] - p).powi(2);
+            // Σ_x: Cov(x_k − x̄_k) estimated from this run, the mean squared deviation of the
+            // measured state from the nominal (free-run) state, per state, as independent blocks.
+            let mut sx = [0.0f64; 6];
+            let mut cnt = [0usize; 6];
+            for k in 0..n_t {
+                for j in 0..6 {
+                    let d = measured[(k, j)] - nominal[(k, j)];
+                    if d.is_finite() {
+                        sx[j] += d * d;
+                        cnt[j] += 1;
                     }
                 }
             }
-            let sw: Vec<f64> = sw.iter().map(|s| if cnt > 0 { (s / cnt as f64).max(1e-8) } else { 1e-4 }).collect();
+            let sx: Vec<f64> = (0..6).map(|j| if cnt[j] > 0 { (sx[j] / cnt[j] as f64).max(1e-8) } else { 1e-4 }).collect();
             let state = match user_sx {
                 Some(s) => s,
-                None => StateCovariance::Propagated {
-                    transition: PerStep::Constant(A.clone()),
-                    initial: diag(&sw),
-                    process_noise: PerStep::Constant(diag(&sw)),
-                },
+                None => StateCovariance::Independent { blocks: PerStep::Constant(diag(&sx)) },
             };
             // Prior: the least-squares constant map per row, with scales matched to the misfit.
             let scale: Vec<f64> = (0..n_x)
@@ -1010,8 +1023,8 @@ fn noise_model(
                     "independent Sigma_x = diag(state_std^2) as given".to_string()
                 } else {
                     format!(
-                        "propagated Sigma_x with Sigma_w = Sigma_x0 = diag({}) from the model's one-step prediction error",
-                        sw.iter().map(|v| format!("{v:.2e}")).collect::<Vec<_>>().join(", ")
+                        "independent Sigma_x = diag({}) per step, the mean squared deviation of the measured state from the nominal state on this run",
+                        sx.iter().map(|v| format!("{v:.2e}")).collect::<Vec<_>>().join(", ")
                     )
                 },
                 parts.join("; ")
