@@ -10,7 +10,10 @@
 //!
 //! The coefficients were fitted to peak-RSS measurements of `examples/sdp_memory.rs` (VmHWM
 //! minus the value before the solve) on the depth-like problem; see that example for the
-//! procedure and the measured numbers.
+//! procedure. Measured deltas (release, depth-like problem, n_x 6, n_y 1) against this model:
+//! full horizon, independent, n_T = 10 / 30 / 60 / 100: 2.9 / 32.8 / 383 / 2 837 MB (model 3.7 /
+//! 37.7 / 452 / 3 249 MB; n_T = 100 took 152 s on a loaded machine); propagated n_T = 20 / 40: 23.8 / 194.5 MB; batched (2 at once)
+//! n_T = 10 000, b = 1 / 5 / 10: 15.8 / 6.5 / 6.5 MB (model 20.6 / 9.3 / 10.3 MB).
 
 use crate::problem::{Prior, Problem, StateCovariance};
 

@@ -13,7 +13,11 @@
 //! LMI is the equivalent second-order cone. Σ_x⁻¹ is built structurally (block-diagonal for the
 //! independent model, block-tridiagonal from 𝒜⁻¹ for the propagated one), the prior residual is
 //! whitened with sparse first differences for the random-walk prior, and Clarabel's chordal
-//! decomposition (on by default) exploits the resulting sparsity of the first LMI.
+//! decomposition (on by default) exploits the resulting sparsity of the first LMI. For the
+//! independent model with one observed output per step (the separate-rows case the service
+//! runs) the first LMI is passed already decomposed, in an exactly equivalent split form (an
+//! N × N PSD cone and one (n_x + 2)-dimensional second-order cone per measurement, see
+//! `assemble.rs`), which made the thesis-size batched SDPs about 2.5× faster.
 //!
 //! Entry points: [`warm_start`] (what the pipeline calls), [`solve_full_horizon`] and
 //! [`solve_batches`] (the solutions with S, γ, β, for diagnostics and tests), [`batch_problem`]
