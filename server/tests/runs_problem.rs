@@ -501,4 +501,23 @@ fn a_recorded_thesis_run_builds_and_solves() {
     let rmse = (pairs.iter().map(|(a, b)| (a - b).powi(2)).sum::<f64>() / pairs.len() as f64).sqrt();
     eprintln!("D0_Test1 depth row: {} steps, RMSE of C_k x̄_k vs the recorded range − offset {rmse:.3e} m", depth.times.len());
     assert!(rmse.is_finite() && rmse < 0.05, "depth RMSE {rmse}");
+    // The thesis' noise settings on the same samples, for comparison (method note §8).
+    let thesis = build_problem(&run, &ProblemSpec { rows: vec![OutputRow::Depth], noise: NoisePreset::Thesis, ..ProblemSpec::default() }).unwrap();
+    let sol_t = estimator::solve(&thesis.problem, &settings, &Control::none(), &|_| {}).unwrap();
+    let rmse_t = {
+        let p: Vec<f64> = (0..thesis.times.len())
+            .filter(|&k| truth[k].is_finite())
+            .map(|k| (sol_t.predicted[(k, 0)] - truth[k]).powi(2))
+            .collect();
+        (p.iter().sum::<f64>() / p.len() as f64).sqrt()
+    };
+    let rmse_ts = {
+        let p: Vec<f64> = (0..thesis.times.len())
+            .filter(|&k| truth[k].is_finite())
+            .map(|k| (sol_t.smoothed[(k, 0)] - truth[k]).powi(2))
+            .collect();
+        (p.iter().sum::<f64>() / p.len() as f64).sqrt()
+    };
+    eprintln!("D0_Test1 depth row, thesis noise settings: RMSE of C_k x̄_k {rmse_t:.3e} m, of the smoothed reconstruction {rmse_ts:.3e} m");
+    assert!(rmse_t.is_finite());
 }
