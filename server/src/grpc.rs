@@ -307,7 +307,17 @@ impl Sdpgd for GrpcService {
                 .ok_or_else(|| ApiError::invalid("options", "the stream is empty; the first message must be `options`"))?;
             let opts = match first.item {
                 Some(pb::import_run_chunk::Item::Options(o)) => {
-                    ops::ImportOptions { name: opt(o.name), format: opt(o.format), topics: o.topics.into_iter().collect() }
+                    let mut v: Vec<(String, String)> = Vec::new();
+                    if !o.name.is_empty() {
+                        v.push(("name".into(), o.name));
+                    }
+                    if !o.format.is_empty() {
+                        v.push(("format".into(), o.format));
+                    }
+                    let mut topics: Vec<(String, String)> = o.topics.into_iter().collect();
+                    topics.sort();
+                    v.extend(topics);
+                    v
                 }
                 _ => return Err(ApiError::invalid("options", "the first message must be `options`")),
             };

@@ -525,24 +525,30 @@ pub async fn delete_run(ctx: &Ctx, id: &str) -> Result<(), ApiError> {
     if ctx.store.delete_run(id).await? { Ok(()) } else { Err(ApiError::run_not_found(id)) }
 }
 
-/// Options of an import.
-#[derive(Clone, Debug, Default, PartialEq, Deserialize)]
-pub struct ImportOptions {
-    pub name: Option<String>,
-    pub format: Option<String>,
-    pub topics: HashMap<String, String>,
-}
-
-/// Import a recording into a run. Not available until the importer (`runs::import`) publishes
-/// its entry point.
-pub async fn import_run(ctx: &Ctx, bytes: Vec<u8>, opts: ImportOptions) -> Result<RunView, ApiError> {
-    let _ = ctx;
+/// Import a recording (ROS1 bag or MCAP) into a closed run with `runs::import::import`.
+/// `overrides` are the importer's `key=value` options (`name`, `format`, topic roles such as
+/// `dvl=/rov/dvl`, …) in order; a bad option is 400 with its name, a recording that cannot be
+/// used is 422 with the reason.
+pub async fn import_run(ctx: &Ctx, bytes: Vec<u8>, overrides: Vec<(String, String)>) -> Result<RunView, ApiError> {
+    use crate::runs::import::{ImportOptions, import};
     if bytes.len() > ctx.config.max_body_bytes {
         return Err(ApiError::TooLarge { field: "body".into(), reason: format!("over {} bytes", ctx.config.max_body_bytes) });
     }
-    match opts.format.as_deref() {
-        None | Some("rosbag") | Some("mcap") => {}
-        Some(f) => return Err(ApiError::invalid("format", format!("unknown format `{f}` (rosbag or mcap)"))),
+    if bytes.is_empty() {
+        return Err(ApiError::invalid("body", "empty; send the recording's bytes"));
     }
-    Err(ApiError::unprocessable("format", "importing recordings is not available yet in this build"))
+    let mut opts = ImportOptions::default();
+    for (k, v) in &overrides {
+        opts.apply_override(k, v).map_err(|e| ApiError::invalid(e.field().unwrap_or_else(|| k.clone()), e.to_string()))?;
+    }
+    let imported = tokio::task::spawn_blocking(move || {
+        exec::guarded(|| import(&bytes, &opts)).map_err(|m| ApiError::Internal(format!("importer failed: {m}")))
+    })
+    .await
+    .map_err(|e| ApiError::Internal(format!("import task: {e}")))??;
+    let imported = imported.map_err(|e| {
+        let field = e.field().unwrap_or_else(|| "body".into());
+        if e.is_option_error() { ApiError::invalid(field, e.to_string()) } else { ApiError::unprocessable(field, format!("{} ({})", e, e.code())) }
+    })?;
+    create_run(ctx, imported.run, false).await
 }

@@ -349,26 +349,17 @@ async fn delete_run(State(ctx): State<AppState>, Path(id): Path<String>) -> ApiR
     Ok(StatusCode::NO_CONTENT)
 }
 
-#[derive(Deserialize, utoipa::IntoParams)]
-struct ImportQuery {
-    /// Name of the new run.
-    name: Option<String>,
-    /// `rosbag` or `mcap`.
-    format: Option<String>,
-    /// Topic overrides, `topic.<stream>=/ros/topic`.
-    #[serde(flatten)]
-    #[param(value_type = Object)]
-    topics: std::collections::HashMap<String, String>,
-}
-
-#[utoipa::path(post, path = "/runs/import", tag = "runs", params(ImportQuery),
-    request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "the bag file"),
+#[utoipa::path(post, path = "/runs/import", tag = "runs",
+    params(("name" = Option<String>, Query, description = "name of the new run"),
+           ("format" = Option<String>, Query, description = "rosbag or mcap (default: detected)")),
+    request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "the recording; further query parameters are the importer's options (topic roles such as dvl=/rov/dvl, frame, time, …)"),
     responses((status = 201, body = RunSummary), (status = 400, body = ProblemDetails), (status = 413, body = ProblemDetails), (status = 422, body = ProblemDetails)))]
-async fn import_run(State(ctx): State<AppState>, q: Result<Query<ImportQuery>, QueryRejection>, body: Result<Bytes, BytesRejection>) -> ApiResult<Response> {
+async fn import_run(State(ctx): State<AppState>, q: Result<Query<Vec<(String, String)>>, QueryRejection>, body: Result<Bytes, BytesRejection>) -> ApiResult<Response> {
     let q = query(q)?;
     let bytes = body_bytes(body, ctx.config.max_body_bytes)?;
-    let s = ops::import_run(&ctx, bytes.to_vec(), ops::ImportOptions { name: q.name, format: q.format, topics: q.topics }).await?;
-    Ok((StatusCode::CREATED, Json(s)).into_response())
+    let s = ops::import_run(&ctx, bytes.to_vec(), q).await?;
+    let loc = HeaderValue::from_str(&format!("/runs/{}", s.id)).map_err(|e| ApiError::Internal(e.to_string()))?;
+    Ok((StatusCode::CREATED, [(header::LOCATION, loc)], Json(s)).into_response())
 }
 
 /// The OpenAPI document (generated from the handlers' annotations).

@@ -551,3 +551,26 @@ async fn horizon_truncate_and_windows() {
     assert_eq!(r["compare"]["smoother"]["theta"].as_array().unwrap().len(), 12);
     s.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn import_refuses_bad_options_and_unusable_recordings_precisely() {
+    let s = TestServer::start(|_| {}).await;
+    let c = reqwest::Client::new();
+    let r = c.post(format!("{}/runs/import?format=tarball", s.http)).body(vec![1u8, 2, 3]).send().await.unwrap();
+    assert_eq!(r.status(), 400);
+    assert_eq!(r.json::<Value>().await.unwrap()["field"], "format");
+    let r = c.post(format!("{}/runs/import?name=x", s.http)).body(b"not a bag at all".to_vec()).send().await.unwrap();
+    assert_eq!(r.status(), 422);
+    let v: Value = r.json().await.unwrap();
+    assert!(v["detail"].as_str().unwrap().contains("import."), "{v}");
+    let r = c.post(format!("{}/runs/import", s.http)).body(Vec::<u8>::new()).send().await.unwrap();
+    assert_eq!(r.status(), 400);
+    let mut g = s.grpc_client().await;
+    let msgs = vec![
+        pb::ImportRunChunk { item: Some(pb::import_run_chunk::Item::Options(pb::ImportOptions { name: "g".into(), format: String::new(), topics: Default::default() })) },
+        pb::ImportRunChunk { item: Some(pb::import_run_chunk::Item::Data(b"#ROSBAG V2.0\ntruncated".to_vec())) },
+    ];
+    let e = g.import_run(futures::stream::iter(msgs)).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
+    s.stop().await;
+}
