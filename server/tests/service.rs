@@ -574,3 +574,29 @@ async fn import_refuses_bad_options_and_unusable_recordings_precisely() {
     assert_eq!(e.code(), tonic::Code::FailedPrecondition, "{e:?}");
     s.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_job_over_a_run_reaches_the_problem_builder() {
+    let s = TestServer::start(|_| {}).await;
+    let c = reqwest::Client::new();
+    let depth = json!({"columns": ["depth"], "t": [0.0, 1.0, 2.0], "values": [[1.0], [1.1], [1.2]]});
+    let r = c.post(format!("{}/runs", s.http)).json(&json!({"name": "only depth", "depth": depth})).send().await.unwrap();
+    let run = r.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_string();
+    // A bad builder option is refused at submission with its path.
+    let (st, _, v) = submit(&s.http, "sdpgd", &json!({"inputs": {"run": run, "problem": {"rate_hz": -1.0}}}), None).await;
+    assert_eq!((st, v["field"].as_str()), (400, Some("inputs.problem.rate_hz")), "{v}");
+    let (st, _, v) = submit(&s.http, "sdpgd", &json!({"inputs": {"run": run, "problem": {"rows": ["z"]}}}), None).await;
+    assert_eq!(st, 400, "{v}");
+    assert!(v["field"].as_str().unwrap().starts_with("inputs.problem.rows"), "{v}");
+    // A run without navigation streams: the job runs the builder and fails with its reason.
+    let (st, _, v) = submit(&s.http, "sdpgd", &json!({"inputs": {"run": run, "problem": {"rows": ["depth"]}}}), None).await;
+    assert_eq!(st, 201, "{v}");
+    assert_eq!(v["runs"], json!([run]));
+    let id = v["jobID"].as_str().unwrap().to_string();
+    let done = wait_terminal(&s.http, &id, Duration::from_secs(60)).await;
+    assert_eq!(done["status"], "failed", "{done}");
+    assert_eq!(done["error"]["code"], "invalid_run", "{done}");
+    let (_, l) = get_json(&format!("{}/jobs?run={run}", s.http)).await;
+    assert_eq!(l["jobs"].as_array().unwrap().len(), 1);
+    s.stop().await;
+}
