@@ -451,14 +451,3 @@ fn scores_serialise() {
     assert_eq!(back, s);
 }
 
-/// Timing of the whole baseline on long runs (not an assertion; `--ignored --nocapture`).
-#[test]
-#[ignore]
-fn timing_sonar_slam() {
-    let run = curved_run(100_000);
-    let settings = SonarSlamSettings { neighbours: 4, prefilter: true, prefilter_cutoff_hz: 0.1, ..Default::default() };
-    let t = std::time::Instant::now();
-    let out = sonar_slam(&run, &run, &settings).unwrap();
-    eprintln!("sonar_slam, 100000-sample map and test runs, k = 4, pre-filter: {:.3} s", t.elapsed().as_secs_f64());
-    assert_eq!(out.ranges.len(), run.len());
-}

@@ -259,27 +259,6 @@ fn constant_step_covariance() {
     assert!(max_rel_diff(&z, &oracle(&q)) < 1e-9);
 }
 
-/// Timing on a long horizon (not an assertion; run with `--ignored --nocapture`).
-#[test]
-#[ignore]
-fn timing_long_horizon() {
-    for (covariance, n_y, bias) in [(CovarianceKind::Independent, 1, false), (CovarianceKind::Propagated, 3, true)] {
-        let spec = RandomProblemSpec {
-            n_t: 10_000,
-            n_x: 3,
-            n_y,
-            covariance,
-            prior: PriorKind::RandomWalk,
-            bias,
-            missing_fraction: 0.1,
-        };
-        let p = random_problem(1, spec);
-        let t = std::time::Instant::now();
-        let z = dual_kalman_smoother(&p, &Control::none()).unwrap();
-        eprintln!("n_T = 10000, n_x = 3, n_y = {n_y}, {covariance:?}, bias {bias}: {:.3} s", t.elapsed().as_secs_f64());
-        assert!(z.iter().all(|v| v.is_finite()));
-    }
-}
 
 /// As a warm start on the authors' synthetic example: the pipeline reports it, J at the smoother
 /// point is what the cost model gives there, and the smoother point is closer to the true output
