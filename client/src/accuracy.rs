@@ -173,9 +173,7 @@ fn write_outputs(o: &AccuracyOptions, cases: &[CaseResult]) -> anyhow::Result<()
         let mut methods: Vec<String> = cases.iter().flat_map(|c| c.scores.iter().map(|m| m.method.clone())).collect();
         methods.sort();
         methods.dedup();
-        let mut prof = score::Profiles { times: noises.clone(), ..Default::default() };
-        prof.true_range = vec![f64::NAN; noises.len()];
-        prof.measured_range = vec![f64::NAN; noises.len()];
+        let mut series = Vec::new();
         for m in &methods {
             let means: Vec<f64> = noises
                 .iter()
@@ -188,10 +186,10 @@ fn write_outputs(o: &AccuracyOptions, cases: &[CaseResult]) -> anyhow::Result<()
                     if v.is_empty() { f64::NAN } else { v.iter().sum::<f64>() / v.len() as f64 }
                 })
                 .collect();
-            prof.methods.push((m.clone(), vec![], vec![], means));
+            series.push((m.clone(), means));
         }
         let p = o.out.join(format!("rmse_vs_noise_{input}.png"));
-        if let Err(e) = plot::profile_png(&p, &prof, &format!("depth RMSE (m, y axis) against σ (m, x axis), {input} input; mean over distortions")) {
+        if let Err(e) = plot::lines_png(&p, &noises, &series, &format!("depth RMSE vs noise, {input} input (mean over distortions)"), "range noise σ (m)", "depth RMSE vs ground truth (m)") {
             eprintln!("plot {}: {e}", p.display());
         }
     }

@@ -122,6 +122,44 @@ pub fn profile_png(path: &Path, p: &Profiles, title: &str) -> PlotResult {
     Ok(())
 }
 
+/// Line chart of several named series over a common x (NaN = gap).
+pub fn lines_png(path: &Path, x: &[f64], series: &[(String, Vec<f64>)], title: &str, x_desc: &str, y_desc: &str) -> PlotResult {
+    let text = font_available();
+    let root = BitMapBackend::new(path, (900, 550)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let all: Vec<&[f64]> = series.iter().map(|s| s.1.as_slice()).collect();
+    let (y0, y1) = bounds(&all);
+    let (x0, x1) = bounds(&[x]);
+    let mut b = ChartBuilder::on(&root);
+    b.margin(15).x_label_area_size(if text { 40 } else { 5 }).y_label_area_size(if text { 60 } else { 5 });
+    if text {
+        b.caption(title, ("sans-serif", 20));
+    }
+    let mut chart = b.build_cartesian_2d(x0..x1, y0.min(0.0)..y1)?;
+    let mut mesh = chart.configure_mesh();
+    if text {
+        mesh.x_desc(x_desc).y_desc(y_desc);
+    } else {
+        mesh.x_labels(0).y_labels(0);
+    }
+    mesh.draw()?;
+    for (i, (name, y)) in series.iter().enumerate() {
+        let c = COLORS[i % COLORS.len()];
+        for (k, seg) in segments(x, y).into_iter().enumerate() {
+            chart.draw_series(seg.iter().map(|p| Circle::new(*p, 3, c.filled())))?;
+            let s = chart.draw_series(LineSeries::new(seg, c.stroke_width(2)))?;
+            if k == 0 {
+                s.label(name.as_str()).legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], c.stroke_width(2)));
+            }
+        }
+    }
+    if text {
+        chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).position(SeriesLabelPosition::UpperLeft).draw()?;
+    }
+    root.present()?;
+    Ok(())
+}
+
 /// Plan view of the tracks: truth and each method's x, y.
 pub fn track_png(path: &Path, p: &Profiles, title: &str) -> PlotResult {
     let text = font_available();

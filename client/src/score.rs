@@ -25,8 +25,8 @@ pub fn interpolate(s: &Stream, j: usize, t: f64) -> f64 {
     if i == 0 {
         return s.values[0][j].unwrap_or(f64::NAN);
     }
-    if i >= ts.len() {
-        return s.values[ts.len() - 1][j].unwrap_or(f64::NAN);
+    if ts[i - 1] == t || i >= ts.len() {
+        return s.values[i - 1][j].unwrap_or(f64::NAN);
     }
     let (a, b) = (s.values[i - 1][j], s.values[i][j]);
     match (a, b) {
@@ -57,7 +57,7 @@ pub struct Profiles {
     pub true_x: Vec<f64>,
     pub true_y: Vec<f64>,
     pub true_range: Vec<f64>,
-    /// The recorded (noisy) range nearest in time.
+    /// The recorded (noisy) range, interpolated like the truth (so σ = 0 scores 0).
     pub measured_range: Vec<f64>,
     /// (method name, x, y, range) per method.
     pub methods: Vec<(String, Vec<f64>, Vec<f64>, Vec<f64>)>,
@@ -72,15 +72,6 @@ fn matrix(v: &Value, field: &str) -> anyhow::Result<Vec<Vec<f64>>> {
             x => vec![x.as_f64().unwrap_or(f64::NAN)],
         })
         .collect())
-}
-
-fn nearest(s: &Stream, j: usize, t: f64) -> f64 {
-    if s.t.is_empty() {
-        return f64::NAN;
-    }
-    let i = s.t.partition_point(|x| *x < t).min(s.t.len() - 1);
-    let i = if i > 0 && (t - s.t[i - 1]).abs() < (s.t[i] - t).abs() { i - 1 } else { i };
-    s.values[i][j].unwrap_or(f64::NAN)
 }
 
 fn score(method: &str, p: &Profiles, x: &[f64], y: &[f64], r: &[f64]) -> MethodScores {
@@ -110,7 +101,7 @@ pub fn score_results(run: &Run, results: &Value, range_beam: usize) -> anyhow::R
         true_x: times.iter().map(|t| interpolate(pos, 0, *t)).collect(),
         true_y: times.iter().map(|t| interpolate(pos, 1, *t)).collect(),
         true_range: times.iter().map(|t| interpolate(rng, range_beam, *t)).collect(),
-        measured_range: run.ranges.as_ref().map(|s| times.iter().map(|t| nearest(s, range_beam, *t)).collect()).unwrap_or_default(),
+        measured_range: run.ranges.as_ref().map(|s| times.iter().map(|t| interpolate(s, range_beam, *t)).collect()).unwrap_or_default(),
         times: times.clone(),
         methods: vec![],
     };
