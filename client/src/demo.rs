@@ -210,13 +210,32 @@ pub async fn run_demo(o: &DemoOptions) -> anyhow::Result<DemoOutcome> {
         let p = o.out.join("seabed_truth.png");
         plot::seabed_png(&p, &test.seabed, &tracks, 900).map_err(|e| anyhow!("seabed image: {e}"))?;
         files.push(p);
+        // Client-side grid of the SDP-GD reconstruction (estimator::grid, Gaussian-weighted
+        // mean): seabed z = vehicle depth (depth sensor, interpolated) + reconstructed range.
+        if let (Some(depth), Some(m)) = (test.run.depth.as_ref(), profiles.methods.first()) {
+            let soundings: Vec<estimator::grid::Sounding> = (0..profiles.times.len())
+                .map(|k| estimator::grid::Sounding { x: m.1[k], y: m.2[k], z: score::interpolate(depth, 0, profiles.times[k]) + m.3[k], sigma: 0.0 })
+                .collect();
+            let spec = estimator::grid::GridSpec { cell_size: 0.5, extent: None, gaussian_width: Some(0.75), search_radius: Some(2.0) };
+            match estimator::grid::grid(&soundings, &spec) {
+                Ok(g) => {
+                    let p = o.out.join("grid_sdpgd.png");
+                    plot::grid_png(&p, &g, 8).map_err(|e| anyhow!("grid image: {e}"))?;
+                    files.push(p);
+                    let p = o.out.join("grid_sdpgd.json");
+                    std::fs::write(&p, serde_json::to_vec(&g)?)?;
+                    files.push(p);
+                }
+                Err(e) => notes.push(format!("could not grid the reconstruction: {e}")),
+            }
+        }
         match api.grid_png(&job).await {
             Ok(Some(png)) => {
                 let p = o.out.join("grid.png");
                 std::fs::write(&p, png)?;
                 files.push(p);
             }
-            _ => notes.push("the server made no seabed grid image for this job (grid not requested or not available); seabed_truth.png is the simulator's ground truth".into()),
+            _ => notes.push("the server made no seabed grid image (the service's grid is not available in this build): grid_sdpgd.png is gridded client-side; seabed_truth.png is the simulator's ground truth".into()),
         }
         Ok::<_, anyhow::Error>(DemoOutcome { job, scores, table, files, job_seconds, notes: std::mem::take(&mut notes) })
     }

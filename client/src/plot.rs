@@ -244,6 +244,30 @@ pub fn seabed_png(path: &Path, seabed: &Seabed, tracks: &[Vec<(f64, f64)>], max_
     Ok(())
 }
 
+/// A gridded seabed (`estimator::grid::SeabedGrid`) as an image, `px` pixels per cell, empty
+/// cells white; shallow = bright as in [`seabed_png`].
+pub fn grid_png(path: &Path, g: &estimator::grid::SeabedGrid, px: u32) -> PlotResult {
+    let px = px.clamp(1, 64);
+    let (w, h) = ((g.nx as u32 * px).max(1), (g.ny as u32 * px).max(1));
+    let root = BitMapBackend::new(path, (w, h)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let (lo, hi) = g.elevation.iter().filter(|v| v.is_finite()).fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(*v), b.max(*v)));
+    let span = (hi - lo).max(1e-9);
+    for j in 0..g.ny {
+        for i in 0..g.nx {
+            let z = g.elevation[j * g.nx + i];
+            if !z.is_finite() {
+                continue;
+            }
+            let c = ramp((hi - z) / span);
+            let (x0, y0) = ((i as u32 * px) as i32, (j as u32 * px) as i32);
+            root.draw(&Rectangle::new([(x0, y0), (x0 + px as i32, y0 + px as i32)], c.filled()))?;
+        }
+    }
+    root.present()?;
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
