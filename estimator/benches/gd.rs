@@ -1,4 +1,5 @@
-//! GD stage alone (warm start at the prior mean, `GdMethod::Auto`, i.e. Newton / trust region)
+//! GD stage alone (warm start at the prior mean, and at the dual Kalman smoother's estimate;
+//! `GdMethod::Auto`, i.e. Newton / trust region)
 //! and one cost + gradient evaluation, on the depth-like independent-model problem
 //! (n_x = 6, n_y = 1, random-walk prior) at n_T = 100 … 100 000.
 
@@ -28,6 +29,24 @@ fn bench(c: &mut Criterion) {
         });
     }
     gd.finish();
+    // The same problems from the dual Kalman smoother's warm start (O(n_T), closed form): how
+    // the service starts GD on long horizons. The warm start itself is not timed here.
+    let mut gs = c.benchmark_group("gd_from_smoother");
+    gs.sample_size(10);
+    for &n_t in &SIZES {
+        let p = depth_like_problem(1, n_t);
+        let z0 = estimator::smoother::dual_kalman_smoother(&p, &Control::none()).unwrap();
+        let settings = GdSettings::default();
+        let out = minimize(&p, z0.clone(), &settings, &Control::none()).unwrap();
+        eprintln!(
+            "n_T = {n_t} from the smoother: {} ({} iterations, {:?}), J {:.6e} -> {:.6e}",
+            out.method, out.iterations, out.stop_reason, out.cost_start, out.cost
+        );
+        gs.bench_with_input(BenchmarkId::from_parameter(n_t), &n_t, |b, _| {
+            b.iter(|| minimize(&p, z0.clone(), &settings, &Control::none()).unwrap())
+        });
+    }
+    gs.finish();
     let mut cg = c.benchmark_group("cost_grad");
     for &n_t in &SIZES {
         let p = depth_like_problem(1, n_t);
