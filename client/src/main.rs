@@ -249,6 +249,20 @@ struct AccuracyArgs {
     quiet: bool,
 }
 
+/// `sdpgd import FILE -o RUN.json [--set key=value ...]`
+#[derive(clap::Args)]
+struct ImportArgs {
+    /// The recording (ROS1 bag, or ROS2 MCAP).
+    file: PathBuf,
+    /// Where to write the run (JSON).
+    #[arg(short, long)]
+    output: PathBuf,
+    /// Import option overrides, as the service's `POST /runs/import` query takes them
+    /// (e.g. `--set dvl=/rov/dvl --set frame=enu --set name=pass1`).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    overrides: Vec<String>,
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// The thesis' accuracy grid (distortion × noise × input) through a server.
@@ -257,6 +271,8 @@ enum Command {
     Load(LoadArgs),
     /// Simulate a run and write it as JSON (and CSV).
     Simulate(SimulateArgs),
+    /// Import a recording (ROS1 bag or MCAP) as a run the service accepts.
+    Import(ImportArgs),
     /// Create a run on a server, submit an `sdpgd` job on it and follow it live.
     Submit(SubmitArgs),
     /// Follow a job's events (SSE or WatchJob) until it ends.
@@ -479,10 +495,28 @@ fn cmd_simulate(a: &SimulateArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn cmd_import(a: &ImportArgs) -> anyhow::Result<()> {
+    use sdpgd_server::runs::import::{ImportOptions, import};
+    let bytes = std::fs::read(&a.file).map_err(|e| anyhow::anyhow!("reading {}: {e}", a.file.display()))?;
+    let mut options = ImportOptions::default();
+    if let Some(stem) = a.file.file_stem() {
+        options.name = Some(stem.to_string_lossy().into_owned());
+    }
+    for o in &a.overrides {
+        let (key, value) = o.split_once('=').ok_or_else(|| anyhow::anyhow!("--set {o}: expected KEY=VALUE"))?;
+        options.apply_override(key, value).map_err(|e| anyhow::anyhow!("--set {o}: {e}"))?;
+    }
+    let imported = import(&bytes, &options).map_err(|e| anyhow::anyhow!("{}: {e}", a.file.display()))?;
+    std::fs::write(&a.output, serde_json::to_vec(&imported.run)?).map_err(|e| anyhow::anyhow!("writing {}: {e}", a.output.display()))?;
+    println!("{}", serde_json::to_string_pretty(&serde_json::json!({"run": imported.run.name, "file": a.output, "report": imported.report}))?);
+    Ok(())
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match &cli.command {
         Command::Simulate(a) => cmd_simulate(a),
+        Command::Import(a) => cmd_import(a),
         other => match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
             Ok(rt) => rt.block_on(async {
                 match other {
@@ -491,7 +525,7 @@ fn main() -> ExitCode {
                     Command::Demo(a) => cmd_demo(a).await,
                     Command::Load(a) => cmd_load(a).await,
                     Command::Accuracy(a) => cmd_accuracy(a).await,
-                    Command::Simulate(_) => unreachable!(),
+                    Command::Simulate(_) | Command::Import(_) => unreachable!(),
                 }
             }),
             Err(e) => Err(e.into()),
