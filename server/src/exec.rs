@@ -13,6 +13,7 @@ use serde_json::{Value, json};
 
 use crate::error::{ApiError, decode_json, join_path};
 use crate::model::{JobErrorInfo, PROCESSES};
+use crate::profile::{Reconstruction, SeabedProfile, seabed_profile};
 use crate::runs::Run;
 use crate::runs::problem::{BuiltProblem, ProblemSpec, build_problem};
 
@@ -33,8 +34,16 @@ pub enum Horizon {
 pub struct GridRequest {
     /// Cell size, m.
     pub cell_size: f64,
-    /// `[xmin, xmax, ymin, ymax]`, m.
-    pub extent: [f64; 4],
+    /// `[xmin, xmax, ymin, ymax]`, m; default the soundings' bounding box padded by one cell.
+    #[serde(default)]
+    pub extent: Option<[f64; 4]>,
+}
+
+impl GridRequest {
+    /// As the gridder's spec (Gaussian width one cell, search radius three cells).
+    pub fn spec(&self) -> estimator::grid::GridSpec {
+        estimator::grid::GridSpec { cell_size: self.cell_size, extent: self.extent, gaussian_width: None, search_radius: None }
+    }
 }
 
 /// What the job reads.
@@ -180,11 +189,34 @@ pub fn decode_execute(process_id: &str, body: &Value) -> Result<ExecuteRequest, 
         if !(g.cell_size.is_finite() && g.cell_size > 0.0) {
             return Err(ApiError::invalid("grid.cell_size", "must be a positive finite size in m"));
         }
-        let [x0, x1, y0, y1] = g.extent;
-        if !(x0 < x1 && y0 < y1) {
-            return Err(ApiError::invalid("grid.extent", "must be [xmin, xmax, ymin, ymax] with xmin < xmax and ymin < ymax"));
+        if let Some([x0, x1, y0, y1]) = g.extent {
+            if !([x0, x1, y0, y1].iter().all(|v| v.is_finite()) && x0 < x1 && y0 < y1) {
+                return Err(ApiError::invalid("grid.extent", "must be [xmin, xmax, ymin, ymax] with xmin < xmax and ymin < ymax"));
+            }
+            let cells = ((x1 - x0) / g.cell_size).ceil() * ((y1 - y0) / g.cell_size).ceil();
+            if !(cells <= estimator::grid::MAX_CELLS as f64) {
+                return Err(ApiError::invalid("grid.cell_size", format!("the extent at this cell size is {cells} cells, more than {}", estimator::grid::MAX_CELLS)));
+            }
         }
-        return Err(ApiError::unprocessable("grid", "the seabed grid is not available yet in this build"));
+        match &inputs {
+            JobInputs::Inline { .. } => {
+                return Err(ApiError::unprocessable(
+                    "grid",
+                    "the seabed grid needs positions: give a run job (`inputs.run`) whose problem has the depth row; an inline problem has none",
+                ));
+            }
+            JobInputs::Run { spec, .. } => {
+                if !spec.rows.contains(&crate::runs::problem::OutputRow::Depth) {
+                    return Err(ApiError::unprocessable("grid", "the seabed grid needs the depth row in `inputs.problem.rows`"));
+                }
+                if spec.variant == crate::runs::problem::Variant::TwoStage {
+                    return Err(ApiError::unprocessable("grid", "the seabed grid is not made for `inputs.problem.variant` = \"two_stage\" in this build (use direct or visual_slam)"));
+                }
+            }
+        }
+        if process_id != "sdpgd" {
+            return Err(ApiError::unprocessable("grid", "the seabed grid is made from the sdpgd reconstruction: use process `sdpgd`"));
+        }
     }
     let needs_runs = process_id == "sonar-slam" || compare.iter().any(|c| c == "sonar-slam");
     if needs_runs {
@@ -487,12 +519,29 @@ pub fn execute(req: &ExecuteRequest, runs: Option<&LoadedRuns>, hooks: &JobHooks
     let mut methods = vec![req.process_id.clone()];
     methods.extend(req.compare.iter().cloned());
     let mut results = serde_json::Map::new();
+    let mut profile: Option<SeabedProfile> = None;
     for m in &methods {
         if hooks.cancel.is_cancelled() {
             return Err(JobFailure::new("cancelled", "cancelled while running"));
         }
-        let r = run_method(m, &problem, &structure, &warnings, built.as_ref(), runs, req, &ctl, hooks)?;
+        let slot = if *m == req.process_id { Some(&mut profile) } else { None };
+        let r = run_method(m, &problem, &structure, &warnings, built.as_ref(), runs, req, &ctl, hooks, slot)?;
         results.insert(m.clone(), r);
+    }
+    // The seabed grid from the profile's soundings (the whole grid in one `grid` event).
+    let mut grid_doc: Option<(Value, Option<String>)> = None;
+    if let Some(g) = &req.grid {
+        grid_doc = Some(match &profile {
+            None => (Value::Null, Some("no seabed profile: the problem has no depth row".to_string())),
+            Some(p) => match guarded(|| p.grid(&g.spec())).map_err(|m| JobFailure::new("internal", format!("gridding panicked: {m}")))? {
+                Ok(grid) => {
+                    let v = serde_json::to_value(&grid).unwrap_or(Value::Null);
+                    (hooks.event)("grid", v.clone());
+                    (v, None)
+                }
+                Err(e) => (Value::Null, Some(e.to_string())),
+            },
+        });
     }
     let mut doc = results.remove(&req.process_id).unwrap_or(Value::Null);
     if let Value::Object(o) = &mut doc {
@@ -505,6 +554,15 @@ pub fn execute(req: &ExecuteRequest, runs: Option<&LoadedRuns>, hooks: &JobHooks
             o.insert("row_names".into(), json!(b.row_names));
             o.insert("depth_offset".into(), json!(b.depth_offset));
             o.insert("built".into(), serde_json::to_value(b.summary()).unwrap_or(Value::Null));
+        }
+        if let Some(p) = &profile {
+            o.insert("profile".into(), serde_json::to_value(p).unwrap_or(Value::Null));
+        }
+        if let Some((g, err)) = grid_doc {
+            o.insert("grid".into(), g);
+            if let Some(e) = err {
+                o.insert("grid_error".into(), json!(e));
+            }
         }
     }
     Ok(doc)
@@ -521,7 +579,18 @@ fn run_method(
     req: &ExecuteRequest,
     ctl: &Control,
     hooks: &JobHooks,
+    profile_slot: Option<&mut Option<SeabedProfile>>,
 ) -> Result<Value, JobFailure> {
+    // The seabed profile of an sdpgd reconstruction over a run with the depth row: computed,
+    // sent as the `profile` event and kept for the results and the grid.
+    let make_profile = |rec: Reconstruction| {
+        if let (Some(b), Some(slot)) = (built, profile_slot) {
+            if let Some(p) = seabed_profile(b, &rec) {
+                (hooks.event)("profile", serde_json::to_value(&p).unwrap_or(Value::Null));
+                *slot = Some(p);
+            }
+        }
+    };
     match method {
         "sdpgd" => {
             let st: estimator::format::Structure = serde_json::from_value(structure.clone()).unwrap_or(estimator::format::Structure {
@@ -533,6 +602,10 @@ fn run_method(
             match &req.horizon {
                 Some(Horizon::Windows { window }) if *window < problem.n_t() => {
                     let mut out = Vec::new();
+                    let n_y = problem.n_y();
+                    let nan = || Mat::<f64>::from_fn(problem.n_t(), n_y, |_, _| f64::NAN);
+                    let mut all = [nan(), nan(), nan(), nan()];
+                    let (mut has_pstd, mut has_sstd) = (true, true);
                     let mut start = 0;
                     let mut w = 0;
                     while start < problem.n_t() {
@@ -541,6 +614,17 @@ fn run_method(
                         let on_part = |e: &Estimate| (hooks.event)("row_result", estimate_event(e, Some(w)));
                         let sol = guarded(|| estimator::solve(&sub, &req.settings, ctl, &on_part))
                             .map_err(|m| JobFailure::new("internal", format!("solver panicked: {m}")))??;
+                        has_pstd &= sol.predicted_std.is_some();
+                        has_sstd &= sol.smoothed_std.is_some();
+                        for (dst, src) in all.iter_mut().zip([Some(&sol.predicted), Some(&sol.smoothed), sol.predicted_std.as_ref(), sol.smoothed_std.as_ref()]) {
+                            if let Some(src) = src {
+                                for k in 0..len.min(src.nrows()) {
+                                    for i in 0..n_y.min(src.ncols()) {
+                                        dst[(start + k, i)] = src[(k, i)];
+                                    }
+                                }
+                            }
+                        }
                         let mut j = estimator::format::solution_to_json(&sol, &sub, &st, warnings);
                         if let Value::Object(o) = &mut j {
                             o.insert("start_step".into(), json!(start));
@@ -550,6 +634,12 @@ fn run_method(
                         start += len;
                         w += 1;
                     }
+                    make_profile(Reconstruction {
+                        predicted: &all[0],
+                        smoothed: &all[1],
+                        predicted_std: has_pstd.then_some(&all[2]),
+                        smoothed_std: has_sstd.then_some(&all[3]),
+                    });
                     Ok(json!({"structure": structure, "windows": out, "window": window, "n_t": problem.n_t()}))
                 }
                 _ => {
@@ -559,10 +649,13 @@ fn run_method(
                     let mut j = estimator::format::solution_to_json(&sol, problem, &st, warnings);
                     if let Value::Object(o) = &mut j {
                         o.insert("structure".into(), structure.clone());
-                        if built.is_some() {
-                            (hooks.event)("profile", json!({"predicted": mat_to_json(&sol.predicted), "smoothed": mat_to_json(&sol.smoothed)}));
-                        }
                     }
+                    make_profile(Reconstruction {
+                        predicted: &sol.predicted,
+                        smoothed: &sol.smoothed,
+                        predicted_std: sol.predicted_std.as_ref(),
+                        smoothed_std: sol.smoothed_std.as_ref(),
+                    });
                     Ok(j)
                 }
             }

@@ -30,6 +30,7 @@ pub mod exec;
 pub mod grpc;
 pub mod model;
 pub mod ops;
+pub mod profile;
 pub mod rest;
 pub mod runs;
 pub mod store;

@@ -235,10 +235,16 @@ async fn get_results(State(ctx): State<AppState>, Path(id): Path<String>) -> Api
 }
 
 #[utoipa::path(get, path = "/jobs/{jobId}/results/grid.png", tag = "jobs", params(("jobId" = String, Path)),
-    responses((status = 404, body = ProblemDetails, description = "the seabed grid is not available yet")))]
+    responses((status = 200, description = "the seabed grid as an RGBA PNG of nx × ny pixels (row 0 = largest y; colour-mapped seabed z, NED down; empty cells transparent)", content_type = "image/png"),
+              (status = 404, body = ProblemDetails, description = "unknown job, results not ready, or the job made no grid")))]
 async fn get_grid_png(State(ctx): State<AppState>, Path(id): Path<String>) -> ApiResult<Response> {
-    ops::get_job(&ctx, &id).await?;
-    Err(ApiError::NotFound { what: "grid of job", id })
+    let doc = ops::get_results(&ctx, &id).await?;
+    let grid = match doc.get("grid") {
+        Some(g) if g.is_object() => g,
+        _ => return Err(ApiError::NotFound { what: "grid of job", id }),
+    };
+    let png = crate::profile::grid_png(grid).map_err(|e| ApiError::Internal(format!("grid image: {e}")))?;
+    Ok(([(header::CONTENT_TYPE, HeaderValue::from_static("image/png"))], png).into_response())
 }
 
 #[derive(Deserialize)]

@@ -1,0 +1,181 @@
+//! The reconstructed seabed profile along a run's track, its seabed grid
+//! ([`estimator::grid::grid`], Gaussian-weighted like MB-System's default) and the grid's PNG.
+//!
+//! Sign convention: NED, z positive **down**. `vehicle_z` is the vehicle's depth (depth sensor,
+//! else the measured state's z), the beam is taken as vertical, and the seabed's z is
+//! `seabed_z = vehicle_z + range` (a deeper seabed has a larger z), exactly as
+//! [`BuiltProblem::seabed_z`] and the client demo compute it. The grid's `elevation` is this
+//! seabed z. Its standard deviation is the depth row's posterior standard deviation
+//! (`predicted_std` / `smoothed_std`): the offset and the vehicle depth are taken as exact.
+
+use estimator::grid::{GridSpec, SeabedGrid, Sounding};
+use faer::Mat;
+use serde::Serialize;
+use serde_json::Value;
+
+use crate::runs::problem::{BuiltProblem, OutputRow};
+
+/// The seabed profile of a solved run problem (all vectors n_T long; NaN → JSON null).
+#[derive(Clone, Debug, Serialize)]
+pub struct SeabedProfile {
+    /// The sign convention, in words.
+    pub convention: &'static str,
+    /// `"reconstruction"` (the x/y rows' smoothed reconstruction) or `"dead_reckoned"`.
+    pub position_source: &'static str,
+    pub t: Vec<f64>,
+    pub x: Vec<f64>,
+    pub y: Vec<f64>,
+    /// Vehicle depth, m (NED z, down).
+    pub vehicle_z: Vec<f64>,
+    /// Range from the nominal reconstruction (`predicted` + depth offset), m.
+    pub range_predicted: Vec<f64>,
+    /// Range from the smoothed reconstruction (`smoothed` + depth offset), m.
+    pub range_smoothed: Vec<f64>,
+    /// Seabed z = vehicle_z + range_predicted (NED, down), m.
+    pub seabed_z_predicted: Vec<f64>,
+    /// Seabed z = vehicle_z + range_smoothed (NED, down), m.
+    pub seabed_z_smoothed: Vec<f64>,
+    /// Standard deviation of `seabed_z_predicted` (from `predicted_std`; null without posterior).
+    pub seabed_z_predicted_std: Option<Vec<f64>>,
+    /// Standard deviation of `seabed_z_smoothed` (from `smoothed_std`; null without posterior).
+    pub seabed_z_smoothed_std: Option<Vec<f64>>,
+}
+
+pub const CONVENTION: &str = "NED, z positive down: seabed_z = vehicle_z + range (vertical beam); grid elevation = seabed_z";
+
+/// The solved reconstruction over the problem's first n_T steps (n_T × n_y each).
+pub struct Reconstruction<'a> {
+    pub predicted: &'a Mat<f64>,
+    pub smoothed: &'a Mat<f64>,
+    pub predicted_std: Option<&'a Mat<f64>>,
+    pub smoothed_std: Option<&'a Mat<f64>>,
+}
+
+/// The profile, or `None` when the problem has no depth row.
+pub fn seabed_profile(built: &BuiltProblem, rec: &Reconstruction) -> Option<SeabedProfile> {
+    let col = |r: OutputRow| built.rows.iter().position(|x| *x == r);
+    let d = col(OutputRow::Depth)?;
+    built.depth_offset?;
+    let n_t = rec.predicted.nrows().min(built.times.len());
+    let (cx, cy) = (col(OutputRow::X), col(OutputRow::Y));
+    let pick = |m: &Mat<f64>, k: usize, c: usize| if k < m.nrows() && c < m.ncols() { m[(k, c)] } else { f64::NAN };
+    let rec_xy = |k: usize, c: usize| {
+        let s = pick(rec.smoothed, k, c);
+        if s.is_finite() { s } else { pick(rec.predicted, k, c) }
+    };
+    let mut p = SeabedProfile {
+        convention: CONVENTION,
+        position_source: if cx.is_some() && cy.is_some() { "reconstruction" } else { "dead_reckoned" },
+        t: built.times[..n_t].to_vec(),
+        x: vec![],
+        y: vec![],
+        vehicle_z: vec![],
+        range_predicted: vec![],
+        range_smoothed: vec![],
+        seabed_z_predicted: vec![],
+        seabed_z_smoothed: vec![],
+        seabed_z_predicted_std: rec.predicted_std.map(|m| (0..n_t).map(|k| pick(m, k, d)).collect()),
+        seabed_z_smoothed_std: rec.smoothed_std.map(|m| (0..n_t).map(|k| pick(m, k, d)).collect()),
+    };
+    for k in 0..n_t {
+        p.x.push(match cx {
+            Some(c) => rec_xy(k, c),
+            None => built.dead_reckoned[(k, 0)],
+        });
+        p.y.push(match cy {
+            Some(c) => rec_xy(k, c),
+            None => built.dead_reckoned[(k, 1)],
+        });
+        let vz = built.seabed_z(k, 0.0).zip(built.to_range(0.0)).map(|(z, r)| z - r).unwrap_or(f64::NAN);
+        p.vehicle_z.push(vz);
+        let (dp, ds) = (pick(rec.predicted, k, d), pick(rec.smoothed, k, d));
+        p.range_predicted.push(built.to_range(dp).unwrap_or(f64::NAN));
+        p.range_smoothed.push(built.to_range(ds).unwrap_or(f64::NAN));
+        p.seabed_z_predicted.push(built.seabed_z(k, dp).unwrap_or(f64::NAN));
+        p.seabed_z_smoothed.push(built.seabed_z(k, ds).unwrap_or(f64::NAN));
+    }
+    Some(p)
+}
+
+impl SeabedProfile {
+    /// The soundings to grid: the smoothed seabed z (the nominal one where it is missing) at
+    /// the estimated positions, σ from the matching posterior std (0 when unknown).
+    pub fn soundings(&self) -> Vec<Sounding> {
+        (0..self.t.len())
+            .map(|k| {
+                let (z, sd) = if self.seabed_z_smoothed[k].is_finite() {
+                    (self.seabed_z_smoothed[k], self.seabed_z_smoothed_std.as_ref().map(|s| s[k]))
+                } else {
+                    (self.seabed_z_predicted[k], self.seabed_z_predicted_std.as_ref().map(|s| s[k]))
+                };
+                let sigma = sd.filter(|s| s.is_finite() && *s >= 0.0).unwrap_or(0.0);
+                Sounding { x: self.x[k], y: self.y[k], z, sigma }
+            })
+            .collect()
+    }
+
+    /// Grid the soundings.
+    pub fn grid(&self, spec: &GridSpec) -> Result<SeabedGrid, estimator::grid::GridError> {
+        estimator::grid::grid(&self.soundings(), spec)
+    }
+}
+
+fn colour(t: f64) -> [u8; 3] {
+    // A viridis-like ramp (dark blue → green → yellow); t in [0, 1].
+    const STOPS: [[f64; 3]; 5] = [[68.0, 1.0, 84.0], [59.0, 82.0, 139.0], [33.0, 145.0, 140.0], [94.0, 201.0, 98.0], [253.0, 231.0, 37.0]];
+    let t = t.clamp(0.0, 1.0) * (STOPS.len() - 1) as f64;
+    let i = (t.floor() as usize).min(STOPS.len() - 2);
+    let f = t - i as f64;
+    let mut c = [0u8; 3];
+    for (ch, v) in c.iter_mut().enumerate() {
+        *v = (STOPS[i][ch] + f * (STOPS[i + 1][ch] - STOPS[i][ch])).round() as u8;
+    }
+    c
+}
+
+/// The grid of a result document (`results.grid`: nx, ny, elevation with nulls) as an RGBA PNG
+/// of nx × ny pixels, one pixel per cell, x to the right; image row 0 is the cell row
+/// with the largest y; colour-mapped elevation (shallow dark, deep yellow), empty cells
+/// transparent.
+pub fn grid_png(grid: &Value) -> Result<Vec<u8>, String> {
+    let nx = grid.get("nx").and_then(Value::as_u64).ok_or("grid without nx")? as usize;
+    let ny = grid.get("ny").and_then(Value::as_u64).ok_or("grid without ny")? as usize;
+    let elev: Vec<f64> = grid
+        .get("elevation")
+        .and_then(Value::as_array)
+        .ok_or("grid without elevation")?
+        .iter()
+        .map(|v| v.as_f64().unwrap_or(f64::NAN))
+        .collect();
+    if nx == 0 || ny == 0 || elev.len() != nx * ny {
+        return Err(format!("grid of {nx} × {ny} with {} elevations", elev.len()));
+    }
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for v in elev.iter().filter(|v| v.is_finite()) {
+        lo = lo.min(*v);
+        hi = hi.max(*v);
+    }
+    let span = if hi > lo { hi - lo } else { 1.0 };
+    let mut data = Vec::with_capacity(nx * ny * 4);
+    for r in 0..ny {
+        let j = ny - 1 - r;
+        for i in 0..nx {
+            let v = elev[j * nx + i];
+            if v.is_finite() {
+                let c = colour((v - lo) / span);
+                data.extend_from_slice(&[c[0], c[1], c[2], 255]);
+            } else {
+                data.extend_from_slice(&[0, 0, 0, 0]);
+            }
+        }
+    }
+    let mut out = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut out, nx as u32, ny as u32);
+        enc.set_color(png::ColorType::Rgba);
+        enc.set_depth(png::BitDepth::Eight);
+        let mut w = enc.write_header().map_err(|e| e.to_string())?;
+        w.write_image_data(&data).map_err(|e| e.to_string())?;
+    }
+    Ok(out)
+}

@@ -1,0 +1,215 @@
+//! The seabed profile and grid of a run job, over real sockets (port 0): results, events, PNG.
+
+mod common;
+
+use std::time::Duration;
+
+use common::*;
+use sdpgd_server::runs::{Frame, GroundTruth, InputKind, Run, Stream, VehicleModel};
+use serde_json::{Value, json};
+
+const DEPTH: f64 = 5.0;
+const SPEED: f64 = 1.0;
+
+/// Seabed z (NED, down) under x; the beam is vertical, so range = seabed − vehicle depth.
+fn seabed(x: f64) -> f64 {
+    10.0 + 0.5 * (0.3 * x).sin() + 0.02 * x
+}
+fn range_at(t: f64) -> f64 {
+    seabed(SPEED * t) - DEPTH
+}
+fn times(rate: f64, duration: f64) -> Vec<f64> {
+    let n = (duration * rate).round() as usize;
+    (0..n).map(|k| k as f64 / rate).collect()
+}
+
+/// The closed-loop grey-box model at dt: v_{k+1} = 0.8 v_k + 0.2 u.
+fn model(dt: f64) -> VehicleModel {
+    let mut a = vec![vec![0.0; 6]; 6];
+    let mut b = vec![vec![0.0; 3]; 6];
+    for i in 0..3 {
+        a[i][i] = 1.0;
+        a[i][3 + i] = dt;
+        a[3 + i][3 + i] = 0.8;
+    }
+    b[3][0] = 0.2;
+    b[5][1] = 0.2;
+    VehicleModel {
+        states: ["x", "y", "z", "vx", "vy", "vz"].iter().map(|s| s.to_string()).collect(),
+        inputs: vec!["surge".into(), "heave".into(), "yaw_rate".into()],
+        dt,
+        A: a,
+        B: b,
+        source: Some("given".into()),
+    }
+}
+
+/// A 30 s straight run north (x) at 1 m/s, 5 m deep, over the seabed above.
+fn straight_run() -> Run {
+    let dur = 30.0;
+    let t_dvl = times(5.0, dur);
+    let t_att = times(10.0, dur);
+    let t_gt = times(20.0, dur);
+    let ranges: Vec<Vec<f64>> = t_dvl.iter().map(|&t| vec![range_at(t), 1.2 * range_at(t)]).collect();
+    Run {
+        name: "grid straight".into(),
+        frame: Frame::Ned,
+        input_kind: Some(InputKind::VelocityCommand),
+        inputs: Some(Stream::new(&["surge", "heave", "yaw_rate"], t_att.clone(), t_att.iter().map(|_| vec![SPEED, 0.0, 0.0]).collect())),
+        dvl_velocity: Some(Stream::new(&["u", "v", "w"], t_dvl.clone(), t_dvl.iter().map(|_| vec![SPEED, 0.0, 0.0]).collect())),
+        ranges: Some(Stream::new(&["beam0", "beam1"], t_dvl.clone(), ranges.clone())),
+        attitude: Some(Stream::new(&["roll", "pitch", "yaw"], t_att.clone(), t_att.iter().map(|_| vec![0.0, 0.0, 0.0]).collect())),
+        depth: Some(Stream::new(&["depth"], t_dvl.clone(), t_dvl.iter().map(|_| vec![DEPTH]).collect())),
+        ground_truth: Some(GroundTruth {
+            position: Some(Stream::new(&["x", "y", "z"], t_gt.clone(), t_gt.iter().map(|&t| vec![SPEED * t, 0.0, DEPTH]).collect())),
+            ranges: Some(Stream::new(&["beam0", "beam1"], t_dvl.clone(), ranges)),
+            ..GroundTruth::default()
+        }),
+        model: Some(model(0.5)),
+        ..Run::default()
+    }
+}
+
+async fn create_run(http: &str, run: &Run) -> String {
+    let r = reqwest::Client::new().post(format!("{http}/runs")).json(run).send().await.unwrap();
+    assert_eq!(r.status(), 201);
+    r.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_string()
+}
+
+fn settings() -> Value {
+    json!({"warm_start": {"kind": "prior_mean"}, "posterior": true})
+}
+
+fn num(v: &Value) -> f64 {
+    v.as_f64().unwrap_or(f64::NAN)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_run_job_with_a_grid_request_makes_the_profile_grid_and_png() {
+    let s = TestServer::start(|_| {}).await;
+    let run = create_run(&s.http, &straight_run()).await;
+    let body = json!({"inputs": {"run": run}, "settings": settings(), "grid": {"cell_size": 1.0, "extent": [-10.0, 40.0, -10.0, 10.0]}});
+    let (st, _, v) = submit(&s.http, "sdpgd", &body, None).await;
+    assert_eq!(st, 201, "{v}");
+    let id = v["jobID"].as_str().unwrap().to_string();
+    let done = wait_terminal(&s.http, &id, Duration::from_secs(240)).await;
+    assert_eq!(done["status"], "successful", "{done}");
+    let (st, res) = get_json(&format!("{}/jobs/{id}/results", s.http)).await;
+    assert_eq!(st, 200, "{res}");
+
+    // The profile: one sample per step, the vehicle at 5 m, the seabed z (NED, down) near the truth.
+    let p = &res["profile"];
+    assert!(p.is_object(), "no profile in the results: {}", res.as_object().map(|o| o.keys().cloned().collect::<Vec<_>>().join(",")).unwrap_or_default());
+    let n = p["t"].as_array().unwrap().len();
+    assert_eq!(n, res["times"].as_array().unwrap().len());
+    assert!(n >= 50, "{n} steps");
+    assert_eq!(p["position_source"], "reconstruction");
+    let sz = p["seabed_z_smoothed_std"].as_array().expect("posterior std of the seabed z");
+    let mut worst: f64 = 0.0;
+    for k in 0..n {
+        let (x, vz, z, r) = (num(&p["x"][k]), num(&p["vehicle_z"][k]), num(&p["seabed_z_smoothed"][k]), num(&p["range_smoothed"][k]));
+        assert!((vz - DEPTH).abs() < 1e-6, "vehicle z {vz} at {k}");
+        assert!((z - (vz + r)).abs() < 1e-9, "seabed z = vehicle z + range at {k}");
+        let t = num(&p["t"][k]);
+        assert!((x - SPEED * t).abs() < 0.5, "x {x} at t {t}");
+        worst = worst.max((z - seabed(SPEED * t)).abs());
+        assert!(num(&sz[k]).is_finite() && num(&sz[k]) >= 0.0, "std at {k}: {}", sz[k]);
+    }
+    assert!(worst < 0.2, "seabed z off the truth by {worst} m");
+
+    // The grid: the soundings' box, cells under the track filled near the seabed, the rest null.
+    let g = &res["grid"];
+    assert!(g.is_object(), "no grid: {}", res["grid_error"]);
+    let (nx, ny) = (g["nx"].as_u64().unwrap() as usize, g["ny"].as_u64().unwrap() as usize);
+    let (x_min, cell) = (num(&g["x_min"]), num(&g["cell_size"]));
+    assert_eq!(cell, 1.0);
+    let elev = g["elevation"].as_array().unwrap();
+    let unc = g["uncertainty"].as_array().unwrap();
+    let hits = g["hits"].as_array().unwrap();
+    assert_eq!((elev.len(), unc.len(), hits.len()), (nx * ny, nx * ny, nx * ny));
+    assert_eq!((nx, ny, num(&g["x_min"]), num(&g["y_min"])), (50, 20, -10.0, -10.0));
+    let (mut under, mut empty) = (0, 0);
+    for j in 0..ny {
+        for i in 0..nx {
+            let c = j * nx + i;
+            if hits[c].as_u64().unwrap() > 0 {
+                under += 1;
+                let xc = x_min + (i as f64 + 0.5) * cell;
+                let e = num(&elev[c]);
+                assert!((e - seabed(xc)).abs() < 0.3, "cell ({i}, {j}) at x {xc}: elevation {e}, seabed {}", seabed(xc));
+                assert!(num(&unc[c]).is_finite(), "cell ({i}, {j}) uncertainty {}", unc[c]);
+            }
+            if elev[c].is_null() {
+                empty += 1;
+                assert!(unc[c].is_null() && hits[c] == 0);
+            }
+        }
+    }
+    assert!(under >= 25, "only {under} cells under the track");
+    assert!(empty > 0, "cells far from the track stay empty (null)");
+
+    // The PNG: nx × ny.
+    let r = reqwest::get(format!("{}/jobs/{id}/results/grid.png", s.http)).await.unwrap();
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers()["content-type"], "image/png");
+    let bytes = r.bytes().await.unwrap();
+    let dec = png::Decoder::new(std::io::Cursor::new(bytes.to_vec()));
+    let reader = dec.read_info().expect("a PNG");
+    let info = reader.info();
+    assert_eq!((info.width as usize, info.height as usize), (nx, ny));
+
+    // Events: profile, then grid, then completed (replayed after the end).
+    let evs = read_sse(&format!("{}/jobs/{id}/events", s.http), None, Duration::from_secs(30)).await;
+    let pos = |name: &str| evs.iter().position(|e| e.event == name).unwrap_or_else(|| panic!("no {name} event in {:?}", evs.iter().map(|e| &e.event).collect::<Vec<_>>()));
+    let (ip, ig, ic) = (pos("profile"), pos("grid"), pos("completed"));
+    let last_row = evs.iter().rposition(|e| e.event == "row_result").expect("row_result events");
+    assert!(last_row < ip && ip < ig && ig < ic, "order: row_result {last_row}, profile {ip}, grid {ig}, completed {ic}");
+    assert_eq!(evs[ip].data, res["profile"]);
+    assert_eq!(evs[ig].data, res["grid"]);
+    assert!(evs.windows(2).all(|w| w[0].id < w[1].id));
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_run_job_without_grid_has_a_profile_and_no_png() {
+    let s = TestServer::start(|_| {}).await;
+    let run = create_run(&s.http, &straight_run()).await;
+    let body = json!({"inputs": {"run": run, "problem": {"max_steps": 20}}, "settings": quick_settings()});
+    let (st, _, v) = submit(&s.http, "sdpgd", &body, None).await;
+    assert_eq!(st, 201, "{v}");
+    let id = v["jobID"].as_str().unwrap().to_string();
+    let done = wait_terminal(&s.http, &id, Duration::from_secs(240)).await;
+    assert_eq!(done["status"], "successful", "{done}");
+    let (_, res) = get_json(&format!("{}/jobs/{id}/results", s.http)).await;
+    assert_eq!(res["profile"]["t"].as_array().map(|a| a.len()), Some(20), "{}", res["profile"]);
+    assert!(res["profile"]["seabed_z_smoothed_std"].is_null(), "no posterior, no std");
+    assert!(res.get("grid").is_none());
+    let r = reqwest::get(format!("{}/jobs/{id}/results/grid.png", s.http)).await.unwrap();
+    assert_eq!(r.status(), 404);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn bad_grid_requests_are_refused_naming_the_field() {
+    let s = TestServer::start(|_| {}).await;
+    let inline = json!({"inputs": {"problem": synthetic_problem(1, 10)}, "settings": quick_settings(), "grid": {"cell_size": 1.0}});
+    let (st, _, v) = submit(&s.http, "sdpgd", &inline, None).await;
+    assert_eq!((st, v["field"].as_str()), (422, Some("grid")), "{v}");
+    assert!(v.to_string().contains("depth row"), "{v}");
+    let run = create_run(&s.http, &straight_run()).await;
+    for bad in [json!(0.0), json!(-1.0), json!("big")] {
+        let body = json!({"inputs": {"run": run}, "grid": {"cell_size": bad}});
+        let (st, _, v) = submit(&s.http, "sdpgd", &body, None).await;
+        assert_eq!((st, v["field"].as_str()), (400, Some("grid.cell_size")), "{bad}: {v}");
+    }
+    let body = json!({"inputs": {"run": run}, "grid": {"cell_size": 1e-4, "extent": [0.0, 1000.0, 0.0, 1000.0]}});
+    let (st, _, v) = submit(&s.http, "sdpgd", &body, None).await;
+    assert_eq!((st, v["field"].as_str()), (400, Some("grid.cell_size")), "{v}");
+    let body = json!({"inputs": {"run": run}, "grid": {"cell_size": 1.0, "extent": [5.0, 0.0, 0.0, 1.0]}});
+    let (st, _, v) = submit(&s.http, "sdpgd", &body, None).await;
+    assert_eq!((st, v["field"].as_str()), (400, Some("grid.extent")), "{v}");
+    let body = json!({"inputs": {"run": run, "problem": {"rows": ["x", "y"]}}, "grid": {"cell_size": 1.0}});
+    let (st, _, v) = submit(&s.http, "sdpgd", &body, None).await;
+    assert_eq!((st, v["field"].as_str()), (422, Some("grid")), "{v}");
+    s.stop().await;
+}
