@@ -160,7 +160,9 @@ pub async fn run_demo(o: &DemoOptions) -> anyhow::Result<DemoOutcome> {
         let map_id = jobs::upload(&mut api, &map.run).await.context("uploading the map run")?;
         let test_id = jobs::upload(&mut api, &test.run).await.context("uploading the test run")?;
         let spec = JobSpec { rate_hz: o.rate_hz, compare: vec!["sonar-slam".into()], ..Default::default() };
-        let body = jobs::execute_body(&test_id, Some(&map_id), &spec);
+        let mut body = jobs::execute_body(&test_id, Some(&map_id), &spec);
+        // The service grids the SDP-GD reconstruction (results `grid`, and `grid.png`).
+        body["grid"] = json!({"cell_size": 0.5});
         let t0 = Instant::now();
         let job = jobs::submit(&mut api, "sdpgd", &body).await.context("submitting the sdpgd job")?;
         eprintln!("job {job} submitted; following it");
@@ -210,9 +212,21 @@ pub async fn run_demo(o: &DemoOptions) -> anyhow::Result<DemoOutcome> {
         let p = o.out.join("seabed_truth.png");
         plot::seabed_png(&p, &test.seabed, &tracks, 900).map_err(|e| anyhow!("seabed image: {e}"))?;
         files.push(p);
-        // Client-side grid of the SDP-GD reconstruction (estimator::grid, Gaussian-weighted
-        // mean): seabed z = vehicle depth (depth sensor, interpolated) + reconstructed range.
-        if let (Some(depth), Some(m)) = (test.run.depth.as_ref(), profiles.methods.first()) {
+        // The service's grid of the SDP-GD reconstruction when the results have one; else a
+        // client-side grid (estimator::grid, Gaussian-weighted mean): seabed z = vehicle depth
+        // (depth sensor, interpolated) + reconstructed range.
+        if let Some(g) = server_grid(&results) {
+            let p = o.out.join("grid_sdpgd.png");
+            plot::grid_png(&p, &g, 8).map_err(|e| anyhow!("grid image: {e}"))?;
+            files.push(p);
+            let p = o.out.join("grid_sdpgd.json");
+            std::fs::write(&p, serde_json::to_vec(&g)?)?;
+            files.push(p);
+        } else if let (Some(depth), Some(m)) = (test.run.depth.as_ref(), profiles.methods.first()) {
+            notes.push(format!(
+                "the results have no seabed grid{}: grid_sdpgd.png is gridded client-side",
+                results.get("grid_error").and_then(|e| e.as_str()).map(|e| format!(" ({e})")).unwrap_or_default()
+            ));
             let soundings: Vec<estimator::grid::Sounding> = (0..profiles.times.len())
                 .map(|k| estimator::grid::Sounding { x: m.1[k], y: m.2[k], z: score::interpolate(depth, 0, profiles.times[k]) + m.3[k], sigma: 0.0 })
                 .collect();
@@ -235,7 +249,7 @@ pub async fn run_demo(o: &DemoOptions) -> anyhow::Result<DemoOutcome> {
                 std::fs::write(&p, png)?;
                 files.push(p);
             }
-            _ => notes.push("the server made no seabed grid image (the service's grid is not available in this build): grid_sdpgd.png is gridded client-side; seabed_truth.png is the simulator's ground truth".into()),
+            _ => notes.push("the server made no seabed grid image (grid.png): seabed_truth.png is the simulator's ground truth".into()),
         }
         Ok::<_, anyhow::Error>(DemoOutcome { job, scores, table, files, job_seconds, notes: std::mem::take(&mut notes) })
     }
@@ -254,4 +268,24 @@ pub async fn run_demo(o: &DemoOptions) -> anyhow::Result<DemoOutcome> {
 /// Convenience for callers that print: the outcome as JSON.
 pub fn outcome_json(o: &DemoOutcome) -> Value {
     json!({"job": o.job, "scores": o.scores, "files": o.files, "job_seconds": o.job_seconds, "notes": o.notes})
+}
+
+/// The service's seabed grid from a result document (`results.grid`; JSON null = empty cell),
+/// or `None` when the results have none.
+pub fn server_grid(results: &Value) -> Option<estimator::grid::SeabedGrid> {
+    let g = results.get("grid").filter(|g| g.is_object())?;
+    let floats = |k: &str| -> Option<Vec<f64>> { Some(g.get(k)?.as_array()?.iter().map(|v| v.as_f64().unwrap_or(f64::NAN)).collect()) };
+    let nx = g.get("nx")?.as_u64()? as usize;
+    let ny = g.get("ny")?.as_u64()? as usize;
+    let grid = estimator::grid::SeabedGrid {
+        nx,
+        ny,
+        x_min: g.get("x_min")?.as_f64()?,
+        y_min: g.get("y_min")?.as_f64()?,
+        cell_size: g.get("cell_size")?.as_f64()?,
+        elevation: floats("elevation")?,
+        uncertainty: floats("uncertainty")?,
+        hits: g.get("hits")?.as_array()?.iter().map(|v| v.as_u64().unwrap_or(0) as u32).collect(),
+    };
+    (grid.elevation.len() == nx * ny && grid.uncertainty.len() == nx * ny && grid.hits.len() == nx * ny).then_some(grid)
 }
