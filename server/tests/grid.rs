@@ -213,3 +213,25 @@ async fn bad_grid_requests_are_refused_naming_the_field() {
     assert_eq!((st, v["field"].as_str()), (422, Some("grid")), "{v}");
     s.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn windowed_jobs_profile_the_whole_horizon() {
+    let s = TestServer::start(|_| {}).await;
+    let run = create_run(&s.http, &straight_run()).await;
+    let body = json!({"inputs": {"run": run}, "settings": quick_settings(), "horizon": {"mode": "windows", "window": 20}, "grid": {"cell_size": 2.0}});
+    let (st, _, v) = submit(&s.http, "sdpgd", &body, None).await;
+    assert_eq!(st, 201, "{v}");
+    let id = v["jobID"].as_str().unwrap().to_string();
+    let done = wait_terminal(&s.http, &id, Duration::from_secs(240)).await;
+    assert_eq!(done["status"], "successful", "{done}");
+    let (_, res) = get_json(&format!("{}/jobs/{id}/results", s.http)).await;
+    let p = &res["profile"];
+    let n = res["times"].as_array().unwrap().len();
+    assert_eq!(p["t"].as_array().map(|a| a.len()), Some(n));
+    for k in 0..n {
+        let (t, z) = (num(&p["t"][k]), num(&p["seabed_z_predicted"][k]));
+        assert!((z - seabed(SPEED * t)).abs() < 0.3, "window-stitched seabed z {z} at t {t}");
+    }
+    assert!(res["grid"]["nx"].as_u64().unwrap() >= 15, "{}", res["grid"]);
+    s.stop().await;
+}
