@@ -1,4 +1,4 @@
-//! Accuracy metrics as the thesis reports them. OWNER: baselines helper.
+//! Accuracy metrics as the thesis reports them.
 //!
 //! - RMSE: √(mean of (estimate − reference)²);
 //! - R²: the **squared Pearson correlation** between estimate and reference (the thesis' R², not

@@ -1,4 +1,4 @@
-//! The dual Kalman (RTS) smoother for θ with the output covariance held fixed. OWNER: baselines helper.
+//! The dual Kalman (RTS) smoother for θ with the output covariance held fixed.
 //!
 //! This is the closed-form comparison method of the SDP-GD paper, and one of the warm starts of
 //! the GD stage ([`crate::settings::WarmStart::Smoother`]). It treats θ_k = vec(C_k) (row-major,

@@ -1,4 +1,4 @@
-//! The thesis' baselines. OWNER: baselines helper.
+//! The thesis' baselines.
 //!
 //! - [`filter`]: 4th-order Butterworth low-pass with zero-phase (forward-backward) filtering,
 //!   NaN-gap aware;
