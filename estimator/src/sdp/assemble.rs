@@ -261,12 +261,6 @@ pub(crate) fn splits(problem: &Problem, observed: &[(usize, usize)]) -> bool {
         && observed.windows(2).all(|w| w[0].0 != w[1].0)
 }
 
-/// Build the conic program for `problem` (full horizon of that problem), splitting the first
-/// LMI when [`splits`] allows it.
-pub(crate) fn assemble(problem: &Problem) -> Result<Conic, EstimatorError> {
-    assemble_with(problem, true)
-}
-
 /// Build the conic program; `allow_split = false` always writes the first LMI whole.
 ///
 /// **Split form** of the first LMI (independent model, one observed output per step): its
