@@ -10,5 +10,6 @@ pub mod demo;
 pub mod jobs;
 pub mod load;
 pub mod plot;
+pub mod report;
 pub mod score;
 pub mod sim;
