@@ -6,7 +6,7 @@
 //! | `http_addr` | `SDPGD_HTTP_ADDR` | `127.0.0.1:8080` |
 //! | `grpc_addr` | `SDPGD_GRPC_ADDR` | `127.0.0.1:50051` |
 //! | `data_dir` | `SDPGD_DATA_DIR` | `./sdpgd-data` (embedded SQLite store `sdpgd.db`) |
-//! | `database_url` | `SDPGD_DATABASE_URL` | unset (`sqlite:` URLs only; `postgres://` is not supported yet) |
+//! | `database_url` | `SDPGD_DATABASE_URL` | unset; `postgres://…` (or `postgresql://…`) selects the shared PostgreSQL store for several replicas, `sqlite:…` an explicit SQLite file |
 //! | `workers` | `SDPGD_WORKERS` | number of cores |
 //! | `max_queued` | `SDPGD_MAX_QUEUED` | 1000 queued jobs |
 //! | `max_body_bytes` | `SDPGD_MAX_BODY_BYTES` | 64 MiB |
@@ -34,7 +34,8 @@ pub struct Config {
     pub grpc_addr: SocketAddr,
     /// Where the embedded store lives.
     pub data_dir: PathBuf,
-    /// A database URL overriding the embedded store (`sqlite:` only for now).
+    /// A database URL overriding the embedded store: `postgres://…` (shared by several
+    /// replicas) or `sqlite:…`.
     pub database_url: Option<String>,
     /// Concurrent jobs (worker tasks; each solve runs on the blocking pool).
     pub workers: usize,
@@ -89,6 +90,8 @@ pub enum StoreChoice {
     EmbeddedSqlite(PathBuf),
     /// An explicit `sqlite:` URL.
     SqliteUrl(String),
+    /// A `postgres://` or `postgresql://` URL: the store shared by several replicas.
+    Postgres(String),
 }
 
 impl Config {
@@ -144,10 +147,14 @@ impl Config {
         match self.database_url.as_deref() {
             None => Ok(StoreChoice::EmbeddedSqlite(self.data_dir.clone())),
             Some(u) if u.starts_with("sqlite:") => Ok(StoreChoice::SqliteUrl(u.to_string())),
-            Some(u) if u.starts_with("postgres://") || u.starts_with("postgresql://") => Err(anyhow::anyhow!(
-                "setting `database_url`: PostgreSQL is not yet supported by this build (only `sqlite:` URLs); unset SDPGD_DATABASE_URL to use the embedded store"
-            )),
-            Some(u) => Err(anyhow::anyhow!("setting `database_url`: unsupported URL scheme in `{u}` (only `sqlite:`)")),
+            Some(u) if u.starts_with("postgres://") || u.starts_with("postgresql://") => Ok(StoreChoice::Postgres(u.to_string())),
+            Some(u) => {
+                // Name the scheme only: the rest of a URL may hold a password.
+                let scheme = u.split_once(':').map(|(s, _)| s).unwrap_or(u);
+                Err(anyhow::anyhow!(
+                    "setting `database_url`: unsupported URL scheme `{scheme}` (use `postgres://…`, `postgresql://…` or `sqlite:…`)"
+                ))
+            }
         }
     }
 }
@@ -167,7 +174,7 @@ pub struct ConfigArgs {
     /// Data directory of the embedded store [default ./sdpgd-data].
     #[arg(long, env = "SDPGD_DATA_DIR")]
     pub data_dir: Option<PathBuf>,
-    /// Database URL overriding the embedded store (`sqlite:` only for now).
+    /// Database URL overriding the embedded store (`postgres://…` shared by replicas, or `sqlite:…`).
     #[arg(long, env = "SDPGD_DATABASE_URL")]
     pub database_url: Option<String>,
     /// Concurrent jobs [default: number of cores].
@@ -200,6 +207,9 @@ pub struct ConfigArgs {
     /// Shutdown grace period, seconds [default 30].
     #[arg(long, env = "SDPGD_SHUTDOWN_GRACE_S")]
     pub shutdown_grace_s: Option<f64>,
+    /// `Retry-After` seconds when the queue is full [default 5].
+    #[arg(long, env = "SDPGD_RETRY_AFTER_S")]
+    pub retry_after_s: Option<u64>,
 }
 
 impl ConfigArgs {
@@ -212,7 +222,7 @@ impl ConfigArgs {
         macro_rules! set {
             ($($f:ident),*) => { $( if let Some(v) = &self.$f { c.$f = v.clone(); } )* };
         }
-        set!(http_addr, grpc_addr, data_dir, workers, max_queued, max_body_bytes, max_run_samples, job_time_limit_s, max_attempts, retention_s, lease_s, shutdown_grace_s);
+        set!(http_addr, grpc_addr, data_dir, workers, max_queued, max_body_bytes, max_run_samples, job_time_limit_s, max_attempts, retention_s, lease_s, shutdown_grace_s, retry_after_s);
         if let Some(u) = &self.database_url {
             c.database_url = Some(u.clone());
         }

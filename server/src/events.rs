@@ -1,9 +1,12 @@
 //! Live fan-out of job events: one `tokio::sync::broadcast` channel per job. Events are
 //! persisted by the store first (so late watchers and other replicas replay them) and then
 //! published here; watchers merge the two without gaps or duplicates (see `ops::watch_job`).
+//! With a store shared by several replicas (PostgreSQL), the store's event relay also publishes
+//! here the events other replicas write for jobs watched in this process
+//! (`JobStore::relay_events`; it asks [`EventHub::has_watchers`] and [`EventHub::watched_jobs`]).
 
 use std::collections::HashMap;
-use std::sync::Mutex;
+use std::sync::{Arc, Mutex};
 
 use tokio::sync::broadcast;
 
@@ -12,10 +15,10 @@ use crate::model::JobEvent;
 /// Capacity of each job's channel; a watcher that falls further behind re-reads the store.
 const CAPACITY: usize = 1024;
 
-/// The per-job broadcast channels.
-#[derive(Default)]
+/// The per-job broadcast channels. Cloning gives another handle on the same channels.
+#[derive(Default, Clone)]
 pub struct EventHub {
-    channels: Mutex<HashMap<String, broadcast::Sender<JobEvent>>>,
+    channels: Arc<Mutex<HashMap<String, broadcast::Sender<JobEvent>>>>,
 }
 
 impl EventHub {
@@ -38,5 +41,17 @@ impl EventHub {
     pub fn close(&self, job_id: &str) {
         let mut ch = self.channels.lock().unwrap_or_else(|e| e.into_inner());
         ch.remove(job_id);
+    }
+
+    /// Whether the job has live watchers in this process.
+    pub fn has_watchers(&self, job_id: &str) -> bool {
+        let ch = self.channels.lock().unwrap_or_else(|e| e.into_inner());
+        ch.get(job_id).is_some_and(|tx| tx.receiver_count() > 0)
+    }
+
+    /// The jobs with live watchers in this process.
+    pub fn watched_jobs(&self) -> Vec<String> {
+        let ch = self.channels.lock().unwrap_or_else(|e| e.into_inner());
+        ch.iter().filter(|(_, tx)| tx.receiver_count() > 0).map(|(id, _)| id.clone()).collect()
     }
 }

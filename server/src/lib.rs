@@ -9,7 +9,8 @@
 //! - [`config`]: settings from file, environment and flags (documented defaults there);
 //! - [`ops`]: the core operations; [`error`]: the one error type and its HTTP / gRPC mapping;
 //! - [`exec`]: execute requests (validation) and job execution (methods, result documents);
-//! - [`store`]: the [`store::JobStore`] trait and its SQLite implementation;
+//! - [`store`]: the [`store::JobStore`] trait, its SQLite implementation (embedded default) and
+//!   its PostgreSQL implementation (several replicas on one database);
 //! - [`worker`]: the worker pool; [`events`]: live fan-out of job events;
 //! - [`rest`], [`grpc`]: the transports; [`telemetry`]: metrics and logs;
 //! - [`runs`]: vehicle runs (the recorded streams a user brings), their import from ROS bags, and
@@ -20,8 +21,10 @@
 //! A job is committed (with its idempotency key) before the submit reply. Workers claim jobs
 //! with a lease and heartbeat; at start-up, jobs left `running` by a dead process are re-queued
 //! (the embedded SQLite store belongs to one process) or, past `max_attempts`, failed with the
-//! reason. A result is stored in the same transaction that marks the job successful, and only by
-//! the lease owner, so it is stored exactly once.
+//! reason. On PostgreSQL, shared by several replicas, only expired leases are re-queued (by any
+//! replica's maintenance loop), and events of jobs running elsewhere reach local watchers
+//! through LISTEN/NOTIFY (see [`store::postgres`]). A result is stored in the same transaction
+//! that marks the job successful, and only by the lease owner, so it is stored exactly once.
 
 pub mod config;
 pub mod error;
@@ -52,6 +55,7 @@ pub async fn open_store(config: &Config) -> anyhow::Result<Arc<dyn store::JobSto
     Ok(match config.store_choice()? {
         config::StoreChoice::EmbeddedSqlite(dir) => Arc::new(store::sqlite::SqliteStore::open_dir(&dir).await?),
         config::StoreChoice::SqliteUrl(url) => Arc::new(store::sqlite::SqliteStore::open_url(&url).await?),
+        config::StoreChoice::Postgres(url) => Arc::new(store::postgres::PgStore::open(&url).await?),
     })
 }
 
@@ -66,7 +70,9 @@ pub async fn serve(
     config.validate()?;
     telemetry::init_metrics();
     let store = open_store(&config).await?;
-    let recovery = store.recover(config.max_attempts, true).await?;
+    // A store only this process uses: every job left running was interrupted. A shared store
+    // (PostgreSQL): only expired leases; the other replicas' running jobs are theirs.
+    let recovery = store.recover(config.max_attempts, !store.is_shared()).await?;
     if !recovery.requeued.is_empty() || !recovery.failed.is_empty() {
         tracing::info!(requeued = recovery.requeued.len(), failed = recovery.failed.len(), "recovered interrupted jobs");
     }
@@ -82,6 +88,8 @@ pub async fn serve(
         shutdown: stop_rx.clone(),
     });
     let workers = worker::spawn_workers(ctx.clone(), stop_rx.clone());
+    // Live events of jobs running on other replicas (shared stores only).
+    let relay = ctx.store.clone().relay_events(ctx.hub.clone(), stop_rx.clone());
 
     // Maintenance: expired leases (other processes sharing a store) and retention.
     let maint = {
@@ -156,6 +164,9 @@ pub async fn serve(
         let _ = all.await;
     }
     maint.abort();
+    if let Some(r) = relay {
+        r.abort();
+    }
     let _ = tokio::time::timeout(Duration::from_secs(5), http_task).await;
     let _ = tokio::time::timeout(Duration::from_secs(5), grpc_task).await;
     Ok(())

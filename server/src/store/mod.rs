@@ -1,13 +1,15 @@
 //! The durable store of jobs, events, results and runs, behind one trait ([`JobStore`]).
 //!
 //! The embedded implementation is SQLite ([`sqlite::SqliteStore`], WAL, a file in the data
-//! directory). The SQL is kept portable (standard types, `$N` placeholders, `RETURNING`) so that
-//! a PostgreSQL implementation can follow with the same schema.
+//! directory, one process). [`postgres::PgStore`] implements the same trait on PostgreSQL for
+//! several replicas sharing one database (row-lock claims, leases, LISTEN/NOTIFY event relay).
+//! Both use the same schema (standard types, `$N` placeholders, `RETURNING`).
 //!
 //! Every state change of a job appends a `status` event in the same transaction, so the event log
 //! always replays the job's whole history; the changed record and that event are returned so the
 //! caller can publish the event live.
 
+pub mod postgres;
 pub mod sqlite;
 
 use async_trait::async_trait;
@@ -110,6 +112,23 @@ pub enum AppendOutcome {
 pub trait JobStore: Send + Sync + 'static {
     /// Check the store is reachable.
     async fn ping(&self) -> Result<(), StoreError>;
+
+    /// Whether other processes use this store at the same time (PostgreSQL). Then start-up
+    /// recovery only takes expired leases, never every running job. Default: false.
+    fn is_shared(&self) -> bool {
+        false
+    }
+
+    /// Start relaying into `hub` the events that *other* processes write for jobs watched here,
+    /// until `stop` becomes true. `None` (the default) for a store only this process writes.
+    fn relay_events(
+        self: std::sync::Arc<Self>,
+        hub: crate::events::EventHub,
+        stop: tokio::sync::watch::Receiver<bool>,
+    ) -> Option<tokio::task::JoinHandle<()>> {
+        let _ = (hub, stop);
+        None
+    }
 
     /// Insert a job (and its idempotency key) atomically, unless the queue already holds
     /// `max_queued` accepted jobs. Committed before this returns.
