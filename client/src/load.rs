@@ -1,12 +1,15 @@
 //! `sdpgd load`: drive a server with simulated jobs and measure it.
 //!
-//! A pool of runs (one per size in the mix) is uploaded first; then jobs on them are submitted
-//! either **closed loop** (`concurrency` workers, each submitting its next job when the last one
-//! ended) or **open loop** (submissions at `rate` per second, at most `concurrency` in flight).
+//! A pool of runs (a map pass and a test pass per size in the mix) is uploaded first; then jobs
+//! on them are submitted either **closed loop** (`concurrency` clients, each with its own
+//! connection, submitting its next job when the last one ended) or **open loop** (submissions at
+//! `rate` per second, at most `concurrency` in flight, one connection per job). Job `i` takes
+//! size `i mod sizes` and process `(i / sizes) mod processes`, so a mix covers every pair.
 //! Every loop is bounded by `jobs` and by `duration_s` (whichever ends first) and stops by itself.
 //! Reported: throughput, p50/p90/p99/max of the submit latency (the execute call) and of the
-//! completion latency (submit to terminal event), error counts by kind, and (REST) the queue
-//! depth sampled once a second.
+//! completion latency (submit to terminal event, followed over SSE or WatchJob), the same per
+//! process and size, error counts by kind, and the server's queue depth (jobs accepted, not yet
+//! started) and running jobs sampled once a second over the same protocol (up to 1000 each).
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -38,11 +41,34 @@ pub struct LoadOptions {
     pub rate: Option<f64>,
     /// Run lengths in the mix, s (each job picks the next one round-robin).
     pub run_lengths: Vec<f64>,
-    /// Process to run (`sdpgd`, `smoother`).
-    pub process: String,
+    /// Processes in the mix (`sdpgd`, `smoother`, `sonar-slam`, `sonar-slam-prefiltered`).
+    pub processes: Vec<String>,
     /// Problem sample rate, Hz.
     pub rate_hz: f64,
+    /// Solve only the first N samples of each run (`horizon: truncate`); e.g. 100 for the
+    /// thesis-size job.
+    pub max_steps: Option<usize>,
     pub quiet: bool,
+}
+
+impl Default for LoadOptions {
+    /// Closed loop, 2 clients, 10 thesis-size `sdpgd` jobs (a 55 s run cut to 100 samples at
+    /// 2 Hz, rows x, y, depth) over REST on `http://127.0.0.1:8080`, at most 300 s.
+    fn default() -> Self {
+        LoadOptions {
+            server: "http://127.0.0.1:8080".into(),
+            protocol: Protocol::Rest,
+            concurrency: 2,
+            jobs: 10,
+            duration_s: 300.0,
+            rate: None,
+            run_lengths: vec![55.0],
+            processes: vec!["sdpgd".into()],
+            rate_hz: 2.0,
+            max_steps: Some(100),
+            quiet: true,
+        }
+    }
 }
 
 /// Latency percentiles, s.
@@ -88,16 +114,39 @@ pub struct LoadReport {
     pub submit_latency_s: Percentiles,
     pub completion_latency_s: Percentiles,
     pub errors: BTreeMap<String, usize>,
-    /// (seconds since start, jobs accepted but not started) samples (REST only).
+    /// (seconds since start, jobs accepted but not started) samples.
     pub queue_depth: Vec<(f64, usize)>,
+    /// (seconds since start, jobs running) samples.
+    #[serde(default)]
+    pub running: Vec<(f64, usize)>,
+    /// Completion latency per `process/length s` of the mix.
+    #[serde(default)]
+    pub completion_by_kind: BTreeMap<String, Percentiles>,
+    /// The mix: processes, run lengths (s), sample rate (Hz), max steps.
+    #[serde(default)]
+    pub processes: Vec<String>,
+    #[serde(default)]
+    pub run_lengths: Vec<f64>,
+    #[serde(default)]
+    pub rate_hz: f64,
+    #[serde(default)]
+    pub max_steps: Option<usize>,
 }
 
 #[derive(Default)]
 struct Tally {
     submit: Vec<f64>,
     complete: Vec<f64>,
+    by_kind: BTreeMap<String, Vec<f64>>,
     errors: BTreeMap<String, usize>,
     succeeded: usize,
+}
+
+/// One entry of the pool: a test run, the map run over the same seabed, and its length.
+struct PoolRun {
+    test: String,
+    map: String,
+    length_s: f64,
 }
 
 fn error_kind(e: &anyhow::Error) -> String {
@@ -114,17 +163,25 @@ fn error_kind(e: &anyhow::Error) -> String {
     }
 }
 
-async fn one_job(opts: &LoadOptions, run_id: &str, tally: &Mutex<Tally>) {
+/// Submit job `i` of the mix on `api` and follow it to its end, tallying the latencies.
+async fn one_job(api: &mut Api, opts: &LoadOptions, pool: &[PoolRun], i: usize, tally: &Mutex<Tally>) {
+    let run = &pool[i % pool.len()];
+    let process = &opts.processes[(i / pool.len()) % opts.processes.len()];
+    let kind = format!("{process}/{}s", run.length_s);
     let result = async {
-        let mut api = Api::connect(&opts.server, opts.protocol).await?;
-        let spec = JobSpec { rate_hz: opts.rate_hz, ..Default::default() };
-        let body = jobs::execute_body(run_id, None, &spec);
+        let spec = JobSpec {
+            rate_hz: opts.rate_hz,
+            horizon: opts.max_steps.map(|n| serde_json::json!({"mode": "truncate", "max_steps": n})),
+            ..Default::default()
+        };
+        let map = if process.starts_with("sonar-slam") { Some(run.map.as_str()) } else { None };
+        let body = jobs::execute_body(&run.test, map, &spec);
         let t0 = Instant::now();
-        let st = api.execute(&opts.process, &body, None).await?;
+        let st = api.execute(process, &body, None).await?;
         let t_submit = t0.elapsed().as_secs_f64();
         tally.lock().await.submit.push(t_submit);
         let job = st.get("jobID").and_then(|v| v.as_str()).unwrap_or_default().to_string();
-        jobs::follow(&mut api, &job, true).await?;
+        jobs::follow(api, &job, true).await?;
         Ok::<f64, anyhow::Error>(t0.elapsed().as_secs_f64())
     }
     .await;
@@ -132,9 +189,26 @@ async fn one_job(opts: &LoadOptions, run_id: &str, tally: &Mutex<Tally>) {
     match result {
         Ok(c) => {
             t.complete.push(c);
+            t.by_kind.entry(kind).or_default().push(c);
             t.succeeded += 1;
         }
         Err(e) => *t.errors.entry(error_kind(&e)).or_default() += 1,
+    }
+}
+
+/// Jobs in `status` on the server (at most 1000), over `protocol`.
+async fn count_jobs(url: &str, protocol: Protocol, http: &reqwest::Client, status: &str) -> Option<usize> {
+    match protocol {
+        Protocol::Rest => {
+            let v: serde_json::Value = http.get(format!("{url}/jobs?status={status}&limit=1000")).send().await.ok()?.json().await.ok()?;
+            v.get("jobs").and_then(|j| j.as_array()).map(|a| a.len())
+        }
+        Protocol::Grpc => {
+            use sdpgd_proto::v1 as pb;
+            let mut c = pb::sdpgd_client::SdpgdClient::connect(url.to_string()).await.ok()?;
+            let r = c.list_jobs(pb::ListJobsRequest { status: status.into(), limit: 1000, ..Default::default() }).await.ok()?;
+            Some(r.into_inner().jobs.len())
+        }
     }
 }
 
@@ -157,20 +231,33 @@ pub async fn run_load(opts: &LoadOptions) -> anyhow::Result<LoadReport> {
     if opts.run_lengths.is_empty() || opts.run_lengths.iter().any(|l| !(l.is_finite() && *l >= 5.0 && *l <= 3600.0)) {
         anyhow::bail!("mix: run lengths must be 5..=3600 s");
     }
-    // The pool of runs.
+    if opts.processes.is_empty() {
+        anyhow::bail!("processes: name at least one process");
+    }
+    if let Some(p) = opts.processes.iter().find(|p| !sdpgd_server::model::PROCESSES.contains(&p.as_str())) {
+        anyhow::bail!("processes: unknown process `{p}`; expected one of {}", sdpgd_server::model::PROCESSES.join(", "));
+    }
+    if !(opts.rate_hz.is_finite() && opts.rate_hz > 0.0) {
+        anyhow::bail!("rate_hz: must be a positive rate in Hz");
+    }
+    if opts.max_steps == Some(0) {
+        anyhow::bail!("max_steps: must be at least 1");
+    }
+    // The pool of runs: a map pass and a test pass over one seabed per size.
     let mut api = Api::connect(&opts.server, opts.protocol).await?;
-    let mut run_ids = Vec::new();
+    let mut pool = Vec::new();
     for (i, len) in opts.run_lengths.iter().enumerate() {
-        let cfg = SimConfig {
-            seed: 100 + i as u64,
+        let cfg = |seed: u64, name: &str| SimConfig {
+            seed,
             duration: *len,
-            name: Some(format!("load-{len}s")),
+            name: Some(format!("load-{name}-{len}s")),
             seabed: SeabedParams { distortion: 4, seed: 7, ..Default::default() },
             sensors: SensorParams { range_std: 0.1, ..Default::default() },
             ..Default::default()
         };
-        let sim = simulate(&cfg)?;
-        run_ids.push(jobs::upload(&mut api, &sim.run).await?);
+        let test = simulate(&cfg(100 + 2 * i as u64, "test"))?;
+        let map = simulate(&cfg(101 + 2 * i as u64, "map"))?;
+        pool.push(PoolRun { test: jobs::upload(&mut api, &test.run).await?, map: jobs::upload(&mut api, &map.run).await?, length_s: *len });
     }
     let tally = Arc::new(Mutex::new(Tally::default()));
     let bar = if opts.quiet { ProgressBar::hidden() } else { ProgressBar::new(opts.jobs as u64) };
@@ -179,44 +266,52 @@ pub async fn run_load(opts: &LoadOptions) -> anyhow::Result<LoadReport> {
     let deadline = start + Duration::from_secs_f64(opts.duration_s);
     let next = Arc::new(AtomicUsize::new(0));
     let opts_arc = Arc::new(opts.clone());
-    let run_ids = Arc::new(run_ids);
+    let pool = Arc::new(pool);
 
-    // Queue-depth sampler (REST only), bounded by the deadline plus the drain.
+    // Queue-depth sampler, once a second until the drain ends.
     let depth = Arc::new(Mutex::new(Vec::new()));
+    let running = Arc::new(Mutex::new(Vec::new()));
     let (stop_tx, mut stop_rx) = tokio::sync::watch::channel(false);
-    let sampler = if opts.protocol == Protocol::Rest {
-        let (url, depth) = (opts.server.clone(), depth.clone());
-        Some(tokio::spawn(async move {
+    let sampler = {
+        let (url, protocol, depth, running) = (opts.server.clone(), opts.protocol, depth.clone(), running.clone());
+        tokio::spawn(async move {
             let http = reqwest::Client::new();
             loop {
-                if let Ok(r) = http.get(format!("{url}/jobs?status=accepted&limit=1000")).send().await {
-                    if let Ok(v) = r.json::<serde_json::Value>().await {
-                        let n = v.get("jobs").and_then(|j| j.as_array()).map(|a| a.len()).unwrap_or(0);
-                        depth.lock().await.push((start.elapsed().as_secs_f64(), n));
-                    }
+                let t = start.elapsed().as_secs_f64();
+                if let Some(n) = count_jobs(&url, protocol, &http, "accepted").await {
+                    depth.lock().await.push((t, n));
+                }
+                if let Some(n) = count_jobs(&url, protocol, &http, "running").await {
+                    running.lock().await.push((t, n));
                 }
                 tokio::select! {
                     _ = tokio::time::sleep(Duration::from_secs(1)) => {}
                     _ = stop_rx.changed() => return,
                 }
             }
-        }))
-    } else {
-        None
+        })
     };
 
     let mut handles = Vec::new();
     match opts.rate {
         None => {
             for _ in 0..opts.concurrency {
-                let (next, tally, opts, run_ids, bar) = (next.clone(), tally.clone(), opts_arc.clone(), run_ids.clone(), bar.clone());
+                let (next, tally, opts, pool, bar) = (next.clone(), tally.clone(), opts_arc.clone(), pool.clone(), bar.clone());
                 handles.push(tokio::spawn(async move {
+                    // One client: one connection for all its jobs.
+                    let mut api = match Api::connect(&opts.server, opts.protocol).await {
+                        Ok(a) => a,
+                        Err(_) => {
+                            *tally.lock().await.errors.entry("connect".into()).or_default() += 1;
+                            return;
+                        }
+                    };
                     loop {
                         let i = next.fetch_add(1, Ordering::SeqCst);
                         if i >= opts.jobs || Instant::now() >= deadline {
                             return;
                         }
-                        one_job(&opts, &run_ids[i % run_ids.len()], &tally).await;
+                        one_job(&mut api, &opts, &pool, i, &tally).await;
                         bar.inc(1);
                     }
                 }));
@@ -235,10 +330,13 @@ pub async fn run_load(opts: &LoadOptions) -> anyhow::Result<LoadReport> {
                     *tally.lock().await.errors.entry("client_in_flight_limit".into()).or_default() += 1;
                     continue;
                 };
-                let (tally, opts, run_ids, bar) = (tally.clone(), opts_arc.clone(), run_ids.clone(), bar.clone());
+                let (tally, opts, pool, bar) = (tally.clone(), opts_arc.clone(), pool.clone(), bar.clone());
                 next.fetch_add(1, Ordering::SeqCst);
                 handles.push(tokio::spawn(async move {
-                    one_job(&opts, &run_ids[i % run_ids.len()], &tally).await;
+                    match Api::connect(&opts.server, opts.protocol).await {
+                        Ok(mut api) => one_job(&mut api, &opts, &pool, i, &tally).await,
+                        Err(_) => *tally.lock().await.errors.entry("connect".into()).or_default() += 1,
+                    }
                     bar.inc(1);
                     drop(permit);
                 }));
@@ -249,9 +347,7 @@ pub async fn run_load(opts: &LoadOptions) -> anyhow::Result<LoadReport> {
         let _ = h.await;
     }
     let _ = stop_tx.send(true);
-    if let Some(s) = sampler {
-        let _ = s.await;
-    }
+    let _ = sampler.await;
     bar.finish_and_clear();
     let wall = start.elapsed().as_secs_f64();
     let t = tally.lock().await;
@@ -271,6 +367,12 @@ pub async fn run_load(opts: &LoadOptions) -> anyhow::Result<LoadReport> {
         completion_latency_s: percentiles(&t.complete),
         errors: t.errors.clone(),
         queue_depth: depth.lock().await.clone(),
+        running: running.lock().await.clone(),
+        completion_by_kind: t.by_kind.iter().map(|(k, v)| (k.clone(), percentiles(v))).collect(),
+        processes: opts.processes.clone(),
+        run_lengths: opts.run_lengths.clone(),
+        rate_hz: opts.rate_hz,
+        max_steps: opts.max_steps,
     })
 }
 

@@ -200,14 +200,17 @@ struct LoadArgs {
     #[arg(long)]
     rate: Option<f64>,
     /// Run lengths of the mix, s.
-    #[arg(long, value_delimiter = ',', default_value = "40")]
+    #[arg(long, value_delimiter = ',', default_value = "55")]
     mix: Vec<f64>,
-    /// Process to run.
-    #[arg(long, default_value = "sdpgd")]
-    process: String,
+    /// Processes of the mix (`sdpgd`, `smoother`, `sonar-slam`, `sonar-slam-prefiltered`).
+    #[arg(long = "process", value_delimiter = ',', default_value = "sdpgd")]
+    processes: Vec<String>,
     /// Problem sample rate, Hz.
     #[arg(long, default_value_t = 2.0)]
     rate_hz: f64,
+    /// Solve only the first N samples of each run (100 = the thesis-size job; 0 = the whole run).
+    #[arg(long, default_value_t = 100)]
+    steps: usize,
     /// Write the JSON report here.
     #[arg(long)]
     report: Option<PathBuf>,
@@ -245,6 +248,12 @@ struct AccuracyArgs {
     /// Output folder.
     #[arg(long, default_value = "accuracy-out")]
     out: PathBuf,
+    /// Baselines compared in every job (default: `sonar-slam` and `sonar-slam-prefiltered`).
+    #[arg(long, value_delimiter = ',')]
+    baselines: Vec<String>,
+    /// Also write the Markdown report into section `accuracy` of this file (e.g. `docs/validation.md`).
+    #[arg(long)]
+    report: Option<PathBuf>,
     #[arg(long)]
     quiet: bool,
 }
@@ -366,8 +375,9 @@ async fn cmd_load(a: &LoadArgs) -> anyhow::Result<()> {
         duration_s: a.duration,
         rate: a.rate,
         run_lengths: a.mix.clone(),
-        process: a.process.clone(),
+        processes: a.processes.clone(),
         rate_hz: a.rate_hz,
+        max_steps: (a.steps > 0).then_some(a.steps),
         quiet: a.quiet,
     };
     let r = sdpgd_client::load::run_load(&o).await;
@@ -380,6 +390,13 @@ async fn cmd_load(a: &LoadArgs) -> anyhow::Result<()> {
     for (name, p) in [("submit", &r.submit_latency_s), ("completion", &r.completion_latency_s)] {
         println!("  {name:<10} p50 {} p90 {} p99 {} max {} s (n = {})", f(p.p50), f(p.p90), f(p.p99), f(p.max), p.n);
     }
+    if r.completion_by_kind.len() > 1 {
+        for (kind, p) in &r.completion_by_kind {
+            println!("  {kind:<24} completion p50 {} p90 {} max {} s (n = {})", f(p.p50), f(p.p90), f(p.max), p.n);
+        }
+    }
+    let peak = r.queue_depth.iter().map(|x| x.1).max();
+    println!("  queue depth: peak {} over {} samples (once a second; full series in the JSON report)", peak.map(|p| p.to_string()).unwrap_or_else(|| "—".into()), r.queue_depth.len());
     if !r.errors.is_empty() {
         println!("  errors: {:?}", r.errors);
     }
@@ -391,14 +408,14 @@ async fn cmd_load(a: &LoadArgs) -> anyhow::Result<()> {
 }
 
 async fn cmd_accuracy(a: &AccuracyArgs) -> anyhow::Result<()> {
-    use sdpgd_client::accuracy::{AccuracyOptions, THESIS_DISTORTIONS, THESIS_NOISES, run_accuracy, tables};
+    use sdpgd_client::accuracy::{self, AccuracyOptions, ReportMeta, THESIS_DISTORTIONS, THESIS_NOISES, run_accuracy_timed, tables};
     let embedded = if a.embedded { Some(sdpgd_client::demo::EmbeddedServer::start().await?) } else { None };
     let server = match &embedded {
         Some(e) => if a.server.grpc { e.grpc_url.clone() } else { e.http_url.clone() },
         None => a.server.server.clone(),
     };
     let o = AccuracyOptions {
-        server,
+        server: server.clone(),
         protocol: a.server.protocol(),
         distortions: if a.distortions.is_empty() { THESIS_DISTORTIONS.to_vec() } else { a.distortions.clone() },
         noises: if a.noises.is_empty() { THESIS_NOISES.to_vec() } else { a.noises.clone() },
@@ -408,14 +425,35 @@ async fn cmd_accuracy(a: &AccuracyArgs) -> anyhow::Result<()> {
         rate_hz: a.rate_hz,
         out: a.out.clone(),
         quiet: a.quiet,
+        baselines: if a.baselines.is_empty() { accuracy::default_baselines() } else { a.baselines.clone() },
     };
-    let r = run_accuracy(&o).await;
+    let r = run_accuracy_timed(&o).await;
     if let Some(e) = embedded {
         e.stop().await?;
     }
-    let cases = r?;
+    let (cases, timing) = r?;
     print!("{}", tables(&cases));
-    println!("\nwritten to {}", o.out.display());
+    println!("\ngrid of {} cases in {:.1} s; written to {}", cases.len(), timing.wall_s, o.out.display());
+    if let Some(path) = &a.report {
+        let args: Vec<String> = std::env::args().skip(1).map(|x| if x.contains(' ') { format!("'{x}'") } else { x }).collect();
+        let build = if cfg!(debug_assertions) { "debug build" } else { "release build" };
+        let proto = match o.protocol {
+            Protocol::Rest => "REST",
+            Protocol::Grpc => "gRPC",
+        };
+        let meta = ReportMeta {
+            command: format!("sdpgd {}", args.join(" ")),
+            machine: match std::fs::read_to_string("/proc/loadavg").ok().and_then(|l| l.split_whitespace().next().map(str::to_string)) {
+                Some(l) => format!("{}, load average {l} at the end", accuracy::machine_description()),
+                None => accuracy::machine_description(),
+            },
+            date: sdpgd_server::model::rfc3339(sdpgd_server::model::now_ms()),
+            server: if a.embedded { format!("embedded in the client process (embedded store, {} {build})", proto) } else { format!("{server} over {}, client {build}", proto) },
+            timing,
+        };
+        accuracy::write_report(path, &accuracy::report_markdown(&cases, &o, &meta))?;
+        println!("report: section `accuracy` of {}", path.display());
+    }
     Ok(())
 }
 

@@ -87,8 +87,9 @@ fn score(method: &str, p: &Profiles, x: &[f64], y: &[f64], r: &[f64]) -> MethodS
     }
 }
 
-/// Score the results of an `sdpgd` job on `run` (with `compare` results, if any), plus the raw
-/// measurement as a reference row. `range_beam` is the problem's depth beam.
+/// Score the results of an `sdpgd` job on `run` (with the `compare` results of the sonar-SLAM
+/// baselines, named by their process ids, if any), plus the raw measurement as a reference row.
+/// `range_beam` is the problem's depth beam.
 pub fn score_results(run: &Run, results: &Value, range_beam: usize) -> anyhow::Result<(Vec<MethodScores>, Profiles)> {
     let gt = run.ground_truth.as_ref().ok_or_else(|| anyhow!("the run has no ground truth to score against"))?;
     let pos = gt.position.as_ref().ok_or_else(|| anyhow!("the run has no ground-truth position"))?;
@@ -129,16 +130,21 @@ pub fn score_results(run: &Run, results: &Value, range_beam: usize) -> anyhow::R
         out.push(score(label, &p, &x, &y, &r));
         p.methods.push((label.into(), x, y, r));
     }
-    if let Some(ss) = results.get("compare").and_then(|c| c.get("sonar-slam")) {
-        let m = matrix(ss.get("positions").unwrap_or(&Value::Null), "compare.sonar-slam.positions")?;
-        let r: Vec<f64> = ss.get("ranges").and_then(|v| v.as_array()).map(|a| a.iter().map(|x| x.as_f64().unwrap_or(f64::NAN)).collect()).unwrap_or_default();
-        if m.len() == n && r.len() == n {
+    // The sonar-SLAM baselines (`sonar-slam`, `sonar-slam-prefiltered`), raw map first.
+    if let Some(compare) = results.get("compare").and_then(|c| c.as_object()) {
+        let mut keys: Vec<&String> = compare.keys().filter(|k| k.starts_with("sonar-slam")).collect();
+        keys.sort_by_key(|k| (k.len(), k.to_string()));
+        for key in keys {
+            let ss = &compare[key.as_str()];
+            let m = matrix(ss.get("positions").unwrap_or(&Value::Null), &format!("compare.{key}.positions"))?;
+            let r: Vec<f64> = ss.get("ranges").and_then(|v| v.as_array()).map(|a| a.iter().map(|x| x.as_f64().unwrap_or(f64::NAN)).collect()).unwrap_or_default();
+            if m.len() != n || r.len() != n {
+                bail!("compare.{key} has {} positions and {} ranges for {n} sample times", m.len(), r.len());
+            }
             let x: Vec<f64> = m.iter().map(|r| r.first().copied().unwrap_or(f64::NAN)).collect();
             let y: Vec<f64> = m.iter().map(|r| r.get(1).copied().unwrap_or(f64::NAN)).collect();
-            out.push(score("sonar-slam", &p, &x, &y, &r));
-            p.methods.push(("sonar-slam".into(), x, y, r));
-        } else {
-            bail!("compare.sonar-slam has {} positions and {} ranges for {n} sample times", m.len(), r.len());
+            out.push(score(key, &p, &x, &y, &r));
+            p.methods.push((key.to_string(), x, y, r));
         }
     }
     let meas = p.measured_range.clone();
