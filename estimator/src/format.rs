@@ -21,6 +21,8 @@ use serde::Deserialize;
 use serde::de::DeserializeOwned;
 use serde_json::{Map, Value, json};
 
+use crate::baselines::BaselineError;
+use crate::baselines::sonar_slam::{Navigation, SonarSlamSettings};
 use crate::error::ProblemError;
 use crate::problem::{LinearSystem, MeasurementNoise, PerStep, Prior, Problem, SdpScaling, StateCovariance};
 use crate::result::{CostTerms, Estimate, SdpReport, Solution, StopReason};
@@ -69,6 +71,22 @@ pub struct ParsedProblem {
     pub warnings: Vec<String>,
     /// Sample times in seconds (structured form's optional `time`; informational).
     pub time: Option<Vec<f64>>,
+    /// The structured form's optional `navigation` block: the map run and the test run of the
+    /// sonar-SLAM baseline ([`crate::baselines::sonar_slam`]), so that one file can be solved by
+    /// every method. `None` in the reference form.
+    pub navigation: Option<NavigationPair>,
+}
+
+/// The navigation data of the sonar-SLAM baseline in a problem file: the run that makes the map,
+/// the run whose seabed is reconstructed, and the baseline's settings.
+#[derive(Clone, Debug, PartialEq)]
+pub struct NavigationPair {
+    /// The earlier run whose filtered positions and ranges make the map (`navigation.map`).
+    pub map: Navigation,
+    /// The run to reconstruct (`navigation.test`).
+    pub test: Navigation,
+    /// `navigation.settings`, every field optional ([`SonarSlamSettings`]'s defaults).
+    pub settings: SonarSlamSettings,
 }
 
 /// A problem file that cannot be used; `path` is the JSON path of the offending field.
@@ -547,6 +565,8 @@ struct RawStructured {
     estimate_bias: bool,
     #[serde(default)]
     sdp: Option<RawSdp>,
+    #[serde(default)]
+    navigation: Option<Value>,
 }
 
 #[derive(Deserialize)]
@@ -1042,12 +1062,96 @@ fn parse_structured(value: &Value, covariance: Option<CovarianceModel>) -> Resul
         sdp_scaling,
     )
     .map_err(|e| locate(&e, &origins))?;
+    let navigation = match present(&raw.navigation) {
+        Some(v) => Some(parse_navigation(v)?),
+        None => None,
+    };
     Ok(ParsedProblem {
         problem,
         structure,
         warnings,
         time: raw.time,
+        navigation,
     })
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawNavigationPair {
+    map: Value,
+    test: Value,
+    #[serde(default)]
+    settings: Option<Value>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawNavigation {
+    time: Vec<f64>,
+    body_velocity: Value,
+    attitude: Value,
+    #[serde(default)]
+    depth: Option<Vec<Option<f64>>>,
+    ranges: Vec<Option<f64>>,
+    #[serde(default)]
+    initial_position: Option<[f64; 3]>,
+}
+
+/// `navigation` of the structured form: `{"map": RUN, "test": RUN, "settings": {...}}`, each RUN
+/// `{time, body_velocity (n×3, FRD m/s), attitude (n×3, roll pitch yaw rad), depth?, ranges,
+/// initial_position?}` with `null` for a missing sample. Errors carry the JSON path
+/// (`navigation.test.ranges[4]`).
+fn parse_navigation(v: &Value) -> Result<NavigationPair, FormatError> {
+    let raw: RawNavigationPair = decode(v, "navigation")?;
+    let settings: SonarSlamSettings = match present(&raw.settings) {
+        Some(s) => decode(s, "navigation.settings")?,
+        None => SonarSlamSettings::default(),
+    };
+    settings.validate().map_err(|e| baseline_error("navigation.settings", &e))?;
+    let map = parse_navigation_run(&raw.map, "navigation.map")?;
+    let test = parse_navigation_run(&raw.test, "navigation.test")?;
+    Ok(NavigationPair { map, test, settings })
+}
+
+fn parse_navigation_run(v: &Value, path: &str) -> Result<Navigation, FormatError> {
+    let raw: RawNavigation = decode(v, path)?;
+    let n = raw.time.len();
+    let rows = |v: &Value, field: &str| -> Result<Mat<f64>, FormatError> {
+        let f = key(path, field);
+        let r: Vec<Vec<Option<f64>>> = decode(v, &f)?;
+        if r.len() != n {
+            return Err(FormatError::new(f, format!("must have {n} rows (one per entry of `time`), found {}", r.len())));
+        }
+        if let Some(k) = r.iter().position(|row| row.len() != 3) {
+            return Err(FormatError::new(idx(&f, k), format!("must have 3 entries, found {}", r[k].len())));
+        }
+        Ok(Mat::from_fn(n, 3, |k, j| r[k][j].unwrap_or(f64::NAN)))
+    };
+    let body_velocity = rows(&raw.body_velocity, "body_velocity")?;
+    let attitude = rows(&raw.attitude, "attitude")?;
+    let list = |v: &[Option<f64>]| v.iter().map(|x| x.unwrap_or(f64::NAN)).collect::<Vec<f64>>();
+    let nav = Navigation {
+        time: raw.time,
+        body_velocity,
+        attitude,
+        depth: raw.depth.as_deref().map(list),
+        ranges: list(&raw.ranges),
+        initial_position: raw.initial_position.unwrap_or([0.0; 3]),
+    };
+    // The baseline's own check (lengths, ordering, finiteness), with its field prefixed.
+    nav.validate(path).map_err(|e| baseline_error("", &e))?;
+    Ok(nav)
+}
+
+/// A baseline error as a format error at `prefix`.`field`[index].
+fn baseline_error(prefix: &str, e: &BaselineError) -> FormatError {
+    let field = if prefix.is_empty() { e.field().to_string() } else { key(prefix, e.field()) };
+    match e {
+        BaselineError::Input { index: Some(i), reason, .. } => FormatError::new(idx(&field, *i), reason.clone()),
+        BaselineError::Input { reason, .. } | BaselineError::Setting { reason, .. } | BaselineError::Numerical { reason, .. } => {
+            FormatError::new(field, reason.clone())
+        }
+    }
 }
 
 /// M: a number s (s·I; exactly 1 means the default identity), `{"diagonal": [...]}` or an n×n
@@ -1401,6 +1505,7 @@ fn parse_reference(
         structure,
         warnings,
         time: None,
+        navigation: None,
     })
 }
 
@@ -1820,6 +1925,39 @@ fn part_json(p: &Estimate) -> Value {
             "posterior": num(p.timings.posterior_s),
             "total": num(p.timings.total_s),
         },
+    })
+}
+
+/// The `navigation` block of the structured form for `pair` (the inverse of its parser: NaN
+/// becomes `null`).
+pub fn navigation_to_json(pair: &NavigationPair) -> Value {
+    let run = |n: &Navigation| {
+        let list = |v: &[f64]| v.iter().map(|x| num(*x)).collect::<Vec<_>>();
+        let mut o = Map::new();
+        o.insert("time".into(), Value::Array(list(&n.time)));
+        o.insert("body_velocity".into(), mat_to_json(&n.body_velocity));
+        o.insert("attitude".into(), mat_to_json(&n.attitude));
+        if let Some(d) = &n.depth {
+            o.insert("depth".into(), Value::Array(list(d)));
+        }
+        o.insert("ranges".into(), Value::Array(list(&n.ranges)));
+        o.insert("initial_position".into(), Value::Array(list(&n.initial_position)));
+        Value::Object(o)
+    };
+    json!({"map": run(&pair.map), "test": run(&pair.test), "settings": to_value(&pair.settings)})
+}
+
+/// The JSON form of a sonar-SLAM reconstruction (what `sdpgd-server estimate --method
+/// sonar-slam` prints and the service's `sonar-slam` process returns): `positions` (n × 3, the
+/// test run's Kalman-filtered NED positions), `ranges` (the range looked up in the map at each),
+/// `filtered_map` (whether the map's ranges were low-passed) and the `settings` used. Non-finite
+/// numbers are written as null.
+pub fn sonar_slam_to_json(result: &crate::baselines::sonar_slam::SonarSlamResult, settings: &SonarSlamSettings) -> Value {
+    json!({
+        "positions": mat_to_json(&result.positions),
+        "ranges": result.ranges.iter().map(|x| num(*x)).collect::<Vec<_>>(),
+        "filtered_map": result.filtered_map,
+        "settings": to_value(settings),
     })
 }
 

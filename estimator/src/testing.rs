@@ -388,3 +388,30 @@ mod tests {
         assert!(check_gradient(f, &wrong, &x, 1e-6) > 1e-3);
     }
 }
+
+/// Two straight survey legs over a known seabed, as the sonar-SLAM baseline sees them: the map
+/// run and, 0.3 m to starboard, the test run, both heading north at 1 m/s at 2 m depth, 1 Hz,
+/// `n` samples. The seabed lies at depth 10 + 0.5 sin(x / 7) + 0.05 y, so each range is the
+/// seabed depth under the vehicle minus its depth, plus N(0, σ²) noise with σ = `range_noise`.
+/// Returns the pair (default settings) and the test run's noise-free ranges.
+pub fn survey_navigation_pair(seed: u64, n: usize, range_noise: f64) -> (crate::format::NavigationPair, Vec<f64>) {
+    use crate::baselines::sonar_slam::{Navigation, SonarSlamSettings};
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let seabed = |x: f64, y: f64| 10.0 + 0.5 * (x / 7.0).sin() + 0.05 * y;
+    let leg = |y0: f64, rng: &mut ChaCha8Rng| {
+        let truth: Vec<f64> = (0..n).map(|k| seabed(k as f64, y0) - 2.0).collect();
+        let ranges = truth.iter().map(|r| r + range_noise * rng.sample::<f64, _>(StandardNormal)).collect();
+        let nav = Navigation {
+            time: (0..n).map(|k| k as f64).collect(),
+            body_velocity: Mat::from_fn(n, 3, |_, j| if j == 0 { 1.0 } else { 0.0 }),
+            attitude: Mat::zeros(n, 3),
+            depth: Some(vec![2.0; n]),
+            ranges,
+            initial_position: [0.0, y0, 2.0],
+        };
+        (nav, truth)
+    };
+    let (map, _) = leg(0.0, &mut rng);
+    let (test, truth) = leg(0.3, &mut rng);
+    (crate::format::NavigationPair { map, test, settings: SonarSlamSettings::default() }, truth)
+}

@@ -1529,3 +1529,66 @@ fn estimate_json_from_a_real_solve() {
         j["iterations"]
     );
 }
+
+// ---------------------------------------------------------------------------------------------
+// The `navigation` block (sonar-SLAM baseline data in a problem file)
+// ---------------------------------------------------------------------------------------------
+
+fn with_navigation(seed: u64, n: usize) -> (Value, format::NavigationPair, Vec<f64>) {
+    let (pair, truth) = estimator::testing::survey_navigation_pair(seed, n, 0.05);
+    let mut v = base_structured(6);
+    v["navigation"] = format::navigation_to_json(&pair);
+    (v, pair, truth)
+}
+
+#[test]
+fn navigation_block_round_trips_and_gives_the_same_baseline_result() {
+    let (v, pair, truth) = with_navigation(3, 80);
+    let parsed = parse_problem(&v).unwrap();
+    let nav = parsed.navigation.expect("navigation parsed");
+    assert_eq!(nav, pair, "parse(to_json(pair)) == pair");
+    // The baseline on the parsed block is the baseline on the original data, bit for bit.
+    let a = estimator::baselines::sonar_slam::sonar_slam(&nav.map, &nav.test, &nav.settings).unwrap();
+    let b = estimator::baselines::sonar_slam::sonar_slam(&pair.map, &pair.test, &pair.settings).unwrap();
+    assert_eq!(a, b);
+    // And it reconstructs the test run's seabed to about the map's noise (0.05 m) plus the
+    // 0.3 m lateral offset on a 0.05 slope.
+    let rmse = (a.ranges.iter().zip(&truth).map(|(r, t)| (r - t).powi(2)).sum::<f64>() / truth.len() as f64).sqrt();
+    assert!(rmse < 0.1, "rmse {rmse}");
+    let j = format::sonar_slam_to_json(&a, &nav.settings);
+    assert_eq!(j["ranges"].as_array().unwrap().len(), 80);
+    assert_eq!(j["positions"][0].as_array().unwrap().len(), 3);
+    assert_eq!(j["filtered_map"], false);
+    // Without the block there is none, and a reference-form file never has one.
+    assert!(parse_problem(&base_structured(6)).unwrap().navigation.is_none());
+}
+
+#[test]
+fn navigation_nulls_are_missing_samples() {
+    let (mut v, _, _) = with_navigation(4, 30);
+    v["navigation"]["test"]["ranges"][5] = Value::Null;
+    v["navigation"]["test"]["body_velocity"][7][1] = Value::Null;
+    let nav = parse_problem(&v).unwrap().navigation.unwrap();
+    assert!(nav.test.ranges[5].is_nan());
+    assert!(nav.test.body_velocity[(7, 1)].is_nan());
+}
+
+#[test]
+fn navigation_errors_name_the_path() {
+    let cases: Vec<(Box<dyn Fn(&mut Value)>, &str)> = vec![
+        (Box::new(|v| v["navigation"]["test"]["ranges"] = json!([1.0, 2.0])), "navigation.test.ranges"),
+        (Box::new(|v| v["navigation"]["map"]["body_velocity"][3] = json!([1.0, 0.0])), "navigation.map.body_velocity[3]"),
+        (Box::new(|v| v["navigation"]["map"]["time"][4] = json!(0.5)), "navigation.map.time[4]"),
+        (Box::new(|v| v["navigation"]["settings"] = json!({"neighbours": 0})), "navigation.settings.neighbours"),
+        (Box::new(|v| v["navigation"]["settings"] = json!({"kalman": {"dvl_noise_std": -1.0}})), "navigation.settings.kalman.dvl_noise_std"),
+        (Box::new(|v| v["navigation"]["test"]["colour"] = json!(1)), "navigation.test.colour"),
+        (Box::new(|v| v["navigation"].as_object_mut().unwrap().remove("map").map(|_| ()).unwrap()), "navigation.map"),
+        (Box::new(|v| v["navigation"]["test"]["attitude"] = json!("level")), "navigation.test.attitude"),
+    ];
+    for (mutate, path) in cases {
+        let (mut v, _, _) = with_navigation(5, 12);
+        mutate(&mut v);
+        let e = expect_err(&v);
+        assert_eq!(e.path, path, "{e}");
+    }
+}
