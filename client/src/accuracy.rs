@@ -624,7 +624,18 @@ fn findings(cases: &[CaseResult], rows: &[SummaryRow]) -> String {
             }
         }
         if total > 0 {
-            let _ = writeln!(s, "- SDP-GD (C_k x̄_k) has a lower depth RMSE than {b} in {wins} of {total} cases.");
+            let per: Vec<String> = sorted_distinct(cases.iter().map(|c| c.noise))
+                .into_iter()
+                .map(|n| {
+                    let cs: Vec<(f64, f64)> = cases
+                        .iter()
+                        .filter(|c| c.noise == n && c.error.is_none())
+                        .filter_map(|c| Some((c.method(SDPGD_PREDICTED)?.rmse_depth?, c.method(b)?.rmse_depth?)))
+                        .collect();
+                    format!("σ = {n}: {} of {}", cs.iter().filter(|(a, x)| a < x).count(), cs.len())
+                })
+                .collect();
+            let _ = writeln!(s, "- SDP-GD (C_k x̄_k) has a lower depth RMSE than {b} in {wins} of {total} cases ({}).", per.join(", "));
         }
     }
     // Positions.
