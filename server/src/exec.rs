@@ -4,7 +4,9 @@
 
 use std::time::Instant;
 
-use estimator::format::{mat_to_json, parse_problem};
+use estimator::baselines::BaselineError;
+use estimator::baselines::sonar_slam::SonarSlamSettings;
+use estimator::format::{NavigationPair, mat_to_json, parse_problem};
 use estimator::problem::{MeasurementNoise, PerStep, Prior, Problem, SdpScaling, StateCovariance};
 use estimator::{CancelToken, Control, Estimate, EstimatorError, ProgressEvent, SolveSettings};
 use faer::Mat;
@@ -64,6 +66,14 @@ pub struct ExecuteRequest {
     pub compare: Vec<String>,
     pub horizon: Option<Horizon>,
     pub grid: Option<GridRequest>,
+    /// Settings of the sonar-SLAM processes (`baseline`; for an inline problem its
+    /// `navigation.settings` are used instead). `prefilter` is set by the process id.
+    pub baseline: SonarSlamSettings,
+}
+
+/// Whether a process is one of the sonar-SLAM baselines (they read navigation data, not θ).
+pub fn is_sonar_slam(process_id: &str) -> bool {
+    matches!(process_id, "sonar-slam" | "sonar-slam-prefiltered")
 }
 
 impl ExecuteRequest {
@@ -123,7 +133,7 @@ pub fn decode_execute(process_id: &str, body: &Value) -> Result<ExecuteRequest, 
     check_process(process_id)?;
     let map = expect_object(body, "")
         .map_err(|_| ApiError::invalid("", format!("the execute request must be a JSON object, found {}", kind_of(body))))?;
-    check_keys(map, &["inputs", "settings", "compare", "horizon", "grid"], "")?;
+    check_keys(map, &["inputs", "settings", "compare", "horizon", "grid", "baseline"], "")?;
     let inputs_v = map.get("inputs").ok_or_else(|| ApiError::invalid("inputs", "required"))?;
     let inputs_m = expect_object(inputs_v, "inputs")?;
     let inputs = if inputs_m.contains_key("run") {
@@ -181,6 +191,14 @@ pub fn decode_execute(process_id: &str, body: &Value) -> Result<ExecuteRequest, 
         Some(Horizon::Windows { window: 0 }) => return Err(ApiError::invalid("horizon.window", "must be at least 1")),
         _ => {}
     }
+    if let (Some(Horizon::Windows { .. }), JobInputs::Run { spec, .. }) = (&horizon, &inputs) {
+        if spec.variant == crate::runs::problem::Variant::TwoStage {
+            return Err(ApiError::unprocessable(
+                "horizon",
+                "windows are not combined with `inputs.problem.variant` = \"two_stage\" (its depth stage needs the whole first stage): use `truncate` or the direct variant",
+            ));
+        }
+    }
     let grid: Option<GridRequest> = match map.get("grid") {
         None | Some(Value::Null) => None,
         Some(v) => Some(decode_json(v.clone(), "grid")?),
@@ -209,31 +227,51 @@ pub fn decode_execute(process_id: &str, body: &Value) -> Result<ExecuteRequest, 
                 if !spec.rows.contains(&crate::runs::problem::OutputRow::Depth) {
                     return Err(ApiError::unprocessable("grid", "the seabed grid needs the depth row in `inputs.problem.rows`"));
                 }
-                if spec.variant == crate::runs::problem::Variant::TwoStage {
-                    return Err(ApiError::unprocessable("grid", "the seabed grid is not made for `inputs.problem.variant` = \"two_stage\" in this build (use direct or visual_slam)"));
-                }
             }
         }
         if process_id != "sdpgd" {
             return Err(ApiError::unprocessable("grid", "the seabed grid is made from the sdpgd reconstruction: use process `sdpgd`"));
         }
     }
-    let needs_runs = process_id == "sonar-slam" || compare.iter().any(|c| c == "sonar-slam");
-    if needs_runs {
+    let baseline: SonarSlamSettings = match map.get("baseline") {
+        None | Some(Value::Null) => SonarSlamSettings::default(),
+        Some(v) => {
+            let m = expect_object(v, "baseline")?;
+            if m.contains_key("prefilter") {
+                return Err(ApiError::invalid(
+                    "baseline.prefilter",
+                    "the pre-filter is chosen by the process: `sonar-slam` (raw map) or `sonar-slam-prefiltered` (Butterworth-filtered map)",
+                ));
+            }
+            decode_json(v.clone(), "baseline")?
+        }
+    };
+    baseline.validate().map_err(|e| ApiError::invalid(join_path("baseline", e.field()), baseline_reason(&e)))?;
+    let sonar: Vec<&str> = std::iter::once(process_id).chain(compare.iter().map(String::as_str)).filter(|p| is_sonar_slam(p)).collect();
+    if let Some(p) = sonar.first() {
         match &inputs {
-            JobInputs::Inline { .. } => {
+            JobInputs::Inline { problem } if problem.get("navigation").is_none_or(Value::is_null) => {
                 return Err(ApiError::unprocessable(
                     "inputs.run",
-                    "sonar-slam needs runs: give `inputs.run` (the test run) and `inputs.map_run` (the run that made the map)",
+                    format!(
+                        "{p} needs navigation data: give `inputs.run` (the test run) and `inputs.map_run` (the run that made the map), or an inline problem with a `navigation` block"
+                    ),
                 ));
             }
             JobInputs::Run { map_run: None, .. } => {
-                return Err(ApiError::invalid("inputs.map_run", "sonar-slam needs the id of the run that makes the map"));
+                return Err(ApiError::invalid("inputs.map_run", format!("{p} needs the id of the run that makes the map")));
             }
             _ => {}
         }
     }
-    Ok(ExecuteRequest { process_id: process_id.to_string(), inputs, settings, compare, horizon, grid })
+    Ok(ExecuteRequest { process_id: process_id.to_string(), inputs, settings, compare, horizon, grid, baseline })
+}
+
+/// A baseline error's reason (its field is reported separately).
+fn baseline_reason(e: &BaselineError) -> String {
+    match e {
+        BaselineError::Setting { reason, .. } | BaselineError::Input { reason, .. } | BaselineError::Numerical { reason, .. } => reason.clone(),
+    }
 }
 
 fn id_string(v: &Value, field: &str) -> Result<String, ApiError> {
@@ -490,12 +528,14 @@ fn finite(x: f64) -> Value {
 pub fn execute(req: &ExecuteRequest, runs: Option<&LoadedRuns>, hooks: &JobHooks) -> Result<Value, JobFailure> {
     let ctl = Control::new(hooks.progress, hooks.cancel.clone(), hooks.deadline);
     // The problem (and what we know about it).
+    let mut navigation: Option<NavigationPair> = None;
     let (problem, structure, warnings, built): (Problem, Value, Vec<String>, Option<BuiltProblem>) = match &req.inputs {
         JobInputs::Inline { problem } => {
             let parsed = guarded(|| parse_problem(problem))
                 .map_err(|m| JobFailure::new("internal", format!("problem parser failed: {m}")))?
                 .map_err(|e| JobFailure::new("invalid_problem", format!("inputs.problem{}: {}", e.path.trim_start_matches('$'), e.reason)))?;
             let s = structure_json(&parsed.structure);
+            navigation = parsed.navigation;
             (parsed.problem, s, parsed.warnings, None)
         }
         JobInputs::Run { spec, .. } => {
@@ -515,7 +555,8 @@ pub fn execute(req: &ExecuteRequest, runs: Option<&LoadedRuns>, hooks: &JobHooks
         Some(Horizon::Windows { window }) => problem.n_t().div_ceil(*window),
         _ => 1,
     };
-    (hooks.event)("_plan", json!({"parts": if req.process_id == "sdpgd" { per_window * windows } else { 0 }}));
+    let depth_stage_parts = usize::from(two_stage(req));
+    (hooks.event)("_plan", json!({"parts": if req.process_id == "sdpgd" { per_window * windows + depth_stage_parts } else { 0 }}));
     let mut methods = vec![req.process_id.clone()];
     methods.extend(req.compare.iter().cloned());
     let mut results = serde_json::Map::new();
@@ -525,7 +566,7 @@ pub fn execute(req: &ExecuteRequest, runs: Option<&LoadedRuns>, hooks: &JobHooks
             return Err(JobFailure::new("cancelled", "cancelled while running"));
         }
         let slot = if *m == req.process_id { Some(&mut profile) } else { None };
-        let r = run_method(m, &problem, &structure, &warnings, built.as_ref(), runs, req, &ctl, hooks, slot)?;
+        let r = run_method(m, &problem, &structure, &warnings, built.as_ref(), navigation.as_ref(), runs, req, &ctl, hooks, slot)?;
         results.insert(m.clone(), r);
     }
     // The seabed grid from the profile's soundings (the whole grid in one `grid` event).
@@ -575,6 +616,7 @@ fn run_method(
     structure: &Value,
     warnings: &[String],
     built: Option<&BuiltProblem>,
+    navigation: Option<&NavigationPair>,
     runs: Option<&LoadedRuns>,
     req: &ExecuteRequest,
     ctl: &Control,
@@ -583,8 +625,9 @@ fn run_method(
 ) -> Result<Value, JobFailure> {
     // The seabed profile of an sdpgd reconstruction over a run with the depth row: computed,
     // sent as the `profile` event and kept for the results and the grid.
-    let make_profile = |rec: Reconstruction| {
-        if let (Some(b), Some(slot)) = (built, profile_slot) {
+    // `other`: a built problem to use instead of the job's (the two-stage variant's rows).
+    let make_profile = |other: Option<&BuiltProblem>, rec: Reconstruction| {
+        if let (Some(b), Some(slot)) = (other.or(built), profile_slot) {
             if let Some(p) = seabed_profile(b, &rec) {
                 (hooks.event)("profile", serde_json::to_value(&p).unwrap_or(Value::Null));
                 *slot = Some(p);
@@ -634,7 +677,7 @@ fn run_method(
                         start += len;
                         w += 1;
                     }
-                    make_profile(Reconstruction {
+                    make_profile(None, Reconstruction {
                         predicted: &all[0],
                         smoothed: &all[1],
                         predicted_std: has_pstd.then_some(&all[2]),
@@ -650,12 +693,22 @@ fn run_method(
                     if let Value::Object(o) = &mut j {
                         o.insert("structure".into(), structure.clone());
                     }
-                    make_profile(Reconstruction {
-                        predicted: &sol.predicted,
-                        smoothed: &sol.smoothed,
-                        predicted_std: sol.predicted_std.as_ref(),
-                        smoothed_std: sol.smoothed_std.as_ref(),
-                    });
+                    match (built, two_stage(req)) {
+                        (Some(b), true) => {
+                            let (depth_doc, combined) = solve_depth_stage(b, problem, &sol, req, ctl, hooks)?;
+                            if let Value::Object(o) = &mut j {
+                                o.insert("depth_stage".into(), depth_doc);
+                            }
+                            let all_rows = BuiltProblem { rows: combined.rows.clone(), ..b.clone() };
+                            make_profile(Some(&all_rows), combined.reconstruction());
+                        }
+                        _ => make_profile(None, Reconstruction {
+                            predicted: &sol.predicted,
+                            smoothed: &sol.smoothed,
+                            predicted_std: sol.predicted_std.as_ref(),
+                            smoothed_std: sol.smoothed_std.as_ref(),
+                        }),
+                    }
                     Ok(j)
                 }
             }
@@ -666,25 +719,124 @@ fn run_method(
                 .map_err(|m| JobFailure::new("internal", format!("smoother panicked: {m}")))??;
             smoother_json(problem, &z, t0.elapsed().as_secs_f64())
         }
-        "sonar-slam" => {
-            let (Some(runs), Some(built)) = (runs, built) else {
-                return Err(JobFailure::new("unsupported", "sonar-slam needs runs (inputs.run and inputs.map_run)"));
+        "sonar-slam" | "sonar-slam-prefiltered" => {
+            let prefilter = method == "sonar-slam-prefiltered";
+            // (map run, test run, settings): from the runs, or from the inline problem's
+            // `navigation` block (whose own settings then apply).
+            let (map_nav, test_nav, mut settings) = match (&req.inputs, navigation) {
+                (JobInputs::Inline { .. }, Some(nav)) => (nav.map.clone(), nav.test.clone(), nav.settings.clone()),
+                (JobInputs::Run { spec, .. }, _) => {
+                    let (Some(runs), Some(built)) = (runs, built) else {
+                        return Err(JobFailure::new("internal", "the job's runs were not loaded"));
+                    };
+                    let map_run = runs.map_run.as_ref().ok_or_else(|| JobFailure::new("unsupported", format!("{method} needs inputs.map_run")))?;
+                    let map_built = guarded(|| build_problem(map_run, spec))
+                        .map_err(|m| JobFailure::new("internal", format!("problem builder failed: {m}")))?
+                        .map_err(|e| JobFailure::new("invalid_run", format!("map run: {}: {}", e.field, e.reason)))?;
+                    (map_built.navigation, built.navigation.clone(), req.baseline.clone())
+                }
+                (JobInputs::Inline { .. }, None) => {
+                    return Err(JobFailure::new("unsupported", format!("{method} needs runs or an inline problem with a `navigation` block")));
+                }
             };
-            let map_run = runs.map_run.as_ref().ok_or_else(|| JobFailure::new("unsupported", "sonar-slam needs inputs.map_run"))?;
-            let JobInputs::Run { spec, .. } = &req.inputs else {
-                return Err(JobFailure::new("unsupported", "sonar-slam needs runs"));
-            };
-            let map_built = guarded(|| build_problem(map_run, spec))
-                .map_err(|m| JobFailure::new("internal", format!("problem builder failed: {m}")))?
-                .map_err(|e| JobFailure::new("invalid_run", format!("map run: {}: {}", e.field, e.reason)))?;
-            let nav = |b: &BuiltProblem| b.navigation.clone();
-            let settings = estimator::baselines::sonar_slam::SonarSlamSettings::default();
-            let r = estimator::baselines::sonar_slam::sonar_slam(&nav(&map_built), &nav(built), &settings)
+            settings.prefilter = prefilter;
+            let t0 = Instant::now();
+            let r = guarded(|| estimator::baselines::sonar_slam::sonar_slam(&map_nav, &test_nav, &settings))
+                .map_err(|m| JobFailure::new("internal", format!("baseline panicked: {m}")))?
                 .map_err(|e| JobFailure::new("baseline_error", e.to_string()))?;
-            Ok(json!({"positions": mat_to_json(&r.positions), "ranges": r.ranges.iter().map(|x| finite(*x)).collect::<Vec<_>>(), "filtered_map": r.filtered_map}))
+            let mut doc = estimator::format::sonar_slam_to_json(&r, &settings);
+            if let Value::Object(o) = &mut doc {
+                o.insert("timings".into(), json!({"total": t0.elapsed().as_secs_f64()}));
+            }
+            Ok(doc)
         }
         other => Err(JobFailure::new("unsupported", format!("unknown method `{other}`"))),
     }
+}
+
+/// Whether the request is a run job of the two-stage variant.
+fn two_stage(req: &ExecuteRequest) -> bool {
+    matches!(&req.inputs, JobInputs::Run { spec, .. } if spec.variant == crate::runs::problem::Variant::TwoStage)
+}
+
+/// The first stage's rows with the depth stage's row appended: the two-stage variant's whole
+/// reconstruction, for the seabed profile.
+struct CombinedStages {
+    rows: Vec<crate::runs::problem::OutputRow>,
+    predicted: Mat<f64>,
+    smoothed: Mat<f64>,
+    predicted_std: Option<Mat<f64>>,
+    smoothed_std: Option<Mat<f64>>,
+}
+
+impl CombinedStages {
+    fn reconstruction(&self) -> Reconstruction<'_> {
+        Reconstruction {
+            predicted: &self.predicted,
+            smoothed: &self.smoothed,
+            predicted_std: self.predicted_std.as_ref(),
+            smoothed_std: self.smoothed_std.as_ref(),
+        }
+    }
+}
+
+/// The two-stage variant's second stage: the depth row on the first stage's reconstructed
+/// positions (C_k x̄_k of the position rows, [`BuiltProblem::depth_stage`]), solved with the
+/// same settings; returns its result document and the combined reconstruction. The depth
+/// stage's part is reported as a `row_result` event with `"stage": "depth"` and, as its row
+/// index, the depth row's place after the first stage's rows.
+fn solve_depth_stage(
+    built: &BuiltProblem,
+    stage1: &Problem,
+    sol: &estimator::Solution,
+    req: &ExecuteRequest,
+    ctl: &Control,
+    hooks: &JobHooks,
+) -> Result<(Value, CombinedStages), JobFailure> {
+    let (n_full, n_t, n1) = (built.times.len(), stage1.n_t(), built.rows.len());
+    // The first stage may be truncated (`horizon.max_steps`): the depth stage is built on the
+    // whole run with the nominal positions past the horizon, then truncated the same way.
+    let estimated = Mat::from_fn(n_full, n1, |k, c| {
+        if k < n_t && k < sol.predicted.nrows() {
+            sol.predicted[(k, c)]
+        } else {
+            let j = match built.rows[c] {
+                crate::runs::problem::OutputRow::X => 0,
+                crate::runs::problem::OutputRow::Y => 1,
+                crate::runs::problem::OutputRow::Depth => 2,
+            };
+            built.problem.nominal_state[(k, j)]
+        }
+    });
+    let p2 = guarded(|| built.depth_stage(&estimated))
+        .map_err(|m| JobFailure::new("internal", format!("depth stage builder panicked: {m}")))?
+        .map_err(|e| JobFailure::new("invalid_run", format!("depth stage: {}: {}", e.field, e.reason)))?;
+    let p2 = if n_t < p2.n_t() { slice_problem(&p2, 0, n_t) } else { p2 };
+    let on_part = |e: &Estimate| {
+        let mut ev = estimate_event(e, None);
+        ev["rows"] = json!([n1]);
+        ev["stage"] = json!("depth");
+        (hooks.event)("row_result", ev)
+    };
+    let sol2 = guarded(|| estimator::solve(&p2, &req.settings, ctl, &on_part))
+        .map_err(|m| JobFailure::new("internal", format!("solver panicked: {m}")))??;
+    let st = estimator::format::Structure { form: "run".into(), state_covariance: String::new(), measurement_noise: String::new(), prior: String::new() };
+    let doc = estimator::format::solution_to_json(&sol2, &p2, &st, &[]);
+    let join = |a: &Mat<f64>, b: &Mat<f64>| Mat::from_fn(n_t, n1 + 1, |k, c| if c < n1 { a[(k, c)] } else { b[(k, 0)] });
+    let join_opt = |a: &Option<Mat<f64>>, b: &Option<Mat<f64>>| match (a, b) {
+        (Some(a), Some(b)) => Some(join(a, b)),
+        _ => None,
+    };
+    let mut rows = built.rows.clone();
+    rows.push(crate::runs::problem::OutputRow::Depth);
+    let combined = CombinedStages {
+        rows,
+        predicted: join(&sol.predicted, &sol2.predicted),
+        smoothed: join(&sol.smoothed, &sol2.smoothed),
+        predicted_std: join_opt(&sol.predicted_std, &sol2.predicted_std),
+        smoothed_std: join_opt(&sol.smoothed_std, &sol2.smoothed_std),
+    };
+    Ok((doc, combined))
 }
 
 /// The smoother's θ as a result document (θ, bias, C_k, the nominal reconstruction and J at θ).

@@ -209,6 +209,12 @@ impl Sdpgd for GrpcService {
         record("GetResults", r)
     }
 
+    async fn get_grid_image(&self, req: Request<pb::GetResultsRequest>) -> Result<Response<pb::GridImage>, Status> {
+        let id = req.into_inner().job_id;
+        let r = ops::get_grid_png(&self.ctx, &id).await.map(|png| pb::GridImage { job_id: id.clone(), png });
+        record("GetGridImage", r)
+    }
+
     type WatchJobStream = EventStream;
 
     async fn watch_job(&self, req: Request<pb::WatchJobRequest>) -> Result<Response<Self::WatchJobStream>, Status> {

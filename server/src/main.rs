@@ -1,5 +1,6 @@
 //! `sdpgd-server`: `serve` runs the service; `estimate PROBLEM.json` solves one problem file
-//! without a server and prints one JSON object. Exit codes: 0 ok, 2 bad input, 1 other failures.
+//! without a server (SDP-GD, the smoother, or the sonar-SLAM baseline on the file's `navigation`
+//! block) and prints one JSON object. Exit codes: 0 ok, 2 bad input, 1 other failures.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -57,6 +58,10 @@ enum Command {
         covariance: Option<Covariance>,
         #[arg(long, value_enum, default_value = "separate")]
         rows: Rows,
+        /// sonar-slam: low-pass the map run's ranges (Butterworth, zero phase) before the lookup
+        /// (overrides `navigation.settings.prefilter`).
+        #[arg(long)]
+        prefilter: bool,
     },
 }
 
@@ -70,8 +75,8 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
         Command::Serve(args) => serve(args),
-        Command::Estimate { problem, method, batch_size, no_sdp, full_horizon, covariance, rows } => {
-            estimate(problem, method, batch_size, no_sdp, full_horizon, covariance, rows)
+        Command::Estimate { problem, method, batch_size, no_sdp, full_horizon, covariance, rows, prefilter } => {
+            estimate(problem, method, batch_size, no_sdp, full_horizon, covariance, rows, prefilter)
         }
     }
 }
@@ -138,6 +143,7 @@ fn estimate(
     full_horizon: bool,
     covariance: Option<Covariance>,
     rows: Rows,
+    prefilter: bool,
 ) -> ExitCode {
     use estimator::format::CovarianceModel;
     use estimator::{Control, RowMode, SolveSettings, WarmStart};
@@ -185,7 +191,32 @@ fn estimate(
             Ok(z) => serde_json::json!({"method": "smoother", "structure": parsed.structure, "z": z}),
             Err(e) => return fail(e),
         },
-        Method::SonarSlam => return bad("method sonar-slam needs runs (a test run and a map run); use the service".into()),
+        Method::SonarSlam => {
+            let Some(nav) = &parsed.navigation else {
+                return bad(format!(
+                    "{}: method sonar-slam needs the problem's `navigation` block (the map run and the test run: docs/problem-format.md)",
+                    path.display()
+                ));
+            };
+            let mut settings = nav.settings.clone();
+            settings.prefilter |= prefilter;
+            match estimator::baselines::sonar_slam::sonar_slam(&nav.map, &nav.test, &settings) {
+                Ok(r) => {
+                    let mut j = estimator::format::sonar_slam_to_json(&r, &settings);
+                    if let serde_json::Value::Object(o) = &mut j {
+                        o.insert("method".into(), "sonar-slam".into());
+                    }
+                    j
+                }
+                // The file's data were validated when parsed; what is left is a setting checked
+                // against the data (e.g. the pre-filter cutoff against the sample rate).
+                Err(e @ estimator::baselines::BaselineError::Numerical { .. }) => {
+                    eprintln!("sdpgd-server estimate: {}: navigation: {e}", path.display());
+                    return ExitCode::from(1);
+                }
+                Err(e) => return bad(format!("{}: navigation: {e}", path.display())),
+            }
+        }
     };
     println!("{out}");
     ExitCode::SUCCESS

@@ -27,6 +27,7 @@ pub const CORE_OPERATIONS: &[(&str, &str)] = &[
     ("cancel_job", "CancelJob"),
     ("delete_job", "DeleteJob"),
     ("get_results", "GetResults"),
+    ("get_grid_png", "GetGridImage"),
     ("watch_job", "WatchJob"),
     ("create_run", "CreateRun"),
     ("upload_run", "UploadRun"),
@@ -87,7 +88,14 @@ fn process(id: &str) -> ProcessSummary {
             "MAP estimation of the time-varying output maps C_k (SDP warm start with Clarabel PSD cones, quasi-Newton refinement) of an inline problem or a run.",
         ),
         "smoother" => ("Dual Kalman smoother", "The closed-form dual Kalman (RTS) smoother for θ with the output covariance held fixed."),
-        _ => ("Sonar-based SLAM baseline", "Dead reckoning, a Kalman filter on position and velocity, and a nearest-neighbour range lookup in a map run (needs runs)."),
+        "sonar-slam-prefiltered" => (
+            "Sonar-based SLAM baseline with a pre-filtered map",
+            "As sonar-slam, with the map run's ranges low-passed first (4th-order Butterworth, zero phase; the thesis' 'SLAM + filter'). Settings in `baseline`; needs runs or an inline problem with `navigation`.",
+        ),
+        _ => (
+            "Sonar-based SLAM baseline",
+            "Dead reckoning, a Kalman filter on position and velocity, and a nearest-neighbour range lookup in a map run. Settings in `baseline`; needs runs (inputs.run, inputs.map_run) or an inline problem with `navigation`.",
+        ),
     };
     ProcessSummary {
         id: id.into(),
@@ -105,6 +113,16 @@ fn process(id: &str) -> ProcessSummary {
 /// The processes this service runs.
 pub fn list_processes() -> ProcessList {
     ProcessList { processes: PROCESSES.iter().map(|p| process(p)).collect(), links: vec![Link::new("self", "/processes", Some("application/json"))] }
+}
+
+/// The seabed grid of a successful job as a PNG image (REST `grid.png`, gRPC `GetGridImage`).
+pub async fn get_grid_png(ctx: &Ctx, id: &str) -> Result<Vec<u8>, ApiError> {
+    let doc = get_results(ctx, id).await?;
+    let grid = match doc.get("grid") {
+        Some(g) if g.is_object() => g,
+        _ => return Err(ApiError::NotFound { what: "grid of job", id: id.to_string() }),
+    };
+    crate::profile::grid_png(grid).map_err(|e| ApiError::Internal(format!("grid image: {e}")))
 }
 
 /// One process.

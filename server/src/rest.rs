@@ -185,7 +185,7 @@ async fn get_process(Path(id): Path<String>) -> ApiResult<Json<ProcessSummary>> 
 #[utoipa::path(post, path = "/processes/{processId}/execution", tag = "jobs",
     params(("processId" = String, Path, description = "sdpgd, smoother or sonar-slam"),
            ("Idempotency-Key" = Option<String>, Header, description = "same key + same body: the same job; different body: 409")),
-    request_body(content = Object, description = "execute request: {inputs: {problem} | {run, map_run, problem}, settings, compare, horizon, grid}"),
+    request_body(content = Object, description = "execute request: {inputs: {problem} | {run, map_run, problem}, settings, compare, horizon, grid, baseline}"),
     responses((status = 201, body = JobView, description = "accepted; Location: /jobs/{jobId}"),
               (status = 200, body = JobView, description = "an idempotent retry: the existing job"),
               (status = 400, body = ProblemDetails), (status = 404, body = ProblemDetails), (status = 409, body = ProblemDetails),
@@ -238,12 +238,7 @@ async fn get_results(State(ctx): State<AppState>, Path(id): Path<String>) -> Api
     responses((status = 200, description = "the seabed grid as an RGBA PNG of nx × ny pixels (row 0 = largest y; colour-mapped seabed z, NED down; empty cells transparent)", content_type = "image/png"),
               (status = 404, body = ProblemDetails, description = "unknown job, results not ready, or the job made no grid")))]
 async fn get_grid_png(State(ctx): State<AppState>, Path(id): Path<String>) -> ApiResult<Response> {
-    let doc = ops::get_results(&ctx, &id).await?;
-    let grid = match doc.get("grid") {
-        Some(g) if g.is_object() => g,
-        _ => return Err(ApiError::NotFound { what: "grid of job", id }),
-    };
-    let png = crate::profile::grid_png(grid).map_err(|e| ApiError::Internal(format!("grid image: {e}")))?;
+    let png = ops::get_grid_png(&ctx, &id).await?;
     Ok(([(header::CONTENT_TYPE, HeaderValue::from_static("image/png"))], png).into_response())
 }
 

@@ -5,6 +5,7 @@ mod common;
 use std::time::Duration;
 
 use common::*;
+use sdpgd_proto::v1 as pb;
 use sdpgd_server::runs::{Frame, GroundTruth, InputKind, Run, Stream, VehicleModel};
 use serde_json::{Value, json};
 
@@ -157,6 +158,10 @@ async fn a_run_job_with_a_grid_request_makes_the_profile_grid_and_png() {
     let reader = dec.read_info().expect("a PNG");
     let info = reader.info();
     assert_eq!((info.width as usize, info.height as usize), (nx, ny));
+    // The same bytes over gRPC.
+    let mut grpc = s.grpc_client().await;
+    let img = grpc.get_grid_image(pb::GetResultsRequest { job_id: id.clone() }).await.expect("GetGridImage").into_inner();
+    assert_eq!(img.png, bytes.to_vec());
 
     // Events: profile, then grid, then completed (replayed after the end).
     let evs = read_sse(&format!("{}/jobs/{id}/events", s.http), None, Duration::from_secs(30)).await;
@@ -167,6 +172,54 @@ async fn a_run_job_with_a_grid_request_makes_the_profile_grid_and_png() {
     assert_eq!(evs[ip].data, res["profile"]);
     assert_eq!(evs[ig].data, res["grid"]);
     assert!(evs.windows(2).all(|w| w[0].id < w[1].id));
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn the_two_stage_variant_solves_depth_on_the_estimated_positions_and_grids_it() {
+    let s = TestServer::start(|_| {}).await;
+    let run = create_run(&s.http, &straight_run()).await;
+    let body = json!({
+        "inputs": {"run": run, "problem": {"variant": "two_stage"}},
+        "settings": settings(),
+        "grid": {"cell_size": 1.0, "extent": [-10.0, 40.0, -10.0, 10.0]},
+    });
+    let (st, _, v) = submit(&s.http, "sdpgd", &body, None).await;
+    assert_eq!(st, 201, "{v}");
+    let id = v["jobID"].as_str().unwrap().to_string();
+    let done = wait_terminal(&s.http, &id, Duration::from_secs(240)).await;
+    assert_eq!(done["status"], "successful", "{done}");
+    let (_, res) = get_json(&format!("{}/jobs/{id}/results", s.http)).await;
+    // Stage 1: the position rows; stage 2: the depth row, its own solution document.
+    assert_eq!(res["row_names"], json!(["x", "y"]), "{}", res["row_names"]);
+    let d = &res["depth_stage"];
+    assert_eq!(d["predicted"][0].as_array().map(|r| r.len()), Some(1), "{d}");
+    let n = res["times"].as_array().unwrap().len();
+    assert_eq!(d["predicted"].as_array().unwrap().len(), n);
+    assert!(d["cost"].as_f64().is_some_and(f64::is_finite));
+    // The profile is made from both stages: positions from stage 1, seabed from stage 2.
+    let p = &res["profile"];
+    assert_eq!(p["position_source"], "reconstruction", "{p}");
+    let mut worst: f64 = 0.0;
+    for k in 0..n {
+        let t = num(&p["t"][k]);
+        assert!((num(&p["x"][k]) - SPEED * t).abs() < 0.5, "x at t {t}");
+        worst = worst.max((num(&p["seabed_z_smoothed"][k]) - seabed(SPEED * t)).abs());
+    }
+    assert!(worst < 0.3, "seabed z off the truth by {worst} m");
+    let g = &res["grid"];
+    assert!(g.is_object(), "no grid: {}", res["grid_error"]);
+    assert!(g["hits"].as_array().unwrap().iter().any(|h| h.as_u64() > Some(0)));
+    // Every part reported progress, the depth stage last.
+    let evs = read_sse(&format!("{}/jobs/{id}/events", s.http), None, Duration::from_secs(30)).await;
+    let parts: Vec<&Sse> = evs.iter().filter(|e| e.event == "row_result").collect();
+    assert_eq!(parts.len(), 3, "x, y, then depth");
+    assert_eq!(parts[2].data["stage"], "depth");
+    assert_eq!(parts[2].data["rows"], json!([2]));
+    // Windows are refused for the two-stage variant, naming the field.
+    let bad = json!({"inputs": {"run": run, "problem": {"variant": "two_stage"}}, "horizon": {"mode": "windows", "window": 10}});
+    let (st, _, v) = submit(&s.http, "sdpgd", &bad, None).await;
+    assert_eq!((st, v["field"].as_str()), (422, Some("horizon")), "{v}");
     s.stop().await;
 }
 
@@ -186,6 +239,9 @@ async fn a_run_job_without_grid_has_a_profile_and_no_png() {
     assert!(res.get("grid").is_none());
     let r = reqwest::get(format!("{}/jobs/{id}/results/grid.png", s.http)).await.unwrap();
     assert_eq!(r.status(), 404);
+    let mut grpc = s.grpc_client().await;
+    let e = grpc.get_grid_image(pb::GetResultsRequest { job_id: id.clone() }).await.expect_err("no grid");
+    assert_eq!(e.code(), tonic::Code::NotFound, "{e}");
     s.stop().await;
 }
 
