@@ -15,50 +15,15 @@ use std::hint::black_box;
 use std::time::Duration;
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use estimator::problem::{MeasurementNoise, PerStep, Prior, Problem, SdpScaling, StateCovariance};
+use estimator::problem::Problem;
+use estimator::scenario::{SurveyCovariance, survey_line_problem};
 use estimator::{Control, SdpSettings};
-use faer::Mat;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
-use rand_distr::{Distribution, StandardNormal};
 use rayon::prelude::*;
 
-/// The depth-like problem of one output row: 0 = x position, 1 = y position, 2 = range to the
-/// seabed, with the nominal AUV state [x, y, z, vx, vy, vz] of a straight survey line.
+/// One output row of the survey line (`estimator::scenario::survey_line_problem`): 0 = x, 1 = y,
+/// 2 = range to the seabed.
 fn depth_problem(seed: u64, n_t: usize, row: usize) -> Problem {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let n_x = 6;
-    let nominal_state = Mat::from_fn(n_t, n_x, |k, j| {
-        let t = k as f64;
-        match j {
-            0 => 1.5 * t,
-            1 => 0.2 * t,
-            2 => 10.0 + 0.5 * (0.05 * t).sin(),
-            3 => 1.5,
-            4 => 0.2,
-            _ => 0.025 * (0.05 * t).cos(),
-        }
-    });
-    let measurements = Mat::from_fn(n_t, 1, |k, _| {
-        let e: f64 = StandardNormal.sample(&mut rng);
-        let truth = match row {
-            0 => nominal_state[(k, 0)],
-            1 => nominal_state[(k, 1)],
-            _ => 30.0 + 2.0 * (0.05 * nominal_state[(k, 0)]).sin() - nominal_state[(k, 2)],
-        };
-        truth + 0.01 * e
-    });
-    let eye = |n: usize, s: f64| Mat::from_fn(n, n, |i, j| if i == j { s } else { 0.0 });
-    Problem::new(
-        nominal_state,
-        measurements,
-        MeasurementNoise::Blocks(PerStep::Constant(eye(1, 1e-4))),
-        StateCovariance::Independent { blocks: PerStep::Constant(eye(n_x, 5.0)) },
-        Prior::random_walk(n_t, &[1.0; 6], &[0.0; 6], eye(n_x, 1.0), eye(n_x, 1.0)),
-        false,
-        SdpScaling::default(),
-    )
-    .expect("valid depth problem")
+    survey_line_problem(seed, n_t, row, SurveyCovariance::Independent)
 }
 
 fn settings() -> SdpSettings {

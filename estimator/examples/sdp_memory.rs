@@ -13,57 +13,15 @@
 
 use std::time::Instant;
 
-use estimator::problem::{MeasurementNoise, PerStep, Prior, Problem, SdpScaling, StateCovariance};
+use estimator::problem::Problem;
+use estimator::scenario::{SurveyCovariance, survey_line_problem};
 use estimator::{Control, SdpSettings};
-use faer::Mat;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
-use rand_distr::{Distribution, StandardNormal};
 
-/// The depth-like problem with the thesis settings: n_x 6 (position, velocity), n_y 1 (range to
-/// the seabed), Σ_x = 5·I per step (independent model) or Σ_x0 = 5·I, A = [[I, I], [0, I]],
-/// Σ_w = 0.1·I (propagated), σ_v = 0.01, random-walk prior with C_0 prior mean [1 … 1],
-/// Σ_θ0 = Σ_η = I.
+/// The depth row of the survey line (`estimator::scenario::survey_line_problem`), independent or
+/// propagated state covariance.
 fn depth_problem(seed: u64, n_t: usize, propagated: bool) -> Problem {
-    let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let n_x = 6;
-    let nominal_state = Mat::from_fn(n_t, n_x, |k, j| {
-        let t = k as f64;
-        match j {
-            0 => 1.5 * t,
-            1 => 0.2 * t,
-            2 => 10.0 + 0.5 * (0.05 * t).sin(),
-            3 => 1.5,
-            4 => 0.2,
-            _ => 0.025 * (0.05 * t).cos(),
-        }
-    });
-    let measurements = Mat::from_fn(n_t, 1, |k, _| {
-        let seabed = 30.0 + 2.0 * (0.05 * nominal_state[(k, 0)]).sin();
-        let e: f64 = StandardNormal.sample(&mut rng);
-        seabed - nominal_state[(k, 2)] + 0.01 * e
-    });
-    let eye = |n: usize, s: f64| Mat::from_fn(n, n, |i, j| if i == j { s } else { 0.0 });
-    let state_covariance = if propagated {
-        let a = Mat::from_fn(n_x, n_x, |i, j| if i == j || j == i + 3 { 1.0 } else { 0.0 });
-        StateCovariance::Propagated {
-            transition: PerStep::Constant(a),
-            initial: eye(n_x, 5.0),
-            process_noise: PerStep::Constant(eye(n_x, 0.1)),
-        }
-    } else {
-        StateCovariance::Independent { blocks: PerStep::Constant(eye(n_x, 5.0)) }
-    };
-    Problem::new(
-        nominal_state,
-        measurements,
-        MeasurementNoise::Blocks(PerStep::Constant(eye(1, 1e-4))),
-        state_covariance,
-        Prior::random_walk(n_t, &[1.0; 6], &[0.0; 6], eye(n_x, 1.0), eye(n_x, 1.0)),
-        false,
-        SdpScaling::default(),
-    )
-    .expect("valid depth problem")
+    let covariance = if propagated { SurveyCovariance::Propagated } else { SurveyCovariance::Independent };
+    survey_line_problem(seed, n_t, 2, covariance)
 }
 
 fn status_kb(key: &str) -> u64 {

@@ -69,3 +69,61 @@ fn rows_problem(seed: u64, n_t: usize, sigma: f64, n_y: usize) -> Problem {
     )
     .expect("the scenario is valid by construction")
 }
+
+/// Which state-covariance model [`survey_line_problem`] uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SurveyCovariance {
+    /// Independent Σ_x = 5·I per step.
+    Independent,
+    /// Propagated: Σ_x0 = 5·I, A = [[I, I], [0, I]], Σ_w = 0.1·I.
+    Propagated,
+}
+
+/// One output row of a diagonal survey line (the SDP benchmarks' and the memory probe's
+/// problem): nominal state [x, y, z, vx, vy, vz] = [1.5 t, 0.2 t, 10 + 0.5 sin 0.05t, 1.5, 0.2,
+/// 0.025 cos 0.05t] at t = k, and the measurement of row 0 (x), 1 (y) or 2 (the range to a seabed
+/// at depth 30 + 2 sin(0.05 x)), with N(0, 0.01²) noise; thesis settings otherwise (σ_v = 0.01,
+/// random-walk prior C_0 = [1 … 1], Σ_θ0 = Σ_η = I). Deterministic for `seed`.
+pub fn survey_line_problem(seed: u64, n_t: usize, row: usize, covariance: SurveyCovariance) -> Problem {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let n_x = 6;
+    let nominal_state = Mat::from_fn(n_t, n_x, |k, j| {
+        let t = k as f64;
+        match j {
+            0 => 1.5 * t,
+            1 => 0.2 * t,
+            2 => 10.0 + 0.5 * (0.05 * t).sin(),
+            3 => 1.5,
+            4 => 0.2,
+            _ => 0.025 * (0.05 * t).cos(),
+        }
+    });
+    let measurements = Mat::from_fn(n_t, 1, |k, _| {
+        let e: f64 = rand_distr::StandardNormal.sample(&mut rng);
+        let truth = match row {
+            0 => nominal_state[(k, 0)],
+            1 => nominal_state[(k, 1)],
+            _ => 30.0 + 2.0 * (0.05 * nominal_state[(k, 0)]).sin() - nominal_state[(k, 2)],
+        };
+        truth + 0.01 * e
+    });
+    let eye = |n: usize, s: f64| Mat::from_fn(n, n, |i, j| if i == j { s } else { 0.0 });
+    let state_covariance = match covariance {
+        SurveyCovariance::Independent => StateCovariance::Independent { blocks: PerStep::Constant(eye(n_x, 5.0)) },
+        SurveyCovariance::Propagated => StateCovariance::Propagated {
+            transition: PerStep::Constant(Mat::from_fn(n_x, n_x, |i, j| if i == j || j == i + 3 { 1.0 } else { 0.0 })),
+            initial: eye(n_x, 5.0),
+            process_noise: PerStep::Constant(eye(n_x, 0.1)),
+        },
+    };
+    Problem::new(
+        nominal_state,
+        measurements,
+        MeasurementNoise::Blocks(PerStep::Constant(eye(1, 1e-4))),
+        state_covariance,
+        Prior::random_walk(n_t, &[1.0; 6], &[0.0; 6], eye(n_x, 1.0), eye(n_x, 1.0)),
+        false,
+        SdpScaling::default(),
+    )
+    .expect("the scenario is valid by construction")
+}
