@@ -14,6 +14,7 @@ x-server: &server
     SDPGD_GRPC_ADDR: 0.0.0.0:50051
     SDPGD_DATABASE_URL: postgres://sdpgd:sdpgd@postgres:5432/sdpgd
     SDPGD_WORKERS: "2"
+    SDPGD_LEASE_S: "30"
     SDPGD_AUTH_TOKEN: ${SDPGD_AUTH_TOKEN:-change-me}
     RUST_LOG: info
   depends_on:
@@ -47,11 +48,14 @@ services:
   server-2:
     <<: *server
 
-  # One address for both replicas: HTTP on 8080, gRPC (HTTP/2) on 50051.
+  # One address for both replicas: HTTP on 8080, gRPC (HTTP/2) on 50051 (and, internal only,
+  # 8081 for the load client: the gateway adds the bearer token there).
   gateway:
     image: nginx:1.27
+    environment:
+      SDPGD_AUTH_TOKEN: ${SDPGD_AUTH_TOKEN:-change-me}
     volumes:
-      - ./nginx.conf:/etc/nginx/nginx.conf:ro
+      - ./nginx.conf:/etc/nginx/templates/sdpgd.conf.template:ro
     ports:
       - "8080:8080"
       - "50051:50051"
@@ -59,14 +63,13 @@ services:
       - server-1
       - server-2
 
-  # Optional: drive the replicas with the bundled load client.
+  # Optional: drive the replicas with the bundled load client (through the gateway's internal
+  # port, which adds the bearer token).
   load-client:
     image: sdpgd:latest
     profiles: ["load"]
     entrypoint: ["/usr/local/bin/sdpgd"]
-    command: ["load", "--server", "http://gateway:8080", "--concurrency", "8", "--jobs", "200"]
-    environment:
-      SDPGD_AUTH_TOKEN: ${SDPGD_AUTH_TOKEN:-change-me}
+    command: ["load", "--server", "http://gateway:8081", "--concurrency", "8", "--jobs", "200"]
     depends_on:
       - gateway
 
