@@ -5,6 +5,7 @@
 //! sdpgd submit run.json --server http://127.0.0.1:8080 [--grpc]
 //! sdpgd watch JOB --server URL [--grpc]
 //! sdpgd demo [--server URL] [--out demo-out]
+//! sdpgd validate [--bags DIR] [--manifest FILE] [--out DIR] [--noise 0,0.1] [--seabeds D0] [--limit N] [--report docs/validation.md] [--sysid]
 //! ```
 
 use std::path::PathBuf;
@@ -258,7 +259,7 @@ struct AccuracyArgs {
     quiet: bool,
 }
 
-/// `sdpgd import FILE -o RUN.json [--set key=value ...]`
+/// `sdpgd import FILE -o RUN.json [--set key=value ...] [--tum TRAJ.txt --tum-frame enu]`
 #[derive(clap::Args)]
 struct ImportArgs {
     /// The recording (ROS1 bag, or ROS2 MCAP).
@@ -270,10 +271,89 @@ struct ImportArgs {
     /// (e.g. `--set dvl=/rov/dvl --set frame=enu --set name=pass1`).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     overrides: Vec<String>,
+    /// A TUM trajectory (`timestamp tx ty tz qx qy qz qw`, e.g. from visual SLAM) to store as
+    /// the run's `positions` (the visual-SLAM variant's measurement); needs `--tum-frame`.
+    #[arg(long, requires = "tum_frame")]
+    tum: Option<PathBuf>,
+    /// World convention of the TUM positions (after `--tum-align`): `ned` or `enu`. Required
+    /// with `--tum`: a SLAM map frame cannot be told from the file.
+    #[arg(long, value_enum)]
+    tum_frame: Option<TumFrameArg>,
+    /// The TUM timestamps' clock: `bag` (the recording's time: the import's start time is
+    /// subtracted) or `run` (already seconds on the run's clock).
+    #[arg(long, value_enum, default_value = "bag")]
+    tum_clock: TumClock,
+    /// A rigid alignment applied to the TUM positions first (JSON file
+    /// `{"rotation": [[..],[..],[..]], "translation": [x, y, z]}`).
+    #[arg(long)]
+    tum_align: Option<PathBuf>,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum TumFrameArg {
+    Ned,
+    Enu,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum TumClock {
+    Bag,
+    Run,
+}
+
+/// `sdpgd validate [--bags DIR] [--manifest FILE] [--out DIR] [--report docs/validation.md] [--sysid]`
+#[derive(clap::Args)]
+struct ValidateArgs {
+    /// Folder of recordings (ROS1 bags / MCAP files).
+    #[arg(long, default_value = "../shared/data/thesis-runs/")]
+    bags: PathBuf,
+    /// Manifest (CSV with columns `file`, `seabed`[, `current`]); default `BAGS/manifest.csv`,
+    /// without it the seabed is the last `D<n>` token of each file name.
+    #[arg(long)]
+    manifest: Option<PathBuf>,
+    /// Output folder.
+    #[arg(long, default_value = "validate-out")]
+    out: PathBuf,
+    /// Use this server instead of starting an embedded one.
+    #[arg(long)]
+    server: Option<String>,
+    /// Use gRPC (with `--server`: its gRPC address).
+    #[arg(long)]
+    grpc: bool,
+    /// Range noise levels σ, m (default: the thesis' 0,0.01,0.1,0.5,1.0).
+    #[arg(long, value_delimiter = ',')]
+    noise: Vec<f64>,
+    /// Only these seabeds (as the manifest names them).
+    #[arg(long, value_delimiter = ',')]
+    seabeds: Vec<String>,
+    /// At most this many (map, test) pairs.
+    #[arg(long)]
+    limit: Option<usize>,
+    /// Noise seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Input variant.
+    #[arg(long, value_enum, default_value = "reference")]
+    input: InputVariant,
+    /// Problem sample rate, Hz.
+    #[arg(long, default_value_t = 2.0)]
+    rate_hz: f64,
+    /// Write the summary into the `recorded` section of this file (e.g. docs/validation.md).
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// Also identify grey-box and black-box models (chirp runs and the recorded runs) and write
+    /// the report (`sysid.md`, and the `sysid` section of `--report`).
+    #[arg(long)]
+    sysid: bool,
+    #[arg(long)]
+    quiet: bool,
 }
 
 #[derive(Subcommand)]
 enum Command {
+    /// SDP-GD and the sonar-SLAM baselines on recorded runs (pairs over the same seabed, range
+    /// noise sweep), scored against ground truth; tables, plots, `docs/validation.md`.
+    Validate(ValidateArgs),
     /// The thesis' accuracy grid (distortion × noise × input) through a server.
     Accuracy(AccuracyArgs),
     /// Drive a server with jobs and report throughput and latency percentiles.
@@ -457,6 +537,38 @@ async fn cmd_accuracy(a: &AccuracyArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+async fn cmd_validate(a: &ValidateArgs) -> anyhow::Result<()> {
+    use sdpgd_client::validate::{THESIS_NOISES, ValidateOptions, run_validate, summary, summary_markdown};
+    let o = ValidateOptions {
+        bags: a.bags.clone(),
+        manifest: a.manifest.clone(),
+        out: a.out.clone(),
+        server: a.server.clone(),
+        protocol: if a.grpc { Protocol::Grpc } else { Protocol::Rest },
+        noises: if a.noise.is_empty() { THESIS_NOISES.to_vec() } else { a.noise.clone() },
+        seabeds: a.seabeds.clone(),
+        limit: a.limit,
+        seed: a.seed,
+        input: match a.input {
+            InputVariant::Reference => "reference".into(),
+            InputVariant::Control => "control".into(),
+        },
+        rate_hz: a.rate_hz,
+        window: 4,
+        report: a.report.clone(),
+        sysid: a.sysid,
+        command: std::iter::once("sdpgd".to_string()).chain(std::env::args().skip(1)).collect::<Vec<_>>().join(" "),
+        quiet: a.quiet,
+    };
+    let v = run_validate(&o).await?;
+    print!("{}", summary_markdown(&summary(&v.cases)));
+    for n in &v.notes {
+        println!("note: {n}");
+    }
+    println!("\n{} cases in {:.1} s (import {:.1} s); seabeds from {}; files in {}", v.cases.len(), v.seconds, v.import_seconds, v.grouping, o.out.display());
+    Ok(())
+}
+
 async fn cmd_demo(a: &DemoArgs) -> anyhow::Result<()> {
     let o = DemoOptions {
         server: a.server.clone(),
@@ -544,7 +656,33 @@ fn cmd_import(a: &ImportArgs) -> anyhow::Result<()> {
         let (key, value) = o.split_once('=').ok_or_else(|| anyhow::anyhow!("--set {o}: expected KEY=VALUE"))?;
         options.apply_override(key, value).map_err(|e| anyhow::anyhow!("--set {o}: {e}"))?;
     }
-    let imported = import(&bytes, &options).map_err(|e| anyhow::anyhow!("{}: {e}", a.file.display()))?;
+    let mut imported = import(&bytes, &options).map_err(|e| anyhow::anyhow!("{}: {e}", a.file.display()))?;
+    if let Some(tum) = &a.tum {
+        use sdpgd_server::runs::import::tum::{TumOptions, attach_positions, read_tum};
+        let text = std::fs::read_to_string(tum).map_err(|e| anyhow::anyhow!("reading {}: {e}", tum.display()))?;
+        let alignment = match &a.tum_align {
+            Some(p) => Some(
+                serde_json::from_str(&std::fs::read_to_string(p).map_err(|e| anyhow::anyhow!("reading {}: {e}", p.display()))?)
+                    .map_err(|e| anyhow::anyhow!("--tum-align {}: {e}", p.display()))?,
+            ),
+            None => None,
+        };
+        let o = TumOptions {
+            frame: match a.tum_frame {
+                Some(TumFrameArg::Enu) => sdpgd_server::runs::Frame::Enu,
+                Some(TumFrameArg::Ned) => sdpgd_server::runs::Frame::Ned,
+                None => anyhow::bail!("--tum needs --tum-frame (ned or enu)"),
+            },
+            time_offset_s: match a.tum_clock {
+                TumClock::Bag => imported.report.start_time,
+                TumClock::Run => 0.0,
+            },
+            alignment,
+        };
+        let tr = read_tum(&text, &o, imported.run.frame).map_err(|e| anyhow::anyhow!("{}: {e}", tum.display()))?;
+        attach_positions(&mut imported.run, &tr).map_err(|e| anyhow::anyhow!("{}: {e}", tum.display()))?;
+        imported.report.notes.push(format!("positions: {} poses from the TUM trajectory {}", tr.positions.len(), tum.display()));
+    }
     std::fs::write(&a.output, serde_json::to_vec(&imported.run)?).map_err(|e| anyhow::anyhow!("writing {}: {e}", a.output.display()))?;
     println!("{}", serde_json::to_string_pretty(&serde_json::json!({"run": imported.run.name, "file": a.output, "report": imported.report}))?);
     Ok(())
@@ -563,6 +701,7 @@ fn main() -> ExitCode {
                     Command::Demo(a) => cmd_demo(a).await,
                     Command::Load(a) => cmd_load(a).await,
                     Command::Accuracy(a) => cmd_accuracy(a).await,
+                    Command::Validate(a) => cmd_validate(a).await,
                     Command::Simulate(_) | Command::Import(_) => unreachable!(),
                 }
             }),

@@ -56,6 +56,7 @@ pub mod error;
 pub mod frames;
 pub mod mcap;
 pub mod msgdef;
+pub mod tum;
 pub mod wire;
 
 use std::collections::BTreeMap;
@@ -268,12 +269,18 @@ pub struct ImportOptions {
     /// Seabed identifier to store with the run.
     #[serde(default)]
     pub seabed_id: Option<String>,
+    /// The recording's beam ranges are noise-free (a simulator without range noise, like the
+    /// UUV Simulator runs in `../shared/data/thesis-runs`): also store them as
+    /// `ground_truth.ranges`, so that measurement noise added later can be scored against them.
+    /// Default false: a recorded range is a measurement, not the truth.
+    #[serde(default)]
+    pub ranges_noise_free: bool,
 }
 
 impl ImportOptions {
     /// Apply one `key=value` override, as query parameters (`POST /runs/import?dvl=/rov/dvl`) or
     /// client flags give them. Keys: `name`, `format`, `frame`, `source_frame`, `time`,
-    /// `seabed_id`, `namespace`, `input`, `input_columns` (`all`, `nonzero` or a comma list),
+    /// `seabed_id`, `ranges_noise_free` (`true` / `false`), `namespace`, `input`, `input_columns` (`all`, `nonzero` or a comma list),
     /// `velocity_command`, `thruster_commands` and `ranges` (comma lists), `dvl`, `attitude`,
     /// `ground_truth`, `current`. An empty value or `none` leaves a role out.
     pub fn apply_override(&mut self, key: &str, value: &str) -> Result<(), ImportError> {
@@ -302,6 +309,13 @@ impl ImportOptions {
             "source_frame" => next.source_frame = parse("source_frame", v)?,
             "time" => next.time = parse("time", v)?,
             "seabed_id" => next.seabed_id = (!off).then(|| v.to_string()),
+            "ranges_noise_free" => {
+                next.ranges_noise_free = match v {
+                    "true" | "yes" | "1" => true,
+                    "false" | "no" | "0" => false,
+                    _ => return Err(opt_err("ranges_noise_free", format!("`{v}` is not true or false"))),
+                }
+            }
             "namespace" => t.namespace = v.to_string(),
             "input" => t.input = parse("topics.input", v)?,
             "input_columns" => {
@@ -1325,6 +1339,15 @@ fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<Import
             "no water current: topic `{}` is not in the recording",
             resolve_topic(&tm.namespace, name)
         ));
+    }
+    if o.ranges_noise_free {
+        match &run.ranges {
+            Some(r) => {
+                truth.ranges = Some(r.clone());
+                notes.push("ground_truth.ranges: the recorded ranges, declared noise-free (ranges_noise_free)".to_string());
+            }
+            None => notes.push("ranges_noise_free: the run has no ranges, so no ground-truth ranges".to_string()),
+        }
     }
     if truth != GroundTruth::default() {
         run.ground_truth = Some(truth);
