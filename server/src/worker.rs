@@ -230,6 +230,17 @@ async fn run_job(ctx: &Arc<Ctx>, job: JobRecord, owner: &str) {
     let n_t = job.request.pointer("/inputs/problem/measurements").and_then(|m| m.as_array()).map(|a| a.len()).unwrap_or(0);
     let fin = match outcome {
         Ok(Ok(doc)) => {
+            // Renew the lease before the `completed` event: if another replica re-queued the job
+            // meanwhile (lease expired while this one stalled), neither the event nor the result
+            // is written from here; once renewed, the lease cannot expire for `lease_s`, far
+            // longer than the event and the finish take, so each job logs one `completed`.
+            match ctx.store.heartbeat(&job.id, owner, lease_ms(ctx)).await {
+                Ok(hb) if !hb.owned => {
+                    tracing::warn!("lease lost before storing the result; another worker or recovery owns the job now");
+                    return;
+                }
+                _ => {}
+            }
             let summary = json!({
                 "status": "successful",
                 "method": job.process_id,
