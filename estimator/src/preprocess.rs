@@ -8,7 +8,8 @@
 //!   to one uniform grid by linear interpolation at the target times, after a zero-phase
 //!   (forward–backward) Butterworth low-pass when the target rate is lower than the stream's
 //!   (anti-aliasing before decimation). A target time without a valid sample on both sides
-//!   within `max_gap_s` is NaN.
+//!   within `max_gap_s` is NaN. [`resample_noise_gain`] says how the chain scales white noise,
+//!   so that a noise level estimated at a stream's own rate carries over to the resampled one.
 //! - **the spectral check** ([`periodogram`], [`spectral_check`]): the frequency below which a
 //!   fraction (e.g. 99 %) of a signal's energy lies, and the sample rate that implies
 //!   (Nyquist: twice that frequency). The thesis justified 6 Hz this way from the seabed's
@@ -295,6 +296,47 @@ pub fn resample(t: &[f64], values: &[f64], targets: &[f64], options: &ResampleOp
         values.to_vec()
     };
     interpolate(t, &filtered, targets, options.max_gap_s)
+}
+
+/// How [`resample`] scales white noise: the RMS of its output over the RMS of its input when the
+/// input is white Gaussian noise on the stream's own time stamps, with missing samples (NaN in
+/// `mask`) at the same places. Measured over `draws` seeded draws (ChaCha8 from `seed`): a Monte
+/// Carlo estimate (relative error about 1/√(2·draws·n_targets)) of the gain of whatever filter,
+/// padding, gaps and interpolation `options` imply; deterministic. NaN when no output is finite.
+///
+/// Use: a noise level estimated on a stream at its own rate, times this gain, is the noise level
+/// of the resampled stream (the anti-aliasing low-pass removes the noise above its cutoff; for a
+/// 4th-order zero-phase Butterworth at f_c on a stream at f_s the gain is about
+/// √(0.898 · f_c / (f_s / 2))).
+pub fn resample_noise_gain(
+    t: &[f64],
+    mask: &[f64],
+    targets: &[f64],
+    options: &ResampleOptions,
+    draws: usize,
+    seed: u64,
+) -> Result<f64, PreprocessError> {
+    use rand::{Rng, SeedableRng};
+    check_len("mask", t.len(), mask.len())?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mean_square = |v: &[f64]| {
+        let (s, n) = v.iter().filter(|x| x.is_finite()).fold((0.0, 0usize), |(s, n), x| (s + x * x, n + 1));
+        (s, n)
+    };
+    let (mut sum_in, mut n_in, mut sum_out, mut n_out) = (0.0, 0usize, 0.0, 0usize);
+    for _ in 0..draws.max(1) {
+        let noise: Vec<f64> = mask
+            .iter()
+            .map(|m| if m.is_finite() { rng.sample::<f64, _>(rand_distr::StandardNormal) } else { f64::NAN })
+            .collect();
+        let (s, n) = mean_square(&noise);
+        (sum_in, n_in) = (sum_in + s, n_in + n);
+        let (s, n) = mean_square(&resample(t, &noise, targets, options)?);
+        (sum_out, n_out) = (sum_out + s, n_out + n);
+    }
+    // The ratio of the output's to the draws' own mean square, so that an identity chain has
+    // gain exactly 1 whatever the draws.
+    Ok(if n_in > 0 && n_out > 0 && sum_in > 0.0 { ((sum_out / n_out as f64) / (sum_in / n_in as f64)).sqrt() } else { f64::NAN })
 }
 
 /// Unwrap angles (rad): add multiples of 2π so consecutive valid values differ by less than π.

@@ -263,3 +263,26 @@ fn resampling_at_the_stream_rate_does_not_filter() {
         assert!((out[k] - v[k]).abs() < 1e-12);
     }
 }
+
+#[test]
+fn resample_noise_gain_is_one_without_filtering_and_matches_the_butterworth_bandwidth() {
+    // Same grid, no decimation: the chain is the identity on white noise.
+    let t = grid(0.0, 2.0, 400);
+    let mask = vec![1.0; t.len()];
+    let g = resample_noise_gain(&t, &mask, &t, &ResampleOptions::new(2.0), 4, 7).unwrap();
+    assert!((g - 1.0).abs() < 1e-12, "{g}");
+    // 20/3 Hz → 2 Hz: the 4th-order zero-phase low-pass at 0.8 Hz passes a fraction
+    // 0.898·f_c/(f_s/2) of white noise's variance (the bandwidth of |H|⁴ for a Butterworth).
+    let fs = 20.0 / 3.0;
+    let t = grid(0.0, fs, 3000);
+    let targets = uniform_times(1.0, 440.0, 2.0).unwrap();
+    let mask = vec![1.0; t.len()];
+    let g = resample_noise_gain(&t, &mask, &targets, &ResampleOptions::new(2.0), 16, 7).unwrap();
+    let expected = (0.898 * 0.8 / (fs / 2.0)).sqrt();
+    assert!((g / expected - 1.0).abs() < 0.08, "gain {g}, expected about {expected}");
+    // Deterministic for the seed.
+    assert_eq!(g, resample_noise_gain(&t, &mask, &targets, &ResampleOptions::new(2.0), 16, 7).unwrap());
+    // Missing samples stay missing; a mask of the wrong length names the field.
+    let e = resample_noise_gain(&t, &mask[1..], &targets, &ResampleOptions::new(2.0), 1, 7).unwrap_err();
+    assert!(e.to_string().contains("mask"), "{e}");
+}

@@ -89,7 +89,9 @@ pub enum Variant {
 #[serde(rename_all = "snake_case")]
 pub enum NoisePreset {
     /// Derived from the data (default): σ_v per row from the residual of a smooth (7-point local
-    /// quadratic) fit of the measurement, floored at 1 mm; an independent Σ_x = diag of the mean
+    /// quadratic) fit of the measurement, floored at 1 mm (for the depth row the fit is made on
+    /// the beam at its own rate and scaled by the resampling's noise gain:
+    /// [`BuiltProblem::depth_noise_std`]); an independent Σ_x = diag of the mean
     /// squared deviation of the measured state (dead reckoning, depth sensor, DVL velocities)
     /// from the nominal state x̄ on this run, i.e. Cov(x_k − x̄_k) as the run shows it (floor
     /// 1e-8); a random-walk prior centred on the least-squares constant output map, with Σ_θ0
@@ -242,6 +244,11 @@ pub struct BuiltProblem {
     /// the energy): the minimum sample rate that keeps the seabed's band (the thesis
     /// justified 6 Hz this way). `None` without a depth row or with too few samples.
     pub range_spectrum: Option<preprocess::SpectralReport>,
+    /// The depth row's measurement-noise std (m) under `noise: "data"`: estimated on the depth
+    /// beam at its own rate (where a 7-point local fit spans the least seabed relief) and
+    /// carried through the resampling chain ([`preprocess::resample_noise_gain`]). `None`
+    /// without a depth row or too few samples (the fit on the resampled row is used then).
+    pub depth_noise_std: Option<f64>,
     /// The spec it was built from.
     pub spec: ProblemSpec,
 }
@@ -340,7 +347,7 @@ impl BuiltProblem {
             }
         }
         let y = Mat::from_fn(n_t, 1, |k, _| depth[k]);
-        let (noise, _) = noise_model(&self.spec, &[OutputRow::Depth], &y, &nominal, &self.measured_state)?;
+        let (noise, _) = noise_model(&self.spec, &[OutputRow::Depth], &y, &nominal, &self.measured_state, self.depth_noise_std)?;
         assemble(nominal, y, noise, self.spec.estimate_bias)
     }
 }
@@ -749,12 +756,14 @@ pub fn build_problem(run: &Run, spec: &ProblemSpec) -> Result<BuiltProblem, RunE
         None => [pos[0].clone(), pos[1].clone()],
     };
     let mut range_spectrum = None;
+    let mut depth_noise_std = None;
     let (range_raw, depth_offset, depth_measurement) = match ranges {
         Some(r) => {
             let mut c = r.column(spec.range_beam);
             preprocess::flag_ranges(&mut c, spec.max_range_m);
             range_spectrum = spectrum_in_window(&r.t, &c, times[0], *times.last().unwrap());
             let res = preprocess::resample(&r.t, &c, &times, &opts).map_err(pre_err("ranges"))?;
+            depth_noise_std = native_rate_noise_std(&r.t, &c, &times, &opts);
             let offset = res.iter().copied().find(|v| v.is_finite()).ok_or_else(|| {
                 RunError::new(format!("ranges.values[{}]", spec.range_beam), "no valid range (all ≤ 0, above max_range_m or missing) in the window")
             })?;
@@ -812,7 +821,7 @@ pub fn build_problem(run: &Run, spec: &ProblemSpec) -> Result<BuiltProblem, RunE
     };
 
     // --- noise, prior, problem -------------------------------------------------------------
-    let (noise, noise_note) = noise_model(spec, &rows, &y, &nominal, &measured_state)?;
+    let (noise, noise_note) = noise_model(spec, &rows, &y, &nominal, &measured_state, depth_noise_std)?;
     let problem = assemble(nominal, y, noise, spec.estimate_bias)?;
 
     // --- the sonar-SLAM baseline's input (NED) ------------------------------------------------
@@ -859,6 +868,7 @@ pub fn build_problem(run: &Run, spec: &ProblemSpec) -> Result<BuiltProblem, RunE
         navigation,
         noise_note,
         range_spectrum,
+        depth_noise_std,
         spec: spec.clone(),
     })
 }
@@ -924,6 +934,22 @@ pub fn smooth_fit_noise_std(y: &[f64]) -> f64 {
     1.4826 * med * 1.5f64.sqrt()
 }
 
+/// The noise std of a stream (NaN = missing) after resampling to `targets`: the 7-point
+/// local-fit estimate ([`smooth_fit_noise_std`]) on the samples inside the targets' span, at the
+/// stream's own rate, times the resampling chain's white-noise gain. Why at the stream's rate:
+/// at 2 Hz and 1 m/s a 7-point fit spans 3 m of seabed and takes relief for noise (σ_v came out
+/// at 0.18–0.20 m on noise-free rough simulated seabeds); at the beam's 6.7 Hz it spans 0.9 m.
+/// `None` when either factor is not finite.
+fn native_rate_noise_std(t: &[f64], values: &[f64], targets: &[f64], opts: &ResampleOptions) -> Option<f64> {
+    let (t0, t1) = (*targets.first()?, *targets.last()?);
+    let inside: Vec<f64> = t.iter().zip(values).filter(|(ti, _)| **ti >= t0 && **ti <= t1).map(|(_, v)| *v).collect();
+    let native = smooth_fit_noise_std(&inside);
+    // 8 draws: the gain's Monte Carlo error is about 1/√(16·n_T), under 3 % from 50 steps on.
+    let gain = preprocess::resample_noise_gain(t, values, targets, opts, 8, 0x5eab_ed).ok()?;
+    let s = native * gain;
+    s.is_finite().then_some(s)
+}
+
 /// Measurement-noise floor (m): below the resolution of a beam range.
 const SIGMA_V_FLOOR: f64 = 1e-3;
 
@@ -933,6 +959,7 @@ fn noise_model(
     y: &Mat<f64>,
     nominal: &Mat<f64>,
     measured: &Mat<f64>,
+    depth_noise_std: Option<f64>,
 ) -> Result<(NoiseModel, String), RunError> {
     let (n_t, n_y, n_x) = (y.nrows(), y.ncols(), 6);
     let n_theta = n_y * n_x;
@@ -966,7 +993,10 @@ fn noise_model(
                 Some(v) => v,
                 None => (0..n_y)
                     .map(|i| {
-                        let s = smooth_fit_noise_std(&col(i));
+                        let s = match (rows[i], depth_noise_std) {
+                            (OutputRow::Depth, Some(s)) => s,
+                            _ => smooth_fit_noise_std(&col(i)),
+                        };
                         let s = if s.is_finite() { s.max(SIGMA_V_FLOOR) } else { SIGMA_V_FLOOR };
                         s * s
                     })
@@ -1016,7 +1046,8 @@ fn noise_model(
             }
             let prior = Prior::random_walk(n_t, &mean0, &vec![0.0; n_theta], diag(&cov0), diag(&step));
             note.push_str(&format!(
-                "from the data: sigma_v per row from the residual of a 7-point local quadratic fit (floor {SIGMA_V_FLOOR} m); \
+                "from the data: sigma_v per row from the residual of a 7-point local quadratic fit (floor {SIGMA_V_FLOOR} m; \
+                 for depth on the beam at its own rate, times the resampling's noise gain); \
                  {}; random-walk prior centred on the least-squares constant output map, Sigma_theta0 and Sigma_eta scaled to \
                  the misfit of that map and to its step-to-step change. {}",
                 if spec.state_std.is_some() {
