@@ -721,7 +721,7 @@ pub fn report_markdown(cases: &[CaseResult], o: &AccuracyOptions, meta: &ReportM
 }
 
 /// The fixed part of the discussion: why these numbers differ from the thesis', and the
-/// σ = 0.1 weak spot (diagnosed on this grid; the σ_v table under it is generated).
+/// low-noise behaviour of the derived σ_v (the σ_v table under it is generated).
 const DISCUSSION: &str = "\
 **Where and why this differs from the thesis.** (1) *Scoring*: the thesis scored against the noisy \
 measurement and dead-reckoned positions, so its depth RMSE at σ = 0.5 and 1.0 is dominated by the \
@@ -740,26 +740,24 @@ than about 10 m at 1 m/s) removes noise from the map and with it the relief, so 
 smooth seabeds with noise and loses on rough ones. (7) *Inputs*: the reference and control passes \
 of a case are the same simulated trajectories (same seeds) recorded with a different input, so \
 their differences isolate the input variant; the x row is where it shows.\n\n\
-**The weak spot at low noise (σ ≤ 0.1): the derived σ_v counts seabed relief as noise.** On rough \
-seabeds SDP-GD's depth RMSE is already well above zero at σ = 0 and hardly changes up to σ = 0.1: \
-the error there is relief smoothed away, not noise left in. The cause is the `noise: \"data\"` \
-preset (`server/src/runs/problem.rs`): σ_v is the robust residual of a 7-point local quadratic fit \
-of the depth row at the problem's 2 Hz (samples 0.5 m apart at 1 m/s), and on a rough seabed that \
-residual is mostly the relief's own curvature between samples. The table below shows it: at σ = 0 \
-the derived σ_v should sit at its 1 mm floor, yet it grows with the distortion level; at σ = 0.1 it \
-is up to five times the noise actually left in the depth row (the anti-aliasing low-pass of the \
-resampling to 2 Hz leaves about 0.4·σ, the value derived at D = 0). With σ_v that large the MAP fit \
-trusts the prior's smooth output map more than the data. At σ ≥ 0.5 the noise dominates the \
-residual, the estimate is close, and SDP-GD beats the raw measurement (counts above). Two cases: \
-(a) on moderate seabeds (D ≤ 4) the same fit on the ranges at the sensor's own 6.67 Hz (0.15 m \
-apart) recovers σ (spot check on `sdpgd simulate --distortion 4 --noise 0.1`, beam 0: 0.106 m), so \
-estimating σ at the sensor's rate and scaling it by the anti-aliasing filter's noise gain would give \
-the right σ_v there; (b) on rough seabeds (D ≥ 8) this simulator's relief decorrelates within one \
-sensor sample (the range's semivariogram is flat from a 0.3 m lag on), so in one pass relief and \
-noise cannot be told apart at any rate, and against a point truth that contains that relief the raw \
-measurement is as good as any smoother at low noise. Not changed here: (a) changes the service's \
-default for every caller and needs its own validation on the recorded runs; callers who know their \
-sensor's noise can pass `measurement_std` meanwhile.\n";
+**Low noise (σ ≤ 0.1): relief that looks like noise.** On rough seabeds SDP-GD's depth RMSE is \
+already well above zero at σ = 0: the error there is relief smoothed away, not noise left in. \
+The `noise: \"data\"` preset (`server/src/runs/problem.rs`) derives σ_v of the depth row from the \
+robust residual of a 7-point local quadratic fit of the beam's ranges **at the beam's own rate** \
+(0.15 m apart at 1 m/s), scaled by the white-noise gain of the resampling chain to the problem's \
+2 Hz (`estimator::preprocess::resample_noise_gain`, measured on the run's own time stamps and \
+gaps). An earlier build made the same fit on the 2 Hz depth row (samples 0.5 m apart), where a \
+rough seabed's curvature between samples passed for noise: σ_v came out at 0.18 to 0.20 m on \
+noise-free D10 to D12 seabeds and up to five times the real noise at σ = 0.1, and SDP-GD beat the \
+raw measurement in 4 of 10 cases at σ = 0.1 (reference input; mean depth RMSE 0.122 m at σ = 0.1 \
+and 0.112 m at σ = 0, against the values in the table above with the native-rate estimate). The \
+table below shows what the service derives now: at D ≤ 4 about 0.49·σ (the noise the anti-aliasing \
+low-pass leaves), and on rough seabeds still more than that at low σ, because this simulator's \
+relief decorrelates within one sensor sample (the range's semivariogram is flat from a 0.3 m lag \
+on): in one pass relief and noise cannot be told apart at any rate, and against a point truth that \
+contains that relief the raw measurement is as good as any smoother at low noise. At σ ≥ 0.5 the \
+noise dominates and SDP-GD beats the raw measurement in every case (counts above). Callers who know \
+their sensor's noise can pass `measurement_std`.\n";
 
 fn write_outputs(o: &AccuracyOptions, cases: &[CaseResult]) -> anyhow::Result<()> {
     let mut csv = String::from("input,distortion,noise,snr_db,method,rmse_x,rmse_y,rmse_depth,r2_depth,n_depth,job,job_seconds,error\n");
