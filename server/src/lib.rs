@@ -125,6 +125,32 @@ pub async fn serve(
 
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
     health_reporter.set_serving::<sdpgd_proto::v1::sdpgd_server::SdpgdServer<grpc::GrpcService>>().await;
+    // gRPC health follows `/readyz`: NOT_SERVING while the store does not answer its ping.
+    let health_task = {
+        let reporter = health_reporter.clone();
+        let ctx = ctx.clone();
+        let mut stop = stop_rx.clone();
+        tokio::spawn(async move {
+            let mut serving = true;
+            loop {
+                tokio::select! {
+                    _ = tokio::time::sleep(Duration::from_secs(2)) => {}
+                    _ = stop.changed() => return,
+                }
+                let ok = ctx.store.ping().await.is_ok();
+                if ok != serving {
+                    serving = ok;
+                    if ok {
+                        tracing::info!("store reachable again: gRPC health SERVING");
+                        reporter.set_serving::<sdpgd_proto::v1::sdpgd_server::SdpgdServer<grpc::GrpcService>>().await;
+                    } else {
+                        tracing::warn!("store unreachable: gRPC health NOT_SERVING");
+                        reporter.set_not_serving::<sdpgd_proto::v1::sdpgd_server::SdpgdServer<grpc::GrpcService>>().await;
+                    }
+                }
+            }
+        })
+    };
     let reflection = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(sdpgd_proto::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -164,6 +190,7 @@ pub async fn serve(
         let _ = all.await;
     }
     maint.abort();
+    health_task.abort();
     if let Some(r) = relay {
         r.abort();
     }

@@ -20,6 +20,7 @@ use sdpgd_server::store::postgres::PgStore;
 use sdpgd_server::store::sqlite::SqliteStore;
 use sdpgd_server::store::{AppendOutcome, CancelOutcome, Finish, InsertOutcome, JobFilter, JobStore};
 use serde_json::{Value, json};
+use tonic_health::pb::health_check_response::ServingStatus;
 
 fn new_job(id: &str, created_ms: i64, key: Option<&str>, hash: &str) -> NewJob {
     NewJob {
@@ -362,6 +363,16 @@ async fn relay_publishes_other_replicas_events_live_and_replays_after_a_dropped_
     tokio::time::timeout(Duration::from_secs(5), relay).await.expect("relay stops").unwrap();
 }
 
+/// The gRPC health status of the service (`grpc.health.v1`).
+async fn grpc_health(grpc: &str) -> ServingStatus {
+    use tonic::server::NamedService;
+    let channel = tonic::transport::Endpoint::from_shared(grpc.to_string()).expect("grpc URL").connect().await.expect("grpc connect");
+    let mut c = tonic_health::pb::health_client::HealthClient::new(channel);
+    let service = <sdpgd_proto::v1::sdpgd_server::SdpgdServer<sdpgd_server::grpc::GrpcService> as NamedService>::NAME;
+    let r = c.check(tonic_health::pb::HealthCheckRequest { service: service.into() }).await.expect("health check");
+    ServingStatus::try_from(r.into_inner().status).expect("status")
+}
+
 async fn recv(rx: &mut tokio::sync::broadcast::Receiver<JobEvent>) -> JobEvent {
     tokio::time::timeout(Duration::from_secs(10), rx.recv()).await.expect("relayed in time").expect("open channel")
 }
@@ -523,8 +534,9 @@ async fn kill_9_one_replica_the_other_finishes_its_jobs_exactly_once() {
 }
 
 /// A replica cut off from the database (a TCP proxy between it and PostgreSQL) reports
-/// not-ready, still answers what needs no database, fails store reads quickly with 503, and
-/// recovers (ready, reads, new jobs run) when the database comes back.
+/// not-ready (`/readyz` 503, gRPC health NOT_SERVING), still answers what needs no database,
+/// fails store reads quickly with 503, and recovers (ready, serving, reads, new jobs run) when
+/// the database comes back.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_replica_that_loses_the_database_is_not_ready_and_recovers() {
     let Some(db) = fresh_db("a_replica_that_loses_the_database_is_not_ready_and_recovers").await else { return };
@@ -560,6 +572,12 @@ async fn a_replica_that_loses_the_database_is_not_ready_and_recovers() {
     assert!(t.elapsed() < Duration::from_secs(10), "a store read fails within the pool timeout: {:?}", t.elapsed());
     let (st, _, v) = submit(&r.http, process, &body, None).await;
     assert_eq!(st, 503, "submit without a database: {v}");
+    // gRPC health follows readiness (checked every 2 s).
+    let t0 = Instant::now();
+    while grpc_health(&r.grpc).await != ServingStatus::NotServing {
+        assert!(t0.elapsed() < Duration::from_secs(15), "gRPC health still SERVING without a database");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
 
     proxy.restore();
     let t0 = Instant::now();
@@ -567,6 +585,11 @@ async fn a_replica_that_loses_the_database_is_not_ready_and_recovers() {
     eprintln!("ready again {:?} after the restore", t0.elapsed());
     let (st, j) = get_json(&format!("{}/jobs/{id}", r.http)).await;
     assert_eq!((st, j["status"].as_str()), (200, Some("successful")));
+    let t0 = Instant::now();
+    while grpc_health(&r.grpc).await != ServingStatus::Serving {
+        assert!(t0.elapsed() < Duration::from_secs(15), "gRPC health not SERVING again");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
     let (st, _, v) = submit(&r.http, process, &quick_job(1).1, None).await;
     assert_eq!(st, 201, "{v}");
     let done = wait_terminal(&r.http, v["jobID"].as_str().unwrap(), Duration::from_secs(120)).await;

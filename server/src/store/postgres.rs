@@ -44,6 +44,16 @@
 //! events after the last relayed sequence — so nothing committed in the gap is missed, and
 //! anything committed later is notified. Watchers also deduplicate by sequence and resync from
 //! the store on any gap (`ops::watch_job`), so a replayed event is never delivered twice.
+//!
+//! ## Losing the database
+//!
+//! [`JobStore::ping`] gives up after [`PING_TIMEOUT`], so `/readyz` turns 503 (and gRPC health
+//! `NOT_SERVING`) while PostgreSQL is unreachable; other statements fail after the pool's 5 s
+//! acquire timeout with [`StoreError::Unavailable`] (503 / UNAVAILABLE). Workers retry their
+//! claims every second; a running job's heartbeats fail, so its lease may expire and another
+//! replica may take the job over — the worker here then finds its lease lost and stops without
+//! storing anything. The relay re-listens and replays as above. Nothing needs a restart when the
+//! database returns.
 
 use std::collections::HashMap;
 use std::str::FromStr;
