@@ -43,6 +43,17 @@ impl EventHub {
         ch.remove(job_id);
     }
 
+    /// Drop the job's channel if nobody watches it any more (a channel left behind by watchers
+    /// that went away before the job ended); true when there is no channel now.
+    pub fn drop_if_unwatched(&self, job_id: &str) -> bool {
+        let mut ch = self.channels.lock().unwrap_or_else(|e| e.into_inner());
+        if ch.get(job_id).is_some_and(|tx| tx.receiver_count() > 0) {
+            return false;
+        }
+        ch.remove(job_id);
+        true
+    }
+
     /// Whether the job has live watchers in this process.
     pub fn has_watchers(&self, job_id: &str) -> bool {
         let ch = self.channels.lock().unwrap_or_else(|e| e.into_inner());
@@ -53,5 +64,25 @@ impl EventHub {
     pub fn watched_jobs(&self) -> Vec<String> {
         let ch = self.channels.lock().unwrap_or_else(|e| e.into_inner());
         ch.iter().filter(|(_, tx)| tx.receiver_count() > 0).map(|(id, _)| id.clone()).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::EventHub;
+
+    #[test]
+    fn watchers_are_counted_and_idle_channels_dropped() {
+        let hub = EventHub::default();
+        let other = hub.clone();
+        let rx = hub.subscribe("j");
+        assert!(other.has_watchers("j"), "clones share the channels");
+        assert_eq!(other.watched_jobs(), vec!["j".to_string()]);
+        assert!(!other.drop_if_unwatched("j"));
+        drop(rx);
+        assert!(!hub.has_watchers("j"));
+        assert!(hub.watched_jobs().is_empty());
+        assert!(hub.drop_if_unwatched("j"));
+        assert!(hub.drop_if_unwatched("never"));
     }
 }

@@ -29,9 +29,10 @@
 //! only identifiers (NOTIFY payloads are limited to 8000 bytes; a row result or grid event is far
 //! larger), and `<origin>` names the store instance that wrote it. [`PgStore::relay_events`] runs
 //! one `PgListener` per replica: for a notification from *another* replica about a job that has
-//! live watchers here ([`EventHub::has_watchers`]), it reads the new rows from `job_events`
-//! (everything after the last sequence it relayed for that job) and publishes them into the local
-//! [`EventHub`]; after a terminal status event it closes the job's channel. The replica's own
+//! live watchers here, it reads the new rows from `job_events` (everything after the last
+//! sequence it relayed for that job) and publishes them into the local [`EventHub`]; after a
+//! terminal status event it closes the job's channel. A job nobody watches here costs no read
+//! (its idle channel, if any, is dropped: [`EventHub::drop_if_unwatched`]). The replica's own
 //! events are published by the writer directly, as with SQLite.
 //!
 //! Why LISTEN/NOTIFY: it needs nothing beside the database the replicas already share (no
@@ -346,7 +347,7 @@ impl PgStore {
                             if origin == self.origin {
                                 continue;
                             }
-                            if !hub.has_watchers(job) {
+                            if hub.drop_if_unwatched(job) {
                                 last.remove(job);
                                 continue;
                             }
