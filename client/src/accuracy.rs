@@ -41,6 +41,64 @@ pub const SONAR_SLAM: &str = "sonar-slam";
 pub const SONAR_SLAM_PREFILTERED: &str = "sonar-slam-prefiltered";
 /// The raw (noisy) range, interpolated at the sample times.
 pub const RAW: &str = "raw measurement";
+/// Prefix of the rows that hold published values (`--published`), e.g. `thesis: sdpgd`.
+pub const PUBLISHED_PREFIX: &str = "thesis: ";
+
+/// Published values (e.g. the thesis' Tables 7-1 to 7-4) from a CSV file with the header
+/// `input,noise,distortion,method,rmse_x,rmse_y,rmse_depth,r2_depth` (empty cell = not
+/// published), merged into the matching cases as rows `thesis: <method>` so that every table
+/// shows them beside ours. They are never bold and not in the means (the thesis scored against
+/// the noisy measurement, not the truth). Every row must match a case of the grid; errors name
+/// the line and the column.
+pub fn merge_published(cases: &mut [CaseResult], path: &Path) -> anyhow::Result<usize> {
+    let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("--published {}: {e}", path.display()))?;
+    let mut rd = csv::ReaderBuilder::new().trim(csv::Trim::All).from_reader(text.as_bytes());
+    let header: Vec<String> = rd.headers().map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?.iter().map(str::to_string).collect();
+    const COLUMNS: [&str; 8] = ["input", "noise", "distortion", "method", "rmse_x", "rmse_y", "rmse_depth", "r2_depth"];
+    if header != COLUMNS {
+        anyhow::bail!("{}: line 1: the header must be `{}`, found `{}`", path.display(), COLUMNS.join(","), header.join(","));
+    }
+    let mut merged = 0;
+    for (i, rec) in rd.records().enumerate() {
+        let line = i + 2;
+        let rec = rec.map_err(|e| anyhow::anyhow!("{}: line {line}: {e}", path.display()))?;
+        let num = |col: usize| -> anyhow::Result<Option<f64>> {
+            let v = rec.get(col).unwrap_or("");
+            if v.is_empty() {
+                return Ok(None);
+            }
+            let x: f64 = v.parse().map_err(|_| anyhow::anyhow!("{}: line {line}, column `{}`: not a number: `{v}`", path.display(), COLUMNS[col]))?;
+            if !x.is_finite() {
+                anyhow::bail!("{}: line {line}, column `{}`: must be finite", path.display(), COLUMNS[col]);
+            }
+            Ok(Some(x))
+        };
+        let (input, method) = (rec.get(0).unwrap_or("").to_string(), rec.get(3).unwrap_or("").to_string());
+        let noise = num(1)?.ok_or_else(|| anyhow::anyhow!("{}: line {line}, column `noise`: required", path.display()))?;
+        let distortion = num(2)?.ok_or_else(|| anyhow::anyhow!("{}: line {line}, column `distortion`: required", path.display()))?;
+        if method.is_empty() {
+            anyhow::bail!("{}: line {line}, column `method`: required", path.display());
+        }
+        let case = cases
+            .iter_mut()
+            .find(|c| c.input == input && (c.noise - noise).abs() < 1e-12 && f64::from(c.distortion) == distortion)
+            .ok_or_else(|| anyhow::anyhow!("{}: line {line}: no case input {input}, σ {noise}, distortion {distortion} in this grid", path.display()))?;
+        case.scores.push(MethodScores {
+            method: format!("{PUBLISHED_PREFIX}{method}"),
+            rmse_x: num(4)?,
+            rmse_y: num(5)?,
+            rmse_depth: num(6)?,
+            r2_depth: num(7)?,
+            n_depth: 0,
+        });
+        merged += 1;
+    }
+    Ok(merged)
+}
+
+fn is_published(method: &str) -> bool {
+    method.starts_with(PUBLISHED_PREFIX)
+}
 
 /// Options.
 #[derive(Clone, Debug)]
@@ -272,6 +330,7 @@ fn methods_of(cases: &[CaseResult]) -> Vec<String> {
         SDPGD_PREDICTED => 0,
         SDPGD_SMOOTHED => 1,
         RAW => 9,
+        m if is_published(m) => 8,
         m if m.starts_with("sonar-slam") => 2,
         _ => 5,
     };
@@ -373,8 +432,9 @@ pub fn markdown_table(cases: &[CaseResult], metric: Metric) -> String {
                         Some(c) => match c.method(m).and_then(|x| metric.of(x)) {
                             None => " — |".to_string(),
                             Some(v) => {
-                                let best = m != RAW
-                                    && c.scores.iter().filter(|o| o.method != RAW).filter_map(|o| metric.of(o)).all(|o| if metric.higher_is_better() { v >= o } else { v <= o });
+                                let ours = |name: &str| name != RAW && !is_published(name);
+                                let best = ours(m)
+                                    && c.scores.iter().filter(|o| ours(&o.method)).filter_map(|o| metric.of(o)).all(|o| if metric.higher_is_better() { v >= o } else { v <= o });
                                 if best { format!(" **{v:.3}** |") } else { format!(" {v:.3} |") }
                             }
                         },
@@ -428,7 +488,7 @@ pub fn summary(cases: &[CaseResult]) -> Vec<SummaryRow> {
     for input in inputs_of(cases) {
         for n in sorted_distinct(cases.iter().map(|c| c.noise)) {
             let cs: Vec<&CaseResult> = cases.iter().filter(|c| c.input == input && c.noise == n && c.error.is_none()).collect();
-            for m in methods_of(cases) {
+            for m in methods_of(cases).into_iter().filter(|m| !is_published(m)) {
                 let ms: Vec<(&CaseResult, &MethodScores)> = cs.iter().filter_map(|c| c.method(&m).map(|s| (*c, s))).collect();
                 if ms.is_empty() {
                     continue;
@@ -686,11 +746,23 @@ pub fn report_markdown(cases: &[CaseResult], o: &AccuracyOptions, meta: &ReportM
          the thesis' reconstruction (output map on the nominal state), `sdpgd (smoothed)` the output map on the \
          smoothed state; `raw measurement` is the noisy range itself, the reference any reconstruction has to \
          beat. R² is the squared Pearson correlation. Bold: the best reconstruction in its column and distortion.\n\n\
-         **Thesis' published numbers.** Not available here: the thesis text and its Tables 7-1 to 7-4 are neither in \
-         this repository nor in `../shared` (its docs, `data/thesis-runs/README.md` and \
-         `data/reference-problems/results.json` hold no per-case RMSE or R² values), so the tables below stand \
-         alone rather than side by side with published values; none are invented.\n\n",
+         ",
     );
+    if cases.iter().any(|c| c.scores.iter().any(|m| is_published(&m.method))) {
+        s.push_str(
+            "**Thesis' published numbers.** The rows `thesis: <method>` in the tables are the published values \
+             (`--published`), beside ours for the same distortion, σ and input; they were scored against the noisy \
+             measurement (see (1) below), so they are shown, not ranked.\n\n",
+        );
+    } else {
+        s.push_str(
+            "**Thesis' published numbers.** Not available here: the thesis text and its Tables 7-1 to 7-4 are neither in \
+             this repository nor in `../shared` (its docs, `data/thesis-runs/README.md` and \
+             `data/reference-problems/results.json` hold no per-case RMSE or R² values), so the tables below stand \
+             alone; none are invented. Given them as a CSV file (`sdpgd accuracy --published FILE`, columns \
+             `input,noise,distortion,method,rmse_x,rmse_y,rmse_depth,r2_depth`), the tables show them beside ours.\n\n",
+        );
+    }
     if cases.iter().any(|c| c.method(SONAR_SLAM_PREFILTERED).is_some()) {
         s.push_str(
             "**Pre-filter variant.** `sonar-slam-prefiltered` is the baseline with the 4th-order Butterworth low-pass \
@@ -840,6 +912,30 @@ mod tests {
             error: None,
             job_seconds: Some(1.0),
             noise_note: None,
+        }
+    }
+
+    #[test]
+    fn published_values_sit_beside_ours_unranked_and_bad_files_name_the_line() {
+        let mut cases = vec![case(0, 0.1, "reference", 0.05, 0.1), case(4, 0.1, "reference", 0.3, 0.1)];
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("published.csv");
+        std::fs::write(&p, "input,noise,distortion,method,rmse_x,rmse_y,rmse_depth,r2_depth\nreference,0.1,4,sdpgd,0.02,,0.01,0.99\n").unwrap();
+        assert_eq!(merge_published(&mut cases, &p).unwrap(), 1);
+        let t = markdown_table(&cases, Metric::RmseDepth);
+        let row = t.lines().find(|l| l.starts_with("| 4 | thesis: sdpgd")).unwrap_or_else(|| panic!("{t}"));
+        assert!(row.contains(" 0.010 |") && !row.contains("**"), "shown, never bold: {row}");
+        // Ours stays the best of ours at D 4 (sdpgd 0.3 beats sonar-slam 0.5), though 0.01 is smaller.
+        assert!(t.lines().any(|l| l.starts_with("| 4 | sdpgd (C_k x̄_k) | **0.300**")), "{t}");
+        assert!(summary(&cases).iter().all(|r| !r.method.starts_with(PUBLISHED_PREFIX)), "not in the means");
+        for (text, wants) in [
+            ("input,noise,method\n", "line 1"),
+            ("input,noise,distortion,method,rmse_x,rmse_y,rmse_depth,r2_depth\nreference,0.1,7,sdpgd,,,0.1,\n", "line 2: no case"),
+            ("input,noise,distortion,method,rmse_x,rmse_y,rmse_depth,r2_depth\nreference,0.1,0,sdpgd,,,deep,\n", "line 2, column `rmse_depth`"),
+        ] {
+            std::fs::write(&p, text).unwrap();
+            let e = merge_published(&mut cases, &p).unwrap_err().to_string();
+            assert!(e.contains(wants), "{e}");
         }
     }
 

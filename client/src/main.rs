@@ -255,6 +255,9 @@ struct AccuracyArgs {
     /// Also write the Markdown report into section `accuracy` of this file (e.g. `docs/validation.md`).
     #[arg(long)]
     report: Option<PathBuf>,
+    /// Published values to show beside ours (CSV: input,noise,distortion,method,rmse_x,rmse_y,rmse_depth,r2_depth).
+    #[arg(long)]
+    published: Option<PathBuf>,
     #[arg(long)]
     quiet: bool,
 }
@@ -511,7 +514,11 @@ async fn cmd_accuracy(a: &AccuracyArgs) -> anyhow::Result<()> {
     if let Some(e) = embedded {
         e.stop().await?;
     }
-    let (cases, timing) = r?;
+    let (mut cases, timing) = r?;
+    if let Some(p) = &a.published {
+        let n = accuracy::merge_published(&mut cases, p)?;
+        eprintln!("{n} published rows from {}", p.display());
+    }
     print!("{}", tables(&cases));
     println!("\ngrid of {} cases in {:.1} s; written to {}", cases.len(), timing.wall_s, o.out.display());
     if let Some(path) = &a.report {
