@@ -766,6 +766,40 @@ fn report_section(o: &ValidateOptions, v: &ValidationOutcome) -> String {
         let _ = writeln!(s, "- {l}.");
     }
     let _ = writeln!(s, "- SDP-GD (C_k x̄_k) has the lower depth RMSE than the unfiltered sonar-SLAM baseline in {} of {} cases.", wins.0, wins.1);
+    let raw_better: Vec<String> = noises
+        .iter()
+        .filter(|&&n| {
+            let (a, b) = (avg(&by("sdpgd (C_k x̄_k)", n)), avg(&by("raw measurement", n)));
+            b < a
+        })
+        .map(|n| n.to_string())
+        .collect();
+    if !raw_better.is_empty() {
+        let _ = writeln!(
+            s,
+            "- At σ ∈ {{{}}} m the raw noisy range is closer to the truth (mean over seabeds) than SDP-GD's reconstruction: there the \
+             reconstruction's own error (the output map and the nominal state of a model identified from the run) exceeds the added noise.",
+            raw_better.join(", ")
+        );
+    }
+    let mut pf = (0, 0);
+    for c in &v.cases {
+        let g = |m: &str| c.scores.iter().find(|x| x.method == m).and_then(|x| x.rmse_depth);
+        if let (Some(a), Some(b)) = (g("sonar-slam-prefiltered"), g("sonar-slam")) {
+            pf.1 += 1;
+            if a > b {
+                pf.0 += 1;
+            }
+        }
+    }
+    if pf.1 > 0 {
+        let _ = writeln!(
+            s,
+            "- The pre-filtered sonar-SLAM baseline has the higher depth RMSE of the two baselines in {} of {} cases: its Butterworth \
+             pre-filter (the service's default cutoff, 0.1 Hz) removes the map's seabed relief faster than that along the track together with the noise.",
+            pf.0, pf.1
+        );
+    }
     let failed = v.cases.iter().filter(|c| c.error.is_some()).count();
     if failed > 0 {
         let _ = writeln!(s, "- {failed} cases failed; their errors are in `cases.csv` of the output folder.");
