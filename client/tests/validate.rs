@@ -35,6 +35,9 @@ fn import_keeps_ground_truth_ranges_and_reads_a_tum_trajectory() {
     let gt = run.ground_truth.as_ref().unwrap();
     assert!(gt.position.is_some(), "pose_gt is the ground-truth position");
     assert!(gt.ranges.is_none(), "recorded ranges are measurements unless declared noise-free");
+    let bad = sdpgd(&["import", bag.to_str().unwrap(), "-o", tmp.path().join("x.json").to_str().unwrap(), "--set", "ranges_noise_free=maybe"]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("ranges_noise_free"), "{}", String::from_utf8_lossy(&bad.stderr));
     let report: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
     let start = report["report"]["start_time"].as_f64().unwrap();
 
