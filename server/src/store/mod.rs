@@ -10,6 +10,7 @@
 //! caller can publish the event live.
 
 pub mod postgres;
+mod rows;
 pub mod sqlite;
 
 use async_trait::async_trait;

@@ -10,8 +10,10 @@ use std::str::FromStr;
 use std::time::Duration;
 
 use async_trait::async_trait;
-use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteRow, SqliteSynchronous};
-use sqlx::{Row, SqlSafeStr, SqlitePool, Transaction};
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::{SqlSafeStr, SqlitePool, Transaction};
+
+use super::rows::{event_from_row, get_i64, get_str, job_from_row, run_from_row};
 
 use super::*;
 use crate::model::{JobView, RunState, now_ms, rfc3339};
@@ -86,74 +88,6 @@ fn migrator() -> sqlx::migrate::Migrator {
     )])
 }
 
-fn opt_i64(row: &SqliteRow, col: &str) -> Result<Option<i64>, StoreError> {
-    row.try_get::<Option<i64>, _>(col).map_err(|e| StoreError::Corrupt(format!("{col}: {e}")))
-}
-fn get_i64(row: &SqliteRow, col: &str) -> Result<i64, StoreError> {
-    row.try_get::<i64, _>(col).map_err(|e| StoreError::Corrupt(format!("{col}: {e}")))
-}
-fn get_str(row: &SqliteRow, col: &str) -> Result<String, StoreError> {
-    row.try_get::<String, _>(col).map_err(|e| StoreError::Corrupt(format!("{col}: {e}")))
-}
-fn opt_str(row: &SqliteRow, col: &str) -> Result<Option<String>, StoreError> {
-    row.try_get::<Option<String>, _>(col).map_err(|e| StoreError::Corrupt(format!("{col}: {e}")))
-}
-
-fn job_from_row(row: &SqliteRow) -> Result<JobRecord, StoreError> {
-    let status: String = get_str(row, "status")?;
-    let request: String = get_str(row, "request")?;
-    let runs: String = get_str(row, "runs")?;
-    let error = opt_str(row, "error")?;
-    Ok(JobRecord {
-        id: get_str(row, "id")?,
-        process_id: get_str(row, "process_id")?,
-        status: status.parse().map_err(StoreError::Corrupt)?,
-        message: get_str(row, "message")?,
-        request: serde_json::from_str(&request).map_err(|e| StoreError::Corrupt(format!("request: {e}")))?,
-        request_hash: get_str(row, "request_hash")?,
-        idempotency_key: opt_str(row, "idempotency_key")?,
-        runs: serde_json::from_str(&runs).map_err(|e| StoreError::Corrupt(format!("runs: {e}")))?,
-        created_ms: get_i64(row, "created_ms")?,
-        started_ms: opt_i64(row, "started_ms")?,
-        finished_ms: opt_i64(row, "finished_ms")?,
-        updated_ms: get_i64(row, "updated_ms")?,
-        progress: get_i64(row, "progress")?.clamp(0, 100) as u8,
-        attempts: get_i64(row, "attempts")?.max(0) as u32,
-        error: match error {
-            Some(e) => Some(serde_json::from_str(&e).map_err(|e| StoreError::Corrupt(format!("error: {e}")))?),
-            None => None,
-        },
-        lease_owner: opt_str(row, "lease_owner")?,
-        lease_expires_ms: opt_i64(row, "lease_expires_ms")?,
-        cancel_requested: get_i64(row, "cancel_requested")? != 0,
-        request_id: opt_str(row, "request_id")?,
-    })
-}
-
-fn event_from_row(row: &SqliteRow) -> Result<JobEvent, StoreError> {
-    let data: String = get_str(row, "data")?;
-    Ok(JobEvent {
-        sequence: get_i64(row, "seq")? as u64,
-        kind: get_str(row, "kind")?,
-        data: serde_json::from_str(&data).map_err(|e| StoreError::Corrupt(format!("event data: {e}")))?,
-        time: rfc3339(get_i64(row, "time_ms")?),
-    })
-}
-
-fn run_from_row(row: &SqliteRow) -> Result<RunSummary, StoreError> {
-    let status = get_str(row, "status")?;
-    let streams = get_str(row, "streams")?;
-    Ok(RunSummary {
-        id: get_str(row, "id")?,
-        name: get_str(row, "name")?,
-        status: if status == "open" { RunState::Open } else { RunState::Closed },
-        samples: get_i64(row, "samples")? as u64,
-        batches: get_i64(row, "batches")? as u64,
-        created: rfc3339(get_i64(row, "created_ms")?),
-        updated: rfc3339(get_i64(row, "updated_ms")?),
-        streams: serde_json::from_str(&streams).map_err(|e| StoreError::Corrupt(format!("streams: {e}")))?,
-    })
-}
 
 async fn job_tx(tx: &mut Tx, id: &str) -> Result<Option<JobRecord>, StoreError> {
     let sql = format!("SELECT {JOB_COLUMNS} FROM jobs WHERE id = $1");
