@@ -120,6 +120,22 @@ pub async fn wait_terminal(http: &str, job: &str, timeout: Duration) -> Value {
     }
 }
 
+/// One SSE block (the lines between blank lines) as an event; `None` for a block without an
+/// `id:` (comments, keep-alives).
+pub fn parse_sse_block(block: &str) -> Option<Sse> {
+    let (mut id, mut event, mut data) = (None, String::new(), String::new());
+    for line in block.lines() {
+        if let Some(v) = line.strip_prefix("id:") {
+            id = v.trim().parse().ok();
+        } else if let Some(v) = line.strip_prefix("event:") {
+            event = v.trim().to_string();
+        } else if let Some(v) = line.strip_prefix("data:") {
+            data.push_str(v.trim_start());
+        }
+    }
+    Some(Sse { id: id?, event, data: serde_json::from_str(&data).expect("sse data json") })
+}
+
 /// One SSE event.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Sse {
@@ -148,19 +164,7 @@ pub async fn read_sse(url: &str, last_event_id: Option<u64>, timeout: Duration) 
         while let Some(pos) = buf.find("\n\n") {
             let block: String = buf[..pos].to_string();
             buf.drain(..pos + 2);
-            let (mut id, mut event, mut data) = (None, String::new(), String::new());
-            for line in block.lines() {
-                if let Some(v) = line.strip_prefix("id:") {
-                    id = v.trim().parse().ok();
-                } else if let Some(v) = line.strip_prefix("event:") {
-                    event = v.trim().to_string();
-                } else if let Some(v) = line.strip_prefix("data:") {
-                    data.push_str(v.trim_start());
-                }
-            }
-            if let Some(id) = id {
-                out.push(Sse { id, event, data: serde_json::from_str(&data).expect("sse data json") });
-            }
+            out.extend(parse_sse_block(&block));
         }
     }
     out

@@ -265,18 +265,8 @@ pub async fn read_sse_timed(url: String, timeout: Duration) -> Vec<TimedSse> {
         while let Some(pos) = buf.find("\n\n") {
             let block: String = buf[..pos].to_string();
             buf.drain(..pos + 2);
-            let (mut id, mut event, mut data) = (None, String::new(), String::new());
-            for line in block.lines() {
-                if let Some(v) = line.strip_prefix("id:") {
-                    id = v.trim().parse().ok();
-                } else if let Some(v) = line.strip_prefix("event:") {
-                    event = v.trim().to_string();
-                } else if let Some(v) = line.strip_prefix("data:") {
-                    data.push_str(v.trim_start());
-                }
-            }
-            if let Some(id) = id {
-                out.push(TimedSse { id, event, data: serde_json::from_str(&data).expect("sse data json"), at });
+            if let Some(e) = super::common::parse_sse_block(&block) {
+                out.push(TimedSse { id: e.id, event: e.event, data: e.data, at });
             }
         }
     }
