@@ -5,45 +5,10 @@ mod common;
 use std::time::Duration;
 
 use common::*;
+use common::straight::*;
 use sdpgd_proto::v1 as pb;
-use sdpgd_server::runs::{Frame, GroundTruth, InputKind, Run, Stream, VehicleModel};
+use sdpgd_server::runs::{Frame, GroundTruth, InputKind, Run, Stream};
 use serde_json::{Value, json};
-
-const DEPTH: f64 = 5.0;
-const SPEED: f64 = 1.0;
-
-/// Seabed z (NED, down) under x; the beam is vertical, so range = seabed − vehicle depth.
-fn seabed(x: f64) -> f64 {
-    10.0 + 0.5 * (0.3 * x).sin() + 0.02 * x
-}
-fn range_at(t: f64) -> f64 {
-    seabed(SPEED * t) - DEPTH
-}
-fn times(rate: f64, duration: f64) -> Vec<f64> {
-    let n = (duration * rate).round() as usize;
-    (0..n).map(|k| k as f64 / rate).collect()
-}
-
-/// The closed-loop grey-box model at dt: v_{k+1} = 0.8 v_k + 0.2 u.
-fn model(dt: f64) -> VehicleModel {
-    let mut a = vec![vec![0.0; 6]; 6];
-    let mut b = vec![vec![0.0; 3]; 6];
-    for i in 0..3 {
-        a[i][i] = 1.0;
-        a[i][3 + i] = dt;
-        a[3 + i][3 + i] = 0.8;
-    }
-    b[3][0] = 0.2;
-    b[5][1] = 0.2;
-    VehicleModel {
-        states: ["x", "y", "z", "vx", "vy", "vz"].iter().map(|s| s.to_string()).collect(),
-        inputs: vec!["surge".into(), "heave".into(), "yaw_rate".into()],
-        dt,
-        A: a,
-        B: b,
-        source: Some("given".into()),
-    }
-}
 
 /// A 30 s straight run north (x) at 1 m/s, 5 m deep, over the seabed above.
 fn straight_run() -> Run {

@@ -8,42 +8,8 @@ use estimator::sysid;
 use sdpgd_server::runs::problem::*;
 use sdpgd_server::runs::{Frame, GroundTruth, InputKind, Run, Stream, VehicleModel};
 
-const DEPTH: f64 = 5.0;
-const SPEED: f64 = 1.0;
-
-/// Seabed z (NED, down) under x; the beam is vertical, so range = seabed − vehicle depth.
-fn seabed(x: f64) -> f64 {
-    10.0 + 0.5 * (0.3 * x).sin() + 0.02 * x
-}
-fn range_at(t: f64) -> f64 {
-    seabed(SPEED * t) - DEPTH
-}
-
-fn times(rate: f64, duration: f64) -> Vec<f64> {
-    let n = (duration * rate).round() as usize;
-    (0..n).map(|k| k as f64 / rate).collect()
-}
-
-/// The closed-loop grey-box model at dt: v_{k+1} = 0.8 v_k + 0.2 u (steady state v = u).
-fn model(dt: f64) -> VehicleModel {
-    let mut a = vec![vec![0.0; 6]; 6];
-    let mut b = vec![vec![0.0; 3]; 6];
-    for i in 0..3 {
-        a[i][i] = 1.0;
-        a[i][3 + i] = dt;
-        a[3 + i][3 + i] = 0.8;
-    }
-    b[3][0] = 0.2; // surge command → vx (heading north)
-    b[5][1] = 0.2; // heave command → vz
-    VehicleModel {
-        states: ["x", "y", "z", "vx", "vy", "vz"].iter().map(|s| s.to_string()).collect(),
-        inputs: vec!["surge".into(), "heave".into(), "yaw_rate".into()],
-        dt,
-        A: a,
-        B: b,
-        source: Some("given".into()),
-    }
-}
+mod common;
+use common::straight::*;
 
 /// A 30 s straight run north at 1 m/s, 5 m deep: DVL 5 Hz, attitude 10 Hz, commands 10 Hz,
 /// ranges 5 Hz (4 beams, beam 0 vertical), depth 5 Hz, ground truth 20 Hz.

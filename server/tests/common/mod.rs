@@ -1,6 +1,8 @@
 //! Test helpers: an in-process server on port 0, small problems, an SSE reader.
 #![allow(dead_code)]
 
+pub mod straight;
+
 use std::time::{Duration, Instant};
 
 use futures::StreamExt;
