@@ -61,7 +61,7 @@ use std::str::FromStr;
 use std::time::Duration;
 
 use async_trait::async_trait;
-use sqlx::postgres::{PgConnectOptions, PgListener, PgPoolOptions};
+use sqlx::postgres::{PgConnectOptions, PgListener, PgPoolOptions, PgRow};
 use sqlx::{PgPool, SqlSafeStr, Transaction};
 
 use super::rows::{event_from_row, get_i64, get_str, job_from_row, run_from_row};
@@ -178,6 +178,19 @@ async fn insert_event<'e, E: sqlx::Executor<'e, Database = sqlx::Postgres>>(
 }
 
 /// Append the `status` event of the job's current record.
+/// The end of every status change: with the changed job's row, its `status` event and the
+/// commit; without one (nothing matched: not the lease owner, not queued), a rollback and `None`.
+async fn commit_status_change(mut tx: Tx, row: Option<PgRow>, origin: &str, now: i64) -> Result<Option<(JobRecord, JobEvent)>, StoreError> {
+    let Some(row) = row else {
+        tx.rollback().await.map_err(unavailable)?;
+        return Ok(None);
+    };
+    let rec = job_from_row(&row)?;
+    let ev = status_event_tx(&mut tx, origin, &rec, now).await?;
+    tx.commit().await.map_err(unavailable)?;
+    Ok(Some((rec, ev)))
+}
+
 async fn status_event_tx(tx: &mut Tx, origin: &str, job: &JobRecord, now: i64) -> Result<JobEvent, StoreError> {
     let view = serde_json::to_value(JobView::from(job)).map_err(|e| StoreError::Corrupt(e.to_string()))?;
     insert_event(&mut **tx, origin, &job.id, "status", &view, now)
@@ -403,14 +416,7 @@ impl JobStore for PgStore {
             .fetch_optional(&mut *tx)
             .await
             .map_err(unavailable)?;
-        let Some(row) = row else {
-            tx.rollback().await.map_err(unavailable)?;
-            return Ok(None);
-        };
-        let rec = job_from_row(&row)?;
-        let ev = status_event_tx(&mut tx, &self.origin, &rec, now).await?;
-        tx.commit().await.map_err(unavailable)?;
-        Ok(Some((rec, ev)))
+        commit_status_change(tx, row, &self.origin, now).await
     }
 
     async fn heartbeat(&self, id: &str, owner: &str, lease_ms: i64) -> Result<Heartbeat, StoreError> {
@@ -481,10 +487,7 @@ impl JobStore for PgStore {
                 .await
                 .map_err(unavailable)?;
         }
-        let rec = job_from_row(&row)?;
-        let ev = status_event_tx(&mut tx, &self.origin, &rec, now).await?;
-        tx.commit().await.map_err(unavailable)?;
-        Ok(Some((rec, ev)))
+        commit_status_change(tx, Some(row), &self.origin, now).await
     }
 
     async fn requeue(&self, id: &str, owner: &str, message: &str) -> Result<Option<(JobRecord, JobEvent)>, StoreError> {
@@ -502,14 +505,7 @@ impl JobStore for PgStore {
             .fetch_optional(&mut *tx)
             .await
             .map_err(unavailable)?;
-        let Some(row) = row else {
-            tx.rollback().await.map_err(unavailable)?;
-            return Ok(None);
-        };
-        let rec = job_from_row(&row)?;
-        let ev = status_event_tx(&mut tx, &self.origin, &rec, now).await?;
-        tx.commit().await.map_err(unavailable)?;
-        Ok(Some((rec, ev)))
+        commit_status_change(tx, row, &self.origin, now).await
     }
 
     async fn request_cancel(&self, id: &str) -> Result<Option<CancelOutcome>, StoreError> {

@@ -115,6 +115,15 @@ async fn event_tx(tx: &mut Tx, id: &str, kind: &str, data: &serde_json::Value, n
 }
 
 /// Append the `status` event of the job's current record.
+/// The end of every status change: re-read the changed job, store its `status` event, commit.
+/// `what` names the change in the error if the job vanished inside the transaction.
+async fn commit_status_change(mut tx: Tx, id: &str, now: i64, what: &str) -> Result<(JobRecord, JobEvent), StoreError> {
+    let rec = job_tx(&mut tx, id).await?.ok_or_else(|| StoreError::Corrupt(format!("{what} job missing")))?;
+    let ev = status_event_tx(&mut tx, &rec, now).await?;
+    tx.commit().await.map_err(unavailable)?;
+    Ok((rec, ev))
+}
+
 async fn status_event_tx(tx: &mut Tx, job: &JobRecord, now: i64) -> Result<JobEvent, StoreError> {
     let view = serde_json::to_value(JobView::from(job)).map_err(|e| StoreError::Corrupt(e.to_string()))?;
     event_tx(tx, &job.id, "status", &view, now)
@@ -188,9 +197,7 @@ impl JobStore for SqliteStore {
                 .await
                 .map_err(unavailable)?;
         }
-        let rec = job_tx(&mut tx, &job.id).await?.ok_or_else(|| StoreError::Corrupt("inserted job missing".into()))?;
-        let ev = status_event_tx(&mut tx, &rec, job.created_ms).await?;
-        tx.commit().await.map_err(unavailable)?;
+        let (rec, ev) = commit_status_change(tx, &job.id, job.created_ms, "inserted").await?;
         Ok(InsertOutcome::Inserted(rec, ev))
     }
 
@@ -212,9 +219,7 @@ impl JobStore for SqliteStore {
             tx.rollback().await.map_err(unavailable)?;
             return Ok(None);
         };
-        let rec = job_tx(&mut tx, &id).await?.ok_or_else(|| StoreError::Corrupt("claimed job missing".into()))?;
-        let ev = status_event_tx(&mut tx, &rec, now).await?;
-        tx.commit().await.map_err(unavailable)?;
+        let (rec, ev) = commit_status_change(tx, &id, now, "claimed").await?;
         Ok(Some((rec, ev)))
     }
 
@@ -290,9 +295,7 @@ impl JobStore for SqliteStore {
                 .await
                 .map_err(unavailable)?;
         }
-        let rec = job_tx(&mut tx, id).await?.ok_or_else(|| StoreError::Corrupt("finished job missing".into()))?;
-        let ev = status_event_tx(&mut tx, &rec, now).await?;
-        tx.commit().await.map_err(unavailable)?;
+        let (rec, ev) = commit_status_change(tx, id, now, "finished").await?;
         Ok(Some((rec, ev)))
     }
 
@@ -314,9 +317,7 @@ impl JobStore for SqliteStore {
             tx.rollback().await.map_err(unavailable)?;
             return Ok(None);
         }
-        let rec = job_tx(&mut tx, id).await?.ok_or_else(|| StoreError::Corrupt("requeued job missing".into()))?;
-        let ev = status_event_tx(&mut tx, &rec, now).await?;
-        tx.commit().await.map_err(unavailable)?;
+        let (rec, ev) = commit_status_change(tx, id, now, "requeued").await?;
         Ok(Some((rec, ev)))
     }
 
