@@ -1,8 +1,8 @@
 //! Vehicle-model identification from input/state data (issue 5, "Vehicle model").
 //!
 //! The discrete model is x_{k+1} = A x_k + B u_k with x = [x y z vx vy vz] (world positions and
-//! world velocities) and u the inputs (velocity commands, e.g. surge / heave / yaw-rate
-//! references, or thruster commands). Two structures:
+//! velocities) and u the inputs (velocity commands, e.g. surge / heave / yaw-rate references, or
+//! thruster commands). Two structures:
 //!
 //! - **grey box** ([`ModelStructure::GreyBox`]): positions integrate velocities,
 //!   `A = [[I, dt·I], [0, A_v]]`, `B = [[0], [B_v]]`, with A_v 3×3 and B_v 3×n_u free:
@@ -11,17 +11,49 @@
 //!   n_u inputs and 3 outputs (the positions), D = 0 and no disturbance model, as a
 //!   `ssest`-style fit counts it: A 6×6 (36) + B 6×n_u (18 with 3 inputs) + the output map
 //!   C 3×6 (18) = **72 parameters** with 3 inputs. The state basis is fixed to the measured
-//!   [x y z vx vy vz] (the data contain the whole state), so A and B can be used by SDP-GD
-//!   directly; C maps the state to the position outputs (≈ [I 0] on good data) and is reported.
+//!   state (the data contain the whole state), so A and B can be used by SDP-GD directly;
+//!   C maps the state to the position outputs (≈ [I 0] on good data) and is reported.
 //!
-//! Identification is in two steps:
-//! 1. **prediction error, one step** (linear least squares): regress x_{k+1} (or, for the grey
-//!    box, the velocity part v_{k+1}) on [x_k; u_k] over the steps where all are finite;
+//! ## Velocity frame
+//!
+//! A vehicle's velocity dynamics are linear (to first order) in its own frame, not in the world
+//! frame: a surge command moves a vehicle heading east along east. A 6-state linear model in
+//! world velocities is only valid while the heading stays where it was identified (the thesis'
+//! straight runs). When the data carry the heading ψ_k ([`IdData::heading`]), the velocities are
+//! identified in the **heading frame** ([`VelocityFrame::Heading`]): the world frame turned by
+//! R_z(ψ_k) about the vertical, ν_k = R_z(ψ_k)ᵀ v_k (forward, lateral, vertical; roll and pitch,
+//! small on a survey AUV, are not removed). The model then reads, with ξ_k = [p_k, ν_k],
+//!
+//! ```text
+//!   z_k     = A ξ_k + B u_k
+//!   p_{k+1} = p_k + R_z(ψ_k) (z_k[p] − p_k)      (the position increment is turned to the world)
+//!   ν_{k+1} = z_k[ν]
+//! ```
+//!
+//! which for the grey box is p_{k+1} = p_k + dt R_z(ψ_k) ν_k, and with ψ ≡ 0 is exactly the
+//! world-frame model. [`simulate_in_frame`] runs it (the measured heading is an exogenous
+//! signal, as the attitude is in dead reckoning) and returns world states, so fits are reported
+//! on the same world channels in both frames. Without a heading the world frame is used.
+//!
+//! ## Steps
+//!
+//! 1. **prediction error, one step** (linear least squares): regress ξ_{k+1} (for the position
+//!    rows of the black box, p_k + R_z(ψ_k)ᵀ(p_{k+1} − p_k); for the grey box only the velocity
+//!    part) on [ξ_k; u_k] over the steps where all are finite;
 //! 2. **simulation-error refinement**: Levenberg–Marquardt on the free-run simulation error
 //!    (the model simulated from the first measured state with the measured inputs, compared
 //!    with every measured state, each channel scaled by its spread), central-difference
 //!    Jacobian, bounded iterations; a step is only accepted if it lowers the cost, so the
-//!    refinement never ends worse than the least-squares start.
+//!    refinement never ends worse than its start.
+//!
+//! **Stability** ([`IdOptions::enforce_stability`], on by default, like `ssest`'s stability
+//! enforcement): a model whose free run grows cannot serve as SDP-GD's nominal model over a
+//! long horizon. The grey box must have ρ(A_v) < 1; the black box ρ(A) ≤ 1 + 10⁻⁶ (the position
+//! integrators sit at 1; nothing may grow). An unstable least-squares grey box is scaled into
+//! the stable set (A_v·(1 − 10⁻³)/ρ(A_v)) before the refinement; the black box starts from the
+//! better (lower simulation error) of its least-squares estimate, when stable, and the refined
+//! grey box written as a black box; refinement steps that leave the stable set are rejected.
+//! So the black box never fits the identification data worse than the grey box.
 //!
 //! The report gives, per state channel, fit % (NRMSE, `100·(1 − ‖y − ŷ‖/‖y − mean y‖)`) and
 //! RMSE of the free-run simulation on the identification data and on validation data (thesis
@@ -56,6 +88,17 @@ impl ModelStructure {
     }
 }
 
+/// The frame the velocity states are identified in (see the module doc, "Velocity frame").
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum VelocityFrame {
+    /// World velocities [vx vy vz]: valid while the heading stays where it was identified.
+    #[default]
+    World,
+    /// Heading-frame velocities ν = R_z(ψ)ᵀ v; the position increment is turned by R_z(ψ_k).
+    Heading,
+}
+
 /// Identification data: measured states and inputs at a uniform sample time.
 #[derive(Clone, Debug, PartialEq)]
 pub struct IdData {
@@ -65,6 +108,10 @@ pub struct IdData {
     pub inputs: Mat<f64>,
     /// Sample time, s.
     pub dt: f64,
+    /// Heading ψ_k (yaw about the world vertical, rad, the ZYX convention of
+    /// [`crate::preprocess::rotation_body_to_world`]), N values, all finite; when given the
+    /// velocities are identified in the heading frame ([`VelocityFrame::Heading`]).
+    pub heading: Option<Vec<f64>>,
 }
 
 impl IdData {
@@ -81,6 +128,7 @@ impl IdData {
             states: Mat::from_fn(b - a, self.states.ncols(), |i, j| self.states[(a + i, j)]),
             inputs: Mat::from_fn(b - a, self.inputs.ncols(), |i, j| self.inputs[(a + i, j)]),
             dt: self.dt,
+            heading: self.heading.as_ref().map(|h| h[a..b].to_vec()),
         };
         Ok((part(0, n_id), part(n_id, n)))
     }
@@ -98,12 +146,28 @@ pub struct IdOptions {
     pub max_iterations: usize,
     /// Stop when the relative cost decrease of an accepted step is below this (default 1e-10).
     pub tolerance: f64,
+    /// Keep the model stable (module doc, "Stability"; default true). With false, the
+    /// least-squares estimate and the refinement are unconstrained (an unstable fit is reported).
+    pub enforce_stability: bool,
 }
 
 impl Default for IdOptions {
     fn default() -> Self {
-        IdOptions { structure: ModelStructure::GreyBox, refine: true, max_iterations: 50, tolerance: 1e-10 }
+        IdOptions { structure: ModelStructure::GreyBox, refine: true, max_iterations: 50, tolerance: 1e-10, enforce_stability: true }
     }
+}
+
+/// Where the simulation-error refinement started.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ModelStart {
+    /// The one-step least-squares estimate.
+    LeastSquares,
+    /// The least-squares grey box, unstable, scaled into the stable set (A_v·(1 − 10⁻³)/ρ(A_v)).
+    LeastSquaresStabilised,
+    /// The refined grey box written as a black box (lower simulation error than, or stable
+    /// where not, the black box's own least-squares estimate).
+    GreyBox,
 }
 
 /// Fit of a model to data, per channel.
@@ -128,14 +192,27 @@ pub struct RefinementReport {
     pub cost_initial: f64,
     pub cost_final: f64,
     /// Whether it stopped on the tolerance or because no damped step lowers the cost any more
-    /// (a local minimum to machine precision), rather than on the iteration cap.
+    /// (a local minimum to machine precision, within the stable set when stability is
+    /// enforced), rather than on the iteration cap.
     pub converged: bool,
+    /// Candidate steps rejected because they left the stable set.
+    #[serde(default)]
+    pub unstable_steps_rejected: usize,
 }
 
 /// The identification report (thesis Tables 5-1 and 5-2).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct IdentificationReport {
     pub structure: ModelStructure,
+    /// The frame of the velocity states (heading when the data carry a heading).
+    #[serde(default)]
+    pub velocity_frame: VelocityFrame,
+    /// Whether stability was enforced ([`IdOptions::enforce_stability`]).
+    #[serde(default)]
+    pub stability_enforced: bool,
+    /// Where the estimate started (least squares, stabilised, or the grey box).
+    #[serde(default = "default_start")]
+    pub start: ModelStart,
     /// Free parameters (18 grey box / 72 black box with 3 inputs).
     pub parameters: usize,
     /// Sample time, s.
@@ -150,12 +227,20 @@ pub struct IdentificationReport {
     pub spectral_radius: f64,
     /// Spectral radius of the velocity block A_v (grey box).
     pub velocity_spectral_radius: Option<f64>,
-    /// Stable: ρ(A_v) < 1 for the grey box (positions integrate by design), ρ(A) ≤ 1 + 1e-9
+    /// Stable: ρ(A_v) < 1 for the grey box (positions integrate by design), ρ(A) ≤ 1 + 10⁻⁶
     /// for the black box (integrator modes allowed, nothing growing).
     pub stable: bool,
     /// The refinement step, when run.
     pub refinement: Option<RefinementReport>,
 }
+
+fn default_start() -> ModelStart {
+    ModelStart::LeastSquares
+}
+
+/// How far above 1 the black box's spectral radius may be and still count as stable (its
+/// position integrators sit at 1; 1 + 10⁻⁶ grows by 1 % in 10⁴ steps).
+pub const MARGINAL_TOLERANCE: f64 = 1e-6;
 
 /// An identified model.
 #[derive(Clone, Debug, PartialEq)]
@@ -166,6 +251,8 @@ pub struct IdentifiedModel {
     pub B: Mat<f64>,
     /// The position output map C (3×6) of the black box; `None` for the grey box (C = [I 0]).
     pub C: Option<Mat<f64>>,
+    /// The frame of the velocity states A and B act on; simulate with [`simulate_in_frame`].
+    pub velocity_frame: VelocityFrame,
     pub report: IdentificationReport,
 }
 
@@ -228,6 +315,81 @@ pub fn simulate(A: &Mat<f64>, B: &Mat<f64>, x0: &[f64], inputs: &Mat<f64>) -> Ma
     x
 }
 
+/// Free-run simulation of a 6-state model in its velocity frame (module doc, "Velocity
+/// frame"), from the world state `x0` = [x y z vx vy vz]; returns the world states, N × 6.
+/// With `heading` = `None` this is [`simulate`]. `heading` must have one value per input row.
+///
+/// # Panics
+/// If A is not 6×6 or `heading` has the wrong length (shapes are checked by [`identify`] and
+/// by the callers that build models).
+pub fn simulate_in_frame(A: &Mat<f64>, B: &Mat<f64>, x0: &[f64], inputs: &Mat<f64>, heading: Option<&[f64]>) -> Mat<f64> {
+    match heading {
+        None => simulate(A, B, x0, inputs),
+        Some(h) => simulate_heading(A, B, x0, inputs, h).1,
+    }
+}
+
+/// (c, s) = (cos ψ, sin ψ).
+fn cs(psi: f64) -> (f64, f64) {
+    let (s, c) = psi.sin_cos();
+    (c, s)
+}
+
+/// World state → ξ = [p, R_z(ψ)ᵀ v].
+fn to_heading(x: &[f64], psi: f64) -> [f64; 6] {
+    let (c, s) = cs(psi);
+    [x[0], x[1], x[2], c * x[3] + s * x[4], -s * x[3] + c * x[4], x[5]]
+}
+
+/// ξ = [p, ν] → world state [p, R_z(ψ) ν].
+fn to_world(xi: &[f64; 6], psi: f64) -> [f64; 6] {
+    let (c, s) = cs(psi);
+    [xi[0], xi[1], xi[2], c * xi[3] - s * xi[4], s * xi[3] + c * xi[4], xi[5]]
+}
+
+/// One step in the heading frame: from ξ_k (positions world, velocities heading frame), input
+/// row k and ψ_k, the next ξ.
+fn step_heading(A: &Mat<f64>, B: &Mat<f64>, xi: &[f64; 6], inputs: &Mat<f64>, k: usize, psi: f64) -> [f64; 6] {
+    let mut z = [0.0; 6];
+    for (i, zi) in z.iter_mut().enumerate() {
+        let mut v = 0.0;
+        for j in 0..6 {
+            v += A[(i, j)] * xi[j];
+        }
+        for j in 0..inputs.ncols() {
+            v += B[(i, j)] * inputs[(k, j)];
+        }
+        *zi = v;
+    }
+    let (c, s) = cs(psi);
+    let d = [z[0] - xi[0], z[1] - xi[1], z[2] - xi[2]];
+    [xi[0] + c * d[0] - s * d[1], xi[1] + s * d[0] + c * d[1], xi[2] + d[2], z[3], z[4], z[5]]
+}
+
+/// The heading-frame free run: (ξ_k, world x_k), both N × 6.
+fn simulate_heading(A: &Mat<f64>, B: &Mat<f64>, x0: &[f64], inputs: &Mat<f64>, heading: &[f64]) -> (Mat<f64>, Mat<f64>) {
+    let n = inputs.nrows();
+    assert!(A.nrows() == 6 && A.ncols() == 6, "simulate_in_frame: A must be 6x6, is {}x{}", A.nrows(), A.ncols());
+    assert_eq!(heading.len(), n, "simulate_in_frame: one heading per input row");
+    let mut xi = Mat::zeros(n, 6);
+    let mut x = Mat::zeros(n, 6);
+    if n == 0 {
+        return (xi, x);
+    }
+    let mut cur = to_heading(x0, heading[0]);
+    for k in 0..n {
+        let w = to_world(&cur, heading[k]);
+        for j in 0..6 {
+            xi[(k, j)] = cur[j];
+            x[(k, j)] = w[j];
+        }
+        if k + 1 < n {
+            cur = step_heading(A, B, &cur, inputs, k, heading[k]);
+        }
+    }
+    (xi, x)
+}
+
 /// Fit % (NRMSE) and RMSE per column of `measured` against `model` (same shape), over the rows
 /// where both are finite. A column with no spread gets fit NaN.
 pub fn fit_report(measured: &Mat<f64>, model: &Mat<f64>, channels: &[&str]) -> FitReport {
@@ -279,6 +441,21 @@ fn check_data(data: &IdData, field: &str) -> Result<(), SysIdError> {
     if !(data.dt.is_finite() && data.dt > 0.0) {
         return Err(SysIdError::Invalid { field: format!("{field}.dt"), reason: "must be a positive number of seconds".into() });
     }
+    if let Some(h) = &data.heading {
+        if h.len() != n {
+            return Err(SysIdError::Shape {
+                field: format!("{field}.heading"),
+                expected: format!("{n} values (one per state sample)"),
+                found: format!("{} values", h.len()),
+            });
+        }
+        if let Some(k) = h.iter().position(|v| !v.is_finite()) {
+            return Err(SysIdError::Invalid {
+                field: format!("{field}.heading[{k}]"),
+                reason: "missing or non-finite; the heading-frame model needs the heading at every sample (trim the data)".into(),
+            });
+        }
+    }
     for k in 0..n {
         for j in 0..data.inputs.ncols() {
             if !data.inputs[(k, j)].is_finite() {
@@ -325,6 +502,7 @@ fn least_squares(phi: &Mat<f64>, y: &Mat<f64>) -> Mat<f64> {
     Mat::from_fn(p, q, |a, c| sol[(a, c)] / scale[a])
 }
 
+#[derive(Clone, Copy)]
 struct Layout {
     structure: ModelStructure,
     n_u: usize,
@@ -431,13 +609,43 @@ fn channel_scales(states: &Mat<f64>) -> [f64; 6] {
     s
 }
 
+/// The data in the identification coordinates ξ_k = [p_k, ν_k] (ν = v in the world frame).
+fn local_states(data: &IdData) -> Mat<f64> {
+    match &data.heading {
+        None => data.states.clone(),
+        Some(h) => {
+            let mut m = data.states.clone();
+            for k in 0..m.nrows() {
+                let row: Vec<f64> = (0..6).map(|j| data.states[(k, j)]).collect();
+                let xi = to_heading(&row, h[k]);
+                for j in 3..6 {
+                    m[(k, j)] = xi[j];
+                }
+            }
+            m
+        }
+    }
+}
+
+/// Free run from row `start` of `data`: (ξ, world states).
+fn free_run(A: &Mat<f64>, B: &Mat<f64>, data: &IdData, start: usize) -> (Mat<f64>, Mat<f64>) {
+    let n = data.states.nrows();
+    let x0: Vec<f64> = (0..6).map(|j| data.states[(start, j)]).collect();
+    let inputs = Mat::from_fn(n - start, data.inputs.ncols(), |k, j| data.inputs[(start + k, j)]);
+    match &data.heading {
+        None => {
+            let x = simulate(A, B, &x0, &inputs);
+            (x.clone(), x)
+        }
+        Some(h) => simulate_heading(A, B, &x0, &inputs, &h[start..]),
+    }
+}
+
 /// Scaled free-run simulation residuals (states, and for the black box the position outputs).
 fn sim_residuals(layout: &Layout, p: &[f64], data: &IdData, start: usize, scales: &[f64; 6]) -> Vec<f64> {
     let (A, B, C) = layout.unpack(p);
     let n = data.states.nrows();
-    let x0: Vec<f64> = (0..6).map(|j| data.states[(start, j)]).collect();
-    let inputs = Mat::from_fn(n - start, data.inputs.ncols(), |k, j| data.inputs[(start + k, j)]);
-    let sim = simulate(&A, &B, &x0, &inputs);
+    let (xi, sim) = free_run(&A, &B, data, start);
     let mut r = Vec::with_capacity((n - start) * 9);
     for k in 0..n - start {
         for j in 0..6 {
@@ -450,7 +658,7 @@ fn sim_residuals(layout: &Layout, p: &[f64], data: &IdData, start: usize, scales
             for i in 0..3 {
                 let m = data.states[(start + k, i)];
                 if m.is_finite() {
-                    let y: f64 = (0..6).map(|j| C[(i, j)] * sim[(k, j)]).sum();
+                    let y: f64 = (0..6).map(|j| C[(i, j)] * xi[(k, j)]).sum();
                     r.push((m - y) / scales[i]);
                 }
             }
@@ -464,7 +672,25 @@ fn sum_sq(r: &[f64]) -> f64 {
     if s.is_finite() { s } else { f64::INFINITY }
 }
 
-/// Levenberg–Marquardt on the simulation error with a central-difference Jacobian.
+/// ρ of the block that must be stable: A_v for the grey box, A for the black box.
+fn stability_radius(structure: ModelStructure, A: &Mat<f64>) -> f64 {
+    match structure {
+        ModelStructure::GreyBox => spectral_radius(&Mat::from_fn(3, 3, |i, j| A[(3 + i, 3 + j)])),
+        ModelStructure::BlackBox => spectral_radius(A),
+    }
+}
+
+/// Inside the stable set (module doc, "Stability").
+fn is_stable(structure: ModelStructure, A: &Mat<f64>) -> bool {
+    let r = stability_radius(structure, A);
+    match structure {
+        ModelStructure::GreyBox => r < 1.0,
+        ModelStructure::BlackBox => r <= 1.0 + MARGINAL_TOLERANCE,
+    }
+}
+
+/// Levenberg–Marquardt on the simulation error with a central-difference Jacobian; with
+/// `options.enforce_stability`, candidate steps outside the stable set are rejected.
 fn refine(layout: &Layout, p0: Vec<f64>, data: &IdData, start: usize, options: &IdOptions) -> (Vec<f64>, RefinementReport) {
     use faer::linalg::solvers::Solve;
     let scales = channel_scales(&data.states);
@@ -477,8 +703,9 @@ fn refine(layout: &Layout, p0: Vec<f64>, data: &IdData, start: usize, options: &
     let mut lambda = 1e-3;
     let mut iterations = 0;
     let mut converged = false;
+    let mut rejected = 0;
     if !cost.is_finite() {
-        return (p, RefinementReport { iterations: 0, cost_initial, cost_final: cost, converged: false });
+        return (p, RefinementReport { iterations: 0, cost_initial, cost_final: cost, converged: false, unstable_steps_rejected: 0 });
     }
     'outer: while iterations < options.max_iterations {
         iterations += 1;
@@ -513,8 +740,17 @@ fn refine(layout: &Layout, p0: Vec<f64>, data: &IdData, start: usize, options: &
             };
             // J = ∂r/∂p; the damped Gauss–Newton step is δ = −(JᵀJ + λ diag JᵀJ)⁻¹ Jᵀ r.
             let cand: Vec<f64> = (0..n_p).map(|i| p[i] - step[(i, 0)]).collect();
-            let rc = sim_residuals(layout, &cand, data, start, &scales);
-            let cc = sum_sq(&rc);
+            let admissible = !options.enforce_stability || is_stable(layout.structure, &layout.unpack(&cand).0);
+            if !admissible {
+                rejected += 1;
+            }
+            let (rc, cc) = if admissible {
+                let rc = sim_residuals(layout, &cand, data, start, &scales);
+                let cc = sum_sq(&rc);
+                (rc, cc)
+            } else {
+                (Vec::new(), f64::INFINITY)
+            };
             if cc < cost {
                 let rel = (cost - cc) / cost.max(1e-300);
                 p = cand;
@@ -529,17 +765,146 @@ fn refine(layout: &Layout, p0: Vec<f64>, data: &IdData, start: usize, options: &
             }
             lambda *= 4.0;
             if lambda > 1e12 {
-                // No step lowers the cost: a local minimum to machine precision.
+                // No (stable) step lowers the cost: a local minimum to machine precision.
                 converged = true;
                 break 'outer;
             }
         }
     }
-    (p, RefinementReport { iterations, cost_initial, cost_final: cost, converged })
+    (p, RefinementReport { iterations, cost_initial, cost_final: cost, converged, unstable_steps_rejected: rejected })
+}
+
+/// The one-step least-squares estimate of the parameters in the identification coordinates
+/// `xi` (see the module doc, step 1).
+fn least_squares_start(layout: &Layout, data: &IdData, xi: &Mat<f64>, rows: &[usize]) -> Vec<f64> {
+    let n_u = layout.n_u;
+    let n = xi.nrows();
+    let mut p = vec![0.0; layout.n_params()];
+    match layout.structure {
+        ModelStructure::GreyBox => {
+            let phi = Mat::from_fn(rows.len(), 3 + n_u, |r, c| {
+                let k = rows[r];
+                if c < 3 { xi[(k, 3 + c)] } else { data.inputs[(k, c - 3)] }
+            });
+            let y = Mat::from_fn(rows.len(), 3, |r, c| xi[(rows[r] + 1, 3 + c)]);
+            let th = least_squares(&phi, &y); // (3+n_u) × 3, column i = output v_i
+            for i in 0..3 {
+                for j in 0..3 {
+                    p[i * 3 + j] = th[(j, i)];
+                }
+                for j in 0..n_u {
+                    p[9 + i * n_u + j] = th[(3 + j, i)];
+                }
+            }
+        }
+        ModelStructure::BlackBox => {
+            let phi = Mat::from_fn(rows.len(), 6 + n_u, |r, c| {
+                let k = rows[r];
+                if c < 6 { xi[(k, c)] } else { data.inputs[(k, c - 6)] }
+            });
+            // Targets: ν_{k+1}, and for the positions p_k + R_z(ψ_k)ᵀ (p_{k+1} − p_k).
+            let y = Mat::from_fn(rows.len(), 6, |r, c| {
+                let k = rows[r];
+                match (&data.heading, c) {
+                    (Some(h), 0..=1) => {
+                        let (cc, s) = cs(h[k]);
+                        let (dx, dy) = (xi[(k + 1, 0)] - xi[(k, 0)], xi[(k + 1, 1)] - xi[(k, 1)]);
+                        xi[(k, c)] + if c == 0 { cc * dx + s * dy } else { -s * dx + cc * dy }
+                    }
+                    _ => xi[(k + 1, c)],
+                }
+            });
+            let th = least_squares(&phi, &y);
+            for i in 0..6 {
+                for j in 0..6 {
+                    p[i * 6 + j] = th[(j, i)];
+                }
+                for j in 0..n_u {
+                    p[36 + i * n_u + j] = th[(6 + j, i)];
+                }
+            }
+            // Output map: positions on the state, over the complete rows.
+            let full: Vec<usize> = (0..n).filter(|&k| row_finite(xi, k)).collect();
+            let phx = Mat::from_fn(full.len(), 6, |r, c| xi[(full[r], c)]);
+            let yx = Mat::from_fn(full.len(), 3, |r, c| xi[(full[r], c)]);
+            let tc = least_squares(&phx, &yx);
+            let o = 36 + 6 * n_u;
+            for i in 0..3 {
+                for j in 0..6 {
+                    p[o + i * 6 + j] = tc[(j, i)];
+                }
+            }
+        }
+    }
+    p
+}
+
+/// The grey-box parameters written as black-box parameters (C = [I 0]).
+fn grey_as_black(grey: &[f64], n_u: usize, dt: f64) -> Vec<f64> {
+    let mut p = vec![0.0; ModelStructure::BlackBox.parameter_count(n_u)];
+    for i in 0..3 {
+        p[i * 6 + i] = 1.0;
+        p[i * 6 + 3 + i] = dt;
+        for j in 0..3 {
+            p[(3 + i) * 6 + 3 + j] = grey[i * 3 + j];
+        }
+        for j in 0..n_u {
+            p[36 + (3 + i) * n_u + j] = grey[9 + i * n_u + j];
+        }
+        p[36 + 6 * n_u + i * 6 + i] = 1.0;
+    }
+    p
+}
+
+/// The estimate: least squares, the stable start, the refinement (steps 1–2 of the module doc).
+fn estimate(
+    layout: &Layout,
+    data: &IdData,
+    xi: &Mat<f64>,
+    rows: &[usize],
+    start: usize,
+    options: &IdOptions,
+) -> (Vec<f64>, ModelStart, Option<RefinementReport>) {
+    let mut p = least_squares_start(layout, data, xi, rows);
+    let mut origin = ModelStart::LeastSquares;
+    if options.enforce_stability {
+        match layout.structure {
+            ModelStructure::GreyBox => {
+                let rho = stability_radius(ModelStructure::GreyBox, &layout.unpack(&p).0);
+                if !(rho < 1.0) {
+                    let f = if rho.is_finite() && rho > 0.0 { (1.0 - 1e-3) / rho } else { 0.0 };
+                    for v in p.iter_mut().take(9) {
+                        *v *= f;
+                    }
+                    origin = ModelStart::LeastSquaresStabilised;
+                }
+            }
+            ModelStructure::BlackBox => {
+                let grey_layout = Layout { structure: ModelStructure::GreyBox, ..*layout };
+                let (g, _, _) = estimate(&grey_layout, data, xi, rows, start, options);
+                let from_grey = grey_as_black(&g, layout.n_u, layout.dt);
+                let scales = channel_scales(&data.states);
+                let cost = |q: &[f64]| sum_sq(&sim_residuals(layout, q, data, start, &scales));
+                let ls_ok = is_stable(ModelStructure::BlackBox, &layout.unpack(&p).0);
+                if !ls_ok || cost(&from_grey) <= cost(&p) {
+                    p = from_grey;
+                    origin = ModelStart::GreyBox;
+                }
+            }
+        }
+    }
+    if options.refine {
+        let (pr, rep) = refine(layout, p, data, start, options);
+        (pr, origin, Some(rep))
+    } else {
+        (p, origin, None)
+    }
 }
 
 /// Identify a model from `data` (prediction-error least squares, then, if `options.refine`,
-/// the simulation-error refinement), scoring it on `validation` too when given.
+/// the simulation-error refinement), scoring it on `validation` too when given. The velocity
+/// frame is the heading frame when `data.heading` is given (then `validation.heading` must be
+/// given too), else the world frame.
 pub fn identify(data: &IdData, validation: Option<&IdData>, options: &IdOptions) -> Result<IdentifiedModel, SysIdError> {
     check_data(data, "data")?;
     if let Some(v) = validation {
@@ -554,13 +919,24 @@ pub fn identify(data: &IdData, validation: Option<&IdData>, options: &IdOptions)
         if (v.dt - data.dt).abs() > 1e-9 * data.dt {
             return Err(SysIdError::Invalid { field: "validation.dt".into(), reason: format!("must equal the identification data's dt {}", data.dt) });
         }
+        if v.heading.is_some() != data.heading.is_some() {
+            return Err(SysIdError::Invalid {
+                field: "validation.heading".into(),
+                reason: format!(
+                    "must be given exactly when the identification data's heading is ({} there): both data sets need the same velocity frame",
+                    if data.heading.is_some() { "given" } else { "absent" }
+                ),
+            });
+        }
     }
     if options.max_iterations > 10_000 {
         return Err(SysIdError::Invalid { field: "max_iterations".into(), reason: "at most 10000".into() });
     }
     let n_u = data.inputs.ncols();
     let layout = Layout { structure: options.structure, n_u, dt: data.dt };
+    let frame = if data.heading.is_some() { VelocityFrame::Heading } else { VelocityFrame::World };
     let n = data.states.nrows();
+    let xi = local_states(data);
     // One-step regression rows: k with x_k, x_{k+1} complete.
     let rows: Vec<usize> = (0..n.saturating_sub(1)).filter(|&k| row_finite(&data.states, k) && row_finite(&data.states, k + 1)).collect();
     let n_reg = match options.structure {
@@ -571,66 +947,12 @@ pub fn identify(data: &IdData, validation: Option<&IdData>, options: &IdOptions)
     if rows.len() < needed {
         return Err(SysIdError::TooFewSamples { field: "data.states".into(), needed, found: rows.len() });
     }
-    let mut p = vec![0.0; layout.n_params()];
-    match options.structure {
-        ModelStructure::GreyBox => {
-            let phi = Mat::from_fn(rows.len(), 3 + n_u, |r, c| {
-                let k = rows[r];
-                if c < 3 { data.states[(k, 3 + c)] } else { data.inputs[(k, c - 3)] }
-            });
-            let y = Mat::from_fn(rows.len(), 3, |r, c| data.states[(rows[r] + 1, 3 + c)]);
-            let th = least_squares(&phi, &y); // (3+n_u) × 3, column i = output v_i
-            for i in 0..3 {
-                for j in 0..3 {
-                    p[i * 3 + j] = th[(j, i)];
-                }
-                for j in 0..n_u {
-                    p[9 + i * n_u + j] = th[(3 + j, i)];
-                }
-            }
-        }
-        ModelStructure::BlackBox => {
-            let phi = Mat::from_fn(rows.len(), 6 + n_u, |r, c| {
-                let k = rows[r];
-                if c < 6 { data.states[(k, c)] } else { data.inputs[(k, c - 6)] }
-            });
-            let y = Mat::from_fn(rows.len(), 6, |r, c| data.states[(rows[r] + 1, c)]);
-            let th = least_squares(&phi, &y);
-            for i in 0..6 {
-                for j in 0..6 {
-                    p[i * 6 + j] = th[(j, i)];
-                }
-                for j in 0..n_u {
-                    p[36 + i * n_u + j] = th[(6 + j, i)];
-                }
-            }
-            // Output map: positions on the state, over the complete rows.
-            let full: Vec<usize> = (0..n).filter(|&k| row_finite(&data.states, k)).collect();
-            let phx = Mat::from_fn(full.len(), 6, |r, c| data.states[(full[r], c)]);
-            let yx = Mat::from_fn(full.len(), 3, |r, c| data.states[(full[r], c)]);
-            let tc = least_squares(&phx, &yx);
-            let o = 36 + 6 * n_u;
-            for i in 0..3 {
-                for j in 0..6 {
-                    p[o + i * 6 + j] = tc[(j, i)];
-                }
-            }
-        }
-    }
     let start = first_complete(&data.states).ok_or_else(|| SysIdError::TooFewSamples { field: "data.states".into(), needed: 1, found: 0 })?;
-    let refinement = if options.refine {
-        let (pr, rep) = refine(&layout, p, data, start, options);
-        p = pr;
-        Some(rep)
-    } else {
-        None
-    };
+    let (p, origin, refinement) = estimate(&layout, data, &xi, &rows, start, options);
     let (A, B, C) = layout.unpack(&p);
     let score = |d: &IdData| -> Option<FitReport> {
         let s = first_complete(&d.states)?;
-        let x0: Vec<f64> = (0..6).map(|j| d.states[(s, j)]).collect();
-        let inputs = Mat::from_fn(d.states.nrows() - s, n_u, |k, j| d.inputs[(s + k, j)]);
-        let sim = simulate(&A, &B, &x0, &inputs);
+        let (_, sim) = free_run(&A, &B, d, s);
         let meas = Mat::from_fn(d.states.nrows() - s, 6, |k, j| d.states[(s + k, j)]);
         Some(fit_report(&meas, &sim, &STATE_NAMES))
     };
@@ -639,38 +961,52 @@ pub fn identify(data: &IdData, validation: Option<&IdData>, options: &IdOptions)
         Some(v) => Some(score(v).ok_or_else(|| SysIdError::TooFewSamples { field: "validation.states".into(), needed: 1, found: 0 })?),
         None => None,
     };
-    // One-step prediction on the identification data.
+    // One-step prediction on the identification data (world states).
     let mut pred = Mat::from_fn(n, 6, |_, _| f64::NAN);
     for k in 0..n.saturating_sub(1) {
         if row_finite(&data.states, k) {
+            let next: [f64; 6] = match &data.heading {
+                None => {
+                    let mut x = [0.0; 6];
+                    for (i, xi_) in x.iter_mut().enumerate() {
+                        let mut s = 0.0;
+                        for j in 0..6 {
+                            s += A[(i, j)] * data.states[(k, j)];
+                        }
+                        for j in 0..n_u {
+                            s += B[(i, j)] * data.inputs[(k, j)];
+                        }
+                        *xi_ = s;
+                    }
+                    x
+                }
+                Some(h) => {
+                    let cur: [f64; 6] = std::array::from_fn(|j| xi[(k, j)]);
+                    to_world(&step_heading(&A, &B, &cur, &data.inputs, k, h[k]), h[k + 1])
+                }
+            };
             for i in 0..6 {
-                let mut s = 0.0;
-                for j in 0..6 {
-                    s += A[(i, j)] * data.states[(k, j)];
-                }
-                for j in 0..n_u {
-                    s += B[(i, j)] * data.inputs[(k, j)];
-                }
-                pred[(k + 1, i)] = s;
+                pred[(k + 1, i)] = next[i];
             }
         }
     }
     let one_step = fit_report(&data.states, &pred, &STATE_NAMES);
     let rho = spectral_radius(&A);
-    let (rho_v, stable) = match options.structure {
-        ModelStructure::GreyBox => {
-            let Av = Mat::from_fn(3, 3, |i, j| A[(3 + i, 3 + j)]);
-            let r = spectral_radius(&Av);
-            (Some(r), r < 1.0)
-        }
-        ModelStructure::BlackBox => (None, rho <= 1.0 + 1e-9),
+    let stable = is_stable(options.structure, &A);
+    let rho_v = match options.structure {
+        ModelStructure::GreyBox => Some(stability_radius(ModelStructure::GreyBox, &A)),
+        ModelStructure::BlackBox => None,
     };
     Ok(IdentifiedModel {
         A,
         B,
         C,
+        velocity_frame: frame,
         report: IdentificationReport {
             structure: options.structure,
+            velocity_frame: frame,
+            stability_enforced: options.enforce_stability,
+            start: origin,
             parameters: layout.n_params(),
             dt: data.dt,
             identification,

@@ -80,7 +80,7 @@ fn data(a: &Mat<f64>, b: &Mat<f64>, u: &Mat<f64>, w_std: f64, v_std: f64, seed: 
         let e: f64 = rng.sample(StandardNormal);
         x[(k, j)] + v_std * e
     });
-    IdData { states, inputs: u.clone(), dt: DT }
+    IdData { states, inputs: u.clone(), dt: DT, heading: None }
 }
 
 fn max_abs_diff(a: &Mat<f64>, b: &Mat<f64>) -> f64 {
@@ -194,20 +194,138 @@ fn spectral_radius_of_known_matrices() {
 }
 
 #[test]
-fn unstable_identified_velocity_dynamics_are_reported() {
+fn unstable_velocity_dynamics_are_reported_when_stability_is_not_enforced() {
     let av = Mat::from_fn(3, 3, |i, j| if i == j { 1.02 } else { 0.0 });
     let (_, bv) = true_blocks();
     let (a, b) = grey(&av, &bv);
     let d = data(&a, &b, &excitation(80, 9), 0.0, 0.0, 10);
-    let m = identify(&d, None, &IdOptions::default()).unwrap();
+    let m = identify(&d, None, &IdOptions { enforce_stability: false, ..IdOptions::default() }).unwrap();
     assert!(!m.report.stable);
+    assert!(!m.report.stability_enforced);
+    assert_eq!(m.report.start, ModelStart::LeastSquares);
     assert!((m.report.velocity_spectral_radius.unwrap() - 1.02).abs() < 1e-6);
+}
+
+#[test]
+fn enforced_stability_keeps_both_structures_stable_on_unstable_data() {
+    // The data come from growing velocity dynamics (ρ(A_v) = 1.02): least squares recovers
+    // them exactly, so only the constraint can make the result stable.
+    let av = Mat::from_fn(3, 3, |i, j| if i == j { 1.02 } else { 0.0 });
+    let (_, bv) = true_blocks();
+    let (a, b) = grey(&av, &bv);
+    let d = data(&a, &b, &excitation(80, 9), 0.0, 0.0, 10);
+    let g = identify(&d, None, &IdOptions::default()).unwrap();
+    assert!(g.report.stable && g.report.stability_enforced);
+    assert_eq!(g.report.start, ModelStart::LeastSquaresStabilised);
+    assert!(g.report.velocity_spectral_radius.unwrap() < 1.0);
+    let av_hat = Mat::from_fn(3, 3, |i, j| g.A[(3 + i, 3 + j)]);
+    assert!(spectral_radius(&av_hat) < 1.0);
+    // The refinement still lowered the simulation error from the scaled start.
+    let r = g.report.refinement.as_ref().unwrap();
+    assert!(r.cost_final < r.cost_initial, "{} vs {}", r.cost_final, r.cost_initial);
+    let bb = identify(&d, None, &IdOptions { structure: ModelStructure::BlackBox, ..IdOptions::default() }).unwrap();
+    assert!(bb.report.stable, "black box rho {}", bb.report.spectral_radius);
+    assert!(spectral_radius(&bb.A) <= 1.0 + MARGINAL_TOLERANCE);
+    assert_eq!(bb.report.start, ModelStart::GreyBox, "the black box's least squares is unstable here");
+}
+
+/// A vehicle whose velocity dynamics are linear in its own frame, turning: ν_{k+1} = A_v ν_k +
+/// B_v u_k, ψ_{k+1} = ψ_k + dt·0.4·u_k[2] (the third input is a yaw-rate command), p_{k+1} =
+/// p_k + dt R_z(ψ_k) ν_k; returns the world states [p, R_z(ψ_k) ν_k] and the headings.
+fn turning_data(av: &Mat<f64>, bv: &Mat<f64>, u: &Mat<f64>) -> IdData {
+    let n = u.nrows();
+    let (mut p, mut nu, mut psi) = ([0.0f64; 3], [0.5f64, 0.0, 0.0], 0.3f64);
+    let mut states = Mat::zeros(n, 6);
+    let mut heading = Vec::with_capacity(n);
+    for k in 0..n {
+        let (s, c) = psi.sin_cos();
+        let v = [c * nu[0] - s * nu[1], s * nu[0] + c * nu[1], nu[2]];
+        for j in 0..3 {
+            states[(k, j)] = p[j];
+            states[(k, 3 + j)] = v[j];
+        }
+        heading.push(psi);
+        for j in 0..3 {
+            p[j] += DT * v[j];
+        }
+        let mut next = [0.0; 3];
+        for i in 0..3 {
+            next[i] = (0..3).map(|j| av[(i, j)] * nu[j] + bv[(i, j)] * u[(k, j)]).sum();
+        }
+        nu = next;
+        psi += DT * 0.4 * u[(k, 2)];
+    }
+    IdData { states, inputs: u.clone(), dt: DT, heading: Some(heading) }
+}
+
+#[test]
+fn heading_frame_identifies_a_turning_vehicle_that_the_world_frame_cannot() {
+    let (av, bv) = true_blocks();
+    let d = turning_data(&av, &bv, &excitation(500, 21));
+    let h = d.heading.as_ref().unwrap();
+    let turn = h.iter().cloned().fold(f64::NEG_INFINITY, f64::max) - h.iter().cloned().fold(f64::INFINITY, f64::min);
+    assert!(turn > 2.0, "the run turns by {turn} rad");
+    let (id, val) = d.split(0.6).unwrap();
+    let m = identify(&id, Some(&val), &IdOptions::default()).unwrap();
+    assert_eq!(m.velocity_frame, VelocityFrame::Heading);
+    assert_eq!(m.report.velocity_frame, VelocityFrame::Heading);
+    let av_hat = Mat::from_fn(3, 3, |i, j| m.A[(3 + i, 3 + j)]);
+    let bv_hat = Mat::from_fn(3, 3, |i, j| m.B[(3 + i, j)]);
+    assert!(max_abs_diff(&av_hat, &av) < 1e-7 && max_abs_diff(&bv_hat, &bv) < 1e-7, "A_v {:?}", av_hat);
+    let v = m.report.validation.as_ref().unwrap();
+    assert!(v.rmse.iter().all(|r| *r < 1e-6), "validation RMSE {:?}", v.rmse);
+    // The model, simulated in its frame from the first state, reproduces the data (checks
+    // simulate_in_frame against the independent generator above).
+    let x0: Vec<f64> = (0..6).map(|j| d.states[(0, j)]).collect();
+    let sim = simulate_in_frame(&m.A, &m.B, &x0, &d.inputs, d.heading.as_deref());
+    assert!(max_abs_diff(&sim, &d.states) < 1e-6, "free run off by {}", max_abs_diff(&sim, &d.states));
+    // The same data without the heading: world-frame velocities, a linear model cannot follow
+    // the turns.
+    let strip = |x: &IdData| IdData { heading: None, ..x.clone() };
+    let w = identify(&strip(&id), Some(&strip(&val)), &IdOptions::default()).unwrap();
+    assert_eq!(w.velocity_frame, VelocityFrame::World);
+    let wv = w.report.validation.as_ref().unwrap();
+    for j in 0..2 {
+        assert!(wv.rmse[j] > 1e3 * v.rmse[j].max(1e-9), "world frame position RMSE {:?} vs heading {:?}", wv.rmse, v.rmse);
+    }
+    // The black box in the heading frame fits it too.
+    let bb = identify(&id, Some(&val), &IdOptions { structure: ModelStructure::BlackBox, ..IdOptions::default() }).unwrap();
+    assert!(bb.report.stable);
+    for f in &bb.report.validation.as_ref().unwrap().fit_percent {
+        assert!(*f > 99.0, "black box validation fit {:?}", bb.report.validation);
+    }
+}
+
+#[test]
+fn simulate_in_frame_without_heading_or_at_zero_heading_is_the_world_model() {
+    let (av, bv) = true_blocks();
+    let (a, b) = grey(&av, &bv);
+    let u = excitation(60, 22);
+    let x0 = [1.0, -2.0, 5.0, 0.3, 0.1, 0.0];
+    let world = simulate(&a, &b, &x0, &u);
+    assert_eq!(simulate_in_frame(&a, &b, &x0, &u, None), world);
+    let zero = simulate_in_frame(&a, &b, &x0, &u, Some(&vec![0.0; 60]));
+    assert!(max_abs_diff(&zero, &world) < 1e-12);
+}
+
+#[test]
+fn heading_errors_name_the_field() {
+    let (av, bv) = true_blocks();
+    let d = turning_data(&av, &bv, &excitation(60, 23));
+    let short = IdData { heading: Some(vec![0.0; 10]), ..d.clone() };
+    let e = identify(&short, None, &IdOptions::default()).unwrap_err();
+    assert_eq!(e.field(), "data.heading");
+    let mut nan = d.clone();
+    nan.heading.as_mut().unwrap()[7] = f64::NAN;
+    assert_eq!(identify(&nan, None, &IdOptions::default()).unwrap_err().field(), "data.heading[7]");
+    let world_val = IdData { heading: None, ..d.clone() };
+    assert_eq!(identify(&d, Some(&world_val), &IdOptions::default()).unwrap_err().field(), "validation.heading");
 }
 
 #[test]
 fn bad_data_gives_typed_errors() {
     let u = excitation(50, 11);
-    let good = IdData { states: Mat::zeros(50, 6), inputs: u.clone(), dt: DT };
+    let good = IdData { states: Mat::zeros(50, 6), inputs: u.clone(), dt: DT, heading: None };
     let bad = IdData { states: Mat::zeros(50, 5), ..good.clone() };
     let e = identify(&bad, None, &IdOptions::default()).unwrap_err();
     assert_eq!(e.field(), "data.states");
@@ -219,9 +337,9 @@ fn bad_data_gives_typed_errors() {
     assert_eq!(identify(&bad, None, &IdOptions::default()).unwrap_err().field(), "data.inputs[7][2]");
     let bad = IdData { dt: -1.0, ..good.clone() };
     assert_eq!(identify(&bad, None, &IdOptions::default()).unwrap_err().field(), "data.dt");
-    let short = IdData { states: Mat::zeros(5, 6), inputs: Mat::zeros(5, 3), dt: DT };
+    let short = IdData { states: Mat::zeros(5, 6), inputs: Mat::zeros(5, 3), dt: DT, heading: None };
     assert!(matches!(identify(&short, None, &IdOptions::default()).unwrap_err(), SysIdError::TooFewSamples { .. }));
-    let val = IdData { states: Mat::zeros(20, 6), inputs: Mat::zeros(20, 2), dt: DT };
+    let val = IdData { states: Mat::zeros(20, 6), inputs: Mat::zeros(20, 2), dt: DT, heading: None };
     assert_eq!(identify(&good, Some(&val), &IdOptions::default()).unwrap_err().field(), "validation.inputs");
     assert_eq!(good.split(1.5).unwrap_err().field(), "validation_fraction");
 }

@@ -147,6 +147,12 @@ pub struct VehicleModel {
     /// How the model was obtained (e.g. `"identified: grey-box, fit 97.1 %"`, `"given"`).
     #[serde(default)]
     pub source: Option<String>,
+    /// The frame of the velocity states A and B act on (`"world"`, the default, or
+    /// `"heading"`: velocities turned by the heading, the position increment turned back; see
+    /// `estimator::sysid`, "Velocity frame"). A heading-frame model needs the run's attitude
+    /// at every sample time.
+    #[serde(default)]
+    pub velocity_frame: estimator::sysid::VelocityFrame,
 }
 
 /// Ground truth recorded with a run (simulator, or `pose_gt` in a bag).
@@ -300,8 +306,16 @@ impl Run {
         if self.inputs.is_some() && self.input_kind.is_none() {
             return Err(RunError::new("input_kind", "required when `inputs` is given (velocity_command or thruster_command)"));
         }
+        self.validate_model()
+    }
+
+    /// Check the model's shapes (part of [`Run::validate`]).
+    pub fn validate_model(&self) -> Result<(), RunError> {
         if let Some(m) = &self.model {
             let n_x = m.states.len();
+            if m.velocity_frame == estimator::sysid::VelocityFrame::Heading && n_x != 6 {
+                return Err(RunError::new("model.states", format!("a heading-frame model has the 6 states [x y z vx vy vz], found {n_x}")));
+            }
             let n_u = m.inputs.len();
             if !(m.dt.is_finite() && m.dt > 0.0) {
                 return Err(RunError::new("model.dt", "must be a positive number of seconds"));

@@ -191,6 +191,72 @@ impl Default for ProblemSpec {
     }
 }
 
+/// How to identify a vehicle model to store with a run (`PUT /runs/{id}/model` with
+/// `{"identify": {…}}`). Every field is optional.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct IdentifySpec {
+    /// `"grey_box"` (default, 9 + 3·n_u parameters) or `"black_box"` (36 + 6·n_u + 18).
+    pub structure: ModelStructure,
+    /// Identify from this run (e.g. a chirp run over the same vehicle); default the run the
+    /// model is stored with. Its inputs must have the same columns.
+    pub from_run: Option<String>,
+    /// Sample rate, Hz (the model's dt = 1/rate_hz; jobs use a stored model only at that
+    /// rate); default 2.0.
+    pub rate_hz: f64,
+    /// Input; default `"reference"`.
+    pub input: InputChoice,
+    /// Window start, s on the source run's clock; default the start of its common span.
+    pub start_s: Option<f64>,
+    /// Window end, s on the source run's clock; default the end of its common span.
+    pub end_s: Option<f64>,
+    /// Fraction of the samples that identify (the rest validates, thesis Table 5-2); default 0.7.
+    pub identification_fraction: f64,
+    /// A sample time inside a gap longer than this (s) between valid samples is missing; default 2.0.
+    pub max_gap_s: f64,
+}
+
+impl Default for IdentifySpec {
+    fn default() -> Self {
+        let p = ProblemSpec::default();
+        IdentifySpec {
+            structure: ModelStructure::GreyBox,
+            from_run: None,
+            rate_hz: p.rate_hz,
+            input: p.input,
+            start_s: None,
+            end_s: None,
+            identification_fraction: p.identification_fraction,
+            max_gap_s: p.max_gap_s,
+        }
+    }
+}
+
+/// Identify a vehicle model from `run` as the problem builder does for `"model": {"identify":
+/// …}` (same preprocessing, the measured state, heading-frame velocities when the heading is
+/// known throughout); errors name `identify.<field>` or the run's field.
+pub fn identify_model(run: &Run, spec: &IdentifySpec) -> Result<(VehicleModel, IdentificationReport), RunError> {
+    let ps = ProblemSpec {
+        rows: vec![OutputRow::X, OutputRow::Y],
+        input: spec.input,
+        rate_hz: spec.rate_hz,
+        start_s: spec.start_s,
+        end_s: spec.end_s,
+        model: ModelChoice::Identify(spec.structure),
+        identification_fraction: spec.identification_fraction,
+        max_gap_s: spec.max_gap_s,
+        ..ProblemSpec::default()
+    };
+    let built = build_problem(run, &ps).map_err(|e| match e.field.strip_prefix("problem.") {
+        Some(f) => RunError::new(format!("identify.{f}"), e.reason),
+        None => e,
+    })?;
+    let mut model = built.model;
+    model.source = model.source.map(|s| s.replacen("identified from the run", &format!("identified from run \"{}\"", run.name), 1));
+    let report = built.identification.ok_or_else(|| RunError::new("identify", "the model was not identified"))?;
+    Ok((model, report))
+}
+
 /// Ground truth at the sample times (when the run has it); NaN where unknown.
 #[derive(Clone, Debug, PartialEq)]
 pub struct GroundTruthOutputs {
@@ -221,6 +287,9 @@ pub struct BuiltProblem {
     /// The measured state (dead-reckoned positions, z from the depth sensor when there is one,
     /// and the world velocities R_k v_k), n_T × 6.
     pub measured_state: Mat<f64>,
+    /// The heading ψ_k (yaw of the attitude, rad, the run's frame) at the sample times, NaN
+    /// where the attitude is missing: the velocity frame of heading-frame models.
+    pub heading: Vec<f64>,
     /// The inputs at the sample times, n_T × n_u.
     pub inputs: Mat<f64>,
     /// The depth measurement (range minus `depth_offset`), n_T, NaN = missing; `None` without
@@ -664,6 +733,9 @@ pub fn build_problem(run: &Run, spec: &ProblemSpec) -> Result<BuiltProblem, RunE
         }
     }
     let u = Mat::from_fn(n_t, n_u, |k, j| u_cols[j][k]);
+    // The heading at the sample times (the velocity frame of heading-frame models).
+    let heading = resample_stream(att, "attitude", &times, &opts, &[0, 1, 2])?.remove(2);
+    let heading_gap = heading.iter().position(|v| !v.is_finite());
     if (0..6).any(|j| !measured_state[(0, j)].is_finite()) {
         return Err(RunError::new(
             "dvl_velocity",
@@ -683,10 +755,18 @@ pub fn build_problem(run: &Run, spec: &ProblemSpec) -> Result<BuiltProblem, RunE
         if (m.dt - dt).abs() > 1e-6 * dt {
             return Err(RunError::new("model.dt", format!("is {} s, the problem samples at {dt} s (rate_hz = {})", m.dt, spec.rate_hz)));
         }
+        if let (sysid::VelocityFrame::Heading, Some(k)) = (m.velocity_frame, heading_gap) {
+            return Err(RunError::new(
+                "attitude",
+                format!("missing at t = {:.3} s: the heading-frame model needs the heading at every sample time; choose a window without the gap (start_s / end_s)", times[k]),
+            ));
+        }
         Ok(())
     };
     let identify = |structure: ModelStructure| -> Result<(VehicleModel, IdentificationReport), RunError> {
-        let data = IdData { states: measured_state.clone(), inputs: u.clone(), dt };
+        // The heading frame when the heading is known at every sample time, else the world frame
+        // (the model's `source` says which, and why).
+        let data = IdData { states: measured_state.clone(), inputs: u.clone(), dt, heading: heading_gap.is_none().then(|| heading.clone()) };
         let options = IdOptions { structure, ..IdOptions::default() };
         let needed = 2 * (structure.parameter_count(n_u) / 6 + 4);
         let (id, val) = if spec.identification_fraction < 1.0 && n_t >= 2 * needed {
@@ -698,12 +778,16 @@ pub fn build_problem(run: &Run, spec: &ProblemSpec) -> Result<BuiltProblem, RunE
         let m = sysid::identify(&id, val.as_ref(), &options).map_err(|e| RunError::new("problem.model", format!("identification failed: {e}")))?;
         let fit = |r: &sysid::FitReport| r.fit_percent.iter().map(|f| format!("{f:.1}")).collect::<Vec<_>>().join(", ");
         let source = format!(
-            "identified from the run: {}, {} parameters, fit % [x y z vx vy vz] identification [{}]{}",
+            "identified from the run: {}, {} parameters, {}, fit % [x y z vx vy vz] identification [{}]{}",
             match structure {
                 ModelStructure::GreyBox => "grey box",
                 ModelStructure::BlackBox => "black box",
             },
             m.report.parameters,
+            match heading_gap {
+                None => "heading-frame velocities".to_string(),
+                Some(k) => format!("world-frame velocities (the attitude is missing at t = {:.3} s)", times[k]),
+            },
             fit(&m.report.identification),
             m.report.validation.as_ref().map(|v| format!(", validation [{}]", fit(v))).unwrap_or_default()
         );
@@ -714,6 +798,7 @@ pub fn build_problem(run: &Run, spec: &ProblemSpec) -> Result<BuiltProblem, RunE
             A: mat_to_rows(&m.A),
             B: mat_to_rows(&m.B),
             source: Some(source),
+            velocity_frame: m.velocity_frame,
         };
         Ok((vm, m.report))
     };
@@ -742,7 +827,10 @@ pub fn build_problem(run: &Run, spec: &ProblemSpec) -> Result<BuiltProblem, RunE
 
     // --- nominal state ------------------------------------------------------------------------
     let x0: Vec<f64> = (0..6).map(|j| measured_state[(0, j)]).collect();
-    let nominal = sysid::simulate(&A, &B, &x0, &u);
+    let nominal = match model.velocity_frame {
+        sysid::VelocityFrame::World => sysid::simulate(&A, &B, &x0, &u),
+        sysid::VelocityFrame::Heading => sysid::simulate_in_frame(&A, &B, &x0, &u, Some(&heading)),
+    };
     if (0..n_t).any(|k| (0..6).any(|j| !nominal[(k, j)].is_finite())) {
         return Err(RunError::new("model", "the model's simulation overflows over the horizon (unstable A); use a shorter window"));
     }
@@ -859,6 +947,7 @@ pub fn build_problem(run: &Run, spec: &ProblemSpec) -> Result<BuiltProblem, RunE
         rows,
         dead_reckoned,
         measured_state,
+        heading,
         inputs: u,
         depth_measurement,
         depth_offset,

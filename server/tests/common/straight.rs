@@ -37,5 +37,6 @@ pub fn model(dt: f64) -> VehicleModel {
         A: a,
         B: b,
         source: Some("given".into()),
+        velocity_frame: Default::default(),
     }
 }
