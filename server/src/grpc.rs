@@ -10,7 +10,7 @@ use sdpgd_proto::v1::sdpgd_server::Sdpgd;
 use tonic::{Request, Response, Status, Streaming};
 
 use crate::error::{ApiError, decode_json, parse_json_text};
-use crate::model::{JobEvent, JobStatus, JobView, RunState, RunSummary};
+use crate::model::{JobEvent, JobStatus, JobView, RunModelRequest, RunModelView, RunState, RunSummary};
 use crate::ops::{self, Ctx, ListJobsQuery, SubmitRequest};
 use crate::runs::{Run, RunBatch};
 
@@ -116,12 +116,26 @@ impl TryFrom<pb::ExecuteRequest> for SubmitRequest {
     }
 }
 
-fn run_from_json(text: &str, field: &str) -> Result<Run, ApiError> {
+/// A JSON text field decoded into `T` (a run, a batch, a model request), errors naming the
+/// JSON path.
+fn from_json<T: serde::de::DeserializeOwned>(text: &str, field: &str) -> Result<T, ApiError> {
     decode_json(parse_json_text(text.as_bytes(), field)?, "")
 }
 
-fn batch_from_json(text: &str, field: &str) -> Result<RunBatch, ApiError> {
-    decode_json(parse_json_text(text.as_bytes(), field)?, "")
+impl TryFrom<&RunModelView> for pb::RunModel {
+    type Error = ApiError;
+    fn try_from(v: &RunModelView) -> Result<Self, ApiError> {
+        let internal = |e: serde_json::Error| ApiError::Internal(e.to_string());
+        Ok(pb::RunModel {
+            run: Some(pb::RunSummary::from(&v.run)),
+            model_json: serde_json::to_string(&v.model).map_err(internal)?,
+            identification_json: match &v.identification {
+                Some(r) => serde_json::to_string(r).map_err(internal)?,
+                None => String::new(),
+            },
+            identified_from: v.identified_from.clone().unwrap_or_default(),
+        })
+    }
 }
 
 /// Refuse a JSON payload over the body limit (RESOURCE_EXHAUSTED, as REST's 413). The transport
@@ -230,7 +244,7 @@ impl Sdpgd for GrpcService {
         let r = async {
             let r = req.into_inner();
             check_size(r.run_json.len(), self.ctx.config.max_body_bytes, "run_json")?;
-            let run = run_from_json(&r.run_json, "run_json")?;
+            let run = from_json::<Run>(&r.run_json, "run_json")?;
             let s = ops::create_run(&self.ctx, run, r.open).await?;
             Ok(pb::RunSummary::from(&s))
         }
@@ -255,7 +269,7 @@ impl Sdpgd for GrpcService {
                         }
                         r.id
                     } else {
-                        let run = run_from_json(&s.run_json, "start.run_json")?;
+                        let run = from_json::<Run>(&s.run_json, "start.run_json")?;
                         ops::create_run(&self.ctx, run, true).await?.id
                     }
                 }
@@ -267,7 +281,7 @@ impl Sdpgd for GrpcService {
                 match m.item {
                     Some(pb::upload_run_request::Item::BatchJson(b)) => {
                         check_size(b.len(), self.ctx.config.max_body_bytes, &format!("batch_json[{n}]"))?;
-                        let batch = batch_from_json(&b, &format!("batch_json[{n}]"))?;
+                        let batch = from_json::<RunBatch>(&b, &format!("batch_json[{n}]"))?;
                         ops::append_run_batch(&self.ctx, &id, batch).await?;
                     }
                     _ => return Err(ApiError::invalid(format!("message[{n}]"), "only the first message may be `start`; the others are `batch_json`")),
@@ -300,6 +314,27 @@ impl Sdpgd for GrpcService {
     async fn delete_run(&self, req: Request<pb::DeleteRunRequest>) -> Result<Response<pb::DeleteRunResponse>, Status> {
         let r = ops::delete_run(&self.ctx, &req.into_inner().id).await.map(|_| pb::DeleteRunResponse {});
         record("DeleteRun", r)
+    }
+
+    async fn set_run_model(&self, req: Request<pb::SetRunModelRequest>) -> Result<Response<pb::RunModel>, Status> {
+        let r = req.into_inner();
+        let r = async {
+            let body = RunModelRequest::try_from(parse_json_text(r.request_json.as_bytes(), "request_json")?)?;
+            let v = ops::set_run_model(&self.ctx, &r.run_id, body).await?;
+            pb::RunModel::try_from(&v)
+        }
+        .await;
+        record("SetRunModel", r)
+    }
+
+    async fn get_run_model(&self, req: Request<pb::GetRunRequest>) -> Result<Response<pb::RunModel>, Status> {
+        let r = ops::get_run_model(&self.ctx, &req.into_inner().id).await.and_then(|v| pb::RunModel::try_from(&v));
+        record("GetRunModel", r)
+    }
+
+    async fn delete_run_model(&self, req: Request<pb::GetRunRequest>) -> Result<Response<pb::RunSummary>, Status> {
+        let r = ops::delete_run_model(&self.ctx, &req.into_inner().id).await.map(|s| pb::RunSummary::from(&s));
+        record("DeleteRunModel", r)
     }
 
     async fn import_run(&self, req: Request<Streaming<pb::ImportRunChunk>>) -> Result<Response<pb::RunSummary>, Status> {

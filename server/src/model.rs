@@ -281,6 +281,53 @@ pub struct RunSummary {
     pub streams: Vec<String>,
 }
 
+/// `PUT /runs/{run_id}/model`: store a vehicle model with a run, identified or given. Exactly
+/// one of the two fields.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct RunModelRequest {
+    /// Identify it (`runs::problem::IdentifySpec`: `structure`, `from_run`, `rate_hz`, `input`,
+    /// `start_s`, `end_s`, `identification_fraction`, `max_gap_s`; all optional).
+    #[serde(default)]
+    #[schema(value_type = Option<Object>)]
+    pub identify: Option<serde_json::Value>,
+    /// Store this model as given (the run's `model` format: `states`, `inputs`, `dt`, `A`, `B`,
+    /// optional `source` and `velocity_frame`).
+    #[serde(default)]
+    #[schema(value_type = Option<Object>)]
+    pub model: Option<serde_json::Value>,
+}
+
+impl TryFrom<serde_json::Value> for RunModelRequest {
+    type Error = crate::error::ApiError;
+    /// Decode a request body; an unknown top-level key is named as the field.
+    fn try_from(v: serde_json::Value) -> Result<Self, Self::Error> {
+        if let Some(o) = v.as_object() {
+            if let Some(k) = o.keys().find(|k| !matches!(k.as_str(), "identify" | "model")) {
+                return Err(crate::error::ApiError::invalid(k.clone(), "unknown field: a model request has `identify` or `model`"));
+            }
+        }
+        crate::error::decode_json(v, "")
+    }
+}
+
+/// A run's stored vehicle model.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct RunModelView {
+    /// The run it is stored with.
+    pub run: RunSummary,
+    /// The model (`states`, `inputs`, `dt`, `A`, `B`, `source`, `velocity_frame`).
+    #[schema(value_type = Object)]
+    pub model: crate::runs::VehicleModel,
+    /// The identification report (thesis Tables 5-1 / 5-2: fit % and RMSE per state on the
+    /// identification and validation data, spectral radius, refinement), when identified by
+    /// this request.
+    #[schema(value_type = Option<Object>)]
+    pub identification: Option<estimator::sysid::IdentificationReport>,
+    /// The id of the run it was identified from, when identified by this request.
+    pub identified_from: Option<String>,
+}
+
 /// A page of a listing with limit+1 pagination.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Page<T> {

@@ -11,12 +11,12 @@ use tokio::sync::{Notify, broadcast, mpsc, watch};
 use utoipa::ToSchema;
 
 use crate::config::Config;
-use crate::error::ApiError;
+use crate::error::{ApiError, decode_json};
 use crate::events::EventHub;
 use crate::exec::{self, JobInputs};
 use crate::model::*;
 use crate::runs::{Run, RunBatch, Stream};
-use crate::store::{AppendOutcome, CancelOutcome, InsertOutcome, JobFilter, JobStore};
+use crate::store::{AppendOutcome, CancelOutcome, InsertOutcome, JobFilter, JobStore, ModelOutcome};
 
 /// The core operations and the gRPC rpc that exposes each (checked against the proto by a test).
 pub const CORE_OPERATIONS: &[(&str, &str)] = &[
@@ -35,6 +35,9 @@ pub const CORE_OPERATIONS: &[(&str, &str)] = &[
     ("list_runs", "ListRuns"),
     ("delete_run", "DeleteRun"),
     ("import_run", "ImportRun"),
+    ("set_run_model", "SetRunModel"),
+    ("get_run_model", "GetRunModel"),
+    ("delete_run_model", "DeleteRunModel"),
 ];
 
 /// Everything an operation needs: configuration, store, live events, the worker wake-up and
@@ -569,4 +572,70 @@ pub async fn import_run(ctx: &Ctx, bytes: Vec<u8>, overrides: Vec<(String, Strin
         if e.is_option_error() { ApiError::invalid(field, e.to_string()) } else { ApiError::unprocessable(field, format!("{} ({})", e, e.code())) }
     })?;
     create_run(ctx, imported.run, false).await
+}
+
+/// Store a vehicle model with run `id`: identified (`identify`, from this run or from
+/// `identify.from_run`, e.g. a chirp run) or given (`model`). The model's inputs must be the
+/// run's input columns; jobs on the run then use it (`"model": "auto"` or `"run"`) at its
+/// sample rate. Identification runs on a blocking thread.
+pub async fn set_run_model(ctx: &Ctx, id: &str, req: RunModelRequest) -> Result<RunModelView, ApiError> {
+    use crate::runs::VehicleModel;
+    use crate::runs::problem::{IdentifySpec, identify_model};
+    check_id(id, "run")?;
+    let (_, target) = ctx.store.get_run_data(id).await?.ok_or_else(|| ApiError::run_not_found(id))?;
+    let (model, identification, identified_from) = match (req.identify, req.model) {
+        (Some(spec), None) => {
+            let spec: IdentifySpec = decode_json(spec, "identify")?;
+            let source = match &spec.from_run {
+                Some(from) if from != id => {
+                    check_id(from, "identify.from_run")?;
+                    let (_, r) = ctx.store.get_run_data(from).await?.ok_or_else(|| ApiError::invalid("identify.from_run", format!("no run {from}")))?;
+                    r
+                }
+                _ => target.clone(),
+            };
+            let from = spec.from_run.clone().unwrap_or_else(|| id.to_string());
+            let (m, report) = tokio::task::spawn_blocking(move || exec::guarded(|| identify_model(&source, &spec)))
+                .await
+                .map_err(|e| ApiError::Internal(format!("identification task: {e}")))?
+                .map_err(|m| ApiError::Internal(format!("identification failed: {m}")))??;
+            (m, Some(report), Some(from))
+        }
+        (None, Some(m)) => {
+            let mut m: VehicleModel = decode_json(m, "model")?;
+            m.source.get_or_insert_with(|| "given".into());
+            (m, None, None)
+        }
+        _ => return Err(ApiError::invalid("identify", "give exactly one of `identify` (identify the model) and `model` (store it as given)")),
+    };
+    if let Some(inputs) = &target.inputs {
+        if inputs.columns != model.inputs {
+            return Err(ApiError::invalid(
+                "model.inputs",
+                format!("the model's inputs {:?} are not the run's input columns {:?}", model.inputs, inputs.columns),
+            ));
+        }
+    }
+    match ctx.store.set_run_model(id, Some(&model)).await? {
+        ModelOutcome::Set(run) => Ok(RunModelView { run, model, identification, identified_from }),
+        ModelOutcome::NotFound => Err(ApiError::run_not_found(id)),
+        ModelOutcome::Invalid(e) => Err(e.into()),
+    }
+}
+
+/// The vehicle model stored with run `id` (404 when the run has none).
+pub async fn get_run_model(ctx: &Ctx, id: &str) -> Result<RunModelView, ApiError> {
+    let (run, data) = get_run_data(ctx, id).await?;
+    let model = data.model.ok_or_else(|| ApiError::NotFound { what: "model of run", id: id.into() })?;
+    Ok(RunModelView { run, model, identification: None, identified_from: None })
+}
+
+/// Remove the vehicle model stored with run `id` (jobs identify one again).
+pub async fn delete_run_model(ctx: &Ctx, id: &str) -> Result<RunView, ApiError> {
+    check_id(id, "run")?;
+    match ctx.store.set_run_model(id, None).await? {
+        ModelOutcome::Set(run) => Ok(run),
+        ModelOutcome::NotFound => Err(ApiError::run_not_found(id)),
+        ModelOutcome::Invalid(e) => Err(e.into()),
+    }
 }

@@ -47,6 +47,7 @@ pub fn router(ctx: Arc<Ctx>) -> axum::Router {
         .route("/runs/{run_id}/data", get(get_run_data))
         .route("/runs/{run_id}/batches", post(append_batch))
         .route("/runs/{run_id}/close", post(close_run))
+        .route("/runs/{run_id}/model", get(get_run_model).put(set_run_model).delete(delete_run_model))
         .layer(axum::middleware::from_fn_with_state(ctx.clone(), auth))
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
@@ -316,6 +317,28 @@ async fn close_run(State(ctx): State<AppState>, Path(id): Path<String>) -> ApiRe
     Ok(Json(ops::close_run(&ctx, &id).await?))
 }
 
+#[utoipa::path(put, path = "/runs/{runId}/model", tag = "runs", params(("runId" = String, Path)),
+    request_body = RunModelRequest,
+    responses((status = 200, body = RunModelView, description = "stored; with the identification report when identified"),
+              (status = 400, body = ProblemDetails), (status = 404, body = ProblemDetails)))]
+async fn set_run_model(State(ctx): State<AppState>, Path(id): Path<String>, body: Result<Bytes, BytesRejection>) -> ApiResult<Json<RunModelView>> {
+    let v = json_body(body, ctx.config.max_body_bytes)?;
+    let req = RunModelRequest::try_from(v)?;
+    Ok(Json(ops::set_run_model(&ctx, &id, req).await?))
+}
+
+#[utoipa::path(get, path = "/runs/{runId}/model", tag = "runs", params(("runId" = String, Path)),
+    responses((status = 200, body = RunModelView), (status = 404, body = ProblemDetails, description = "no such run, or it has no model")))]
+async fn get_run_model(State(ctx): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<RunModelView>> {
+    Ok(Json(ops::get_run_model(&ctx, &id).await?))
+}
+
+#[utoipa::path(delete, path = "/runs/{runId}/model", tag = "runs", params(("runId" = String, Path)),
+    responses((status = 200, body = RunSummary, description = "removed (also when there was none)"), (status = 404, body = ProblemDetails)))]
+async fn delete_run_model(State(ctx): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<RunSummary>> {
+    Ok(Json(ops::delete_run_model(&ctx, &id).await?))
+}
+
 #[derive(Deserialize, utoipa::IntoParams)]
 #[serde(deny_unknown_fields)]
 struct PageQuery {
@@ -368,7 +391,9 @@ async fn import_run(State(ctx): State<AppState>, q: Result<Query<Vec<(String, St
 #[openapi(
     info(title = "sdpgd", description = "SDP-GD estimation of time-varying output maps as a service (OGC API – Processes style jobs, runs)."),
     paths(healthz, readyz, metrics_text, list_processes, get_process, execute, list_jobs, get_job, cancel_job, delete_job, get_results,
-          get_grid_png, job_events, create_run, append_batch, close_run, list_runs, get_run, get_run_data, delete_run, import_run),
-    components(schemas(ProblemDetails, JobView, JobStatus, JobErrorInfo, Link, JobEvent, RunSummary, RunState, JobList, RunList, ProcessList, ProcessSummary))
+          get_grid_png, job_events, create_run, append_batch, close_run, list_runs, get_run, get_run_data, delete_run, import_run,
+          set_run_model, get_run_model, delete_run_model),
+    components(schemas(ProblemDetails, JobView, JobStatus, JobErrorInfo, Link, JobEvent, RunSummary, RunState, JobList, RunList, ProcessList, ProcessSummary,
+                       RunModelRequest, RunModelView))
 )]
 pub struct ApiDoc;

@@ -18,7 +18,7 @@ use sdpgd_server::model::{JobEvent, JobStatus, NewJob, now_ms};
 use sdpgd_server::runs::{Run, RunBatch};
 use sdpgd_server::store::postgres::PgStore;
 use sdpgd_server::store::sqlite::SqliteStore;
-use sdpgd_server::store::{AppendOutcome, CancelOutcome, Finish, InsertOutcome, JobFilter, JobStore};
+use sdpgd_server::store::{AppendOutcome, CancelOutcome, Finish, InsertOutcome, JobFilter, JobStore, ModelOutcome};
 use serde_json::{Value, json};
 use tonic_health::pb::health_check_response::ServingStatus;
 
@@ -180,6 +180,26 @@ async fn contract(store: Arc<dyn JobStore>) {
     assert!(matches!(store.append_batch("r1", &batch_json(&[9.0]), 100).await.unwrap(), AppendOutcome::Closed));
     let (_, data) = store.get_run_data("r1").await.unwrap().unwrap();
     assert_eq!(data.depth.unwrap().t, vec![0.0, 1.0, 2.0, 3.0]);
+    // The vehicle model: stored all or nothing (also on a closed run), then removed.
+    let model = sdpgd_server::runs::VehicleModel {
+        states: vec!["x".into(), "vx".into()],
+        inputs: vec![],
+        dt: 0.5,
+        A: vec![vec![1.0, 0.5], vec![0.0, 0.8]],
+        B: vec![vec![], vec![]],
+        source: Some("given".into()),
+        velocity_frame: Default::default(),
+    };
+    let ModelOutcome::Set(s) = store.set_run_model("r1", Some(&model)).await.unwrap() else { panic!("set model") };
+    assert!(s.streams.contains(&"model".to_string()));
+    assert_eq!(store.get_run_data("r1").await.unwrap().unwrap().1.model.as_ref(), Some(&model));
+    let bad = sdpgd_server::runs::VehicleModel { A: vec![vec![1.0]], ..model.clone() };
+    assert!(matches!(store.set_run_model("r1", Some(&bad)).await.unwrap(), ModelOutcome::Invalid(e) if e.field == "model.A"));
+    assert_eq!(store.get_run_data("r1").await.unwrap().unwrap().1.model.as_ref(), Some(&model), "a bad model changes nothing");
+    assert!(matches!(store.set_run_model("nope", Some(&model)).await.unwrap(), ModelOutcome::NotFound));
+    let ModelOutcome::Set(s) = store.set_run_model("r1", None).await.unwrap() else { panic!("remove model") };
+    assert!(!s.streams.contains(&"model".to_string()));
+    assert_eq!(store.get_run_data("r1").await.unwrap().unwrap().1.model, None);
     tokio::time::sleep(Duration::from_millis(3)).await;
     store.create_run("r2", &run_json("two", &[0.0]), false).await.unwrap();
     let runs = store.list_runs(1, None).await.unwrap();

@@ -16,7 +16,7 @@ pub mod sqlite;
 use async_trait::async_trait;
 
 use crate::model::{JobErrorInfo, JobEvent, JobRecord, JobStatus, NewJob, Page, RunSummary};
-use crate::runs::{Run, RunBatch, RunError};
+use crate::runs::{Run, RunBatch, RunError, VehicleModel};
 
 /// A store failure (not a domain outcome).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -108,6 +108,17 @@ pub enum AppendOutcome {
     TooLarge { samples: u64, limit: u64 },
 }
 
+/// What setting a run's vehicle model did.
+#[derive(Debug, Clone)]
+pub enum ModelOutcome {
+    /// Stored (or removed).
+    Set(RunSummary),
+    /// No such run.
+    NotFound,
+    /// The model does not fit the run (nothing changed).
+    Invalid(RunError),
+}
+
 /// The store of jobs and runs.
 #[async_trait]
 pub trait JobStore: Send + Sync + 'static {
@@ -171,6 +182,9 @@ pub trait JobStore: Send + Sync + 'static {
     async fn create_run(&self, id: &str, run: &Run, open: bool) -> Result<RunSummary, StoreError>;
     /// Append a batch to an open run, all or nothing, refusing to exceed `max_samples`.
     async fn append_batch(&self, id: &str, batch: &RunBatch, max_samples: u64) -> Result<AppendOutcome, StoreError>;
+    /// Store `model` as the run's vehicle model (`None` removes it), all or nothing; the run
+    /// with the model must pass [`Run::validate`].
+    async fn set_run_model(&self, id: &str, model: Option<&VehicleModel>) -> Result<ModelOutcome, StoreError>;
     /// Close a run (closing a closed run is a no-op).
     async fn close_run(&self, id: &str) -> Result<Option<RunSummary>, StoreError>;
     /// A run's summary.

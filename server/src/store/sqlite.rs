@@ -597,6 +597,33 @@ impl JobStore for SqliteStore {
         Ok(AppendOutcome::Appended(summary))
     }
 
+    async fn set_run_model(&self, id: &str, model: Option<&VehicleModel>) -> Result<ModelOutcome, StoreError> {
+        let (_g, mut tx) = self.write_tx().await?;
+        let Some((_, data)) = run_tx(&mut tx, id).await? else {
+            tx.rollback().await.map_err(unavailable)?;
+            return Ok(ModelOutcome::NotFound);
+        };
+        let mut run: Run = serde_json::from_str(&data).map_err(|e| StoreError::Corrupt(format!("run data: {e}")))?;
+        run.model = model.cloned();
+        if let Err(e) = run.validate_model() {
+            tx.rollback().await.map_err(unavailable)?;
+            return Ok(ModelOutcome::Invalid(e));
+        }
+        let data = serde_json::to_string(&run).map_err(|e| StoreError::Corrupt(e.to_string()))?;
+        let streams = serde_json::to_string(&stream_names(&run)).unwrap_or_else(|_| "[]".into());
+        sqlx::query("UPDATE runs SET data = $1, streams = $2, updated_ms = $3 WHERE id = $4")
+            .bind(data)
+            .bind(streams)
+            .bind(now_ms())
+            .bind(id)
+            .execute(&mut *tx)
+            .await
+            .map_err(unavailable)?;
+        let (summary, _) = run_tx(&mut tx, id).await?.ok_or_else(|| StoreError::Corrupt("run missing".into()))?;
+        tx.commit().await.map_err(unavailable)?;
+        Ok(ModelOutcome::Set(summary))
+    }
+
     async fn close_run(&self, id: &str) -> Result<Option<RunSummary>, StoreError> {
         let (_g, mut tx) = self.write_tx().await?;
         sqlx::query("UPDATE runs SET status = 'closed', updated_ms = $1 WHERE id = $2 AND status = 'open'")
