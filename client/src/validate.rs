@@ -842,6 +842,8 @@ pub struct SysIdCase {
     pub source: String,
     pub identification_data: String,
     pub validation_data: String,
+    /// The water current of the identification and the validation run (manifest), when known.
+    pub currents: Option<(String, String)>,
     pub report: sysid::IdentificationReport,
 }
 
@@ -853,11 +855,24 @@ fn fit_rows(s: &mut String, label: &str, f: &FitReport) {
 }
 
 /// Identify grey box and black box on `id`, validate on `val`.
-fn identify_both(source: &str, id_name: &str, val_name: &str, id: &IdData, val: &IdData) -> anyhow::Result<Vec<SysIdCase>> {
+fn identify_both(
+    source: &str,
+    id_name: &str,
+    val_name: &str,
+    currents: Option<(String, String)>,
+    id: &IdData,
+    val: &IdData,
+) -> anyhow::Result<Vec<SysIdCase>> {
     let mut out = Vec::new();
     for structure in [ModelStructure::GreyBox, ModelStructure::BlackBox] {
         let m = sysid::identify(id, Some(val), &IdOptions { structure, ..IdOptions::default() }).map_err(|e| anyhow!("{source}: {structure:?}: {e}"))?;
-        out.push(SysIdCase { source: source.into(), identification_data: id_name.into(), validation_data: val_name.into(), report: m.report });
+        out.push(SysIdCase {
+            source: source.into(),
+            identification_data: id_name.into(),
+            validation_data: val_name.into(),
+            currents: currents.clone(),
+            report: m.report,
+        });
     }
     Ok(out)
 }
@@ -866,19 +881,35 @@ fn identify_both(source: &str, id_name: &str, val_name: &str, id: &IdData, val: 
 /// parameters with 3 inputs) and black box (72) identified by least squares plus simulation-error
 /// refinement (`estimator::sysid`), fit % (NRMSE) and RMSE of the free-run simulation per state,
 /// on the identification data and on separate validation data. Sources: (a) two 120 s chirp
-/// runs of the simulator (`sim::Mission::chirp`, seeds `seed` and `seed + 1`, the first
+/// runs of the simulator (`sim::Mission::chirp`, depth hold off, seeds `seed` and `seed + 1`, the first
 /// identifies, the second validates); (b) for the first pair of each seabed of the validation, the map run
 /// identifies and the test run validates (straight runs: little excitation, see the numbers).
 pub fn sysid_report(o: &ValidateOptions, recs: &[Recording], pairs: &[Pair], runs: &HashMap<usize, Run>) -> anyhow::Result<String> {
+    let cases = sysid_cases(o, recs, pairs, runs)?;
+    Ok(sysid_markdown(o, &cases))
+}
+
+/// The identifications of [`sysid_report`]: the chirp pair first, then one pair per seabed.
+pub fn sysid_cases(o: &ValidateOptions, recs: &[Recording], pairs: &[Pair], runs: &HashMap<usize, Run>) -> anyhow::Result<Vec<SysIdCase>> {
     let input = if o.input == "control" { InputChoice::Control } else { InputChoice::Reference };
     let kind = if o.input == "control" { InputKind::ThrusterCommand } else { InputKind::VelocityCommand };
     let mut cases = Vec::new();
     let chirp = |seed: u64| -> anyhow::Result<Run> {
-        let cfg = crate::sim::SimConfig { seed, duration: 120.0, input_kind: kind, mission: crate::sim::mission::Mission::chirp(), name: Some(format!("sim-chirp-seed{seed}")), ..Default::default() };
+        // Depth hold off: the chirp sweeps the heave command too, so every velocity channel is
+        // excited (with depth hold on, vz is noise and the fit over-uses it).
+        let cfg = crate::sim::SimConfig {
+            seed,
+            duration: 120.0,
+            input_kind: kind,
+            mission: crate::sim::mission::Mission::chirp(),
+            depth_hold: crate::sim::mission::DepthHold { enabled: false, ..Default::default() },
+            name: Some(format!("sim-chirp-seed{seed}")),
+            ..Default::default()
+        };
         Ok(crate::sim::simulate(&cfg)?.run)
     };
     let (a, b) = (chirp(o.seed)?, chirp(o.seed + 1)?);
-    cases.extend(identify_both("simulated chirp runs", &a.name, &b.name, &id_data(&a, input, o.rate_hz)?, &id_data(&b, input, o.rate_hz)?)?);
+    cases.extend(identify_both("simulated chirp runs", &a.name, &b.name, None, &id_data(&a, input, o.rate_hz)?, &id_data(&b, input, o.rate_hz)?)?);
     let mut seen = Vec::new();
     for p in pairs {
         let s = &recs[p.test].seabed;
@@ -887,8 +918,16 @@ pub fn sysid_report(o: &ValidateOptions, recs: &[Recording], pairs: &[Pair], run
         }
         seen.push(s.clone());
         let (m, t) = (&runs[&p.map], &runs[&p.test]);
-        cases.extend(identify_both(&format!("recorded runs, seabed {s}"), &m.name, &t.name, &id_data(m, input, o.rate_hz)?, &id_data(t, input, o.rate_hz)?)?);
+        let currents = match (&recs[p.map].current, &recs[p.test].current) {
+            (Some(a), Some(b)) => Some((a.clone(), b.clone())),
+            _ => None,
+        };
+        cases.extend(identify_both(&format!("recorded runs, seabed {s}"), &m.name, &t.name, currents, &id_data(m, input, o.rate_hz)?, &id_data(t, input, o.rate_hz)?)?);
     }
+    Ok(cases)
+}
+
+fn sysid_markdown(o: &ValidateOptions, cases: &[SysIdCase]) -> String {
     let mut s = String::new();
     let _ = writeln!(s, "## Vehicle model identification (`sdpgd validate --sysid`)\n");
     let _ = writeln!(
@@ -904,14 +943,14 @@ pub fn sysid_report(o: &ValidateOptions, recs: &[Recording], pairs: &[Pair], run
          (black box) have this shape. Inputs: surge, heave and yaw-rate commands (the simulator's, and the bags' `cmd_vel` \
          columns of the same names), so 18 and 72 parameters as in the thesis. The recorded runs are straight runs at a \
          constant 1 m/s command: their inputs do not excite the dynamics, which limits what any identification can learn \
-         from them (the chirp runs sweep surge, heave and yaw rate from 0.02 to 0.5 Hz).\n",
+         from them (the chirp runs sweep surge, heave and yaw rate from 0.02 to 0.5 Hz, depth hold off).\n",
         o.command,
         crate::accuracy::machine_description(),
         sdpgd_server::model::rfc3339(sdpgd_server::model::now_ms()),
         o.input,
         o.rate_hz
     );
-    for c in &cases {
+    for c in cases {
         let r = &c.report;
         let _ = writeln!(
             s,
@@ -929,6 +968,7 @@ pub fn sysid_report(o: &ValidateOptions, recs: &[Recording], pairs: &[Pair], run
             match r.start {
                 sysid::ModelStart::LeastSquares => "least squares",
                 sysid::ModelStart::LeastSquaresStabilised => "least squares scaled into the stable set",
+                sysid::ModelStart::StaticGain => "the static-gain model",
                 sysid::ModelStart::GreyBox => "the refined grey box",
             },
             c.identification_data,
@@ -937,6 +977,22 @@ pub fn sysid_report(o: &ValidateOptions, recs: &[Recording], pairs: &[Pair], run
             r.velocity_spectral_radius.map(|v| format!(", ρ(A_v) = {v:.4}")).unwrap_or_default(),
             if r.stable { "stable" } else { "not stable" }
         );
+        let mut notes = vec![format!(
+            "Input std on the identification data (excitation): {}.",
+            r.input_std
+                .iter()
+                .enumerate()
+                .map(|(j, v)| match (o.input.as_str(), j) {
+                    ("reference", 0..=2) => format!("{} {v:.3}", ["surge", "heave", "yaw rate"][j]),
+                    _ => format!("input {j} {v:.3}"),
+                })
+                .collect::<Vec<_>>()
+                .join(", ")
+        )];
+        if let Some((a, b)) = &c.currents {
+            notes.push(format!("Water current: identification run {a}, validation run {b}{}.", if a != b { " (a model of the commands cannot know the current: expect the validation run to drift)" } else { "" }));
+        }
+        let _ = writeln!(s, "{}\n", notes.join(" "));
         if !r.stable {
             let _ = writeln!(
                 s,
@@ -955,7 +1011,7 @@ pub fn sysid_report(o: &ValidateOptions, recs: &[Recording], pairs: &[Pair], run
         }
         s.push('\n');
     }
-    Ok(s)
+    s
 }
 
 #[cfg(test)]

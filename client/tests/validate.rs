@@ -141,3 +141,31 @@ fn one_recorded_pair_validates_through_the_service() {
     assert!(text.contains("other section"), "the accuracy section is left alone");
     assert!(text.contains("sonar-slam-prefiltered"));
 }
+
+/// The vehicle-model identification of `validate --sysid` on the simulated chirp runs (no
+/// recordings needed): both structures stable, in the heading frame, with the thesis' parameter
+/// counts, and the free run of the model identified on one chirp run follows the positions of
+/// the other (a different seed) about as well as it follows its own.
+#[test]
+fn chirp_identification_validates_on_another_run() {
+    use estimator::sysid::{ModelStructure, VelocityFrame};
+    use sdpgd_client::validate::{ValidateOptions, sysid_cases};
+    let o = ValidateOptions::default();
+    let cases = sysid_cases(&o, &[], &[], &Default::default()).unwrap();
+    assert_eq!(cases.len(), 2, "grey and black box on the chirp pair");
+    for c in &cases {
+        let r = &c.report;
+        assert_eq!(r.parameters, if r.structure == ModelStructure::GreyBox { 18 } else { 72 });
+        assert_eq!(r.velocity_frame, VelocityFrame::Heading);
+        assert!(r.stable, "{:?} not stable: rho {}", r.structure, r.spectral_radius);
+        assert!(r.input_std.iter().all(|s| *s > 0.05), "the chirp excites every input: {:?}", r.input_std);
+        let (id, val) = (&r.identification, r.validation.as_ref().unwrap());
+        for j in 0..2 {
+            assert!(val.fit_percent[j] > 90.0, "{:?} validation position fit {:?}", r.structure, val.fit_percent);
+            assert!(val.fit_percent[j] > id.fit_percent[j] - 5.0, "{:?} generalises: {:?} vs {:?}", r.structure, val.fit_percent, id.fit_percent);
+        }
+        for j in 3..5 {
+            assert!(val.fit_percent[j] > 40.0, "{:?} validation velocity fit {:?}", r.structure, val.fit_percent);
+        }
+    }
+}

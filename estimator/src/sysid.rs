@@ -50,7 +50,10 @@
 //! enforcement): a model whose free run grows cannot serve as SDP-GD's nominal model over a
 //! long horizon. The grey box must have ρ(A_v) < 1; the black box ρ(A) ≤ 1 + 10⁻⁶ (the position
 //! integrators sit at 1; nothing may grow). An unstable least-squares grey box is scaled into
-//! the stable set (A_v·(1 − 10⁻³)/ρ(A_v)) before the refinement; the black box starts from the
+//! the stable set (A_v·(1 − 10⁻³)/ρ(A_v)); the refinement starts from that or from the
+//! static-gain model (A_v = 0, B_v by least squares of ν_{k+1} on u_k: a velocity loop that
+//! settles within one sample, where ν_k ≈ u_k makes the one-step regression ill-posed),
+//! whichever simulates closer to the data; the black box starts from the
 //! better (lower simulation error) of its least-squares estimate, when stable, and the refined
 //! grey box written as a black box; refinement steps that leave the stable set are rejected.
 //! So the black box never fits the identification data worse than the grey box.
@@ -165,6 +168,9 @@ pub enum ModelStart {
     LeastSquares,
     /// The least-squares grey box, unstable, scaled into the stable set (A_v·(1 − 10⁻³)/ρ(A_v)).
     LeastSquaresStabilised,
+    /// The static-gain grey box: A_v = 0 and B_v by least squares of v_{k+1} on u_k (always
+    /// stable; the right start when the velocity loop settles within one sample).
+    StaticGain,
     /// The refined grey box written as a black box (lower simulation error than, or stable
     /// where not, the black box's own least-squares estimate).
     GreyBox,
@@ -215,6 +221,11 @@ pub struct IdentificationReport {
     pub start: ModelStart,
     /// Free parameters (18 grey box / 72 black box with 3 inputs).
     pub parameters: usize,
+    /// Standard deviation of each input column over the identification data: the excitation.
+    /// An input that hardly varies (a straight run at a constant command) leaves its column of
+    /// B and the dynamics it would reveal undetermined, whatever the fit on the same data.
+    #[serde(default)]
+    pub input_std: Vec<f64>,
     /// Sample time, s.
     pub dt: f64,
     /// Free-run simulation fit on the identification data.
@@ -839,6 +850,21 @@ fn least_squares_start(layout: &Layout, data: &IdData, xi: &Mat<f64>, rows: &[us
     p
 }
 
+/// The static-gain grey box: A_v = 0, B_v from least squares of ν_{k+1} on u_k.
+fn static_gain_start(layout: &Layout, data: &IdData, xi: &Mat<f64>, rows: &[usize]) -> Vec<f64> {
+    let n_u = layout.n_u;
+    let phi = Mat::from_fn(rows.len(), n_u, |r, c| data.inputs[(rows[r], c)]);
+    let y = Mat::from_fn(rows.len(), 3, |r, c| xi[(rows[r] + 1, 3 + c)]);
+    let th = least_squares(&phi, &y);
+    let mut p = vec![0.0; layout.n_params()];
+    for i in 0..3 {
+        for j in 0..n_u {
+            p[9 + i * n_u + j] = th[(j, i)];
+        }
+    }
+    p
+}
+
 /// The grey-box parameters written as black-box parameters (C = [I 0]).
 fn grey_as_black(grey: &[f64], n_u: usize, dt: f64) -> Vec<f64> {
     let mut p = vec![0.0; ModelStructure::BlackBox.parameter_count(n_u)];
@@ -868,6 +894,8 @@ fn estimate(
     let mut p = least_squares_start(layout, data, xi, rows);
     let mut origin = ModelStart::LeastSquares;
     if options.enforce_stability {
+        let scales = channel_scales(&data.states);
+        let cost = |q: &[f64]| sum_sq(&sim_residuals(layout, q, data, start, &scales));
         match layout.structure {
             ModelStructure::GreyBox => {
                 let rho = stability_radius(ModelStructure::GreyBox, &layout.unpack(&p).0);
@@ -878,13 +906,17 @@ fn estimate(
                     }
                     origin = ModelStart::LeastSquaresStabilised;
                 }
+                // The static-gain start, when its free run is closer to the data.
+                let st = static_gain_start(layout, data, xi, rows);
+                if cost(&st) < cost(&p) {
+                    p = st;
+                    origin = ModelStart::StaticGain;
+                }
             }
             ModelStructure::BlackBox => {
                 let grey_layout = Layout { structure: ModelStructure::GreyBox, ..*layout };
                 let (g, _, _) = estimate(&grey_layout, data, xi, rows, start, options);
                 let from_grey = grey_as_black(&g, layout.n_u, layout.dt);
-                let scales = channel_scales(&data.states);
-                let cost = |q: &[f64]| sum_sq(&sim_residuals(layout, q, data, start, &scales));
                 let ls_ok = is_stable(ModelStructure::BlackBox, &layout.unpack(&p).0);
                 if !ls_ok || cost(&from_grey) <= cost(&p) {
                     p = from_grey;
@@ -1008,6 +1040,12 @@ pub fn identify(data: &IdData, validation: Option<&IdData>, options: &IdOptions)
             stability_enforced: options.enforce_stability,
             start: origin,
             parameters: layout.n_params(),
+            input_std: (0..n_u)
+                .map(|j| {
+                    let m = (0..n).map(|k| data.inputs[(k, j)]).sum::<f64>() / n as f64;
+                    ((0..n).map(|k| (data.inputs[(k, j)] - m).powi(2)).sum::<f64>() / (n.max(2) - 1) as f64).sqrt()
+                })
+                .collect(),
             dt: data.dt,
             identification,
             validation: validation_fit,

@@ -216,7 +216,7 @@ fn enforced_stability_keeps_both_structures_stable_on_unstable_data() {
     let d = data(&a, &b, &excitation(80, 9), 0.0, 0.0, 10);
     let g = identify(&d, None, &IdOptions::default()).unwrap();
     assert!(g.report.stable && g.report.stability_enforced);
-    assert_eq!(g.report.start, ModelStart::LeastSquaresStabilised);
+    assert!(matches!(g.report.start, ModelStart::LeastSquaresStabilised | ModelStart::StaticGain), "{:?}", g.report.start);
     assert!(g.report.velocity_spectral_radius.unwrap() < 1.0);
     let av_hat = Mat::from_fn(3, 3, |i, j| g.A[(3 + i, 3 + j)]);
     assert!(spectral_radius(&av_hat) < 1.0);
@@ -293,6 +293,39 @@ fn heading_frame_identifies_a_turning_vehicle_that_the_world_frame_cannot() {
     assert!(bb.report.stable);
     for f in &bb.report.validation.as_ref().unwrap().fit_percent {
         assert!(*f > 99.0, "black box validation fit {:?}", bb.report.validation);
+    }
+}
+
+/// A velocity loop that settles within one sample: v_k = u(t_k + 0.1 s) (smooth chirps), positions
+/// integrate. The one-step regression of v_{k+1} on (v_k, u_k) extrapolates (v_{k+1} ≈ 2u_k −
+/// v_k, unstable); the static-gain start and the constrained refinement give a stable model
+/// whose free run follows the positions.
+#[test]
+fn a_loop_faster_than_the_sample_time_gets_a_stable_model_that_simulates() {
+    let n = 400;
+    let cmd = |t: f64, j: usize| 0.5 * (0.02 * (1.0 + j as f64) * t + 0.0015 * t * t).sin() + if j == 0 { 0.6 } else { 0.0 };
+    let u = Mat::from_fn(n, 3, |k, j| cmd(k as f64 * DT, j));
+    let mut states = Mat::zeros(n, 6);
+    for k in 0..n {
+        for j in 0..3 {
+            // The velocity is the command a little ahead (what the command does over the
+            // coming interval shows at the sample already).
+            states[(k, 3 + j)] = cmd(k as f64 * DT + 0.1, j);
+            if k > 0 {
+                states[(k, j)] = states[(k - 1, j)] + DT * states[(k - 1, 3 + j)];
+            }
+        }
+    }
+    let d = IdData { states, inputs: u, dt: DT, heading: None };
+    let (id, val) = d.split(0.6).unwrap();
+    let free = identify(&id, Some(&val), &IdOptions { enforce_stability: false, refine: false, ..IdOptions::default() }).unwrap();
+    assert!(free.report.velocity_spectral_radius.unwrap() > 1.0, "least squares extrapolates: rho {}", free.report.velocity_spectral_radius.unwrap());
+    let m = identify(&id, Some(&val), &IdOptions::default()).unwrap();
+    assert!(m.report.stable);
+    let v = m.report.validation.as_ref().unwrap();
+    for j in 0..3 {
+        assert!(v.fit_percent[j] > 70.0, "validation position fit {:?}", v.fit_percent);
+        assert!(v.fit_percent[j] > free.report.validation.as_ref().unwrap().fit_percent[j]);
     }
 }
 
