@@ -166,6 +166,29 @@ impl Api {
         }
     }
 
+    /// Store a vehicle model with run `run_id` (`PUT /runs/{id}/model`, gRPC `SetRunModel`):
+    /// `request` is `{"identify": {...}}` or `{"model": {...}}`; returns `{run, model,
+    /// identification, identified_from}` (the same shape over both protocols).
+    pub async fn set_run_model(&mut self, run_id: &str, request: &Value) -> anyhow::Result<Value> {
+        match &mut self.inner {
+            Inner::Rest { base, http } => {
+                let resp = http.put(format!("{base}/runs/{run_id}/model")).json(request).send().await.context("PUT /runs/{id}/model")?;
+                rest_check("PUT /runs/{id}/model", resp).await
+            }
+            Inner::Grpc { client } => {
+                let r = client
+                    .set_run_model(pb::SetRunModelRequest { run_id: run_id.into(), request_json: request.to_string() })
+                    .await
+                    .map_err(|s| grpc_refusal("SetRunModel", s))?
+                    .into_inner();
+                let parse = |t: &str| -> anyhow::Result<Value> { if t.is_empty() { Ok(Value::Null) } else { Ok(serde_json::from_str(t)?) } };
+                let run = r.run.map(|s| json!({"id": s.id, "name": s.name, "status": s.status, "samples": s.samples})).unwrap_or(Value::Null);
+                let from = if r.identified_from.is_empty() { Value::Null } else { Value::String(r.identified_from) };
+                Ok(json!({"run": run, "model": parse(&r.model_json)?, "identification": parse(&r.identification_json)?, "identified_from": from}))
+            }
+        }
+    }
+
     /// Submit a job; returns its status info.
     pub async fn execute(&mut self, process: &str, request: &Value, idempotency_key: Option<&str>) -> anyhow::Result<Value> {
         match &mut self.inner {

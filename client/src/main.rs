@@ -2,7 +2,7 @@
 //!
 //! ```text
 //! sdpgd simulate --mission straight --distortion 4 --noise 0.1 --current 0.2 --seed 1 --duration 55 -o run.json [--csv DIR]
-//! sdpgd submit run.json --server http://127.0.0.1:8080 [--grpc]
+//! sdpgd submit run.json --server http://127.0.0.1:8080 [--grpc] [--model-from chirp.json [--model-structure black-box]]
 //! sdpgd watch JOB --server URL [--grpc]
 //! sdpgd demo [--server URL] [--out demo-out]
 //! sdpgd validate [--bags DIR] [--manifest FILE] [--out DIR] [--noise 0,0.1] [--seabeds D0] [--limit N] [--report docs/validation.md] [--sysid]
@@ -75,6 +75,10 @@ struct SimulateArgs {
     /// Visual-SLAM turbidity 0 (clear) ..= 1 (murky).
     #[arg(long)]
     turbidity: Option<f64>,
+    /// Switch the depth-hold loop off (the chirp mission then sweeps the heave command too,
+    /// exciting every velocity channel for identification).
+    #[arg(long)]
+    no_depth_hold: bool,
     /// A full simulator configuration (JSON, `SimConfig`); the other options override it.
     #[arg(long)]
     config: Option<PathBuf>,
@@ -126,6 +130,13 @@ struct SubmitArgs {
     /// Solver settings (JSON file, `estimator::SolveSettings`).
     #[arg(long)]
     settings: Option<PathBuf>,
+    /// Identify the vehicle model from this run (e.g. `sdpgd simulate --mission chirp`), store it
+    /// with the submitted run (`PUT /runs/{id}/model`) and solve with it.
+    #[arg(long)]
+    model_from: Option<PathBuf>,
+    /// Model structure for `--model-from`.
+    #[arg(long, value_enum, default_value = "grey-box")]
+    model_structure: ModelStructureArg,
     /// Solve only the first N steps.
     #[arg(long)]
     max_steps: Option<usize>,
@@ -138,6 +149,15 @@ struct SubmitArgs {
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
+}
+
+/// `--model-structure`.
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+enum ModelStructureArg {
+    /// Positions integrate velocities; 3×3 velocity dynamics and input blocks (18 parameters).
+    GreyBox,
+    /// The full 6-state model with its position output map (72 parameters).
+    BlackBox,
 }
 
 #[derive(clap::Args)]
@@ -399,6 +419,29 @@ async fn cmd_submit(a: &SubmitArgs) -> anyhow::Result<()> {
         }
         None => None,
     };
+    if let Some(p) = &a.model_from {
+        let source = read_run(p)?;
+        let source_id = jobs::upload(&mut api, &source).await?;
+        let structure = match a.model_structure {
+            ModelStructureArg::GreyBox => "grey_box",
+            ModelStructureArg::BlackBox => "black_box",
+        };
+        let input = match a.input {
+            InputVariant::Reference => "reference",
+            InputVariant::Control => "control",
+        };
+        let req = serde_json::json!({"identify": {"from_run": source_id, "structure": structure, "rate_hz": a.rate_hz, "input": input}});
+        let m = api.set_run_model(&run_id, &req).await?;
+        let fit = |k: &str| m["identification"][k]["fit_percent"].as_array().map(|v| v.iter().map(|f| format!("{:.1}", f.as_f64().unwrap_or(f64::NAN))).collect::<Vec<_>>().join(" "));
+        eprintln!(
+            "model identified from {} ({structure}, {} parameters, stable: {}), stored with run {run_id}; fit % [x y z vx vy vz] identification [{}] validation [{}]",
+            source.name,
+            m["identification"]["parameters"],
+            m["identification"]["stable"],
+            fit("identification").unwrap_or_default(),
+            fit("validation").unwrap_or_default()
+        );
+    }
     let spec = JobSpec {
         rows: a.rows.clone(),
         input: match a.input {
@@ -618,6 +661,9 @@ fn sim_config(a: &SimulateArgs) -> anyhow::Result<SimConfig> {
     }
     cfg.current = CurrentParams::along_x(a.current, !a.against);
     cfg.duration = a.duration;
+    if a.no_depth_hold {
+        cfg.depth_hold.enabled = false;
+    }
     cfg.input_kind = match a.input {
         InputVariant::Reference => InputKind::VelocityCommand,
         InputVariant::Control => InputKind::ThrusterCommand,

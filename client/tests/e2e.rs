@@ -68,3 +68,41 @@ async fn bad_runs_are_refused_with_the_field() {
     assert!(refusal.detail.contains("name") || refusal.field.as_deref() == Some("name"), "{refusal:?}");
     server.stop().await.unwrap();
 }
+
+/// Identify the vehicle model from a simulated chirp run, store it with a survey run over both
+/// protocols, and solve with it (what `sdpgd submit --model-from` does).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_model_identified_from_a_chirp_run_is_stored_and_solved_with() {
+    use sdpgd_client::sim::{self, SimConfig, mission::{DepthHold, Mission}};
+    let server = EmbeddedServer::start().await.unwrap();
+    let chirp = sim::simulate(&SimConfig {
+        seed: 5,
+        duration: 120.0,
+        mission: Mission::chirp(),
+        depth_hold: DepthHold { enabled: false, ..Default::default() },
+        name: Some("chirp".into()),
+        ..Default::default()
+    })
+    .unwrap()
+    .run;
+    let (_, survey) = demo_runs(&DemoOptions { duration: 30.0, seed: 6, ..Default::default() }).unwrap();
+    for (protocol, url, structure) in [(Protocol::Rest, server.http_url.clone(), "grey_box"), (Protocol::Grpc, server.grpc_url.clone(), "black_box")] {
+        let mut api = Api::connect(&url, protocol).await.unwrap();
+        let chirp_id = jobs::upload(&mut api, &chirp).await.unwrap();
+        let run_id = jobs::upload(&mut api, &survey.run).await.unwrap();
+        let m = api.set_run_model(&run_id, &serde_json::json!({"identify": {"from_run": chirp_id, "structure": structure}})).await.unwrap();
+        assert_eq!(m["identified_from"], chirp_id.as_str(), "{protocol:?}");
+        assert_eq!(m["identification"]["stable"], true, "{protocol:?}: {}", m["identification"]);
+        assert_eq!(m["identification"]["velocity_frame"], "heading");
+        let val = m["identification"]["validation"]["fit_percent"].as_array().unwrap();
+        assert!(val[0].as_f64().unwrap() > 90.0 && val[1].as_f64().unwrap() > 90.0, "{protocol:?} validation fit {val:?}");
+        let job = jobs::submit(&mut api, "sdpgd", &jobs::execute_body(&run_id, None, &JobSpec::default())).await.unwrap();
+        jobs::follow(&mut api, &job, true).await.unwrap();
+        let results = api.results(&job).await.unwrap();
+        assert_eq!(results["built"]["model"], m["model"], "{protocol:?}: the job used the stored model");
+        let (scores, _) = score::score_results(&survey.run, &results, 0).unwrap();
+        let sdpgd = get(&scores, "sdpgd (C_k x̄_k)");
+        assert!(sdpgd.rmse_depth.unwrap() < 0.5, "{protocol:?}\n{}", score::table(&scores));
+    }
+    server.stop().await.unwrap();
+}
