@@ -93,7 +93,7 @@ async fn a_model_identified_from_a_chirp_run_is_stored_and_solved_with() {
         let m = api.set_run_model(&run_id, &serde_json::json!({"identify": {"from_run": chirp_id, "structure": structure}})).await.unwrap();
         assert_eq!(m["identified_from"], chirp_id.as_str(), "{protocol:?}");
         assert_eq!(m["identification"]["stable"], true, "{protocol:?}: {}", m["identification"]);
-        assert_eq!(m["identification"]["velocity_frame"], "heading");
+        assert_eq!(m["identification"]["velocity_frame"], "body");
         let val = m["identification"]["validation"]["fit_percent"].as_array().unwrap();
         assert!(val[0].as_f64().unwrap() > 90.0 && val[1].as_f64().unwrap() > 90.0, "{protocol:?} validation fit {val:?}");
         let job = jobs::submit(&mut api, "sdpgd", &jobs::execute_body(&run_id, None, &JobSpec::default())).await.unwrap();

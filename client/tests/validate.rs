@@ -143,7 +143,7 @@ fn one_recorded_pair_validates_through_the_service() {
 }
 
 /// The vehicle-model identification of `validate --sysid` on the simulated chirp runs (no
-/// recordings needed): both structures stable, in the heading frame, with the thesis' parameter
+/// recordings needed): both structures stable, in the body frame, with the thesis' parameter
 /// counts, and the free run of the model identified on one chirp run follows the positions of
 /// the other (a different seed) about as well as it follows its own.
 #[test]
@@ -156,7 +156,7 @@ fn chirp_identification_validates_on_another_run() {
     for c in &cases {
         let r = &c.report;
         assert_eq!(r.parameters, if r.structure == ModelStructure::GreyBox { 18 } else { 72 });
-        assert_eq!(r.velocity_frame, VelocityFrame::Heading);
+        assert_eq!(r.velocity_frame, VelocityFrame::Body);
         assert!(r.stable, "{:?} not stable: rho {}", r.structure, r.spectral_radius);
         assert!(r.input_std.iter().all(|s| *s > 0.05), "the chirp excites every input: {:?}", r.input_std);
         let (id, val) = (&r.identification, r.validation.as_ref().unwrap());

@@ -17,28 +17,30 @@
 //! ## Velocity frame
 //!
 //! A vehicle's velocity dynamics are linear (to first order) in its own frame, not in the world
-//! frame: a surge command moves a vehicle heading east along east. A 6-state linear model in
-//! world velocities is only valid while the heading stays where it was identified (the thesis'
-//! straight runs). When the data carry the heading ψ_k ([`IdData::heading`]), the velocities are
-//! identified in the **heading frame** ([`VelocityFrame::Heading`]): the world frame turned by
-//! R_z(ψ_k) about the vertical, ν_k = R_z(ψ_k)ᵀ v_k (forward, lateral, vertical; roll and pitch,
-//! small on a survey AUV, are not removed). The model then reads, with ξ_k = [p_k, ν_k],
+//! frame: a surge command moves a vehicle heading east along east, and one pitched nose-down
+//! partly downwards. A 6-state linear model in world velocities is only valid while the attitude
+//! stays where it was identified (the thesis' straight runs). When the data carry the attitude
+//! (roll, pitch, yaw; [`IdData::attitude`]), the velocities are identified in the **body frame**
+//! ([`VelocityFrame::Body`], where the DVL measures and the commands act): ν_k = R_kᵀ v_k with
+//! R_k = R(φ_k, θ_k, ψ_k) ([`crate::preprocess::rotation_body_to_world`]). The model then reads,
+//! with ξ_k = [p_k, ν_k],
 //!
 //! ```text
 //!   z_k     = A ξ_k + B u_k
-//!   p_{k+1} = p_k + R_z(ψ_k) (z_k[p] − p_k)      (the position increment is turned to the world)
+//!   p_{k+1} = p_k + R_k (z_k[p] − p_k)      (the position increment is turned to the world)
 //!   ν_{k+1} = z_k[ν]
 //! ```
 //!
-//! which for the grey box is p_{k+1} = p_k + dt R_z(ψ_k) ν_k, and with ψ ≡ 0 is exactly the
-//! world-frame model. [`simulate_in_frame`] runs it (the measured heading is an exogenous
-//! signal, as the attitude is in dead reckoning) and returns world states, so fits are reported
-//! on the same world channels in both frames. Without a heading the world frame is used.
+//! which for the grey box is dead reckoning, p_{k+1} = p_k + dt R_k ν_k, and with a level,
+//! north-pointing attitude is exactly the world-frame model. [`simulate_in_frame`] runs it (the
+//! measured attitude is an exogenous signal, as in dead reckoning) and returns world states, so
+//! fits are reported on the same world channels in both frames. Without an attitude the world
+//! frame is used.
 //!
 //! ## Steps
 //!
 //! 1. **prediction error, one step** (linear least squares): regress ξ_{k+1} (for the position
-//!    rows of the black box, p_k + R_z(ψ_k)ᵀ(p_{k+1} − p_k); for the grey box only the velocity
+//!    rows of the black box, p_k + R_kᵀ(p_{k+1} − p_k); for the grey box only the velocity
 //!    part) on [ξ_k; u_k] over the steps where all are finite;
 //! 2. **simulation-error refinement**: Levenberg–Marquardt on the free-run simulation error
 //!    (the model simulated from the first measured state with the measured inputs, compared
@@ -95,11 +97,12 @@ impl ModelStructure {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum VelocityFrame {
-    /// World velocities [vx vy vz]: valid while the heading stays where it was identified.
+    /// World velocities [vx vy vz]: valid while the attitude stays where it was identified.
     #[default]
     World,
-    /// Heading-frame velocities ν = R_z(ψ)ᵀ v; the position increment is turned by R_z(ψ_k).
-    Heading,
+    /// Body-frame velocities ν = R_kᵀ v (R_k from roll, pitch, yaw); the position increment is
+    /// turned to the world by R_k.
+    Body,
 }
 
 /// Identification data: measured states and inputs at a uniform sample time.
@@ -111,10 +114,10 @@ pub struct IdData {
     pub inputs: Mat<f64>,
     /// Sample time, s.
     pub dt: f64,
-    /// Heading ψ_k (yaw about the world vertical, rad, the ZYX convention of
-    /// [`crate::preprocess::rotation_body_to_world`]), N values, all finite; when given the
-    /// velocities are identified in the heading frame ([`VelocityFrame::Heading`]).
-    pub heading: Option<Vec<f64>>,
+    /// Attitude [roll, pitch, yaw] (rad, ZYX, [`crate::preprocess::rotation_body_to_world`]),
+    /// N rows, all finite; when given the velocities are identified in the body frame
+    /// ([`VelocityFrame::Body`]).
+    pub attitude: Option<Vec<[f64; 3]>>,
 }
 
 impl IdData {
@@ -131,7 +134,7 @@ impl IdData {
             states: Mat::from_fn(b - a, self.states.ncols(), |i, j| self.states[(a + i, j)]),
             inputs: Mat::from_fn(b - a, self.inputs.ncols(), |i, j| self.inputs[(a + i, j)]),
             dt: self.dt,
-            heading: self.heading.as_ref().map(|h| h[a..b].to_vec()),
+            attitude: self.attitude.as_ref().map(|h| h[a..b].to_vec()),
         };
         Ok((part(0, n_id), part(n_id, n)))
     }
@@ -210,7 +213,7 @@ pub struct RefinementReport {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct IdentificationReport {
     pub structure: ModelStructure,
-    /// The frame of the velocity states (heading when the data carry a heading).
+    /// The frame of the velocity states (body when the data carry the attitude).
     #[serde(default)]
     pub velocity_frame: VelocityFrame,
     /// Whether stability was enforced ([`IdOptions::enforce_stability`]).
@@ -328,39 +331,50 @@ pub fn simulate(A: &Mat<f64>, B: &Mat<f64>, x0: &[f64], inputs: &Mat<f64>) -> Ma
 
 /// Free-run simulation of a 6-state model in its velocity frame (module doc, "Velocity
 /// frame"), from the world state `x0` = [x y z vx vy vz]; returns the world states, N × 6.
-/// With `heading` = `None` this is [`simulate`]. `heading` must have one value per input row.
+/// With `attitude` = `None` this is [`simulate`]. `attitude` must have one row per input row.
 ///
 /// # Panics
-/// If A is not 6×6 or `heading` has the wrong length (shapes are checked by [`identify`] and
+/// If A is not 6×6 or `attitude` has the wrong length (shapes are checked by [`identify`] and
 /// by the callers that build models).
-pub fn simulate_in_frame(A: &Mat<f64>, B: &Mat<f64>, x0: &[f64], inputs: &Mat<f64>, heading: Option<&[f64]>) -> Mat<f64> {
-    match heading {
+pub fn simulate_in_frame(A: &Mat<f64>, B: &Mat<f64>, x0: &[f64], inputs: &Mat<f64>, attitude: Option<&[[f64; 3]]>) -> Mat<f64> {
+    match attitude {
         None => simulate(A, B, x0, inputs),
-        Some(h) => simulate_heading(A, B, x0, inputs, h).1,
+        Some(att) => simulate_body(A, B, x0, inputs, &rotations(att)).1,
     }
 }
 
-/// (c, s) = (cos ψ, sin ψ).
-fn cs(psi: f64) -> (f64, f64) {
-    let (s, c) = psi.sin_cos();
-    (c, s)
+type Mat3 = crate::preprocess::Mat3;
+
+/// R_k for each attitude row.
+fn rotations(att: &[[f64; 3]]) -> Vec<Mat3> {
+    att.iter().map(|a| crate::preprocess::rotation_body_to_world(a[0], a[1], a[2])).collect()
 }
 
-/// World state → ξ = [p, R_z(ψ)ᵀ v].
-fn to_heading(x: &[f64], psi: f64) -> [f64; 6] {
-    let (c, s) = cs(psi);
-    [x[0], x[1], x[2], c * x[3] + s * x[4], -s * x[3] + c * x[4], x[5]]
+/// R v.
+fn rot(r: &Mat3, v: [f64; 3]) -> [f64; 3] {
+    std::array::from_fn(|i| r[i][0] * v[0] + r[i][1] * v[1] + r[i][2] * v[2])
 }
 
-/// ξ = [p, ν] → world state [p, R_z(ψ) ν].
-fn to_world(xi: &[f64; 6], psi: f64) -> [f64; 6] {
-    let (c, s) = cs(psi);
-    [xi[0], xi[1], xi[2], c * xi[3] - s * xi[4], s * xi[3] + c * xi[4], xi[5]]
+/// Rᵀ v.
+fn rot_t(r: &Mat3, v: [f64; 3]) -> [f64; 3] {
+    std::array::from_fn(|i| r[0][i] * v[0] + r[1][i] * v[1] + r[2][i] * v[2])
 }
 
-/// One step in the heading frame: from ξ_k (positions world, velocities heading frame), input
-/// row k and ψ_k, the next ξ.
-fn step_heading(A: &Mat<f64>, B: &Mat<f64>, xi: &[f64; 6], inputs: &Mat<f64>, k: usize, psi: f64) -> [f64; 6] {
+/// World state → ξ = [p, Rᵀ v].
+fn to_body(x: &[f64], r: &Mat3) -> [f64; 6] {
+    let n = rot_t(r, [x[3], x[4], x[5]]);
+    [x[0], x[1], x[2], n[0], n[1], n[2]]
+}
+
+/// ξ = [p, ν] → world state [p, R ν].
+fn to_world(xi: &[f64; 6], r: &Mat3) -> [f64; 6] {
+    let v = rot(r, [xi[3], xi[4], xi[5]]);
+    [xi[0], xi[1], xi[2], v[0], v[1], v[2]]
+}
+
+/// One step in the body frame: from ξ_k (positions world, velocities body frame), input row k
+/// and R_k, the next ξ.
+fn step_body(A: &Mat<f64>, B: &Mat<f64>, xi: &[f64; 6], inputs: &Mat<f64>, k: usize, r: &Mat3) -> [f64; 6] {
     let mut z = [0.0; 6];
     for (i, zi) in z.iter_mut().enumerate() {
         let mut v = 0.0;
@@ -372,30 +386,29 @@ fn step_heading(A: &Mat<f64>, B: &Mat<f64>, xi: &[f64; 6], inputs: &Mat<f64>, k:
         }
         *zi = v;
     }
-    let (c, s) = cs(psi);
-    let d = [z[0] - xi[0], z[1] - xi[1], z[2] - xi[2]];
-    [xi[0] + c * d[0] - s * d[1], xi[1] + s * d[0] + c * d[1], xi[2] + d[2], z[3], z[4], z[5]]
+    let d = rot(r, [z[0] - xi[0], z[1] - xi[1], z[2] - xi[2]]);
+    [xi[0] + d[0], xi[1] + d[1], xi[2] + d[2], z[3], z[4], z[5]]
 }
 
-/// The heading-frame free run: (ξ_k, world x_k), both N × 6.
-fn simulate_heading(A: &Mat<f64>, B: &Mat<f64>, x0: &[f64], inputs: &Mat<f64>, heading: &[f64]) -> (Mat<f64>, Mat<f64>) {
+/// The body-frame free run: (ξ_k, world x_k), both N × 6.
+fn simulate_body(A: &Mat<f64>, B: &Mat<f64>, x0: &[f64], inputs: &Mat<f64>, r: &[Mat3]) -> (Mat<f64>, Mat<f64>) {
     let n = inputs.nrows();
     assert!(A.nrows() == 6 && A.ncols() == 6, "simulate_in_frame: A must be 6x6, is {}x{}", A.nrows(), A.ncols());
-    assert_eq!(heading.len(), n, "simulate_in_frame: one heading per input row");
+    assert_eq!(r.len(), n, "simulate_in_frame: one attitude per input row");
     let mut xi = Mat::zeros(n, 6);
     let mut x = Mat::zeros(n, 6);
     if n == 0 {
         return (xi, x);
     }
-    let mut cur = to_heading(x0, heading[0]);
+    let mut cur = to_body(x0, &r[0]);
     for k in 0..n {
-        let w = to_world(&cur, heading[k]);
+        let w = to_world(&cur, &r[k]);
         for j in 0..6 {
             xi[(k, j)] = cur[j];
             x[(k, j)] = w[j];
         }
         if k + 1 < n {
-            cur = step_heading(A, B, &cur, inputs, k, heading[k]);
+            cur = step_body(A, B, &cur, inputs, k, &r[k]);
         }
     }
     (xi, x)
@@ -452,18 +465,18 @@ fn check_data(data: &IdData, field: &str) -> Result<(), SysIdError> {
     if !(data.dt.is_finite() && data.dt > 0.0) {
         return Err(SysIdError::Invalid { field: format!("{field}.dt"), reason: "must be a positive number of seconds".into() });
     }
-    if let Some(h) = &data.heading {
+    if let Some(h) = &data.attitude {
         if h.len() != n {
             return Err(SysIdError::Shape {
-                field: format!("{field}.heading"),
-                expected: format!("{n} values (one per state sample)"),
-                found: format!("{} values", h.len()),
+                field: format!("{field}.attitude"),
+                expected: format!("{n} rows (one per state sample)"),
+                found: format!("{} rows", h.len()),
             });
         }
-        if let Some(k) = h.iter().position(|v| !v.is_finite()) {
+        if let Some(k) = h.iter().position(|v| !v.iter().all(|a| a.is_finite())) {
             return Err(SysIdError::Invalid {
-                field: format!("{field}.heading[{k}]"),
-                reason: "missing or non-finite; the heading-frame model needs the heading at every sample (trim the data)".into(),
+                field: format!("{field}.attitude[{k}]"),
+                reason: "missing or non-finite; the body-frame model needs the attitude at every sample (trim the data)".into(),
             });
         }
     }
@@ -622,13 +635,14 @@ fn channel_scales(states: &Mat<f64>) -> [f64; 6] {
 
 /// The data in the identification coordinates ξ_k = [p_k, ν_k] (ν = v in the world frame).
 fn local_states(data: &IdData) -> Mat<f64> {
-    match &data.heading {
+    match &data.attitude {
         None => data.states.clone(),
-        Some(h) => {
+        Some(att) => {
+            let r = rotations(att);
             let mut m = data.states.clone();
             for k in 0..m.nrows() {
                 let row: Vec<f64> = (0..6).map(|j| data.states[(k, j)]).collect();
-                let xi = to_heading(&row, h[k]);
+                let xi = to_body(&row, &r[k]);
                 for j in 3..6 {
                     m[(k, j)] = xi[j];
                 }
@@ -643,12 +657,12 @@ fn free_run(A: &Mat<f64>, B: &Mat<f64>, data: &IdData, start: usize) -> (Mat<f64
     let n = data.states.nrows();
     let x0: Vec<f64> = (0..6).map(|j| data.states[(start, j)]).collect();
     let inputs = Mat::from_fn(n - start, data.inputs.ncols(), |k, j| data.inputs[(start + k, j)]);
-    match &data.heading {
+    match &data.attitude {
         None => {
             let x = simulate(A, B, &x0, &inputs);
             (x.clone(), x)
         }
-        Some(h) => simulate_heading(A, B, &x0, &inputs, &h[start..]),
+        Some(att) => simulate_body(A, B, &x0, &inputs, &rotations(&att[start..])),
     }
 }
 
@@ -813,14 +827,14 @@ fn least_squares_start(layout: &Layout, data: &IdData, xi: &Mat<f64>, rows: &[us
                 let k = rows[r];
                 if c < 6 { xi[(k, c)] } else { data.inputs[(k, c - 6)] }
             });
-            // Targets: ν_{k+1}, and for the positions p_k + R_z(ψ_k)ᵀ (p_{k+1} − p_k).
+            // Targets: ν_{k+1}, and for the positions p_k + R_kᵀ (p_{k+1} − p_k).
+            let rot_k: Option<Vec<Mat3>> = data.attitude.as_ref().map(|a| rotations(a));
             let y = Mat::from_fn(rows.len(), 6, |r, c| {
                 let k = rows[r];
-                match (&data.heading, c) {
-                    (Some(h), 0..=1) => {
-                        let (cc, s) = cs(h[k]);
-                        let (dx, dy) = (xi[(k + 1, 0)] - xi[(k, 0)], xi[(k + 1, 1)] - xi[(k, 1)]);
-                        xi[(k, c)] + if c == 0 { cc * dx + s * dy } else { -s * dx + cc * dy }
+                match (&rot_k, c) {
+                    (Some(rk), 0..=2) => {
+                        let d = rot_t(&rk[k], [xi[(k + 1, 0)] - xi[(k, 0)], xi[(k + 1, 1)] - xi[(k, 1)], xi[(k + 1, 2)] - xi[(k, 2)]]);
+                        xi[(k, c)] + d[c]
                     }
                     _ => xi[(k + 1, c)],
                 }
@@ -935,7 +949,7 @@ fn estimate(
 
 /// Identify a model from `data` (prediction-error least squares, then, if `options.refine`,
 /// the simulation-error refinement), scoring it on `validation` too when given. The velocity
-/// frame is the heading frame when `data.heading` is given (then `validation.heading` must be
+/// frame is the body frame when `data.attitude` is given (then `validation.attitude` must be
 /// given too), else the world frame.
 pub fn identify(data: &IdData, validation: Option<&IdData>, options: &IdOptions) -> Result<IdentifiedModel, SysIdError> {
     check_data(data, "data")?;
@@ -951,12 +965,12 @@ pub fn identify(data: &IdData, validation: Option<&IdData>, options: &IdOptions)
         if (v.dt - data.dt).abs() > 1e-9 * data.dt {
             return Err(SysIdError::Invalid { field: "validation.dt".into(), reason: format!("must equal the identification data's dt {}", data.dt) });
         }
-        if v.heading.is_some() != data.heading.is_some() {
+        if v.attitude.is_some() != data.attitude.is_some() {
             return Err(SysIdError::Invalid {
-                field: "validation.heading".into(),
+                field: "validation.attitude".into(),
                 reason: format!(
-                    "must be given exactly when the identification data's heading is ({} there): both data sets need the same velocity frame",
-                    if data.heading.is_some() { "given" } else { "absent" }
+                    "must be given exactly when the identification data's attitude is ({} there): both data sets need the same velocity frame",
+                    if data.attitude.is_some() { "given" } else { "absent" }
                 ),
             });
         }
@@ -966,7 +980,8 @@ pub fn identify(data: &IdData, validation: Option<&IdData>, options: &IdOptions)
     }
     let n_u = data.inputs.ncols();
     let layout = Layout { structure: options.structure, n_u, dt: data.dt };
-    let frame = if data.heading.is_some() { VelocityFrame::Heading } else { VelocityFrame::World };
+    let frame = if data.attitude.is_some() { VelocityFrame::Body } else { VelocityFrame::World };
+    let rot_all: Option<Vec<Mat3>> = data.attitude.as_ref().map(|a| rotations(a));
     let n = data.states.nrows();
     let xi = local_states(data);
     // One-step regression rows: k with x_k, x_{k+1} complete.
@@ -997,7 +1012,7 @@ pub fn identify(data: &IdData, validation: Option<&IdData>, options: &IdOptions)
     let mut pred = Mat::from_fn(n, 6, |_, _| f64::NAN);
     for k in 0..n.saturating_sub(1) {
         if row_finite(&data.states, k) {
-            let next: [f64; 6] = match &data.heading {
+            let next: [f64; 6] = match &rot_all {
                 None => {
                     let mut x = [0.0; 6];
                     for (i, xi_) in x.iter_mut().enumerate() {
@@ -1012,9 +1027,9 @@ pub fn identify(data: &IdData, validation: Option<&IdData>, options: &IdOptions)
                     }
                     x
                 }
-                Some(h) => {
+                Some(r) => {
                     let cur: [f64; 6] = std::array::from_fn(|j| xi[(k, j)]);
-                    to_world(&step_heading(&A, &B, &cur, &data.inputs, k, h[k]), h[k + 1])
+                    to_world(&step_body(&A, &B, &cur, &data.inputs, k, &r[k]), &r[k + 1])
                 }
             };
             for i in 0..6 {

@@ -80,7 +80,7 @@ fn data(a: &Mat<f64>, b: &Mat<f64>, u: &Mat<f64>, w_std: f64, v_std: f64, seed: 
         let e: f64 = rng.sample(StandardNormal);
         x[(k, j)] + v_std * e
     });
-    IdData { states, inputs: u.clone(), dt: DT, heading: None }
+    IdData { states, inputs: u.clone(), dt: DT, attitude: None }
 }
 
 fn max_abs_diff(a: &Mat<f64>, b: &Mat<f64>) -> f64 {
@@ -229,22 +229,33 @@ fn enforced_stability_keeps_both_structures_stable_on_unstable_data() {
     assert_eq!(bb.report.start, ModelStart::GreyBox, "the black box's least squares is unstable here");
 }
 
-/// A vehicle whose velocity dynamics are linear in its own frame, turning: ν_{k+1} = A_v ν_k +
-/// B_v u_k, ψ_{k+1} = ψ_k + dt·0.4·u_k[2] (the third input is a yaw-rate command), p_{k+1} =
-/// p_k + dt R_z(ψ_k) ν_k; returns the world states [p, R_z(ψ_k) ν_k] and the headings.
+/// R = R_z(ψ) R_y(θ) R_x(φ), body to world (ZYX), written out here independently of the crate.
+fn body_to_world(roll: f64, pitch: f64, yaw: f64) -> [[f64; 3]; 3] {
+    let rx = [[1.0, 0.0, 0.0], [0.0, roll.cos(), -roll.sin()], [0.0, roll.sin(), roll.cos()]];
+    let ry = [[pitch.cos(), 0.0, pitch.sin()], [0.0, 1.0, 0.0], [-pitch.sin(), 0.0, pitch.cos()]];
+    let rz = [[yaw.cos(), -yaw.sin(), 0.0], [yaw.sin(), yaw.cos(), 0.0], [0.0, 0.0, 1.0]];
+    let mul = |a: [[f64; 3]; 3], b: [[f64; 3]; 3]| -> [[f64; 3]; 3] { std::array::from_fn(|i| std::array::from_fn(|j| (0..3).map(|k| a[i][k] * b[k][j]).sum())) };
+    mul(rz, mul(ry, rx))
+}
+
+/// A vehicle whose velocity dynamics are linear in its own frame, turning and pitching:
+/// ν_{k+1} = A_v ν_k + B_v u_k, ψ_{k+1} = ψ_k + dt·0.4·u_k[2] (the third input is a yaw-rate
+/// command), θ_k = 0.25 sin(0.05 k), φ_k = 0.05 sin(0.13 k), p_{k+1} = p_k + dt R_k ν_k;
+/// returns the world states [p, R_k ν_k] and the attitudes.
 fn turning_data(av: &Mat<f64>, bv: &Mat<f64>, u: &Mat<f64>) -> IdData {
     let n = u.nrows();
     let (mut p, mut nu, mut psi) = ([0.0f64; 3], [0.5f64, 0.0, 0.0], 0.3f64);
     let mut states = Mat::zeros(n, 6);
-    let mut heading = Vec::with_capacity(n);
+    let mut attitude = Vec::with_capacity(n);
     for k in 0..n {
-        let (s, c) = psi.sin_cos();
-        let v = [c * nu[0] - s * nu[1], s * nu[0] + c * nu[1], nu[2]];
+        let (roll, pitch) = (0.05 * (0.13 * k as f64).sin(), 0.25 * (0.05 * k as f64).sin());
+        let r = body_to_world(roll, pitch, psi);
+        let v: [f64; 3] = std::array::from_fn(|i| (0..3).map(|j| r[i][j] * nu[j]).sum());
         for j in 0..3 {
             states[(k, j)] = p[j];
             states[(k, 3 + j)] = v[j];
         }
-        heading.push(psi);
+        attitude.push([roll, pitch, psi]);
         for j in 0..3 {
             p[j] += DT * v[j];
         }
@@ -255,20 +266,20 @@ fn turning_data(av: &Mat<f64>, bv: &Mat<f64>, u: &Mat<f64>) -> IdData {
         nu = next;
         psi += DT * 0.4 * u[(k, 2)];
     }
-    IdData { states, inputs: u.clone(), dt: DT, heading: Some(heading) }
+    IdData { states, inputs: u.clone(), dt: DT, attitude: Some(attitude) }
 }
 
 #[test]
-fn heading_frame_identifies_a_turning_vehicle_that_the_world_frame_cannot() {
+fn body_frame_identifies_a_turning_pitching_vehicle_that_the_world_frame_cannot() {
     let (av, bv) = true_blocks();
     let d = turning_data(&av, &bv, &excitation(500, 21));
-    let h = d.heading.as_ref().unwrap();
-    let turn = h.iter().cloned().fold(f64::NEG_INFINITY, f64::max) - h.iter().cloned().fold(f64::INFINITY, f64::min);
+    let yaw: Vec<f64> = d.attitude.as_ref().unwrap().iter().map(|a| a[2]).collect();
+    let turn = yaw.iter().cloned().fold(f64::NEG_INFINITY, f64::max) - yaw.iter().cloned().fold(f64::INFINITY, f64::min);
     assert!(turn > 2.0, "the run turns by {turn} rad");
     let (id, val) = d.split(0.6).unwrap();
     let m = identify(&id, Some(&val), &IdOptions::default()).unwrap();
-    assert_eq!(m.velocity_frame, VelocityFrame::Heading);
-    assert_eq!(m.report.velocity_frame, VelocityFrame::Heading);
+    assert_eq!(m.velocity_frame, VelocityFrame::Body);
+    assert_eq!(m.report.velocity_frame, VelocityFrame::Body);
     let av_hat = Mat::from_fn(3, 3, |i, j| m.A[(3 + i, 3 + j)]);
     let bv_hat = Mat::from_fn(3, 3, |i, j| m.B[(3 + i, j)]);
     assert!(max_abs_diff(&av_hat, &av) < 1e-7 && max_abs_diff(&bv_hat, &bv) < 1e-7, "A_v {:?}", av_hat);
@@ -277,18 +288,18 @@ fn heading_frame_identifies_a_turning_vehicle_that_the_world_frame_cannot() {
     // The model, simulated in its frame from the first state, reproduces the data (checks
     // simulate_in_frame against the independent generator above).
     let x0: Vec<f64> = (0..6).map(|j| d.states[(0, j)]).collect();
-    let sim = simulate_in_frame(&m.A, &m.B, &x0, &d.inputs, d.heading.as_deref());
+    let sim = simulate_in_frame(&m.A, &m.B, &x0, &d.inputs, d.attitude.as_deref());
     assert!(max_abs_diff(&sim, &d.states) < 1e-6, "free run off by {}", max_abs_diff(&sim, &d.states));
-    // The same data without the heading: world-frame velocities, a linear model cannot follow
+    // The same data without the attitude: world-frame velocities, a linear model cannot follow
     // the turns.
-    let strip = |x: &IdData| IdData { heading: None, ..x.clone() };
+    let strip = |x: &IdData| IdData { attitude: None, ..x.clone() };
     let w = identify(&strip(&id), Some(&strip(&val)), &IdOptions::default()).unwrap();
     assert_eq!(w.velocity_frame, VelocityFrame::World);
     let wv = w.report.validation.as_ref().unwrap();
-    for j in 0..2 {
-        assert!(wv.rmse[j] > 1e3 * v.rmse[j].max(1e-9), "world frame position RMSE {:?} vs heading {:?}", wv.rmse, v.rmse);
+    for j in 0..3 {
+        assert!(wv.rmse[j] > 1e3 * v.rmse[j].max(1e-9), "world frame position RMSE {:?} vs body {:?}", wv.rmse, v.rmse);
     }
-    // The black box in the heading frame fits it too.
+    // The black box in the body frame fits it too.
     let bb = identify(&id, Some(&val), &IdOptions { structure: ModelStructure::BlackBox, ..IdOptions::default() }).unwrap();
     assert!(bb.report.stable);
     for f in &bb.report.validation.as_ref().unwrap().fit_percent {
@@ -316,7 +327,7 @@ fn a_loop_faster_than_the_sample_time_gets_a_stable_model_that_simulates() {
             }
         }
     }
-    let d = IdData { states, inputs: u, dt: DT, heading: None };
+    let d = IdData { states, inputs: u, dt: DT, attitude: None };
     let (id, val) = d.split(0.6).unwrap();
     let free = identify(&id, Some(&val), &IdOptions { enforce_stability: false, refine: false, ..IdOptions::default() }).unwrap();
     assert!(free.report.velocity_spectral_radius.unwrap() > 1.0, "least squares extrapolates: rho {}", free.report.velocity_spectral_radius.unwrap());
@@ -330,35 +341,35 @@ fn a_loop_faster_than_the_sample_time_gets_a_stable_model_that_simulates() {
 }
 
 #[test]
-fn simulate_in_frame_without_heading_or_at_zero_heading_is_the_world_model() {
+fn simulate_in_frame_without_attitude_or_level_and_north_is_the_world_model() {
     let (av, bv) = true_blocks();
     let (a, b) = grey(&av, &bv);
     let u = excitation(60, 22);
     let x0 = [1.0, -2.0, 5.0, 0.3, 0.1, 0.0];
     let world = simulate(&a, &b, &x0, &u);
     assert_eq!(simulate_in_frame(&a, &b, &x0, &u, None), world);
-    let zero = simulate_in_frame(&a, &b, &x0, &u, Some(&vec![0.0; 60]));
+    let zero = simulate_in_frame(&a, &b, &x0, &u, Some(&vec![[0.0; 3]; 60]));
     assert!(max_abs_diff(&zero, &world) < 1e-12);
 }
 
 #[test]
-fn heading_errors_name_the_field() {
+fn attitude_errors_name_the_field() {
     let (av, bv) = true_blocks();
     let d = turning_data(&av, &bv, &excitation(60, 23));
-    let short = IdData { heading: Some(vec![0.0; 10]), ..d.clone() };
+    let short = IdData { attitude: Some(vec![[0.0; 3]; 10]), ..d.clone() };
     let e = identify(&short, None, &IdOptions::default()).unwrap_err();
-    assert_eq!(e.field(), "data.heading");
+    assert_eq!(e.field(), "data.attitude");
     let mut nan = d.clone();
-    nan.heading.as_mut().unwrap()[7] = f64::NAN;
-    assert_eq!(identify(&nan, None, &IdOptions::default()).unwrap_err().field(), "data.heading[7]");
-    let world_val = IdData { heading: None, ..d.clone() };
-    assert_eq!(identify(&d, Some(&world_val), &IdOptions::default()).unwrap_err().field(), "validation.heading");
+    nan.attitude.as_mut().unwrap()[7][1] = f64::NAN;
+    assert_eq!(identify(&nan, None, &IdOptions::default()).unwrap_err().field(), "data.attitude[7]");
+    let world_val = IdData { attitude: None, ..d.clone() };
+    assert_eq!(identify(&d, Some(&world_val), &IdOptions::default()).unwrap_err().field(), "validation.attitude");
 }
 
 #[test]
 fn bad_data_gives_typed_errors() {
     let u = excitation(50, 11);
-    let good = IdData { states: Mat::zeros(50, 6), inputs: u.clone(), dt: DT, heading: None };
+    let good = IdData { states: Mat::zeros(50, 6), inputs: u.clone(), dt: DT, attitude: None };
     let bad = IdData { states: Mat::zeros(50, 5), ..good.clone() };
     let e = identify(&bad, None, &IdOptions::default()).unwrap_err();
     assert_eq!(e.field(), "data.states");
@@ -370,9 +381,9 @@ fn bad_data_gives_typed_errors() {
     assert_eq!(identify(&bad, None, &IdOptions::default()).unwrap_err().field(), "data.inputs[7][2]");
     let bad = IdData { dt: -1.0, ..good.clone() };
     assert_eq!(identify(&bad, None, &IdOptions::default()).unwrap_err().field(), "data.dt");
-    let short = IdData { states: Mat::zeros(5, 6), inputs: Mat::zeros(5, 3), dt: DT, heading: None };
+    let short = IdData { states: Mat::zeros(5, 6), inputs: Mat::zeros(5, 3), dt: DT, attitude: None };
     assert!(matches!(identify(&short, None, &IdOptions::default()).unwrap_err(), SysIdError::TooFewSamples { .. }));
-    let val = IdData { states: Mat::zeros(20, 6), inputs: Mat::zeros(20, 2), dt: DT, heading: None };
+    let val = IdData { states: Mat::zeros(20, 6), inputs: Mat::zeros(20, 2), dt: DT, attitude: None };
     assert_eq!(identify(&good, Some(&val), &IdOptions::default()).unwrap_err().field(), "validation.inputs");
     assert_eq!(good.split(1.5).unwrap_err().field(), "validation_fraction");
 }

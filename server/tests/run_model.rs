@@ -1,5 +1,5 @@
 //! A vehicle model stored with a run (`PUT/GET/DELETE /runs/{id}/model`, gRPC SetRunModel /
-//! GetRunModel / DeleteRunModel): identified from a turning "chirp" run in the heading frame,
+//! GetRunModel / DeleteRunModel): identified from a turning "chirp" run in the body frame,
 //! used by a job on another run, given as is; bad requests name the field.
 
 mod common;
@@ -16,8 +16,8 @@ const DT: f64 = 0.5;
 
 /// A run of a vehicle whose velocity dynamics are linear in its own frame,
 /// ν_{k+1} = A_v ν_k + B_v u_k with u = [surge, heave, yaw_rate] commands, turning:
-/// ψ_{k+1} = ψ_k + dt·u_k[2], p_{k+1} = p_k + dt R_z(ψ_k) ν_k. The DVL reports ν (body = heading
-/// frame, level attitude), the attitude the heading.
+/// ψ_{k+1} = ψ_k + dt·u_k[2], p_{k+1} = p_k + dt R_z(ψ_k) ν_k. The DVL reports ν (the body frame;
+/// level attitude), the attitude the heading.
 fn turning_run(name: &str, n: usize, phase: f64) -> Run {
     let av = [[0.85, 0.0, 0.0], [0.0, 0.7, 0.0], [0.0, 0.0, 0.75]];
     let bv = [[0.15, 0.0, 0.0], [0.0, 0.0, 0.06], [0.0, 0.25, 0.0]];
@@ -82,17 +82,17 @@ async fn a_model_identified_from_a_chirp_run_is_stored_and_used() {
     assert_eq!(code, 200, "{v}");
     assert_eq!(v["identified_from"], chirp.as_str());
     let rep = &v["identification"];
-    assert_eq!(rep["velocity_frame"], "heading");
+    assert_eq!(rep["velocity_frame"], "body");
     assert_eq!(rep["parameters"], 18);
     assert_eq!(rep["stable"], true);
     for f in rep["validation"]["fit_percent"].as_array().unwrap() {
         assert!(f.as_f64().unwrap() > 99.0, "validation fit {}", rep["validation"]);
     }
     let model = v["model"].clone();
-    assert_eq!(model["velocity_frame"], "heading");
+    assert_eq!(model["velocity_frame"], "body");
     assert_eq!(model["inputs"], json!(["surge", "heave", "yaw_rate"]));
     assert!(model["source"].as_str().unwrap().contains("identified from run \"chirp\""), "{}", model["source"]);
-    // The velocity block is the generating one (heading frame).
+    // The velocity block is the generating one (body frame).
     let a = |i: usize, j: usize| model["A"][i][j].as_f64().unwrap();
     assert!((a(3, 3) - 0.85).abs() < 1e-3 && (a(4, 4) - 0.7).abs() < 1e-3 && (a(5, 5) - 0.75).abs() < 1e-3, "{}", model["A"]);
     assert!(v["run"]["streams"].as_array().unwrap().iter().any(|x| x == "model"));

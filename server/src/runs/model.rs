@@ -148,8 +148,8 @@ pub struct VehicleModel {
     #[serde(default)]
     pub source: Option<String>,
     /// The frame of the velocity states A and B act on (`"world"`, the default, or
-    /// `"heading"`: velocities turned by the heading, the position increment turned back; see
-    /// `estimator::sysid`, "Velocity frame"). A heading-frame model needs the run's attitude
+    /// `"body"`: body-frame velocities, the position increment turned to the world by the
+    /// attitude; see `estimator::sysid`, "Velocity frame"). A body-frame model needs the run's attitude
     /// at every sample time.
     #[serde(default)]
     pub velocity_frame: estimator::sysid::VelocityFrame,
@@ -313,8 +313,8 @@ impl Run {
     pub fn validate_model(&self) -> Result<(), RunError> {
         if let Some(m) = &self.model {
             let n_x = m.states.len();
-            if m.velocity_frame == estimator::sysid::VelocityFrame::Heading && n_x != 6 {
-                return Err(RunError::new("model.states", format!("a heading-frame model has the 6 states [x y z vx vy vz], found {n_x}")));
+            if m.velocity_frame == estimator::sysid::VelocityFrame::Body && n_x != 6 {
+                return Err(RunError::new("model.states", format!("a body-frame model has the 6 states [x y z vx vy vz], found {n_x}")));
             }
             let n_u = m.inputs.len();
             if !(m.dt.is_finite() && m.dt > 0.0) {

@@ -233,7 +233,7 @@ impl Default for IdentifySpec {
 }
 
 /// Identify a vehicle model from `run` as the problem builder does for `"model": {"identify":
-/// …}` (same preprocessing, the measured state, heading-frame velocities when the heading is
+/// …}` (same preprocessing, the measured state, body-frame velocities when the attitude is
 /// known throughout); errors name `identify.<field>` or the run's field.
 pub fn identify_model(run: &Run, spec: &IdentifySpec) -> Result<(VehicleModel, IdentificationReport), RunError> {
     let ps = ProblemSpec {
@@ -287,9 +287,9 @@ pub struct BuiltProblem {
     /// The measured state (dead-reckoned positions, z from the depth sensor when there is one,
     /// and the world velocities R_k v_k), n_T × 6.
     pub measured_state: Mat<f64>,
-    /// The heading ψ_k (yaw of the attitude, rad, the run's frame) at the sample times, NaN
-    /// where the attitude is missing: the velocity frame of heading-frame models.
-    pub heading: Vec<f64>,
+    /// The attitude [roll, pitch, yaw] (rad, the run's frame) at the sample times, NaN where
+    /// it is missing: the velocity frame of body-frame models.
+    pub attitude: Vec<[f64; 3]>,
     /// The inputs at the sample times, n_T × n_u.
     pub inputs: Mat<f64>,
     /// The depth measurement (range minus `depth_offset`), n_T, NaN = missing; `None` without
@@ -733,9 +733,10 @@ pub fn build_problem(run: &Run, spec: &ProblemSpec) -> Result<BuiltProblem, RunE
         }
     }
     let u = Mat::from_fn(n_t, n_u, |k, j| u_cols[j][k]);
-    // The heading at the sample times (the velocity frame of heading-frame models).
-    let heading = resample_stream(att, "attitude", &times, &opts, &[0, 1, 2])?.remove(2);
-    let heading_gap = heading.iter().position(|v| !v.is_finite());
+    // The attitude at the sample times (the velocity frame of body-frame models).
+    let att_cols = resample_stream(att, "attitude", &times, &opts, &[0, 1, 2])?;
+    let sample_attitude: Vec<[f64; 3]> = (0..n_t).map(|k| [att_cols[0][k], att_cols[1][k], att_cols[2][k]]).collect();
+    let attitude_gap = sample_attitude.iter().position(|a| !a.iter().all(|v| v.is_finite()));
     if (0..6).any(|j| !measured_state[(0, j)].is_finite()) {
         return Err(RunError::new(
             "dvl_velocity",
@@ -755,18 +756,18 @@ pub fn build_problem(run: &Run, spec: &ProblemSpec) -> Result<BuiltProblem, RunE
         if (m.dt - dt).abs() > 1e-6 * dt {
             return Err(RunError::new("model.dt", format!("is {} s, the problem samples at {dt} s (rate_hz = {})", m.dt, spec.rate_hz)));
         }
-        if let (sysid::VelocityFrame::Heading, Some(k)) = (m.velocity_frame, heading_gap) {
+        if let (sysid::VelocityFrame::Body, Some(k)) = (m.velocity_frame, attitude_gap) {
             return Err(RunError::new(
                 "attitude",
-                format!("missing at t = {:.3} s: the heading-frame model needs the heading at every sample time; choose a window without the gap (start_s / end_s)", times[k]),
+                format!("missing at t = {:.3} s: the body-frame model needs the attitude at every sample time; choose a window without the gap (start_s / end_s)", times[k]),
             ));
         }
         Ok(())
     };
     let identify = |structure: ModelStructure| -> Result<(VehicleModel, IdentificationReport), RunError> {
-        // The heading frame when the heading is known at every sample time, else the world frame
+        // The body frame when the attitude is known at every sample time, else the world frame
         // (the model's `source` says which, and why).
-        let data = IdData { states: measured_state.clone(), inputs: u.clone(), dt, heading: heading_gap.is_none().then(|| heading.clone()) };
+        let data = IdData { states: measured_state.clone(), inputs: u.clone(), dt, attitude: attitude_gap.is_none().then(|| sample_attitude.clone()) };
         let options = IdOptions { structure, ..IdOptions::default() };
         let needed = 2 * (structure.parameter_count(n_u) / 6 + 4);
         let (id, val) = if spec.identification_fraction < 1.0 && n_t >= 2 * needed {
@@ -784,8 +785,8 @@ pub fn build_problem(run: &Run, spec: &ProblemSpec) -> Result<BuiltProblem, RunE
                 ModelStructure::BlackBox => "black box",
             },
             m.report.parameters,
-            match heading_gap {
-                None => "heading-frame velocities".to_string(),
+            match attitude_gap {
+                None => "body-frame velocities".to_string(),
                 Some(k) => format!("world-frame velocities (the attitude is missing at t = {:.3} s)", times[k]),
             },
             fit(&m.report.identification),
@@ -829,7 +830,7 @@ pub fn build_problem(run: &Run, spec: &ProblemSpec) -> Result<BuiltProblem, RunE
     let x0: Vec<f64> = (0..6).map(|j| measured_state[(0, j)]).collect();
     let nominal = match model.velocity_frame {
         sysid::VelocityFrame::World => sysid::simulate(&A, &B, &x0, &u),
-        sysid::VelocityFrame::Heading => sysid::simulate_in_frame(&A, &B, &x0, &u, Some(&heading)),
+        sysid::VelocityFrame::Body => sysid::simulate_in_frame(&A, &B, &x0, &u, Some(&sample_attitude)),
     };
     if (0..n_t).any(|k| (0..6).any(|j| !nominal[(k, j)].is_finite())) {
         return Err(RunError::new("model", "the model's simulation overflows over the horizon (unstable A); use a shorter window"));
@@ -947,7 +948,7 @@ pub fn build_problem(run: &Run, spec: &ProblemSpec) -> Result<BuiltProblem, RunE
         rows,
         dead_reckoned,
         measured_state,
-        heading,
+        attitude: sample_attitude,
         inputs: u,
         depth_measurement,
         depth_offset,
