@@ -48,12 +48,9 @@ services:
   server-2:
     <<: *server
 
-  # One address for both replicas: HTTP on 8080, gRPC (HTTP/2) on 50051 (and, internal only,
-  # 8081 for the load client: the gateway adds the bearer token there).
+  # One address for both replicas: HTTP on 8080, gRPC (HTTP/2) on 50051.
   gateway:
     image: nginx:1.27
-    environment:
-      SDPGD_AUTH_TOKEN: ${SDPGD_AUTH_TOKEN:-change-me}
     volumes:
       - ./nginx.conf:/etc/nginx/templates/sdpgd.conf.template:ro
     ports:
@@ -63,13 +60,15 @@ services:
       - server-1
       - server-2
 
-  # Optional: drive the replicas with the bundled load client (through the gateway's internal
-  # port, which adds the bearer token).
+  # Optional: drive the replicas with the bundled load client through the gateway (its bearer
+  # token from SDPGD_AUTH_TOKEN, as `--token`).
   load-client:
     image: sdpgd:latest
     profiles: ["load"]
     entrypoint: ["/usr/local/bin/sdpgd"]
-    command: ["load", "--server", "http://gateway:8081", "--concurrency", "8", "--jobs", "200"]
+    command: ["load", "--server", "http://gateway:8080", "--concurrency", "8", "--jobs", "200"]
+    environment:
+      SDPGD_AUTH_TOKEN: ${SDPGD_AUTH_TOKEN:-change-me}
     depends_on:
       - gateway
 

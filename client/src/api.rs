@@ -19,9 +19,25 @@ pub enum Protocol {
     Grpc,
 }
 
+/// Adds `authorization: Bearer <token>` to every gRPC request when a token is set (the
+/// service's `SDPGD_AUTH_TOKEN`).
+#[derive(Clone)]
+pub struct Bearer(Option<tonic::metadata::MetadataValue<tonic::metadata::Ascii>>);
+
+impl tonic::service::Interceptor for Bearer {
+    fn call(&mut self, mut req: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        if let Some(v) = &self.0 {
+            req.metadata_mut().insert("authorization", v.clone());
+        }
+        Ok(req)
+    }
+}
+
+type GrpcClient = SdpgdClient<tonic::service::interceptor::InterceptedService<tonic::transport::Channel, Bearer>>;
+
 enum Inner {
     Rest { base: String, http: reqwest::Client },
-    Grpc { client: SdpgdClient<tonic::transport::Channel> },
+    Grpc { client: GrpcClient },
 }
 
 /// A connection to one server.
@@ -132,20 +148,62 @@ pub fn parse_sse_block(block: &str) -> anyhow::Result<Option<JobEvent>> {
 }
 
 impl Api {
-    /// Connect to `url` (`http://host:port`) with `protocol`.
+    /// Connect to `url` (`http://host:port`) with `protocol`, without a token.
     pub async fn connect(url: &str, protocol: Protocol) -> anyhow::Result<Api> {
+        Api::connect_with_token(url, protocol, None).await
+    }
+
+    /// Connect to `url` with `protocol`, sending `token` as a bearer token on every request
+    /// (REST `Authorization: Bearer …`, gRPC `authorization` metadata) when given.
+    pub async fn connect_with_token(url: &str, protocol: Protocol, token: Option<&str>) -> anyhow::Result<Api> {
         let url = url.trim_end_matches('/').to_string();
+        let bearer = token.map(|t| format!("Bearer {t}"));
         let inner = match protocol {
-            Protocol::Rest => Inner::Rest {
-                base: url,
-                http: reqwest::Client::builder().connect_timeout(std::time::Duration::from_secs(5)).build()?,
-            },
+            Protocol::Rest => {
+                let mut headers = reqwest::header::HeaderMap::new();
+                if let Some(b) = &bearer {
+                    let mut v = reqwest::header::HeaderValue::from_str(b).map_err(|_| anyhow!("token: not a valid HTTP header value"))?;
+                    v.set_sensitive(true);
+                    headers.insert(reqwest::header::AUTHORIZATION, v);
+                }
+                Inner::Rest {
+                    base: url,
+                    http: reqwest::Client::builder().connect_timeout(std::time::Duration::from_secs(5)).default_headers(headers).build()?,
+                }
+            }
             Protocol::Grpc => {
-                let client = SdpgdClient::connect(url.clone()).await.with_context(|| format!("connecting to the gRPC server at {url}"))?;
+                let value = match &bearer {
+                    Some(b) => Some(b.parse().map_err(|_| anyhow!("token: not a valid gRPC metadata value"))?),
+                    None => None,
+                };
+                let channel = tonic::transport::Endpoint::from_shared(url.clone())
+                    .with_context(|| format!("{url}: not a server address"))?
+                    .connect()
+                    .await
+                    .with_context(|| format!("connecting to the gRPC server at {url}"))?;
+                let client = SdpgdClient::with_interceptor(channel, Bearer(value));
                 Inner::Grpc { client: client.max_decoding_message_size(256 << 20).max_encoding_message_size(256 << 20) }
             }
         };
         Ok(Api { inner })
+    }
+
+    /// Number of jobs with `status` (`accepted`, `running`, …), up to 1000.
+    pub async fn count_jobs(&mut self, status: &str) -> anyhow::Result<usize> {
+        match &mut self.inner {
+            Inner::Rest { base, http } => {
+                let resp = http.get(format!("{base}/jobs?status={status}&limit=1000")).send().await.context("GET /jobs")?;
+                let v = rest_check("GET /jobs", resp).await?;
+                Ok(v.get("jobs").and_then(|j| j.as_array()).map(|a| a.len()).unwrap_or(0))
+            }
+            Inner::Grpc { client } => {
+                let r = client
+                    .list_jobs(pb::ListJobsRequest { status: status.into(), limit: 1000, ..Default::default() })
+                    .await
+                    .map_err(|s| grpc_refusal("ListJobs", s))?;
+                Ok(r.into_inner().jobs.len())
+            }
+        }
     }
 
     /// Create a closed run; returns the run summary (`id`, `name`, `status`, `samples`, ...).

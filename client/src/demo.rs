@@ -72,8 +72,15 @@ pub struct EmbeddedServer {
 impl EmbeddedServer {
     /// Start `sdpgd_server::serve` with `Config::embedded` in a temporary folder.
     pub async fn start() -> anyhow::Result<EmbeddedServer> {
+        EmbeddedServer::start_with(|_| {}).await
+    }
+
+    /// [`EmbeddedServer::start`] with the configuration adjusted by `tune` (e.g. an
+    /// `auth_token`; readiness is checked on `/readyz`, which needs none).
+    pub async fn start_with(tune: impl FnOnce(&mut sdpgd_server::Config)) -> anyhow::Result<EmbeddedServer> {
         let dir = tempfile::tempdir().context("creating a temporary folder for the embedded store")?;
-        let config = sdpgd_server::Config::embedded(dir.path().to_path_buf());
+        let mut config = sdpgd_server::Config::embedded(dir.path().to_path_buf());
+        tune(&mut config);
         let http = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
         let grpc = tokio::net::TcpListener::bind("127.0.0.1:0").await?;
         let http_url = format!("http://{}", http.local_addr()?);

@@ -49,6 +49,15 @@ pub struct LoadOptions {
     /// thesis-size job.
     pub max_steps: Option<usize>,
     pub quiet: bool,
+    /// Bearer token the server requires (`SDPGD_AUTH_TOKEN`), if any.
+    pub token: Option<String>,
+}
+
+impl LoadOptions {
+    /// A connection to the server with these options' protocol and token.
+    pub async fn connect(&self) -> anyhow::Result<Api> {
+        Api::connect_with_token(&self.server, self.protocol, self.token.as_deref()).await
+    }
 }
 
 impl Default for LoadOptions {
@@ -67,6 +76,7 @@ impl Default for LoadOptions {
             rate_hz: 2.0,
             max_steps: Some(100),
             quiet: true,
+            token: None,
         }
     }
 }
@@ -197,21 +207,6 @@ async fn one_job(api: &mut Api, opts: &LoadOptions, pool: &[PoolRun], i: usize, 
 }
 
 /// Jobs in `status` on the server (at most 1000), over `protocol`.
-async fn count_jobs(url: &str, protocol: Protocol, http: &reqwest::Client, status: &str) -> Option<usize> {
-    match protocol {
-        Protocol::Rest => {
-            let v: serde_json::Value = http.get(format!("{url}/jobs?status={status}&limit=1000")).send().await.ok()?.json().await.ok()?;
-            v.get("jobs").and_then(|j| j.as_array()).map(|a| a.len())
-        }
-        Protocol::Grpc => {
-            use sdpgd_proto::v1 as pb;
-            let mut c = pb::sdpgd_client::SdpgdClient::connect(url.to_string()).await.ok()?;
-            let r = c.list_jobs(pb::ListJobsRequest { status: status.into(), limit: 1000, ..Default::default() }).await.ok()?;
-            Some(r.into_inner().jobs.len())
-        }
-    }
-}
-
 /// Run the load test.
 pub async fn run_load(opts: &LoadOptions) -> anyhow::Result<LoadReport> {
     if opts.concurrency == 0 || opts.concurrency > 1024 {
@@ -244,7 +239,7 @@ pub async fn run_load(opts: &LoadOptions) -> anyhow::Result<LoadReport> {
         anyhow::bail!("max_steps: must be at least 1");
     }
     // The pool of runs: a map pass and a test pass over one seabed per size.
-    let mut api = Api::connect(&opts.server, opts.protocol).await?;
+    let mut api = opts.connect().await?;
     let mut pool = Vec::new();
     for (i, len) in opts.run_lengths.iter().enumerate() {
         let cfg = |seed: u64, name: &str| SimConfig {
@@ -273,16 +268,21 @@ pub async fn run_load(opts: &LoadOptions) -> anyhow::Result<LoadReport> {
     let running = Arc::new(Mutex::new(Vec::new()));
     let (stop_tx, mut stop_rx) = tokio::sync::watch::channel(false);
     let sampler = {
-        let (url, protocol, depth, running) = (opts.server.clone(), opts.protocol, depth.clone(), running.clone());
+        let (opts, depth, running) = (opts.clone(), depth.clone(), running.clone());
         tokio::spawn(async move {
-            let http = reqwest::Client::new();
+            // Its own connection; a sample that fails is skipped.
+            let mut api = opts.connect().await.ok();
             loop {
                 let t = start.elapsed().as_secs_f64();
-                if let Some(n) = count_jobs(&url, protocol, &http, "accepted").await {
-                    depth.lock().await.push((t, n));
-                }
-                if let Some(n) = count_jobs(&url, protocol, &http, "running").await {
-                    running.lock().await.push((t, n));
+                if let Some(api) = api.as_mut() {
+                    if let Ok(n) = api.count_jobs("accepted").await {
+                        depth.lock().await.push((t, n));
+                    }
+                    if let Ok(n) = api.count_jobs("running").await {
+                        running.lock().await.push((t, n));
+                    }
+                } else {
+                    api = opts.connect().await.ok();
                 }
                 tokio::select! {
                     _ = tokio::time::sleep(Duration::from_secs(1)) => {}
@@ -299,7 +299,7 @@ pub async fn run_load(opts: &LoadOptions) -> anyhow::Result<LoadReport> {
                 let (next, tally, opts, pool, bar) = (next.clone(), tally.clone(), opts_arc.clone(), pool.clone(), bar.clone());
                 handles.push(tokio::spawn(async move {
                     // One client: one connection for all its jobs.
-                    let mut api = match Api::connect(&opts.server, opts.protocol).await {
+                    let mut api = match opts.connect().await {
                         Ok(a) => a,
                         Err(_) => {
                             *tally.lock().await.errors.entry("connect".into()).or_default() += 1;
@@ -333,7 +333,7 @@ pub async fn run_load(opts: &LoadOptions) -> anyhow::Result<LoadReport> {
                 let (tally, opts, pool, bar) = (tally.clone(), opts_arc.clone(), pool.clone(), bar.clone());
                 next.fetch_add(1, Ordering::SeqCst);
                 handles.push(tokio::spawn(async move {
-                    match Api::connect(&opts.server, opts.protocol).await {
+                    match opts.connect().await {
                         Ok(mut api) => one_job(&mut api, &opts, &pool, i, &tally).await,
                         Err(_) => *tally.lock().await.errors.entry("connect".into()).or_default() += 1,
                     }

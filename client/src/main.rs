@@ -6,7 +6,12 @@
 //! sdpgd watch JOB --server URL [--grpc]
 //! sdpgd demo [--server URL] [--out demo-out]
 //! sdpgd validate [--bags DIR] [--manifest FILE] [--out DIR] [--noise 0,0.1] [--seabeds D0] [--limit N] [--report docs/validation.md] [--sysid]
+//! sdpgd load --server URL [--grpc] [--token T] --concurrency 8 --jobs 64
 //! ```
+//!
+//! `submit`, `watch` and `load` send `--token` (or `SDPGD_AUTH_TOKEN`) as a bearer token when the
+//! server requires one; `accuracy --server` and `validate --server` do not take one yet (they
+//! are meant for an embedded or local server).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -98,11 +103,17 @@ struct ServerArgs {
     /// Use gRPC instead of REST.
     #[arg(long)]
     grpc: bool,
+    /// Bearer token, when the server requires one (its `SDPGD_AUTH_TOKEN`).
+    #[arg(long, env = "SDPGD_AUTH_TOKEN", hide_env_values = true)]
+    token: Option<String>,
 }
 
 impl ServerArgs {
     fn protocol(&self) -> Protocol {
         if self.grpc { Protocol::Grpc } else { Protocol::Rest }
+    }
+    async fn connect(&self) -> anyhow::Result<Api> {
+        Api::connect_with_token(&self.server, self.protocol(), self.token.as_deref()).await
     }
 }
 
@@ -408,7 +419,7 @@ async fn cmd_submit(a: &SubmitArgs) -> anyhow::Result<()> {
         Some(p) => Some(serde_json::from_str::<serde_json::Value>(&std::fs::read_to_string(p)?).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?),
         None => None,
     };
-    let mut api = Api::connect(&a.server.server, a.server.protocol()).await?;
+    let mut api = a.server.connect().await?;
     let run_id = jobs::upload(&mut api, &run).await?;
     eprintln!("run {} created as {run_id}", run.name);
     let map_id = match &map {
@@ -475,7 +486,7 @@ async fn cmd_submit(a: &SubmitArgs) -> anyhow::Result<()> {
 }
 
 async fn cmd_watch(a: &WatchArgs) -> anyhow::Result<()> {
-    let mut api = Api::connect(&a.server.server, a.server.protocol()).await?;
+    let mut api = a.server.connect().await?;
     if a.events {
         api.watch(&a.job, a.from, |ev| println!("{}", serde_json::to_string(ev).unwrap_or_default())).await?;
         let st = api.job(&a.job).await?;
@@ -505,6 +516,7 @@ async fn cmd_load(a: &LoadArgs) -> anyhow::Result<()> {
         rate_hz: a.rate_hz,
         max_steps: (a.steps > 0).then_some(a.steps),
         quiet: a.quiet,
+        token: a.server.token.clone(),
     };
     let r = sdpgd_client::load::run_load(&o).await;
     if let Some(e) = embedded {

@@ -53,3 +53,24 @@ async fn closed_and_open_loop_over_both_protocols() {
     assert!(run_load(&bad).await.unwrap_err().to_string().contains("processes"));
     server.stop().await.unwrap();
 }
+
+/// Against a server that requires a bearer token: without it every submission is refused
+/// (401 / UNAUTHENTICATED, counted as errors), with `token` (`--token`, `SDPGD_AUTH_TOKEN`)
+/// every job runs, over both protocols.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_bearer_token_is_sent_over_both_protocols() {
+    let server = EmbeddedServer::start_with(|c| c.auth_token = Some("s3cret".into())).await.unwrap();
+    for (protocol, url) in [(Protocol::Rest, server.http_url.clone()), (Protocol::Grpc, server.grpc_url.clone())] {
+        let base = LoadOptions { server: url, protocol, concurrency: 1, jobs: 2, run_lengths: vec![15.0], max_steps: Some(20), ..Default::default() };
+        let refused = run_load(&base).await;
+        assert!(refused.is_err() || refused.as_ref().unwrap().succeeded == 0, "{protocol:?} without a token: {refused:?}");
+        let r = run_load(&LoadOptions { token: Some("s3cret".into()), ..base.clone() }).await.unwrap();
+        assert_eq!((r.submitted, r.succeeded), (2, 2), "{protocol:?} with the token: {r:?}");
+        assert!(r.errors.is_empty(), "{:?}", r.errors);
+        let mut wrong = sdpgd_client::api::Api::connect_with_token(&base.server, protocol, Some("wrong")).await.unwrap();
+        let e = wrong.count_jobs("accepted").await.unwrap_err();
+        let refusal = e.downcast_ref::<sdpgd_client::api::ApiRefusal>().expect("a typed refusal");
+        assert!(refusal.status == "401" || refusal.status.to_lowercase().contains("unauthenticated"), "{protocol:?}: {refusal:?}");
+    }
+    server.stop().await.unwrap();
+}
