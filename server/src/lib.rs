@@ -81,7 +81,7 @@ pub async fn serve(
         config: config.clone(),
         store,
         hub: events::EventHub::default(),
-        queued: tokio::sync::Notify::new(),
+        queued: Default::default(),
         running: Default::default(),
         instance_id: uuid::Uuid::new_v4().simple().to_string()[..12].to_string(),
         shutting_down: Default::default(),
@@ -89,7 +89,7 @@ pub async fn serve(
     });
     let workers = worker::spawn_workers(ctx.clone(), stop_rx.clone());
     // Live events of jobs running on other replicas (shared stores only).
-    let relay = ctx.store.clone().relay_events(ctx.hub.clone(), stop_rx.clone());
+    let relay = ctx.store.clone().relay_events(ctx.hub.clone(), ctx.queued.clone(), stop_rx.clone());
 
     // Maintenance: expired leases (other processes sharing a store) and retention.
     let maint = {

@@ -46,8 +46,9 @@ pub struct Ctx {
     pub config: Config,
     pub store: Arc<dyn JobStore>,
     pub hub: EventHub,
-    /// Wakes a worker when a job is queued.
-    pub queued: Notify,
+    /// Wakes a worker when a job is queued: here by `submit_job`, and, on a shared store, by
+    /// the relay when another replica queues or re-queues one (`JobStore::relay_events`).
+    pub queued: Arc<Notify>,
     /// Cancellation tokens of the jobs running here.
     pub running: Mutex<HashMap<String, estimator::CancelToken>>,
     /// Identity of this process (prefix of worker lease owners).

@@ -310,6 +310,34 @@ async fn concurrent_startups_migrate_once_under_the_advisory_lock() {
     let _ = holder.close().await;
 }
 
+/// A job queued (or re-queued) through one store wakes an idle worker of another replica
+/// through its relay at once (NOTIFY on `sdpgd_jobs_queued`), not at its next poll; a job that
+/// starts running does not.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_job_queued_on_one_replica_wakes_the_idle_workers_of_another() {
+    let Some(db) = fresh_db("a_job_queued_on_one_replica_wakes_the_idle_workers_of_another").await else { return };
+    let a = Arc::new(PgStore::open(&db.url).await.unwrap());
+    let b = Arc::new(PgStore::open(&db.url).await.unwrap());
+    let queued = Arc::new(tokio::sync::Notify::new());
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let relay = b.clone().relay_events(EventHub::default(), queued.clone(), stop_rx).expect("a shared store relays");
+    // The relay wakes a worker once when its LISTEN is in place (jobs queued before it).
+    tokio::time::timeout(Duration::from_secs(5), queued.notified()).await.expect("the wake-up after LISTEN");
+    let woken = |what: &'static str| {
+        let q = queued.clone();
+        async move { tokio::time::timeout(Duration::from_secs(2), q.notified()).await.unwrap_or_else(|_| panic!("no wake-up for {what}")) }
+    };
+    a.insert_job(new_job("q1", now_ms(), None, "h1"), 10).await.unwrap();
+    woken("an insert").await;
+    let (job, _) = a.claim_next("replica-a", 60_000).await.unwrap().unwrap();
+    assert_eq!(job.id, "q1");
+    assert!(tokio::time::timeout(Duration::from_millis(700), queued.notified()).await.is_err(), "a claim is not a queued job");
+    a.requeue("q1", "replica-a", "test").await.unwrap();
+    woken("a re-queue").await;
+    stop_tx.send(true).unwrap();
+    relay.await.unwrap();
+}
+
 /// The event relay: events another replica writes reach this replica's hub live (NOTIFY, no
 /// polling anywhere in the hub); after the listener's connection drops, re-listen and replay
 /// deliver what was written meanwhile, with no gap.
@@ -321,7 +349,7 @@ async fn relay_publishes_other_replicas_events_live_and_replays_after_a_dropped_
     let b = Arc::new(PgStore::open(&db.url_via(proxy.addr)).await.unwrap());
     let hub = EventHub::default();
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let relay = b.clone().relay_events(hub.clone(), stop_rx).expect("a shared store relays");
+    let relay = b.clone().relay_events(hub.clone(), Default::default(), stop_rx).expect("a shared store relays");
     tokio::time::sleep(Duration::from_millis(300)).await; // LISTEN issued
 
     let mut rx = hub.subscribe("j");

@@ -132,13 +132,15 @@ pub trait JobStore: Send + Sync + 'static {
     }
 
     /// Start relaying into `hub` the events that *other* processes write for jobs watched here,
-    /// until `stop` becomes true. `None` (the default) for a store only this process writes.
+    /// and waking `queued` (a worker) whenever any process queues or re-queues a job, until
+    /// `stop` becomes true. `None` (the default) for a store only this process writes.
     fn relay_events(
         self: std::sync::Arc<Self>,
         hub: crate::events::EventHub,
+        queued: std::sync::Arc<tokio::sync::Notify>,
         stop: tokio::sync::watch::Receiver<bool>,
     ) -> Option<tokio::task::JoinHandle<()>> {
-        let _ = (hub, stop);
+        let _ = (hub, queued, stop);
         None
     }
 

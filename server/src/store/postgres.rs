@@ -39,6 +39,12 @@
 //! broker to deploy), it is transactional (no event is announced that was rolled back), and the
 //! table stays the one source of truth — a notification is only a wake-up.
 //!
+//! **Waking idle workers.** A job that becomes `accepted` (inserted, re-queued, recovered) also
+//! sends `pg_notify('sdpgd_jobs_queued', '<job id>')` ([`QUEUED_CHANNEL`]) in its transaction;
+//! every replica's relay wakes one idle worker on it, so a job submitted to one replica starts at
+//! once on another whose workers are idle, not at their next poll (every 500 ms, the fallback;
+//! after re-listening the relay also wakes a worker once, for jobs queued in the gap).
+//!
 //! When the listener's connection drops, notifications sent meanwhile are lost (PostgreSQL does
 //! not queue them for a disconnected session). The relay then reconnects with back-off, issues
 //! `LISTEN` again, and only after that replays from the table, for every job watched here, the
@@ -73,6 +79,9 @@ use crate::model::{JobView, RunState, now_ms, rfc3339};
 
 /// The NOTIFY channel of job events.
 pub const EVENT_CHANNEL: &str = "sdpgd_job_events";
+/// The NOTIFY channel that says a job became `accepted` (inserted, re-queued, recovered); the
+/// payload is the job id. Idle workers on every replica wake on it.
+pub const QUEUED_CHANNEL: &str = "sdpgd_jobs_queued";
 /// Key of the transaction-scoped advisory lock that serialises job inserts (queue bound and
 /// idempotency keys exact across replicas).
 pub const INSERT_LOCK: i64 = 0x5d96_d001;
@@ -193,6 +202,11 @@ async fn commit_status_change(mut tx: Tx, row: Option<PgRow>, origin: &str, now:
 
 async fn status_event_tx(tx: &mut Tx, origin: &str, job: &JobRecord, now: i64) -> Result<JobEvent, StoreError> {
     let view = serde_json::to_value(JobView::from(job)).map_err(|e| StoreError::Corrupt(e.to_string()))?;
+    if job.status == JobStatus::Accepted {
+        // Delivered at commit, to every replica's relay: an idle worker there claims it now
+        // rather than at its next poll.
+        sqlx::query("SELECT pg_notify($1, $2)").bind(QUEUED_CHANNEL).bind(&job.id).execute(&mut **tx).await.map_err(unavailable)?;
+    }
     insert_event(&mut **tx, origin, &job.id, "status", &view, now)
         .await?
         .ok_or_else(|| StoreError::Corrupt(format!("job {} vanished inside its transaction", job.id)))
@@ -243,7 +257,7 @@ impl PgStore {
     }
 
     /// The relay loop (see the module doc): listen, replay after (re)connecting, relay.
-    async fn relay_loop(self: std::sync::Arc<Self>, hub: EventHub, mut stop: watch::Receiver<bool>) {
+    async fn relay_loop(self: std::sync::Arc<Self>, hub: EventHub, queued: std::sync::Arc<tokio::sync::Notify>, mut stop: watch::Receiver<bool>) {
         let mut last: HashMap<String, u64> = HashMap::new();
         let mut backoff = Duration::from_millis(100);
         loop {
@@ -254,7 +268,7 @@ impl PgStore {
                 let mut l = PgListener::connect_with(&self.pool).await?;
                 // We reconnect ourselves (with back-off, and a replay after LISTEN).
                 l.eager_reconnect(false);
-                l.listen(EVENT_CHANNEL).await?;
+                l.listen_all([EVENT_CHANNEL, QUEUED_CHANNEL]).await?;
                 Ok::<_, sqlx::Error>(l)
             };
             let mut listener = match listener.await {
@@ -270,6 +284,8 @@ impl PgStore {
                 }
             };
             backoff = Duration::from_millis(100);
+            // A job may have been queued while we were not listening: let a worker look.
+            queued.notify_one();
             // LISTEN is active: replay what may have been committed while we were not listening.
             for job in hub.watched_jobs() {
                 let after = match last.get(&job) {
@@ -286,6 +302,7 @@ impl PgStore {
             loop {
                 tokio::select! {
                     n = listener.try_recv() => match n {
+                        Ok(Some(n)) if n.channel() == QUEUED_CHANNEL => queued.notify_one(),
                         Ok(Some(n)) => {
                             let Some((origin, job, seq)) = parse_payload(n.payload()) else {
                                 tracing::warn!(payload = n.payload(), "event relay: unexpected NOTIFY payload");
@@ -341,8 +358,13 @@ impl JobStore for PgStore {
         true
     }
 
-    fn relay_events(self: std::sync::Arc<Self>, hub: EventHub, stop: watch::Receiver<bool>) -> Option<tokio::task::JoinHandle<()>> {
-        Some(tokio::spawn(self.relay_loop(hub, stop)))
+    fn relay_events(
+        self: std::sync::Arc<Self>,
+        hub: EventHub,
+        queued: std::sync::Arc<tokio::sync::Notify>,
+        stop: watch::Receiver<bool>,
+    ) -> Option<tokio::task::JoinHandle<()>> {
+        Some(tokio::spawn(self.relay_loop(hub, queued, stop)))
     }
 
     async fn insert_job(&self, job: NewJob, max_queued: usize) -> Result<InsertOutcome, StoreError> {
