@@ -105,6 +105,8 @@ fn is_published(method: &str) -> bool {
 pub struct AccuracyOptions {
     pub server: String,
     pub protocol: Protocol,
+    /// Bearer token the server requires (`SDPGD_AUTH_TOKEN`), if any.
+    pub token: Option<String>,
     pub distortions: Vec<u8>,
     pub noises: Vec<f64>,
     /// `"reference"` and/or `"control"`.
@@ -133,6 +135,7 @@ impl Default for AccuracyOptions {
         AccuracyOptions {
             server: "http://127.0.0.1:8080".into(),
             protocol: Protocol::Rest,
+            token: None,
             distortions: THESIS_DISTORTIONS.to_vec(),
             noises: THESIS_NOISES.to_vec(),
             inputs: vec!["reference".into(), "control".into()],
@@ -221,7 +224,7 @@ pub async fn run_accuracy_timed(o: &AccuracyOptions) -> anyhow::Result<(Vec<Case
     check_options(o)?;
     std::fs::create_dir_all(&o.out).with_context(|| format!("creating {}", o.out.display()))?;
     let t0 = Instant::now();
-    let mut api = Api::connect(&o.server, o.protocol).await?;
+    let mut api = Api::connect_with_token(&o.server, o.protocol, o.token.as_deref()).await?;
     // Submit every case.
     struct Pending {
         d: u8,

@@ -9,9 +9,8 @@
 //! sdpgd load --server URL [--grpc] [--token T] --concurrency 8 --jobs 64
 //! ```
 //!
-//! `submit`, `watch` and `load` send `--token` (or `SDPGD_AUTH_TOKEN`) as a bearer token when the
-//! server requires one; `accuracy --server` and `validate --server` do not take one yet (they
-//! are meant for an embedded or local server).
+//! `submit`, `watch`, `load`, `accuracy --server` and `validate --server` send `--token` (or
+//! `SDPGD_AUTH_TOKEN`) as a bearer token when the server requires one.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -354,6 +353,9 @@ struct ValidateArgs {
     /// Use gRPC (with `--server`: its gRPC address).
     #[arg(long)]
     grpc: bool,
+    /// Bearer token of `--server`, when it requires one (its `SDPGD_AUTH_TOKEN`).
+    #[arg(long, env = "SDPGD_AUTH_TOKEN", hide_env_values = true)]
+    token: Option<String>,
     /// Range noise levels σ, m (default: the thesis' 0,0.01,0.1,0.5,1.0).
     #[arg(long, value_delimiter = ',')]
     noise: Vec<f64>,
@@ -555,6 +557,7 @@ async fn cmd_accuracy(a: &AccuracyArgs) -> anyhow::Result<()> {
     let o = AccuracyOptions {
         server: server.clone(),
         protocol: a.server.protocol(),
+        token: if a.embedded { None } else { a.server.token.clone() },
         distortions: if a.distortions.is_empty() { THESIS_DISTORTIONS.to_vec() } else { a.distortions.clone() },
         noises: if a.noises.is_empty() { THESIS_NOISES.to_vec() } else { a.noises.clone() },
         inputs: a.inputs.clone(),
@@ -607,6 +610,7 @@ async fn cmd_validate(a: &ValidateArgs) -> anyhow::Result<()> {
         out: a.out.clone(),
         server: a.server.clone(),
         protocol: if a.grpc { Protocol::Grpc } else { Protocol::Rest },
+        token: if a.server.is_some() { a.token.clone() } else { None },
         noises: if a.noise.is_empty() { THESIS_NOISES.to_vec() } else { a.noise.clone() },
         seabeds: a.seabeds.clone(),
         limit: a.limit,

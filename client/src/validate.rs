@@ -78,6 +78,8 @@ pub struct ValidateOptions {
     /// A running server; `None` starts an embedded one.
     pub server: Option<String>,
     pub protocol: Protocol,
+    /// Bearer token of `server` (`SDPGD_AUTH_TOKEN`), if it requires one.
+    pub token: Option<String>,
     /// Range noise levels σ, m.
     pub noises: Vec<f64>,
     /// Only these seabeds (empty: all).
@@ -107,6 +109,7 @@ impl Default for ValidateOptions {
             out: PathBuf::from("validate-out"),
             server: None,
             protocol: Protocol::Rest,
+            token: None,
             noises: THESIS_NOISES.to_vec(),
             seabeds: vec![],
             limit: None,
@@ -455,7 +458,7 @@ pub async fn run_validate(o: &ValidateOptions) -> anyhow::Result<ValidationOutco
 }
 
 async fn run_jobs(o: &ValidateOptions, url: &str, recs: &[Recording], pairs: &[Pair], runs: &HashMap<usize, Run>) -> anyhow::Result<Vec<ValidationCase>> {
-    let mut api = Api::connect(url, o.protocol).await?;
+    let mut api = Api::connect_with_token(url, o.protocol, o.token.as_deref()).await?;
     let mut uploaded: HashMap<(usize, u64), (String, Run)> = HashMap::new();
     let spec = JobSpec { input: o.input.clone(), rate_hz: o.rate_hz, compare: COMPARE.iter().map(|s| s.to_string()).collect(), ..Default::default() };
     let mut todo: VecDeque<(Pair, f64)> = pairs.iter().flat_map(|p| o.noises.iter().map(move |s| (*p, *s))).collect();

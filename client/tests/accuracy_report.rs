@@ -1,7 +1,8 @@
 //! `sdpgd accuracy` on a tiny grid through a real embedded server (loopback sockets, embedded
 //! store): the cases are solved and scored, the baselines (with and without the Butterworth
 //! pre-filter, when the service offers it) are in every case, the output files are written,
-//! and the report section has the thesis' table shape.
+//! and the report section has the thesis' table shape. The server requires a bearer token, which
+//! the options carry.
 
 use sdpgd_client::accuracy::{self, AccuracyOptions, Metric, RAW, ReportMeta, SDPGD_PREDICTED, SONAR_SLAM, SONAR_SLAM_PREFILTERED};
 use sdpgd_client::api::Protocol;
@@ -9,11 +10,12 @@ use sdpgd_client::demo::EmbeddedServer;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn tiny_grid_through_the_service_makes_the_report() {
-    let server = EmbeddedServer::start().await.unwrap();
+    let server = EmbeddedServer::start_with(|c| c.auth_token = Some("grid-token".into())).await.unwrap();
     let out = tempfile::tempdir().unwrap();
     let o = AccuracyOptions {
         server: server.grpc_url.clone(),
         protocol: Protocol::Grpc,
+        token: Some("grid-token".into()),
         distortions: vec![0, 2],
         noises: vec![0.5],
         inputs: vec!["reference".into(), "control".into()],
