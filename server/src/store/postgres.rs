@@ -212,6 +212,30 @@ async fn status_event_tx(tx: &mut Tx, origin: &str, job: &JobRecord, now: i64) -
         .ok_or_else(|| StoreError::Corrupt(format!("job {} vanished inside its transaction", job.id)))
 }
 
+/// Write `run` back as run `id`'s data (samples, streams, `batches` + `batches_added`) and
+/// commit, returning its summary: the tail of every change to a stored run (the row is locked
+/// by the caller's `run_tx(.., true)`).
+async fn write_run(mut tx: Tx, id: &str, run: &Run, batches_added: i64) -> Result<RunSummary, StoreError> {
+    let data = serde_json::to_string(run).map_err(|e| StoreError::Corrupt(e.to_string()))?;
+    let streams = serde_json::to_string(&stream_names(run)).unwrap_or_else(|_| "[]".into());
+    let row = sqlx::query(
+        "UPDATE runs SET data = $1, samples = $2, batches = batches + $3, streams = $4, updated_ms = $5 WHERE id = $6 \
+         RETURNING id, name, status, samples, batches, streams, created_ms, updated_ms",
+    )
+    .bind(data)
+    .bind(run.sample_count() as i64)
+    .bind(batches_added)
+    .bind(streams)
+    .bind(now_ms())
+    .bind(id)
+    .fetch_one(&mut *tx)
+    .await
+    .map_err(unavailable)?;
+    let summary = run_from_row(&row)?;
+    tx.commit().await.map_err(unavailable)?;
+    Ok(summary)
+}
+
 async fn run_tx(tx: &mut Tx, id: &str, lock: bool) -> Result<Option<(RunSummary, String)>, StoreError> {
     let sql = format!(
         "SELECT id, name, status, samples, batches, streams, created_ms, updated_ms, data FROM runs WHERE id = $1{}",
@@ -763,23 +787,7 @@ impl JobStore for PgStore {
             tx.rollback().await.map_err(unavailable)?;
             return Ok(AppendOutcome::TooLarge { samples, limit: max_samples });
         }
-        let data = serde_json::to_string(&run).map_err(|e| StoreError::Corrupt(e.to_string()))?;
-        let streams = serde_json::to_string(&stream_names(&run)).unwrap_or_else(|_| "[]".into());
-        let row = sqlx::query(
-            "UPDATE runs SET data = $1, samples = $2, batches = batches + 1, streams = $3, updated_ms = $4 WHERE id = $5 \
-             RETURNING id, name, status, samples, batches, streams, created_ms, updated_ms",
-        )
-        .bind(data)
-        .bind(samples as i64)
-        .bind(streams)
-        .bind(now_ms())
-        .bind(id)
-        .fetch_one(&mut *tx)
-        .await
-        .map_err(unavailable)?;
-        let summary = run_from_row(&row)?;
-        tx.commit().await.map_err(unavailable)?;
-        Ok(AppendOutcome::Appended(summary))
+        Ok(AppendOutcome::Appended(write_run(tx, id, &run, 1).await?))
     }
 
     async fn set_run_model(&self, id: &str, model: Option<&VehicleModel>) -> Result<ModelOutcome, StoreError> {
@@ -795,22 +803,7 @@ impl JobStore for PgStore {
             tx.rollback().await.map_err(unavailable)?;
             return Ok(ModelOutcome::Invalid(e));
         }
-        let data = serde_json::to_string(&run).map_err(|e| StoreError::Corrupt(e.to_string()))?;
-        let streams = serde_json::to_string(&stream_names(&run)).unwrap_or_else(|_| "[]".into());
-        let row = sqlx::query(
-            "UPDATE runs SET data = $1, streams = $2, updated_ms = $3 WHERE id = $4 \
-             RETURNING id, name, status, samples, batches, streams, created_ms, updated_ms",
-        )
-        .bind(data)
-        .bind(streams)
-        .bind(now_ms())
-        .bind(id)
-        .fetch_one(&mut *tx)
-        .await
-        .map_err(unavailable)?;
-        let summary = run_from_row(&row)?;
-        tx.commit().await.map_err(unavailable)?;
-        Ok(ModelOutcome::Set(summary))
+        Ok(ModelOutcome::Set(write_run(tx, id, &run, 0).await?))
     }
 
     async fn close_run(&self, id: &str) -> Result<Option<RunSummary>, StoreError> {
