@@ -39,6 +39,11 @@ pub struct SeabedProfile {
     pub seabed_z_predicted_std: Option<Vec<f64>>,
     /// Standard deviation of `seabed_z_smoothed` (from `smoothed_std`; null without posterior).
     pub seabed_z_smoothed_std: Option<Vec<f64>>,
+    /// Seabed z of the measurement: [`BuiltProblem::seabed_z`] of the measured range (the
+    /// sonar-SLAM input's `ranges`, after the builder's range flags), null where it has none.
+    pub seabed_z_measured: Vec<f64>,
+    /// Seabed z of the ground truth's noise-free range, when the run carries one (else null).
+    pub seabed_z_truth: Option<Vec<f64>>,
 }
 
 pub const CONVENTION: &str = "NED, z positive down: seabed_z = vehicle_z + range (vertical beam); grid elevation = seabed_z";
@@ -76,6 +81,8 @@ pub fn seabed_profile(built: &BuiltProblem, rec: &Reconstruction) -> Option<Seab
         seabed_z_smoothed: vec![],
         seabed_z_predicted_std: rec.predicted_std.map(|m| (0..n_t).map(|k| pick(m, k, d)).collect()),
         seabed_z_smoothed_std: rec.smoothed_std.map(|m| (0..n_t).map(|k| pick(m, k, d)).collect()),
+        seabed_z_measured: vec![],
+        seabed_z_truth: None,
     };
     for k in 0..n_t {
         p.x.push(match cx {
@@ -94,7 +101,28 @@ pub fn seabed_profile(built: &BuiltProblem, rec: &Reconstruction) -> Option<Seab
         p.seabed_z_predicted.push(built.seabed_z(k, dp).unwrap_or(f64::NAN));
         p.seabed_z_smoothed.push(built.seabed_z(k, ds).unwrap_or(f64::NAN));
     }
+    let (measured, truth) = measured_and_truth(built, n_t);
+    p.seabed_z_measured = measured;
+    p.seabed_z_truth = truth;
     Some(p)
+}
+
+/// The measurement and the truth on the profile's axis (ranges, not offset, mapped through
+/// [`BuiltProblem::seabed_z`] like the reconstruction), for drawing beside it. Read from the
+/// navigation block and the ground truth, not from the problem's rows (the two-stage variant's
+/// first stage has no depth row).
+fn measured_and_truth(built: &BuiltProblem, n_t: usize) -> (Vec<f64>, Option<Vec<f64>>) {
+    let on_axis = |k: usize, range: Option<&f64>| match (range, built.depth_offset) {
+        (Some(r), Some(o)) if r.is_finite() => built.seabed_z(k, r - o).unwrap_or(f64::NAN),
+        _ => f64::NAN,
+    };
+    let measured = (0..n_t).map(|k| on_axis(k, built.navigation.ranges.get(k))).collect();
+    let truth = built
+        .ground_truth
+        .as_ref()
+        .filter(|g| g.range.iter().take(n_t).any(|r| r.is_finite()))
+        .map(|g| (0..n_t).map(|k| on_axis(k, g.range.get(k))).collect());
+    (measured, truth)
 }
 
 impl SeabedProfile {
