@@ -38,6 +38,7 @@ pub mod rest;
 pub mod runs;
 pub mod store;
 pub mod telemetry;
+pub mod web;
 pub mod worker;
 
 use std::future::Future;

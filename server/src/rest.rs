@@ -53,12 +53,24 @@ pub fn router(ctx: Arc<Ctx>) -> axum::Router {
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics_text))
         .route("/openapi.json", get(openapi_json))
+        // The browser view (crate::web): `/` for browsers, its assets under /ui/, no token.
+        .route("/", get(root))
+        .merge(crate::web::router())
         .fallback(not_found)
         .layer(DefaultBodyLimit::max(limit))
         .layer(axum::middleware::from_fn(observe))
         .layer(PropagateRequestIdLayer::x_request_id())
         .layer(SetRequestIdLayer::x_request_id(MakeRequestUuid))
         .with_state(ctx)
+}
+
+/// `GET /`: the browser view's page when the client prefers HTML ([`crate::web::wants_html`]),
+/// else the landing document.
+async fn root(req: Request) -> Response {
+    if crate::web::wants_html(req.headers(), req.uri().query()) {
+        return crate::web::index(req.headers());
+    }
+    not_found(req).await.into_response()
 }
 
 async fn not_found(req: Request) -> ApiError {
