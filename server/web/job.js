@@ -129,7 +129,7 @@ export function jobView(root, id) {
     const summary = el('dl.facts', {},
       el('dt', { text: 'Method' }), el('dd', { text: doc.method || job.processID }),
       el('dt', { text: 'Cost J' }), el('dd', { text: num(doc.cost, 4) }),
-      el('dt', { text: 'Stop reason' }), el('dd', { text: doc.stop_reason ? JSON.stringify(doc.stop_reason) : '—' }),
+      el('dt', { text: 'Stop reason' }), el('dd', { text: typeof doc.stop_reason === 'string' ? doc.stop_reason.replaceAll('_', ' ') : doc.stop_reason ? JSON.stringify(doc.stop_reason) : '—' }),
       el('dt', { text: 'Compared with' }), el('dd', { text: Object.keys(doc.compare || {}).join(', ') || '—' }),
       el('dt', { text: 'Solve time' }), el('dd', { text: doc.timings_s ? seconds(doc.timings_s.total ?? Object.values(doc.timings_s).reduce((a, b) => a + (b || 0), 0)) : '—' }));
     const profileBox = el('div', { id: 'profile' });

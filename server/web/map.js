@@ -129,6 +129,8 @@ export function drawMap(root, doc, track) {
   }
 
   function drawBar(lo, hi, ramp) {
+    bar.height = Math.max(120, Math.min(220, canvas.height));
+    barLabels.style.height = `${bar.height}px`;
     const ctx = bar.getContext('2d');
     for (let y = 0; y < bar.height; y++) {
       const [r, gg, b] = colour(ramp, 1 - y / (bar.height - 1));

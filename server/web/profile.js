@@ -52,7 +52,7 @@ export function drawProfile(root, doc) {
     return null;
   }
   const shown = new Set(s.lines.map((l) => l.key));
-  const W = 960, H = 380, M = { l: 64, r: 16, t: 14, b: 44 };
+  const W = 960, H = 400, M = { l: 70, r: 16, t: 14, b: 48 };
   const chart = svg('svg', { class: 'chart', viewBox: `0 0 ${W} ${H}`, role: 'img', 'aria-labelledby': 'profile-title profile-desc', id: 'profile-chart' });
   const readout = el('div.readout', { id: 'profile-readout', 'aria-live': 'off' });
   const legend = el('div.legend', { role: 'group', 'aria-label': 'Series shown' });
@@ -94,10 +94,10 @@ export function drawProfile(root, doc) {
     chart.append(svg('g', { class: 'axis' },
       svg('line', { x1: M.l, x2: W - M.r, y1: H - M.b, y2: H - M.b }),
       svg('line', { x1: M.l, x2: M.l, y1: M.t, y2: H - M.b }),
-      gx.map((v) => svg('text', { x: X(v), y: H - M.b + 16, 'text-anchor': 'middle' }, v.toFixed(dx))),
+      gx.map((v) => svg('text', { x: X(v), y: H - M.b + 18, 'text-anchor': 'middle' }, v.toFixed(dx))),
       gy.map((v) => svg('text', { x: M.l - 6, y: Y(v) + 4, 'text-anchor': 'end' }, v.toFixed(dy))),
       svg('text', { x: (M.l + W - M.r) / 2, y: H - 6, 'text-anchor': 'middle' }, 'distance along track (m)'),
-      svg('text', { x: 14, y: (M.t + H - M.b) / 2, transform: `rotate(-90 14 ${(M.t + H - M.b) / 2})`, 'text-anchor': 'middle' }, 'seabed z (m, down)')));
+      svg('text', { x: 16, y: (M.t + H - M.b) / 2, transform: `rotate(-90 16 ${(M.t + H - M.b) / 2})`, 'text-anchor': 'middle' }, 'seabed z (m, down)')));
     for (const l of vis) {
       const colour = COLOURS[l.key] || COLOURS.other;
       if (l.band) chart.append(svg('path', { d: bandPath(s.along, l.values, l.band, X, Y), fill: colour, 'fill-opacity': 0.18, stroke: 'none', 'data-series': `${l.key}-band` }));

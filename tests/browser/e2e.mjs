@@ -7,7 +7,7 @@
 //   RUN_JSON, SLOW_RUN_JSON, RECORDING (optional: a bag or MCAP file), SDPGD_ARTIFACTS
 import { chromium } from 'playwright-core';
 import { spawn } from 'node:child_process';
-import { mkdtempSync, readFileSync, rmSync, writeFileSync } from 'node:fs';
+import { mkdtempSync, openSync, readFileSync, rmSync, writeFileSync } from 'node:fs';
 import { tmpdir } from 'node:os';
 import { basename, join } from 'node:path';
 import assert from 'node:assert/strict';
@@ -128,7 +128,7 @@ async function recordStatuses(page) {
 async function startServer(port) {
   const child = spawn(env.SDPGD_SERVER_BIN, ['serve'], {
     env: { ...env, SDPGD_DATA_DIR: env.SDPGD_DATA, SDPGD_HTTP_ADDR: `127.0.0.1:${port}`, SDPGD_GRPC_ADDR: '127.0.0.1:0', SDPGD_WORKERS: '1', SDPGD_SHUTDOWN_GRACE_S: '1' },
-    stdio: ['ignore', 'ignore', 'inherit'],
+    stdio: ['ignore', 'ignore', openSync(join(ART, 'browser-server-restarted.log'), 'a')],
   });
   children.push(child);
   for (let i = 0; i < 300; i++) {
@@ -244,8 +244,7 @@ async function main() {
     await page.uncheck('#series-smoother');
     assert.equal(await page.$$eval('#profile-chart [data-series="smoother"]', (e) => e.length), 0, 'hiding a series');
     await page.check('#series-smoother');
-    const box = await page.$eval('#profile-chart', (e) => { const r = e.getBoundingClientRect(); return { x: r.x, y: r.y, w: r.width, h: r.height }; });
-    await page.mouse.move(box.x + box.w * 0.5, box.y + box.h * 0.5);
+    await page.hover('#profile-chart');
     assert.match(await page.$eval('#profile-readout', (e) => e.textContent), /m along/);
 
     await page.waitForSelector('#map-canvas');
@@ -260,10 +259,11 @@ async function main() {
     assert.notEqual(hits.sum, unc.sum, 'the hit-count layer looks like the uncertainty layer');
     assert.match(await page.$eval('#colourbar-title', (e) => e.textContent), /Hit count/);
     await page.check('input[name="map-layer"][value="elevation"]');
+    await page.$eval('#map-canvas', (e) => e.scrollIntoView({ block: 'center' }));
     const mb = await page.$eval('#map-canvas', (e) => { const r = e.getBoundingClientRect(); return { x: r.x, y: r.y, w: r.width, h: r.height }; });
-    // Hover the middle of the track (the canvas is drawn so the track crosses the middle).
+    // Hover along the middle until a filled cell is under the pointer (the track crosses it).
     let readout = '';
-    for (const f of [0.5, 0.45, 0.55, 0.4, 0.6]) {
+    for (const f of [0.5, 0.45, 0.55, 0.4, 0.6, 0.35, 0.65]) {
       await page.mouse.move(mb.x + mb.w * 0.5, mb.y + mb.h * f);
       readout = await page.$eval('#map-readout', (e) => e.textContent);
       if (/elevation/.test(readout)) break;

@@ -19,11 +19,13 @@ if [ ! -x /usr/bin/chromium ]; then
 fi
 command -v node >/dev/null && command -v npm >/dev/null || skip "Node.js and npm are not installed"
 node -e 'process.exit(Number(process.versions.node.split(".")[0]) >= 20 ? 0 : 1)' || skip "Node.js $(node --version) is older than 20 (playwright-core needs 20+)"
-if [ ! -d "$here/node_modules/playwright-core" ] || ! cmp -s "$here/package-lock.json" "$here/node_modules/.package-lock.json"; then
+# npm ci once per lock file (the stamp is the lock file it installed).
+if ! cmp -s "$here/package-lock.json" "$here/node_modules/.sdpgd-installed-lock"; then
   if ! (cd "$here" && npm ci --no-audit --no-fund --loglevel=error >"$SDPGD_ARTIFACTS/browser-npm.log" 2>&1); then
     if npm ping >/dev/null 2>&1; then echo "browser: npm ci failed:"; cat "$SDPGD_ARTIFACTS/browser-npm.log"; exit 1; fi
     skip "the npm registry is unreachable (npm ci failed; see $SDPGD_ARTIFACTS/browser-npm.log)"
   fi
+  cp "$here/package-lock.json" "$here/node_modules/.sdpgd-installed-lock"
 fi
 
 source "$SDPGD_REPO/tests/lib/server.sh"
@@ -37,7 +39,10 @@ trap 'stop_server; rm -rf "$work"' EXIT
 # A slow job: the long run, SDP warm start, posterior, no early stop.
 slow_job='{"inputs":{"run":"RUN"},"settings":{"posterior":true}}'
 recording=""
-for f in "$SDPGD_REPO"/tests/fixtures/recordings/*.mcap "$SDPGD_REPO"/tests/fixtures/recordings/*.bag; do
+# A real recording to upload: the repository's fixtures, else a thesis bag from ../shared (read
+# in place, never copied).
+for f in "$SDPGD_REPO"/tests/fixtures/recordings/*.mcap "$SDPGD_REPO"/tests/fixtures/recordings/*.bag \
+         "$SDPGD_REPO"/../shared/data/thesis-runs/S0.22_D10_R0.5_D0_Test1.bag; do
   [ -f "$f" ] && { recording=$f; break; }
 done
 
