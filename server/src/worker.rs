@@ -1,25 +1,30 @@
 //! The worker pool: `workers` async tasks, each claiming one job at a time from the store and
 //! running its solve on the blocking pool (never on the async runtime), with a lease heartbeat,
 //! an event pump (store first, then the live channel) and cooperative cancellation.
+//!
+//! One job is one pass down [`run_job`]'s steps: [`decode_request`] → [`load_runs`] →
+//! [`spawn_event_pump`] → [`spawn_heartbeat`] → [`solve_on_blocking_pool`] →
+//! [`outcome_to_finish`] → [`finish`].
 
 use std::collections::HashMap;
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use estimator::{CancelToken, ProgressEvent, Stage};
 use serde_json::{Value, json};
 use tokio::sync::{mpsc, watch};
+use tokio::task::JoinHandle;
 use tracing::Instrument;
 
-use crate::exec::{self, JobHooks, LoadedRuns};
+use crate::exec::{self, ExecuteRequest, JobFailure, JobHooks, LoadedRuns};
 use crate::model::{JobErrorInfo, JobRecord, JobStatus};
 use crate::ops::Ctx;
 use crate::store::Finish;
 
 /// Start the workers. They stop claiming when `stop` becomes true and return once their
 /// current job has finished or been re-queued.
-pub fn spawn_workers(ctx: Arc<Ctx>, stop: watch::Receiver<bool>) -> Vec<tokio::task::JoinHandle<()>> {
+pub fn spawn_workers(ctx: Arc<Ctx>, stop: watch::Receiver<bool>) -> Vec<JoinHandle<()>> {
     (0..ctx.config.workers)
         .map(|i| {
             let ctx = ctx.clone();
@@ -66,6 +71,9 @@ enum Msg {
     Progress(u8, String),
 }
 
+/// What the solve on the blocking pool returned (the join error: it panicked or was aborted).
+type Outcome = Result<Result<Value, JobFailure>, tokio::task::JoinError>;
+
 fn size_label(n_t: usize) -> &'static str {
     match n_t {
         0..=50 => "n_t<=50",
@@ -75,42 +83,22 @@ fn size_label(n_t: usize) -> &'static str {
     }
 }
 
+/// A failed job's [`Finish`] with the error `code`.
+fn failed(code: &str, msg: String) -> Finish {
+    Finish { status: JobStatus::Failed, message: msg.clone(), error: Some(JobErrorInfo::new(code, msg)), result: None }
+}
+
+/// One claimed job, from its request to its stored outcome.
 async fn run_job(ctx: &Arc<Ctx>, job: JobRecord, owner: &str) {
     let started = Instant::now();
     tracing::info!("job started");
-    let fail = |code: &str, msg: String| Finish {
-        status: JobStatus::Failed,
-        message: msg.clone(),
-        error: Some(JobErrorInfo::new(code, msg)),
-        result: None,
+    let prepared = match decode_request(&job) {
+        Ok(req) => load_runs(ctx, &req).await.map(|runs| (req, runs)),
+        Err(fin) => Err(fin),
     };
-    // Decode the request (it was validated at submission; a failure here is reported, not a panic).
-    let req = match exec::decode_execute(&job.process_id, &job.request) {
-        Ok(r) => r,
-        Err(e) => return finish(ctx, &job, owner, fail("invalid_request", e.to_string()), started, 0).await,
-    };
-    let runs = match &req.inputs {
-        exec::JobInputs::Inline { .. } => None,
-        exec::JobInputs::Run { run, map_run, .. } => {
-            let load = |id: String| {
-                let ctx = ctx.clone();
-                async move { ctx.store.get_run_data(&id).await }
-            };
-            let run = match load(run.clone()).await {
-                Ok(Some((_, r))) => r,
-                Ok(None) => return finish(ctx, &job, owner, fail("run_not_found", format!("run {run} no longer exists")), started, 0).await,
-                Err(e) => return finish(ctx, &job, owner, fail("store", e.to_string()), started, 0).await,
-            };
-            let map_run = match map_run {
-                None => None,
-                Some(m) => match load(m.clone()).await {
-                    Ok(Some((_, r))) => Some(r),
-                    Ok(None) => return finish(ctx, &job, owner, fail("run_not_found", format!("map run {m} no longer exists")), started, 0).await,
-                    Err(e) => return finish(ctx, &job, owner, fail("store", e.to_string()), started, 0).await,
-                },
-            };
-            Some(LoadedRuns { run, map_run })
-        }
+    let (req, runs) = match prepared {
+        Ok(p) => p,
+        Err(fin) => return finish(ctx, &job, owner, fin, started).await,
     };
 
     let cancel = CancelToken::new();
@@ -119,116 +107,162 @@ async fn run_job(ctx: &Arc<Ctx>, job: JobRecord, owner: &str) {
     }
     ctx.running.lock().unwrap_or_else(|e| e.into_inner()).insert(job.id.clone(), cancel.clone());
     let deadline = Instant::now() + Duration::from_secs_f64(ctx.config.job_time_limit_s);
-
-    // Event pump: one consumer, so the store's sequence order is the publication order.
-    let (tx, mut rx) = mpsc::unbounded_channel::<Msg>();
-    let pump = {
-        let ctx = ctx.clone();
-        let id = job.id.clone();
-        let owner = owner.to_string();
-        tokio::spawn(async move {
-            while let Some(m) = rx.recv().await {
-                match m {
-                    Msg::Event(kind, data) => match ctx.store.append_event(&id, &kind, &data).await {
-                        Ok(Some(ev)) => ctx.hub.publish(&id, ev),
-                        Ok(None) => {}
-                        Err(e) => tracing::warn!(error = %e, "could not store an event"),
-                    },
-                    Msg::Progress(p, msg) => {
-                        if let Err(e) = ctx.store.set_progress(&id, &owner, p, &msg).await {
-                            tracing::warn!(error = %e, "could not store progress");
-                        }
-                    }
-                }
-            }
-        })
-    };
-
-    // Heartbeat: extend the lease, pick up cancellation from the store (other processes).
-    let lost = Arc::new(std::sync::atomic::AtomicBool::new(false));
-    let heartbeat = {
-        let ctx = ctx.clone();
-        let id = job.id.clone();
-        let owner = owner.to_string();
-        let cancel = cancel.clone();
-        let lost = lost.clone();
-        let period = Duration::from_secs_f64((ctx.config.lease_s / 3.0).max(0.1));
-        tokio::spawn(async move {
-            loop {
-                tokio::time::sleep(period).await;
-                match ctx.store.heartbeat(&id, &owner, lease_ms(&ctx)).await {
-                    Ok(hb) => {
-                        if hb.cancel_requested {
-                            cancel.cancel();
-                        }
-                        if !hb.owned {
-                            lost.store(true, Ordering::SeqCst);
-                            cancel.cancel();
-                            return;
-                        }
-                    }
-                    Err(e) => tracing::warn!(error = %e, "heartbeat failed"),
-                }
-            }
-        })
-    };
-
-    // The solve, on the blocking pool.
-    let solve = {
-        let tx = tx.clone();
-        let cancel = cancel.clone();
-        tokio::task::spawn_blocking(move || {
-            let parts_total = Mutex::new(None::<usize>);
-            let parts_done = std::sync::atomic::AtomicUsize::new(0);
-            let last_emit: Mutex<HashMap<(Option<usize>, Stage), Instant>> = Mutex::new(HashMap::new());
-            let progress = |p: &ProgressEvent| {
-                let key = (p.row, p.stage);
-                let now = Instant::now();
-                let mut m = last_emit.lock().unwrap_or_else(|e| e.into_inner());
-                let due = match m.get(&key) {
-                    None => true,
-                    Some(t) => now.duration_since(*t) >= Duration::from_millis(100),
-                };
-                if due {
-                    m.insert(key, now);
-                    let cost = if p.cost.is_finite() { json!(p.cost) } else { Value::Null };
-                    let _ = tx.send(Msg::Event(
-                        "progress".into(),
-                        json!({"row": p.row, "stage": p.stage, "iteration": p.iteration, "cost": cost}),
-                    ));
-                }
-            };
-            let event = |kind: &str, data: Value| {
-                if kind == "row_result" {
-                    let done = parts_done.fetch_add(1, Ordering::SeqCst) + 1;
-                    let total = parts_total.lock().unwrap_or_else(|e| e.into_inner()).unwrap_or(0);
-                    if total > 0 {
-                        let pct = ((done * 95) / total).min(95) as u8;
-                        let _ = tx.send(Msg::Progress(pct, format!("{done} of {total} parts solved")));
-                    }
-                }
-                if kind == "_plan" {
-                    *parts_total.lock().unwrap_or_else(|e| e.into_inner()) = data.get("parts").and_then(|v| v.as_u64()).map(|v| v as usize);
-                    return;
-                }
-                let _ = tx.send(Msg::Event(kind.to_string(), data));
-            };
-            let hooks = JobHooks { progress: &progress, event: &event, cancel, deadline: Some(deadline) };
-            exec::execute(&req, runs.as_ref(), &hooks)
-        })
-    };
-    drop(tx);
-    let outcome = solve.await;
-    heartbeat.abort();
+    let (events, pump) = spawn_event_pump(ctx, &job.id, owner);
+    let (heartbeat, lost) = spawn_heartbeat(ctx, &job.id, owner, cancel.clone());
+    let outcome = solve_on_blocking_pool(req, runs, events, cancel, deadline).await;
+    // Every event the solve emitted is stored (or given up on) before the outcome is.
     let _ = pump.await;
+    heartbeat.abort();
     ctx.running.lock().unwrap_or_else(|e| e.into_inner()).remove(&job.id);
 
     if lost.load(Ordering::SeqCst) {
         tracing::warn!("lease lost; another worker or recovery owns the job now");
         return;
     }
-    let n_t = job.request.pointer("/inputs/problem/measurements").and_then(|m| m.as_array()).map(|a| a.len()).unwrap_or(0);
-    let fin = match outcome {
+    if let Some(fin) = outcome_to_finish(ctx, &job, owner, outcome, started).await {
+        finish(ctx, &job, owner, fin, started).await;
+    }
+}
+
+/// The job's execute request (validated at submission; a failure here is reported, not a panic).
+fn decode_request(job: &JobRecord) -> Result<ExecuteRequest, Finish> {
+    exec::decode_execute(&job.process_id, &job.request).map_err(|e| failed("invalid_request", e.to_string()))
+}
+
+/// The runs the request reads (none for inline problems); a run deleted since submission fails
+/// the job.
+async fn load_runs(ctx: &Ctx, req: &ExecuteRequest) -> Result<Option<LoadedRuns>, Finish> {
+    let exec::JobInputs::Run { run, map_run, .. } = &req.inputs else { return Ok(None) };
+    let load = |id: &str, what: &str| {
+        let (id, what) = (id.to_string(), what.to_string());
+        async move {
+            match ctx.store.get_run_data(&id).await {
+                Ok(Some((_, r))) => Ok(r),
+                Ok(None) => Err(failed("run_not_found", format!("{what} {id} no longer exists"))),
+                Err(e) => Err(failed("store", e.to_string())),
+            }
+        }
+    };
+    let run = load(run, "run").await?;
+    let map_run = match map_run {
+        Some(m) => Some(load(m, "map run").await?),
+        None => None,
+    };
+    Ok(Some(LoadedRuns { run, map_run }))
+}
+
+/// The event pump: the one consumer of the solve's events, so the store's sequence order is the
+/// publication order. Ends when every sender is dropped.
+fn spawn_event_pump(ctx: &Arc<Ctx>, id: &str, owner: &str) -> (mpsc::UnboundedSender<Msg>, JoinHandle<()>) {
+    let (tx, mut rx) = mpsc::unbounded_channel::<Msg>();
+    let ctx = ctx.clone();
+    let id = id.to_string();
+    let owner = owner.to_string();
+    let pump = tokio::spawn(async move {
+        while let Some(m) = rx.recv().await {
+            match m {
+                Msg::Event(kind, data) => match ctx.store.append_event(&id, &kind, &data).await {
+                    Ok(Some(ev)) => ctx.hub.publish(&id, ev),
+                    Ok(None) => {}
+                    Err(e) => tracing::warn!(error = %e, "could not store an event"),
+                },
+                Msg::Progress(p, msg) => {
+                    if let Err(e) = ctx.store.set_progress(&id, &owner, p, &msg).await {
+                        tracing::warn!(error = %e, "could not store progress");
+                    }
+                }
+            }
+        }
+    });
+    (tx, pump)
+}
+
+/// The heartbeat: extends the lease every third of it and picks up cancellation from the store
+/// (requests that reached other processes). Sets the returned flag (and cancels) when the
+/// lease is lost.
+fn spawn_heartbeat(ctx: &Arc<Ctx>, id: &str, owner: &str, cancel: CancelToken) -> (JoinHandle<()>, Arc<AtomicBool>) {
+    let lost = Arc::new(AtomicBool::new(false));
+    let ctx = ctx.clone();
+    let id = id.to_string();
+    let owner = owner.to_string();
+    let flag = lost.clone();
+    let period = Duration::from_secs_f64((ctx.config.lease_s / 3.0).max(0.1));
+    let task = tokio::spawn(async move {
+        loop {
+            tokio::time::sleep(period).await;
+            match ctx.store.heartbeat(&id, &owner, lease_ms(&ctx)).await {
+                Ok(hb) => {
+                    if hb.cancel_requested {
+                        cancel.cancel();
+                    }
+                    if !hb.owned {
+                        flag.store(true, Ordering::SeqCst);
+                        cancel.cancel();
+                        return;
+                    }
+                }
+                Err(e) => tracing::warn!(error = %e, "heartbeat failed"),
+            }
+        }
+    });
+    (task, lost)
+}
+
+/// Run the solve on the blocking pool, sending its events to the pump: `progress` at most every
+/// 100 ms per (row, stage), `row_result` also as the job's progress percentage.
+async fn solve_on_blocking_pool(
+    req: ExecuteRequest,
+    runs: Option<LoadedRuns>,
+    tx: mpsc::UnboundedSender<Msg>,
+    cancel: CancelToken,
+    deadline: Instant,
+) -> Outcome {
+    tokio::task::spawn_blocking(move || {
+        let parts_total = Mutex::new(None::<usize>);
+        let parts_done = AtomicUsize::new(0);
+        let last_emit: Mutex<HashMap<(Option<usize>, Stage), Instant>> = Mutex::new(HashMap::new());
+        let progress = |p: &ProgressEvent| {
+            let key = (p.row, p.stage);
+            let now = Instant::now();
+            let mut m = last_emit.lock().unwrap_or_else(|e| e.into_inner());
+            let due = match m.get(&key) {
+                None => true,
+                Some(t) => now.duration_since(*t) >= Duration::from_millis(100),
+            };
+            if due {
+                m.insert(key, now);
+                let cost = if p.cost.is_finite() { json!(p.cost) } else { Value::Null };
+                let _ = tx.send(Msg::Event(
+                    "progress".into(),
+                    json!({"row": p.row, "stage": p.stage, "iteration": p.iteration, "cost": cost}),
+                ));
+            }
+        };
+        let event = |kind: &str, data: Value| {
+            if kind == "row_result" {
+                let done = parts_done.fetch_add(1, Ordering::SeqCst) + 1;
+                let total = parts_total.lock().unwrap_or_else(|e| e.into_inner()).unwrap_or(0);
+                if total > 0 {
+                    let pct = ((done * 95) / total).min(95) as u8;
+                    let _ = tx.send(Msg::Progress(pct, format!("{done} of {total} parts solved")));
+                }
+            }
+            if kind == "_plan" {
+                *parts_total.lock().unwrap_or_else(|e| e.into_inner()) = data.get("parts").and_then(|v| v.as_u64()).map(|v| v as usize);
+                return;
+            }
+            let _ = tx.send(Msg::Event(kind.to_string(), data));
+        };
+        let hooks = JobHooks { progress: &progress, event: &event, cancel, deadline: Some(deadline) };
+        exec::execute(&req, runs.as_ref(), &hooks)
+    })
+    .await
+}
+
+/// How the solve's outcome ends the job; `None` when it does not end here (re-queued at
+/// shutdown, or the lease was lost before the result could be stored).
+async fn outcome_to_finish(ctx: &Ctx, job: &JobRecord, owner: &str, outcome: Outcome, started: Instant) -> Option<Finish> {
+    match outcome {
         Ok(Ok(doc)) => {
             // Renew the lease before the `completed` event: if another replica re-queued the job
             // meanwhile (lease expired while this one stalled), neither the event nor the result
@@ -237,7 +271,7 @@ async fn run_job(ctx: &Arc<Ctx>, job: JobRecord, owner: &str) {
             match ctx.store.heartbeat(&job.id, owner, lease_ms(ctx)).await {
                 Ok(hb) if !hb.owned => {
                     tracing::warn!("lease lost before storing the result; another worker or recovery owns the job now");
-                    return;
+                    return None;
                 }
                 _ => {}
             }
@@ -252,7 +286,7 @@ async fn run_job(ctx: &Arc<Ctx>, job: JobRecord, owner: &str) {
             if let Ok(Some(ev)) = ctx.store.append_event(&job.id, "completed", &summary).await {
                 ctx.hub.publish(&job.id, ev);
             }
-            Finish { status: JobStatus::Successful, message: "successful".into(), error: None, result: Some(doc) }
+            Some(Finish { status: JobStatus::Successful, message: "successful".into(), error: None, result: Some(doc) })
         }
         Ok(Err(f)) if f.code == "cancelled" => {
             if ctx.shutting_down.load(Ordering::SeqCst) && !user_cancelled(ctx, &job.id).await {
@@ -262,24 +296,22 @@ async fn run_job(ctx: &Arc<Ctx>, job: JobRecord, owner: &str) {
                     Err(e) => tracing::warn!(error = %e, "re-queue failed"),
                 }
                 tracing::info!("job re-queued at shutdown");
-                return;
+                return None;
             }
-            Finish { status: JobStatus::Dismissed, message: "cancelled".into(), error: Some(f.info()), result: None }
+            Some(Finish { status: JobStatus::Dismissed, message: "cancelled".into(), error: Some(f.info()), result: None })
         }
-        Ok(Err(f)) => Finish { status: JobStatus::Failed, message: f.message.clone(), error: Some(f.info()), result: None },
-        Err(join) => {
-            let msg = format!("internal error: the solve task failed: {join}");
-            Finish { status: JobStatus::Failed, message: msg.clone(), error: Some(JobErrorInfo::new("internal", msg)), result: None }
-        }
-    };
-    finish(ctx, &job, owner, fin, started, n_t).await;
+        Ok(Err(f)) => Some(Finish { status: JobStatus::Failed, message: f.message.clone(), error: Some(f.info()), result: None }),
+        Err(join) => Some(failed("internal", format!("internal error: the solve task failed: {join}"))),
+    }
 }
 
 async fn user_cancelled(ctx: &Ctx, id: &str) -> bool {
     matches!(ctx.store.get_job(id).await, Ok(Some(j)) if j.cancel_requested)
 }
 
-async fn finish(ctx: &Ctx, job: &JobRecord, owner: &str, fin: Finish, started: Instant, n_t: usize) {
+/// Store the job's outcome (only while the lease is ours), publish its status event, record
+/// the metrics.
+async fn finish(ctx: &Ctx, job: &JobRecord, owner: &str, fin: Finish, started: Instant) {
     let status = fin.status;
     match ctx.store.finish(&job.id, owner, fin).await {
         Ok(Some((_, ev))) => {
@@ -289,6 +321,7 @@ async fn finish(ctx: &Ctx, job: &JobRecord, owner: &str, fin: Finish, started: I
         Ok(None) => tracing::warn!("job was no longer ours when finishing (deleted or re-queued)"),
         Err(e) => tracing::error!(error = %e, "could not store the job's outcome; it will be retried after its lease expires"),
     }
+    let n_t = job.request.pointer("/inputs/problem/measurements").and_then(|m| m.as_array()).map(|a| a.len()).unwrap_or(0);
     let secs = started.elapsed().as_secs_f64();
     metrics::histogram!("sdpgd_solve_duration_seconds", "method" => job.process_id.clone(), "size" => size_label(n_t), "status" => status.as_str())
         .record(secs);
