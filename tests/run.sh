@@ -3,7 +3,7 @@
 # project wrote (OWSLib, schemathesis, grpcio, GDAL, Chromium, ...).
 #
 # Every suite is a folder `tests/<suite>/` with a `run.sh`. This script builds the binaries once
-# (debug profile, the one `cargo test` already built), then runs each suite (all of them, or the
+# (debug profile, the one `cargo test --workspace` already built: `--workspace` keeps the same feature set, so nothing is rebuilt), then runs each suite (all of them, or the
 # ones named on the command line) and fails at the end if any suite failed. A suite gets:
 #   SDPGD_SERVER_BIN  path of sdpgd-server     SDPGD_CLIENT_BIN  path of the sdpgd client
 #   SDPGD_REPO        repository root          SDPGD_ARTIFACTS   a folder for screenshots, logs
@@ -12,7 +12,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 repo=$PWD
-cargo build -q -p sdpgd-server -p sdpgd-client --bins
+cargo build -q --workspace --bins
 target=$(cargo metadata --format-version 1 --no-deps | python3 -c 'import json,sys; print(json.load(sys.stdin)["target_directory"])')
 export SDPGD_SERVER_BIN="$target/debug/sdpgd-server" SDPGD_CLIENT_BIN="$target/debug/sdpgd" SDPGD_REPO="$repo"
 export SDPGD_ARTIFACTS="${SDPGD_ARTIFACTS:-$target/system-tests}"
