@@ -59,6 +59,35 @@ pub struct ApiRefusal {
     pub retry_after_s: Option<f64>,
 }
 
+/// How [`Api::watch_with`] reconnects through an outage.
+#[derive(Clone, Debug)]
+pub struct WatchPolicy {
+    /// The longest outage (server unreachable or unavailable) a watch waits through.
+    pub outage_deadline: std::time::Duration,
+    /// First pause before reconnecting, doubled after each failed try up to `max_pause`.
+    pub first_pause: std::time::Duration,
+    pub max_pause: std::time::Duration,
+}
+
+impl Default for WatchPolicy {
+    fn default() -> Self {
+        WatchPolicy {
+            outage_deadline: std::time::Duration::from_secs(600),
+            first_pause: std::time::Duration::from_millis(200),
+            max_pause: std::time::Duration::from_secs(5),
+        }
+    }
+}
+
+/// Whether a failed call is worth retrying: the server unreachable (connection refused, reset,
+/// timed out) or answering that it is unavailable for now.
+pub fn is_transient(e: &anyhow::Error) -> bool {
+    if let Some(r) = e.downcast_ref::<ApiRefusal>() {
+        return matches!(r.status.as_str(), "502" | "503" | "504" | "Unavailable" | "DeadlineExceeded");
+    }
+    e.chain().any(|c| c.downcast_ref::<reqwest::Error>().is_some_and(|r| r.is_connect() || r.is_timeout() || r.is_request() || r.is_body()))
+}
+
 fn state_name(s: i32) -> &'static str {
     match pb::JobState::try_from(s).unwrap_or(pb::JobState::Unspecified) {
         pb::JobState::Accepted => "accepted",
@@ -313,92 +342,127 @@ impl Api {
     }
 
     /// Follow the job's events after sequence `from` until the terminal status (the server ends
-    /// the stream there), calling `on_event` for each; returns the last sequence seen.
-    /// Reconnects (resuming with `Last-Event-ID` / `from_sequence`) up to 5 times if the stream
-    /// breaks before the end.
-    pub async fn watch(&mut self, job: &str, from: u64, mut on_event: impl FnMut(&JobEvent)) -> anyhow::Result<u64> {
+    /// the stream there), calling `on_event` for each; returns the last sequence seen. Survives
+    /// outages with [`WatchPolicy::default`]: see [`Api::watch_with`].
+    pub async fn watch(&mut self, job: &str, from: u64, on_event: impl FnMut(&JobEvent)) -> anyhow::Result<u64> {
+        self.watch_with(job, from, &WatchPolicy::default(), on_event).await
+    }
+
+    /// [`Api::watch`] with an explicit reconnect policy. A stream that breaks, or a server that
+    /// is unreachable or answers 502/503/504 (gRPC UNAVAILABLE, DEADLINE_EXCEEDED), is
+    /// reconnected with exponential back-off, resuming after the last sequence seen
+    /// (`Last-Event-ID` / `from_sequence`), until the job's terminal event arrives; an outage
+    /// longer than `policy.outage_deadline` fails. Any other refusal (job unknown or deleted,
+    /// bad token, a damaged store) fails at once.
+    pub async fn watch_with(&mut self, job: &str, from: u64, policy: &WatchPolicy, mut on_event: impl FnMut(&JobEvent)) -> anyhow::Result<u64> {
         let mut last = from;
-        let mut retries = 0;
+        let mut pause = policy.first_pause;
+        let mut outage_since: Option<std::time::Instant> = None;
+        let mut resumed_after_terminal = false;
         loop {
-            let ended = match &mut self.inner {
-                Inner::Rest { base, http } => {
-                    let resp = http
-                        .get(format!("{base}/jobs/{job}/events"))
-                        .header("Accept", "text/event-stream")
-                        .header("Last-Event-ID", last.to_string())
-                        .send()
-                        .await
-                        .context("GET /jobs/{id}/events")?;
-                    if !resp.status().is_success() {
-                        rest_check("GET /jobs/{id}/events", resp).await?;
-                        bail!("event stream refused");
-                    }
-                    let mut body = resp.bytes_stream();
-                    let mut buf: Vec<u8> = Vec::new();
-                    let mut terminal = false;
-                    'read: while let Some(chunk) = body.next().await {
-                        let Ok(chunk) = chunk else { break };
-                        buf.extend_from_slice(&chunk);
-                        while let Some(end) = buf.windows(2).position(|w| w == b"\n\n") {
-                            let raw: Vec<u8> = buf.drain(..end + 2).collect();
-                            let block = String::from_utf8_lossy(&raw).replace("\r\n", "\n");
-                            let Some(ev) = parse_sse_block(&block)? else {
-                                continue; // keep-alive comment
-                            };
-                            if ev.sequence > last {
-                                last = ev.sequence;
-                                on_event(&ev);
-                            }
-                            if ev.is_terminal() {
-                                terminal = true;
-                                break 'read;
-                            }
-                        }
-                    }
-                    terminal
+            let seen = last;
+            match self.watch_stream(job, &mut last, &mut on_event).await {
+                Ok(true) => return Ok(last),
+                Ok(false) => {}
+                Err(e) if is_transient(&e) => {
+                    outage_since.get_or_insert_with(std::time::Instant::now);
+                    tracing::warn!(error = %e, job, last, "event stream unavailable; reconnecting");
                 }
-                Inner::Grpc { client } => {
-                    let mut stream = client
-                        .watch_job(pb::WatchJobRequest { job_id: job.into(), from_sequence: last })
-                        .await
-                        .map_err(|s| grpc_refusal("WatchJob", s))?
-                        .into_inner();
-                    let mut terminal = false;
-                    while let Some(msg) = stream.next().await {
-                        let Ok(m) = msg else { break };
-                        let ev = JobEvent {
-                            sequence: m.sequence,
-                            kind: m.r#type.clone(),
-                            data: serde_json::from_str(&m.data_json).unwrap_or(Value::Null),
-                            time: m.time.clone(),
+                Err(e) => return Err(e),
+            }
+            if last > seen {
+                // The stream delivered events before it broke: the server is back.
+                (outage_since, pause) = (None, policy.first_pause);
+            }
+            // The stream ended without the terminal event: the job may have ended between
+            // events (then one more resume collects the rest), or the connection broke.
+            match self.job(job).await {
+                Ok(st) => {
+                    outage_since = None;
+                    if matches!(st.get("status").and_then(|s| s.as_str()), Some("successful" | "failed" | "dismissed")) {
+                        if resumed_after_terminal {
+                            return Ok(last);
+                        }
+                        resumed_after_terminal = true;
+                        continue;
+                    }
+                }
+                Err(e) if is_transient(&e) => {
+                    outage_since.get_or_insert_with(std::time::Instant::now);
+                }
+                Err(e) => return Err(e),
+            }
+            if let Some(t) = outage_since {
+                if t.elapsed() > policy.outage_deadline {
+                    bail!("job {job}: the server stayed unreachable for {:?} (last event {last}); resume with --from {last}", t.elapsed());
+                }
+            }
+            tokio::time::sleep(pause).await;
+            pause = (pause * 2).min(policy.max_pause);
+        }
+    }
+
+    /// One connection of a watch: events after `*last` until the stream ends; `true` when it
+    /// ended with the terminal event.
+    async fn watch_stream(&mut self, job: &str, last: &mut u64, on_event: &mut impl FnMut(&JobEvent)) -> anyhow::Result<bool> {
+        let mut deliver = |ev: JobEvent| {
+            if ev.sequence > *last {
+                *last = ev.sequence;
+                on_event(&ev);
+            }
+            ev.is_terminal()
+        };
+        match &mut self.inner {
+            Inner::Rest { base, http } => {
+                let resp = http
+                    .get(format!("{base}/jobs/{job}/events"))
+                    .header("Accept", "text/event-stream")
+                    .header("Last-Event-ID", last.to_string())
+                    .send()
+                    .await
+                    .context("GET /jobs/{id}/events")?;
+                if !resp.status().is_success() {
+                    rest_check("GET /jobs/{id}/events", resp).await?;
+                    bail!("event stream refused");
+                }
+                let mut body = resp.bytes_stream();
+                let mut buf: Vec<u8> = Vec::new();
+                while let Some(chunk) = body.next().await {
+                    let Ok(chunk) = chunk else { break };
+                    buf.extend_from_slice(&chunk);
+                    while let Some(end) = buf.windows(2).position(|w| w == b"\n\n") {
+                        let raw: Vec<u8> = buf.drain(..end + 2).collect();
+                        let block = String::from_utf8_lossy(&raw).replace("\r\n", "\n");
+                        let Some(ev) = parse_sse_block(&block)? else {
+                            continue; // keep-alive comment or retry hint
                         };
-                        if ev.sequence > last {
-                            last = ev.sequence;
-                            on_event(&ev);
-                        }
-                        if ev.is_terminal() {
-                            terminal = true;
-                            break;
+                        if deliver(ev) {
+                            return Ok(true);
                         }
                     }
-                    terminal
                 }
-            };
-            if ended {
-                return Ok(last);
+                Ok(false)
             }
-            // The stream ended without a terminal event: the job may have finished between
-            // events, or the connection broke. Check, then resume.
-            let st = self.job(job).await?;
-            let status = st.get("status").and_then(|s| s.as_str()).unwrap_or("");
-            if matches!(status, "successful" | "failed" | "dismissed") && retries > 0 {
-                return Ok(last);
+            Inner::Grpc { client } => {
+                let mut stream = client
+                    .watch_job(pb::WatchJobRequest { job_id: job.into(), from_sequence: *last })
+                    .await
+                    .map_err(|s| grpc_refusal("WatchJob", s))?
+                    .into_inner();
+                while let Some(msg) = stream.next().await {
+                    let Ok(m) = msg else { break };
+                    let ev = JobEvent {
+                        sequence: m.sequence,
+                        kind: m.r#type.clone(),
+                        data: serde_json::from_str(&m.data_json).unwrap_or(Value::Null),
+                        time: m.time.clone(),
+                    };
+                    if deliver(ev) {
+                        return Ok(true);
+                    }
+                }
+                Ok(false)
             }
-            retries += 1;
-            if retries > 5 {
-                bail!("the event stream of job {job} kept breaking (last event {last})");
-            }
-            tokio::time::sleep(std::time::Duration::from_millis(200 * retries)).await;
         }
     }
 

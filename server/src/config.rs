@@ -18,6 +18,8 @@
 //! | `lease_s` | `SDPGD_LEASE_S` | 30 s (worker lease, heartbeat every third) |
 //! | `shutdown_grace_s` | `SDPGD_SHUTDOWN_GRACE_S` | 30 s (then running jobs are re-queued) |
 //! | `retry_after_s` | `SDPGD_RETRY_AFTER_S` | 5 s (`Retry-After` when the queue is full) |
+//! | `store_check` | `SDPGD_STORE_CHECK` | `quick` (SQLite `quick_check` at start-up; `full`: `integrity_check`; `off`) |
+//! | `min_free_bytes` | `SDPGD_MIN_FREE_BYTES` | 64 MiB (embedded store: readiness fails below this much free disk) |
 
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -59,6 +61,23 @@ pub struct Config {
     pub shutdown_grace_s: f64,
     /// `Retry-After` seconds when the queue is full.
     pub retry_after_s: u64,
+    /// The embedded store's integrity check at start-up.
+    pub store_check: StoreCheck,
+    /// Readiness of the embedded store fails below this much free space in `data_dir` (0: off).
+    pub min_free_bytes: u64,
+}
+
+/// How thoroughly the embedded SQLite store is checked when the server starts.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum StoreCheck {
+    /// No check.
+    Off,
+    /// `PRAGMA quick_check`: every page and b-tree, not the indexes' agreement with the tables
+    /// (seconds per GB).
+    Quick,
+    /// `PRAGMA integrity_check`: also the indexes.
+    Full,
 }
 
 impl Default for Config {
@@ -79,6 +98,8 @@ impl Default for Config {
             lease_s: 30.0,
             shutdown_grace_s: 30.0,
             retry_after_s: 5,
+            store_check: StoreCheck::Quick,
+            min_free_bytes: 64 << 20,
         }
     }
 }
@@ -210,6 +231,12 @@ pub struct ConfigArgs {
     /// `Retry-After` seconds when the queue is full [default 5].
     #[arg(long, env = "SDPGD_RETRY_AFTER_S")]
     pub retry_after_s: Option<u64>,
+    /// Integrity check of the embedded store at start-up [default quick].
+    #[arg(long, env = "SDPGD_STORE_CHECK", value_enum)]
+    pub store_check: Option<StoreCheck>,
+    /// Readiness fails below this much free space in the data directory, bytes [default 64 MiB; 0 = off].
+    #[arg(long, env = "SDPGD_MIN_FREE_BYTES")]
+    pub min_free_bytes: Option<u64>,
 }
 
 impl ConfigArgs {
@@ -222,7 +249,7 @@ impl ConfigArgs {
         macro_rules! set {
             ($($f:ident),*) => { $( if let Some(v) = &self.$f { c.$f = v.clone(); } )* };
         }
-        set!(http_addr, grpc_addr, data_dir, workers, max_queued, max_body_bytes, max_run_samples, job_time_limit_s, max_attempts, retention_s, lease_s, shutdown_grace_s, retry_after_s);
+        set!(http_addr, grpc_addr, data_dir, workers, max_queued, max_body_bytes, max_run_samples, job_time_limit_s, max_attempts, retention_s, lease_s, shutdown_grace_s, retry_after_s, store_check, min_free_bytes);
         if let Some(u) = &self.database_url {
             c.database_url = Some(u.clone());
         }

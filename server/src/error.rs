@@ -43,6 +43,9 @@ pub enum ApiError {
     /// A bug or an unexpected failure.
     #[error("internal error: {0}")]
     Internal(String),
+    /// The store's data is damaged (a server fault: retrying does not help; restore a backup).
+    #[error("the store is damaged: {0}")]
+    StoreDamaged(String),
 }
 
 impl ApiError {
@@ -77,6 +80,7 @@ impl ApiError {
             ApiError::Unauthenticated => "unauthenticated",
             ApiError::Unavailable(_) => "unavailable",
             ApiError::Internal(_) => "internal",
+            ApiError::StoreDamaged(_) => "store_damaged",
         }
     }
 
@@ -94,6 +98,7 @@ impl ApiError {
             ApiError::Unauthenticated => "Unauthenticated",
             ApiError::Unavailable(_) => "Service unavailable",
             ApiError::Internal(_) => "Internal error",
+            ApiError::StoreDamaged(_) => "Store damaged",
         }
     }
 
@@ -118,7 +123,7 @@ impl ApiError {
             ApiError::TooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::Unauthenticated => StatusCode::UNAUTHORIZED,
             ApiError::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
-            ApiError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+            ApiError::Internal(_) | ApiError::StoreDamaged(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
 
@@ -136,6 +141,7 @@ impl ApiError {
             ApiError::Unauthenticated => Code::Unauthenticated,
             ApiError::Unavailable(_) => Code::Unavailable,
             ApiError::Internal(_) => Code::Internal,
+            ApiError::StoreDamaged(_) => Code::DataLoss,
         }
     }
 
@@ -215,7 +221,7 @@ impl From<crate::store::StoreError> for ApiError {
         use crate::store::StoreError;
         match e {
             StoreError::Unavailable(m) => ApiError::Unavailable(m),
-            StoreError::Corrupt(m) => ApiError::Internal(format!("store: {m}")),
+            StoreError::Corrupt(m) => ApiError::StoreDamaged(m),
         }
     }
 }

@@ -54,7 +54,10 @@ pub use config::Config;
 /// Open the store the configuration selects.
 pub async fn open_store(config: &Config) -> anyhow::Result<Arc<dyn store::JobStore>> {
     Ok(match config.store_choice()? {
-        config::StoreChoice::EmbeddedSqlite(dir) => Arc::new(store::sqlite::SqliteStore::open_dir(&dir).await?),
+        config::StoreChoice::EmbeddedSqlite(dir) => {
+            let options = store::sqlite::OpenOptions { check: config.store_check, min_free_bytes: config.min_free_bytes, dir: None };
+            Arc::new(store::sqlite::SqliteStore::open_dir_with(&dir, &options).await?)
+        }
         config::StoreChoice::SqliteUrl(url) => Arc::new(store::sqlite::SqliteStore::open_url(&url).await?),
         config::StoreChoice::Postgres(url) => Arc::new(store::postgres::PgStore::open(&url).await?),
     })
@@ -197,5 +200,8 @@ pub async fn serve(
     }
     let _ = tokio::time::timeout(Duration::from_secs(5), http_task).await;
     let _ = tokio::time::timeout(Duration::from_secs(5), grpc_task).await;
+    if let Err(e) = ctx.store.close().await {
+        tracing::warn!(error = %e, "could not close the store cleanly");
+    }
     Ok(())
 }

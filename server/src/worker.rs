@@ -20,7 +20,7 @@ use tracing::Instrument;
 use crate::exec::{self, ExecuteRequest, JobFailure, JobHooks, LoadedRuns};
 use crate::model::{JobErrorInfo, JobRecord, JobStatus};
 use crate::ops::Ctx;
-use crate::store::Finish;
+use crate::store::{Finish, Finished};
 
 /// Start the workers. They stop claiming when `stop` becomes true and return once their
 /// current job has finished or been re-queued.
@@ -85,7 +85,7 @@ fn size_label(n_t: usize) -> &'static str {
 
 /// A failed job's [`Finish`] with the error `code`.
 fn failed(code: &str, msg: String) -> Finish {
-    Finish { status: JobStatus::Failed, message: msg.clone(), error: Some(JobErrorInfo::new(code, msg)), result: None }
+    Finish { status: JobStatus::Failed, message: msg.clone(), error: Some(JobErrorInfo::new(code, msg)), result: None, events: vec![] }
 }
 
 /// One claimed job, from its request to its stored outcome.
@@ -283,10 +283,15 @@ async fn outcome_to_finish(ctx: &Ctx, job: &JobRecord, owner: &str, outcome: Out
                 "seconds": started.elapsed().as_secs_f64(),
                 "attempts": job.attempts,
             });
-            if let Ok(Some(ev)) = ctx.store.append_event(&job.id, "completed", &summary).await {
-                ctx.hub.publish(&job.id, ev);
-            }
-            Some(Finish { status: JobStatus::Successful, message: "successful".into(), error: None, result: Some(doc) })
+            // The `completed` summary is stored with the result and the terminal status, in one
+            // transaction: a kill between them cannot leave a `completed` job that re-runs.
+            Some(Finish {
+                status: JobStatus::Successful,
+                message: "successful".into(),
+                error: None,
+                result: Some(doc),
+                events: vec![("completed".into(), summary)],
+            })
         }
         Ok(Err(f)) if f.code == "cancelled" => {
             if ctx.shutting_down.load(Ordering::SeqCst) && !user_cancelled(ctx, &job.id).await {
@@ -298,9 +303,9 @@ async fn outcome_to_finish(ctx: &Ctx, job: &JobRecord, owner: &str, outcome: Out
                 tracing::info!("job re-queued at shutdown");
                 return None;
             }
-            Some(Finish { status: JobStatus::Dismissed, message: "cancelled".into(), error: Some(f.info()), result: None })
+            Some(Finish { status: JobStatus::Dismissed, message: "cancelled".into(), error: Some(f.info()), result: None, events: vec![] })
         }
-        Ok(Err(f)) => Some(Finish { status: JobStatus::Failed, message: f.message.clone(), error: Some(f.info()), result: None }),
+        Ok(Err(f)) => Some(Finish { status: JobStatus::Failed, message: f.message.clone(), error: Some(f.info()), result: None, events: vec![] }),
         Err(join) => Some(failed("internal", format!("internal error: the solve task failed: {join}"))),
     }
 }
@@ -309,17 +314,18 @@ async fn user_cancelled(ctx: &Ctx, id: &str) -> bool {
     matches!(ctx.store.get_job(id).await, Ok(Some(j)) if j.cancel_requested)
 }
 
-/// Store the job's outcome (only while the lease is ours), publish its status event, record
-/// the metrics.
+/// Store the job's outcome (only while the lease is ours), publish its events, record the
+/// metrics.
 async fn finish(ctx: &Ctx, job: &JobRecord, owner: &str, fin: Finish, started: Instant) {
     let status = fin.status;
-    match ctx.store.finish(&job.id, owner, fin).await {
-        Ok(Some((_, ev))) => {
-            ctx.hub.publish(&job.id, ev);
+    match store_finish(ctx, &job.id, owner, fin).await {
+        Some(done) => {
+            for ev in done.events {
+                ctx.hub.publish(&job.id, ev);
+            }
             ctx.hub.close(&job.id);
         }
-        Ok(None) => tracing::warn!("job was no longer ours when finishing (deleted or re-queued)"),
-        Err(e) => tracing::error!(error = %e, "could not store the job's outcome; it will be retried after its lease expires"),
+        None => tracing::warn!("the outcome was not stored: the job is no longer ours (deleted, re-queued or recovered) or the server stopped"),
     }
     let n_t = job.request.pointer("/inputs/problem/measurements").and_then(|m| m.as_array()).map(|a| a.len()).unwrap_or(0);
     let secs = started.elapsed().as_secs_f64();
@@ -327,4 +333,40 @@ async fn finish(ctx: &Ctx, job: &JobRecord, owner: &str, fin: Finish, started: I
         .record(secs);
     metrics::counter!("sdpgd_jobs_finished_total", "method" => job.process_id.clone(), "status" => status.as_str()).increment(1);
     tracing::info!(status = status.as_str(), seconds = secs, "job finished");
+}
+
+/// First pause between attempts to store a finish, doubled up to [`FINISH_RETRY_MAX`].
+const FINISH_RETRY_FIRST: Duration = Duration::from_millis(100);
+const FINISH_RETRY_MAX: Duration = Duration::from_secs(5);
+/// Attempts left to store a finish once the server is shutting down.
+const FINISH_TRIES_AT_SHUTDOWN: u32 = 3;
+
+/// `store.finish`, retried while the store is unavailable: a solve that succeeded is not thrown
+/// away because its result could not be written for a moment. Each retry first renews the
+/// lease, so the job stays this worker's through an outage shorter than the lease, and gives up
+/// when the lease is reported lost (another worker or recovery has the job). At shutdown it
+/// gives up after a few tries; the job is then recovered at the next start.
+async fn store_finish(ctx: &Ctx, id: &str, owner: &str, fin: Finish) -> Option<Finished> {
+    let mut pause = FINISH_RETRY_FIRST;
+    let mut tries_at_shutdown = 0;
+    loop {
+        match ctx.store.finish(id, owner, &fin).await {
+            Ok(done) => return done,
+            Err(e) => tracing::warn!(error = %e, retry_in_ms = pause.as_millis() as u64, "could not store the job's outcome; retrying"),
+        }
+        if ctx.shutting_down.load(Ordering::SeqCst) {
+            tries_at_shutdown += 1;
+            if tries_at_shutdown >= FINISH_TRIES_AT_SHUTDOWN {
+                tracing::error!("giving up storing the outcome at shutdown; the job is recovered at the next start");
+                return None;
+            }
+        }
+        tokio::time::sleep(pause).await;
+        pause = (pause * 2).min(FINISH_RETRY_MAX);
+        if let Ok(hb) = ctx.store.heartbeat(id, owner, lease_ms(ctx)).await {
+            if !hb.owned {
+                return None;
+            }
+        }
+    }
 }

@@ -147,10 +147,10 @@ async fn interrupted_jobs_over_the_attempt_limit_fail_with_the_reason() {
     let (b, _) = store.claim_next("w2", 60_000).await.unwrap().unwrap();
     assert_eq!(b.attempts, 2);
     // Only the lease owner can finish it.
-    let fin = |status| sdpgd_server::store::Finish { status, message: String::new(), error: None, result: Some(json!({"x": 1})) };
-    assert!(store.finish("b", "w", fin(JobStatus::Successful)).await.unwrap().is_none());
-    assert!(store.finish("b", "w2", fin(JobStatus::Successful)).await.unwrap().is_some());
-    assert!(store.finish("b", "w2", fin(JobStatus::Successful)).await.unwrap().is_none(), "a result is stored once");
+    let fin = |status| sdpgd_server::store::Finish { status, message: String::new(), error: None, result: Some(json!({"x": 1})), events: vec![] };
+    assert!(store.finish("b", "w", &fin(JobStatus::Successful)).await.unwrap().is_none());
+    assert!(store.finish("b", "w2", &fin(JobStatus::Successful)).await.unwrap().is_some());
+    assert!(store.finish("b", "w2", &fin(JobStatus::Successful)).await.unwrap().is_none(), "a result is stored once");
     assert_eq!(store.get_result("b").await.unwrap(), Some(json!({"x": 1})));
     // A full queue refuses without writing.
     store.insert_job(job("c"), 1).await.unwrap();
@@ -214,7 +214,7 @@ async fn graceful_shutdown_requeues_running_jobs_after_the_grace_period() {
     let j = store.get_job(&id).await.unwrap().unwrap();
     assert_eq!(j.status, JobStatus::Accepted, "re-queued at shutdown: {j:?}");
     assert_eq!(j.message, "re-queued at shutdown");
-    assert_eq!(j.attempts, 1);
+    assert_eq!(j.attempts, 0, "a re-queue at shutdown gives its attempt back");
     drop(tmp);
 }
 
@@ -226,4 +226,81 @@ struct TestServerParts {
 fn split(mut s: TestServer) -> TestServerParts {
     let dir = std::mem::replace(&mut s.dir, tempfile::tempdir().unwrap());
     TestServerParts { dir, server: s }
+}
+
+/// The kill-at-`completed` experiment: SIGKILL the server the moment a job's `completed` event
+/// reaches a watcher, several times. The `completed` summary is stored in the transaction that
+/// stores the result and makes the job successful, so a job seen `completed` is finished: after
+/// the restart it is successful with its result, ran once, and has one `completed` and one
+/// terminal status event — never re-run, never `failed` with "worker lost".
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn kill_9_at_completed_never_reruns_or_fails_a_solved_job() {
+    use futures::StreamExt;
+    let dir = tempfile::tempdir().unwrap();
+    let mut ids = Vec::new();
+    for round in 0..4u64 {
+        let mut p = start(dir.path());
+        let body = json!({"inputs": {"problem": synthetic_problem(100 + round, 12)}, "settings": quick_settings()});
+        let (st, _, v) = submit(&p.http, "sdpgd", &body, None).await;
+        assert_eq!(st, 201, "{v}");
+        let id = v["jobID"].as_str().unwrap().to_string();
+        let resp = reqwest::get(format!("{}/jobs/{id}/events", p.http)).await.expect("sse");
+        assert_eq!(resp.status(), 200);
+        let mut stream = resp.bytes_stream();
+        let (mut buf, deadline) = (String::new(), Instant::now() + Duration::from_secs(120));
+        'watch: loop {
+            let chunk = tokio::time::timeout_at(deadline.into(), stream.next()).await.expect("no `completed` event in time");
+            buf.push_str(&String::from_utf8_lossy(&chunk.expect("stream ended before `completed`").expect("chunk")));
+            while let Some(pos) = buf.find("\n\n") {
+                let block: String = buf.drain(..pos + 2).collect();
+                if parse_sse_block(&block).is_some_and(|e| e.event == "completed") {
+                    break 'watch;
+                }
+            }
+        }
+        p.child.kill().expect("SIGKILL");
+        p.child.wait().unwrap();
+        ids.push(id);
+    }
+    // Restart once more: recovery must find nothing of these jobs to re-run.
+    let mut p = start(dir.path());
+    for id in &ids {
+        let done = wait_terminal(&p.http, id, Duration::from_secs(60)).await;
+        assert_eq!(done["status"], "successful", "{done}");
+        assert_eq!(done["attempts"], 1, "a job killed after `completed` ran again: {done}");
+        let (st, r) = get_json(&format!("{}/jobs/{id}/results", p.http)).await;
+        assert_eq!(st, 200, "{r}");
+    }
+    p.child.kill().unwrap();
+    p.child.wait().unwrap();
+    let store = SqliteStore::open_dir(dir.path()).await.unwrap();
+    for id in &ids {
+        let evs = store.list_events(id, 0).await.unwrap();
+        let count = |kind: &str| evs.iter().filter(|e| e.kind == kind).count();
+        assert_eq!(count("completed"), 1, "job {id}: {evs:?}");
+        assert_eq!(evs.iter().filter(|e| e.is_terminal()).count(), 1, "job {id}: {evs:?}");
+        let statuses: Vec<&str> = evs.iter().filter(|e| e.kind == "status").map(|e| e.data["status"].as_str().unwrap()).collect();
+        assert_eq!(statuses, ["accepted", "running", "successful"], "job {id}");
+    }
+}
+
+/// A clean stop checkpoints SQLite's write-ahead log into the database file and removes it, so
+/// the stopped store is `sdpgd.db` alone (a copy of that file is a complete backup).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn clean_shutdown_leaves_no_write_ahead_log() {
+    let s = TestServer::start(|c| c.workers = 1).await;
+    let (st, _, v) = submit(&s.http, "smoother", &json!({"inputs": {"problem": synthetic_problem(3, 10)}}), None).await;
+    assert_eq!(st, 201, "{v}");
+    let id = v["jobID"].as_str().unwrap().to_string();
+    wait_terminal(&s.http, &id, Duration::from_secs(60)).await;
+    let TestServerParts { dir: tmp, server } = split(s);
+    server.stop().await;
+    let files: Vec<String> = std::fs::read_dir(tmp.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    assert!(files.iter().any(|f| f == "sdpgd.db"), "{files:?}");
+    assert!(!files.iter().any(|f| f.ends_with("-wal") || f.ends_with("-shm")), "WAL left beside the database: {files:?}");
+    // The database file alone holds the job.
+    let copy = tempfile::tempdir().unwrap();
+    std::fs::copy(tmp.path().join("sdpgd.db"), copy.path().join("sdpgd.db")).unwrap();
+    let store = SqliteStore::open_dir(copy.path()).await.unwrap();
+    assert_eq!(store.get_job(&id).await.unwrap().unwrap().status, JobStatus::Successful);
 }

@@ -36,7 +36,7 @@ fn new_job(id: &str, created_ms: i64, key: Option<&str>, hash: &str) -> NewJob {
 }
 
 fn fin(status: JobStatus, result: Option<Value>) -> Finish {
-    Finish { status, message: status.as_str().into(), error: None, result }
+    Finish { status, message: status.as_str().into(), error: None, result, events: vec![] }
 }
 
 fn run_json(name: &str, t: &[f64]) -> Run {
@@ -88,27 +88,35 @@ async fn contract(store: Arc<dyn JobStore>) {
     assert!(matches!(store.request_cancel("a").await.unwrap(), Some(CancelOutcome::Requested(j)) if j.cancel_requested));
     assert_eq!(store.heartbeat("a", "w1", 60_000).await.unwrap().cancel_requested, true);
     // Finish: the owner only, once; the result with it.
-    assert!(store.finish("a", "intruder", fin(JobStatus::Successful, Some(json!({"x": 0})))).await.unwrap().is_none());
+    assert!(store.finish("a", "intruder", &fin(JobStatus::Successful, Some(json!({"x": 0})))).await.unwrap().is_none());
     assert!(store.requeue("a", "intruder", "no").await.unwrap().is_none());
-    let (fa, fev) = store.finish("a", "w1", fin(JobStatus::Successful, Some(json!({"x": 1})))).await.unwrap().unwrap();
+    // The `completed` summary, the result and the terminal status land in one transaction.
+    let with_summary = Finish { events: vec![("completed".into(), json!({"status": "successful"}))], ..fin(JobStatus::Successful, Some(json!({"x": 1}))) };
+    let done = store.finish("a", "w1", &with_summary).await.unwrap().unwrap();
+    let fa = &done.job;
     assert_eq!((fa.status, fa.progress, fa.lease_owner.clone()), (JobStatus::Successful, 100, None));
+    let kinds: Vec<&str> = done.events.iter().map(|e| e.kind.as_str()).collect();
+    assert_eq!(kinds, ["completed", "status"]);
+    assert_eq!(done.events[1].sequence, done.events[0].sequence + 1);
+    let fev = done.events.last().unwrap();
     assert!(fev.is_terminal());
-    assert!(store.finish("a", "w1", fin(JobStatus::Successful, Some(json!({"x": 2})))).await.unwrap().is_none(), "a result is stored once");
+    assert!(store.finish("a", "w1", &fin(JobStatus::Successful, Some(json!({"x": 2})))).await.unwrap().is_none(), "a result is stored once");
     assert_eq!(store.get_result("a").await.unwrap(), Some(json!({"x": 1})));
     assert!(store.heartbeat("a", "w1", 60_000).await.unwrap() == sdpgd_server::store::Heartbeat { owned: false, cancel_requested: false });
     let evs = store.list_events("a", 0).await.unwrap();
-    assert_eq!(evs.iter().map(|e| e.sequence).collect::<Vec<_>>(), vec![1, 2, 3, 4]);
-    assert_eq!(store.list_events("a", 2).await.unwrap().iter().map(|e| e.sequence).collect::<Vec<_>>(), vec![3, 4]);
+    assert_eq!(evs.iter().map(|e| e.sequence).collect::<Vec<_>>(), vec![1, 2, 3, 4, 5]);
+    assert_eq!(store.list_events("a", 2).await.unwrap().iter().map(|e| e.sequence).collect::<Vec<_>>(), vec![3, 4, 5]);
     assert!(matches!(store.request_cancel("a").await.unwrap(), Some(CancelOutcome::AlreadyFinished(j)) if j.status == JobStatus::Successful));
     assert!(store.request_cancel("missing").await.unwrap().is_none());
 
-    // Requeue by the owner (graceful shutdown) puts it back; the next claim is attempt 2.
+    // Requeue by the owner (graceful shutdown) puts it back and gives its attempt back (a
+    // shutdown is not a fault): the next claim is attempt 1 again.
     let (jb, _) = store.claim_next("w1", 60_000).await.unwrap().unwrap();
     assert_eq!(jb.id, "b");
     let (rb, rev) = store.requeue("b", "w1", "re-queued at shutdown").await.unwrap().unwrap();
     assert_eq!((rb.status, rb.message.as_str(), rev.data["status"].as_str()), (JobStatus::Accepted, "re-queued at shutdown", Some("accepted")));
     let (jb, _) = store.claim_next("w2", 60_000).await.unwrap().unwrap();
-    assert_eq!((jb.id.as_str(), jb.attempts), ("b", 2));
+    assert_eq!((jb.id.as_str(), jb.attempts), ("b", 1));
 
     // Cancel of a queued job dismisses it at once.
     assert!(matches!(store.request_cancel("d").await.unwrap(), Some(CancelOutcome::Dismissed(j, e)) if j.status == JobStatus::Dismissed && e.is_terminal()));
@@ -123,7 +131,7 @@ async fn contract(store: Arc<dyn JobStore>) {
     let c = store.get_job("c").await.unwrap().unwrap();
     assert_eq!((c.status, c.attempts, c.lease_owner.clone()), (JobStatus::Accepted, 1, None));
     assert!(store.heartbeat("c", "dead", 60_000).await.unwrap().owned == false, "the old owner lost it");
-    assert!(store.finish("c", "dead", fin(JobStatus::Successful, Some(json!({})))).await.unwrap().is_none(), "a lost lease cannot finish");
+    assert!(store.finish("c", "dead", &fin(JobStatus::Successful, Some(json!({})))).await.unwrap().is_none(), "a lost lease cannot finish");
     let (jc, _) = store.claim_next("dead2", 1).await.unwrap().unwrap();
     assert_eq!((jc.id.as_str(), jc.attempts), ("c", 2));
     tokio::time::sleep(Duration::from_millis(30)).await;
@@ -395,7 +403,8 @@ async fn relay_publishes_other_replicas_events_live_and_replays_after_a_dropped_
     got.retain(|s| *s != own.sequence);
     assert_eq!(got, missed);
     // Live again after the reconnect, up to the terminal event, which closes the channel.
-    let (_, fev) = a.finish("j", "replica-a", fin(JobStatus::Successful, Some(json!({"ok": true})))).await.unwrap().unwrap();
+    let done = a.finish("j", "replica-a", &fin(JobStatus::Successful, Some(json!({"ok": true})))).await.unwrap().unwrap();
+    let fev = done.events.last().unwrap();
     let last = recv(&mut rx).await;
     assert_eq!(last.sequence, fev.sequence);
     assert!(last.is_terminal());

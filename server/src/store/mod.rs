@@ -70,6 +70,17 @@ pub struct Finish {
     pub error: Option<JobErrorInfo>,
     /// The result document (successful jobs), stored in the same transaction.
     pub result: Option<serde_json::Value>,
+    /// Events stored in the same transaction, before the terminal `status` event (a successful
+    /// job's `completed` summary): a job whose result is stored has its `completed` event, and a
+    /// job with a `completed` event has its result, whatever fails in between.
+    pub events: Vec<(String, serde_json::Value)>,
+}
+
+/// A finished job: its record and the events its finish stored, the terminal `status` event last.
+#[derive(Debug, Clone)]
+pub struct Finished {
+    pub job: JobRecord,
+    pub events: Vec<JobEvent>,
 }
 
 /// Filters of a job listing.
@@ -124,6 +135,11 @@ pub enum ModelOutcome {
 pub trait JobStore: Send + Sync + 'static {
     /// Check the store is reachable.
     async fn ping(&self) -> Result<(), StoreError>;
+    /// Close at a clean shutdown, after the last write: SQLite checkpoints its write-ahead log
+    /// into the database file (so `sdpgd.db` alone is then a complete copy) and removes it.
+    async fn close(&self) -> Result<(), StoreError> {
+        Ok(())
+    }
 
     /// Whether other processes use this store at the same time (PostgreSQL). Then start-up
     /// recovery only takes expired leases, never every running job. Default: false.
@@ -155,9 +171,11 @@ pub trait JobStore: Send + Sync + 'static {
     async fn set_progress(&self, id: &str, owner: &str, progress: u8, message: &str) -> Result<(), StoreError>;
     /// Append an event (next sequence number of the job). `None` when the job does not exist.
     async fn append_event(&self, id: &str, kind: &str, data: &serde_json::Value) -> Result<Option<JobEvent>, StoreError>;
-    /// Finish a running job, only if still leased to `owner` (so a result is stored at most once).
-    async fn finish(&self, id: &str, owner: &str, finish: Finish) -> Result<Option<(JobRecord, JobEvent)>, StoreError>;
-    /// Put a running job owned by `owner` back in the queue (graceful shutdown).
+    /// Finish a running job, only if still leased to `owner` (so a result is stored at most once):
+    /// status, result, `finish.events` and the terminal `status` event in one transaction.
+    async fn finish(&self, id: &str, owner: &str, finish: &Finish) -> Result<Option<Finished>, StoreError>;
+    /// Put a running job owned by `owner` back in the queue (graceful shutdown). The attempt it
+    /// gives back is not counted: `attempts` counts the attempts that ran or ended by a fault.
     async fn requeue(&self, id: &str, owner: &str, message: &str) -> Result<Option<(JobRecord, JobEvent)>, StoreError>;
     /// Cancel: dismiss a queued job, flag a running one, leave a finished one.
     async fn request_cancel(&self, id: &str) -> Result<Option<CancelOutcome>, StoreError>;

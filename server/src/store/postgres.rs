@@ -499,7 +499,7 @@ impl JobStore for PgStore {
         insert_event(&self.pool, &self.origin, id, kind, data, now_ms()).await
     }
 
-    async fn finish(&self, id: &str, owner: &str, finish: Finish) -> Result<Option<(JobRecord, JobEvent)>, StoreError> {
+    async fn finish(&self, id: &str, owner: &str, finish: &Finish) -> Result<Option<Finished>, StoreError> {
         let mut tx = self.tx().await?;
         let now = now_ms();
         let error = finish.error.as_ref().map(|e| serde_json::to_string(e).unwrap_or_default());
@@ -533,15 +533,21 @@ impl JobStore for PgStore {
                 .await
                 .map_err(unavailable)?;
         }
-        commit_status_change(tx, Some(row), &self.origin, now).await
+        let mut events = Vec::with_capacity(finish.events.len() + 1);
+        for (kind, data) in &finish.events {
+            events.extend(insert_event(&mut *tx, &self.origin, id, kind, data, now).await?);
+        }
+        let Some((job, status)) = commit_status_change(tx, Some(row), &self.origin, now).await? else { return Ok(None) };
+        events.push(status);
+        Ok(Some(Finished { job, events }))
     }
 
     async fn requeue(&self, id: &str, owner: &str, message: &str) -> Result<Option<(JobRecord, JobEvent)>, StoreError> {
         let mut tx = self.tx().await?;
         let now = now_ms();
         let sql = format!(
-            "UPDATE jobs SET status = 'accepted', message = $1, updated_ms = $2, progress = 0, lease_owner = NULL, lease_expires_ms = NULL \
-             WHERE id = $3 AND lease_owner = $4 AND status = 'running' RETURNING {JOB_COLUMNS}"
+            "UPDATE jobs SET status = 'accepted', message = $1, updated_ms = $2, progress = 0, lease_owner = NULL, lease_expires_ms = NULL, \
+             attempts = GREATEST(attempts - 1, 0) WHERE id = $3 AND lease_owner = $4 AND status = 'running' RETURNING {JOB_COLUMNS}"
         );
         let row = sqlx::query(sqlx::AssertSqlSafe(sql))
             .bind(message)

@@ -22,10 +22,88 @@ use crate::model::{JobView, RunState, now_ms, rfc3339};
 pub struct SqliteStore {
     pool: SqlitePool,
     write: tokio::sync::Mutex<()>,
+    /// Readiness fails when the database's file system has less free space than this.
+    min_free_bytes: u64,
+    /// The directory whose free space readiness checks (the data directory, when known).
+    dir: Option<std::path::PathBuf>,
 }
 
+/// The database file in the data directory.
+pub const DB_FILE: &str = "sdpgd.db";
+/// The store marker beside it: the store's id, written when the store is created.
+pub const MARKER_FILE: &str = "sdpgd.store-id";
+
+/// How a store is checked when it opens and when readiness is asked.
+#[derive(Clone, Debug, PartialEq)]
+pub struct OpenOptions {
+    pub check: crate::config::StoreCheck,
+    /// Readiness fails below this much free space where the database lives (0: no check).
+    pub min_free_bytes: u64,
+    /// Where to measure the free space.
+    pub dir: Option<std::path::PathBuf>,
+}
+
+impl Default for OpenOptions {
+    fn default() -> Self {
+        OpenOptions { check: crate::config::StoreCheck::Quick, min_free_bytes: 0, dir: None }
+    }
+}
+
+/// SQLite's own check of the file: `quick_check` (the b-trees and their pages, O(size), no
+/// index cross-checks) or the full `integrity_check`; any answer but `ok` refuses the store.
+async fn integrity_check(pool: &SqlitePool, check: crate::config::StoreCheck) -> Result<(), StoreError> {
+    use crate::config::StoreCheck;
+    let pragma = match check {
+        StoreCheck::Off => return Ok(()),
+        StoreCheck::Quick => "PRAGMA quick_check(20)",
+        StoreCheck::Full => "PRAGMA integrity_check(20)",
+    };
+    let rows: Vec<String> = sqlx::query_scalar(pragma).fetch_all(pool).await.map_err(|e| match unavailable(e) {
+        StoreError::Unavailable(m) => StoreError::Corrupt(format!("the SQLite store could not be checked ({m}); restore sdpgd.db from a backup")),
+        other => other,
+    })?;
+    if rows.len() == 1 && rows[0] == "ok" {
+        return Ok(());
+    }
+    Err(StoreError::Corrupt(format!(
+        "the SQLite store failed its integrity check ({pragma}): {}; stop and restore sdpgd.db from a backup",
+        rows.join("; ")
+    )))
+}
+
+fn read_marker(dir: &Path) -> Result<Option<String>, StoreError> {
+    match std::fs::read_to_string(dir.join(MARKER_FILE)) {
+        Ok(s) => Ok(Some(s.trim().to_string())),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(StoreError::Unavailable(format!("cannot read {}: {e}", dir.join(MARKER_FILE).display()))),
+    }
+}
+
+/// Write the marker durably: a temporary file, fsync, rename over the name.
+fn write_marker(dir: &Path, id: &str) -> Result<(), StoreError> {
+    use std::io::Write;
+    let io = |e: std::io::Error| StoreError::Unavailable(format!("cannot write {}: {e}", dir.join(MARKER_FILE).display()));
+    let tmp = dir.join(format!("{MARKER_FILE}.tmp"));
+    let mut f = std::fs::File::create(&tmp).map_err(io)?;
+    f.write_all(format!("{id}\n").as_bytes()).map_err(io)?;
+    f.sync_all().map_err(io)?;
+    std::fs::rename(&tmp, dir.join(MARKER_FILE)).map_err(io)
+}
+
+/// A failed SQLite call as a store error: a damaged file (SQLITE_CORRUPT, SQLITE_NOTADB) is a
+/// fault of the store, not a moment's unavailability; everything else (busy, disk full,
+/// read-only, I/O) is `Unavailable`.
 fn unavailable(e: sqlx::Error) -> StoreError {
+    if is_damage(&e) {
+        return StoreError::Corrupt(format!("the SQLite store is damaged ({e}); stop the server and restore sdpgd.db from a backup"));
+    }
     StoreError::Unavailable(e.to_string())
+}
+
+/// SQLITE_CORRUPT (11) or SQLITE_NOTADB (26), in any of their extended codes.
+fn is_damage(e: &sqlx::Error) -> bool {
+    let sqlx::Error::Database(db) = e else { return false };
+    db.code().and_then(|c| c.parse::<i32>().ok()).is_some_and(|c| matches!(c & 0xff, 11 | 26))
 }
 
 const JOB_COLUMNS: &str = "id, process_id, status, message, request, request_hash, idempotency_key, runs, created_ms, \
@@ -34,23 +112,75 @@ const JOB_COLUMNS: &str = "id, process_id, status, message, request, request_has
 type Tx = Transaction<'static, sqlx::Sqlite>;
 
 impl SqliteStore {
-    /// Open (creating if needed) the store in `data_dir/sdpgd.db` and run the migrations.
+    /// Open (creating if needed) the store in `data_dir/sdpgd.db` with the default checks
+    /// ([`OpenOptions::default`]).
     pub async fn open_dir(data_dir: &Path) -> Result<Self, StoreError> {
-        std::fs::create_dir_all(data_dir)
-            .map_err(|e| StoreError::Unavailable(format!("cannot create data directory {}: {e}", data_dir.display())))?;
-        let opts = SqliteConnectOptions::new().filename(data_dir.join("sdpgd.db")).create_if_missing(true);
-        Self::open(opts).await
+        Self::open_dir_with(data_dir, &OpenOptions::default()).await
     }
 
-    /// Open the store at a `sqlite:` URL.
+    /// Open (creating if needed) the store in `data_dir/sdpgd.db`, refusing a damaged, emptied
+    /// or replaced one: the integrity check of `options.check`, then the directory's store marker
+    /// `sdpgd.store-id` against the database's own `store_id` (see [`check_marker`]); then the
+    /// migrations.
+    pub async fn open_dir_with(data_dir: &Path, options: &OpenOptions) -> Result<Self, StoreError> {
+        std::fs::create_dir_all(data_dir)
+            .map_err(|e| StoreError::Unavailable(format!("cannot create data directory {}: {e}", data_dir.display())))?;
+        let db = data_dir.join(DB_FILE);
+        let marker = read_marker(data_dir)?;
+        if let Some(id) = &marker {
+            let len = std::fs::metadata(&db).map(|m| m.len()).unwrap_or(0);
+            if len == 0 {
+                return Err(StoreError::Corrupt(format!(
+                    "{} is missing or empty, but this data directory held store {id} ({MARKER_FILE}); its jobs and runs would be lost. \
+                     Restore {DB_FILE} from a backup, or remove {MARKER_FILE} to start a new, empty store deliberately",
+                    db.display()
+                )));
+            }
+        }
+        let opts = SqliteConnectOptions::new().filename(&db).create_if_missing(true);
+        let options = OpenOptions { dir: Some(data_dir.to_path_buf()), ..options.clone() };
+        let store = Self::open(opts, &options).await?;
+        store.check_marker(data_dir, marker).await?;
+        Ok(store)
+    }
+
+    /// Open the store at a `sqlite:` URL (no directory marker: the file is the caller's).
     pub async fn open_url(url: &str) -> Result<Self, StoreError> {
         let opts = SqliteConnectOptions::from_str(url)
             .map_err(|e| StoreError::Unavailable(format!("bad SQLite URL `{url}`: {e}")))?
             .create_if_missing(true);
-        Self::open(opts).await
+        Self::open(opts, &OpenOptions::default()).await
     }
 
-    async fn open(opts: SqliteConnectOptions) -> Result<Self, StoreError> {
+    /// The database's identity and the directory's marker must agree: a new store writes both;
+    /// a store from before markers (an id-less database, no marker) is given them; a marker
+    /// with a database that lacks or has another id is refused (the file was replaced).
+    async fn check_marker(&self, data_dir: &Path, marker: Option<String>) -> Result<(), StoreError> {
+        let stored: Option<String> =
+            sqlx::query_scalar("SELECT value FROM store_meta WHERE key = 'store_id'").fetch_optional(&self.pool).await.map_err(unavailable)?;
+        match (marker, stored) {
+            (Some(m), Some(s)) if m == s => Ok(()),
+            (Some(m), s) => Err(StoreError::Corrupt(format!(
+                "{} is not this data directory's store: {MARKER_FILE} names store {m}, the database {}. \
+                 Restore the directory's own {DB_FILE} from a backup, or remove {MARKER_FILE} to adopt this database",
+                data_dir.join(DB_FILE).display(),
+                s.map_or("has no store id (a new, empty database)".to_string(), |s| format!("is store {s}")),
+            ))),
+            (None, stored) => {
+                let id = match stored {
+                    Some(s) => s,
+                    None => {
+                        let id = uuid::Uuid::new_v4().simple().to_string();
+                        sqlx::query("INSERT INTO store_meta (key, value) VALUES ('store_id', $1)").bind(&id).execute(&self.pool).await.map_err(unavailable)?;
+                        id
+                    }
+                };
+                write_marker(data_dir, &id)
+            }
+        }
+    }
+
+    async fn open(opts: SqliteConnectOptions, options: &OpenOptions) -> Result<Self, StoreError> {
         let opts = opts
             .journal_mode(SqliteJournalMode::Wal)
             .synchronous(SqliteSynchronous::Normal)
@@ -62,11 +192,12 @@ impl SqliteStore {
             .connect_with(opts)
             .await
             .map_err(unavailable)?;
+        integrity_check(&pool, options.check).await?;
         migrator()
             .run(&pool)
             .await
             .map_err(|e| StoreError::Unavailable(format!("migrations failed: {e}")))?;
-        Ok(SqliteStore { pool, write: tokio::sync::Mutex::new(()) })
+        Ok(SqliteStore { pool, write: tokio::sync::Mutex::new(()), min_free_bytes: options.min_free_bytes, dir: options.dir.clone() })
     }
 
     async fn write_tx(&self) -> Result<(tokio::sync::MutexGuard<'_, ()>, Tx), StoreError> {
@@ -79,13 +210,13 @@ impl SqliteStore {
 /// The migrations of `server/migrations/sqlite/`, embedded in the binary.
 fn migrator() -> sqlx::migrate::Migrator {
     use sqlx::migrate::{Migration, MigrationType};
-    sqlx::migrate::Migrator::with_migrations(vec![Migration::new(
-        1,
-        "init".into(),
-        MigrationType::Simple,
-        sqlx::AssertSqlSafe(include_str!("../../migrations/sqlite/0001_init.sql")).into_sql_str(),
-        false,
-    )])
+    let simple = |version, name: &str, sql: &'static str| {
+        Migration::new(version, name.to_string().into(), MigrationType::Simple, sqlx::AssertSqlSafe(sql).into_sql_str(), false)
+    };
+    sqlx::migrate::Migrator::with_migrations(vec![
+        simple(1, "init", include_str!("../../migrations/sqlite/0001_init.sql")),
+        simple(2, "store_meta", include_str!("../../migrations/sqlite/0002_store_meta.sql")),
+    ])
 }
 
 
@@ -165,8 +296,36 @@ async fn run_tx(tx: &mut Tx, id: &str) -> Result<Option<(RunSummary, String)>, S
 
 #[async_trait]
 impl JobStore for SqliteStore {
+    /// Readiness: the store takes a write (a committed probe row: fails when the file is
+    /// read-only, damaged or locked beyond the busy timeout) and its file system has at least
+    /// `min_free_bytes` free (a full disk often still accepts a small write into the log's
+    /// already allocated pages while every larger one fails).
     async fn ping(&self) -> Result<(), StoreError> {
-        sqlx::query("SELECT 1").execute(&self.pool).await.map_err(unavailable)?;
+        if let (Some(dir), true) = (&self.dir, self.min_free_bytes > 0) {
+            let st = rustix::fs::statvfs(dir).map_err(|e| StoreError::Unavailable(format!("cannot measure free space of {}: {e}", dir.display())))?;
+            let free = st.f_bavail.saturating_mul(st.f_frsize);
+            if free < self.min_free_bytes {
+                return Err(StoreError::Unavailable(format!(
+                    "only {free} bytes free in {} (below min_free_bytes = {}); the store cannot take writes reliably",
+                    dir.display(),
+                    self.min_free_bytes
+                )));
+            }
+        }
+        let (_g, mut tx) = self.write_tx().await?;
+        sqlx::query("INSERT INTO store_meta (key, value) VALUES ('ready_probe', $1) ON CONFLICT (key) DO UPDATE SET value = excluded.value")
+            .bind(now_ms().to_string())
+            .execute(&mut *tx)
+            .await
+            .map_err(unavailable)?;
+        tx.commit().await.map_err(unavailable)?;
+        Ok(())
+    }
+
+    async fn close(&self) -> Result<(), StoreError> {
+        sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)").execute(&self.pool).await.map_err(unavailable)?;
+        // The last connection to close removes the (now empty) WAL and shared-memory files.
+        self.pool.close().await;
         Ok(())
     }
 
@@ -282,7 +441,7 @@ impl JobStore for SqliteStore {
         Ok(ev)
     }
 
-    async fn finish(&self, id: &str, owner: &str, finish: Finish) -> Result<Option<(JobRecord, JobEvent)>, StoreError> {
+    async fn finish(&self, id: &str, owner: &str, finish: &Finish) -> Result<Option<Finished>, StoreError> {
         let (_g, mut tx) = self.write_tx().await?;
         let now = now_ms();
         let error = finish.error.as_ref().map(|e| serde_json::to_string(e).unwrap_or_default());
@@ -315,16 +474,21 @@ impl JobStore for SqliteStore {
                 .await
                 .map_err(unavailable)?;
         }
-        let (rec, ev) = commit_status_change(tx, id, now, "finished").await?;
-        Ok(Some((rec, ev)))
+        let mut events = Vec::with_capacity(finish.events.len() + 1);
+        for (kind, data) in &finish.events {
+            events.extend(event_tx(&mut tx, id, kind, data, now).await?);
+        }
+        let (job, status) = commit_status_change(tx, id, now, "finished").await?;
+        events.push(status);
+        Ok(Some(Finished { job, events }))
     }
 
     async fn requeue(&self, id: &str, owner: &str, message: &str) -> Result<Option<(JobRecord, JobEvent)>, StoreError> {
         let (_g, mut tx) = self.write_tx().await?;
         let now = now_ms();
         let done = sqlx::query(
-            "UPDATE jobs SET status = 'accepted', message = $1, updated_ms = $2, progress = 0, lease_owner = NULL, lease_expires_ms = NULL \
-             WHERE id = $3 AND lease_owner = $4 AND status = 'running'",
+            "UPDATE jobs SET status = 'accepted', message = $1, updated_ms = $2, progress = 0, lease_owner = NULL, lease_expires_ms = NULL, \
+             attempts = MAX(attempts - 1, 0) WHERE id = $3 AND lease_owner = $4 AND status = 'running'",
         )
         .bind(message)
         .bind(now)
