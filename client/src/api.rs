@@ -59,6 +59,15 @@ pub struct ApiRefusal {
     pub retry_after_s: Option<f64>,
 }
 
+/// Hand a watched event on unless it was seen already; whether it is the terminal one.
+fn deliver(ev: JobEvent, last: &mut u64, on_event: &mut impl FnMut(&JobEvent)) -> bool {
+    if ev.sequence > *last {
+        *last = ev.sequence;
+        on_event(&ev);
+    }
+    ev.is_terminal()
+}
+
 /// How [`Api::watch_with`] reconnects through an outage.
 #[derive(Clone, Debug)]
 pub struct WatchPolicy {
@@ -405,13 +414,6 @@ impl Api {
     /// One connection of a watch: events after `*last` until the stream ends; `true` when it
     /// ended with the terminal event.
     async fn watch_stream(&mut self, job: &str, last: &mut u64, on_event: &mut impl FnMut(&JobEvent)) -> anyhow::Result<bool> {
-        let mut deliver = |ev: JobEvent| {
-            if ev.sequence > *last {
-                *last = ev.sequence;
-                on_event(&ev);
-            }
-            ev.is_terminal()
-        };
         match &mut self.inner {
             Inner::Rest { base, http } => {
                 let resp = http
@@ -436,7 +438,7 @@ impl Api {
                         let Some(ev) = parse_sse_block(&block)? else {
                             continue; // keep-alive comment or retry hint
                         };
-                        if deliver(ev) {
+                        if deliver(ev, last, on_event) {
                             return Ok(true);
                         }
                     }
@@ -457,7 +459,7 @@ impl Api {
                         data: serde_json::from_str(&m.data_json).unwrap_or(Value::Null),
                         time: m.time.clone(),
                     };
-                    if deliver(ev) {
+                    if deliver(ev, last, on_event) {
                         return Ok(true);
                     }
                 }
