@@ -19,6 +19,11 @@ pub enum ApiError {
     /// An unknown id.
     #[error("{what} `{id}` not found")]
     NotFound { what: &'static str, id: String },
+    /// An unknown id named inside a request (e.g. `inputs.run`): HTTP 400 naming the field (the
+    /// request is bad, the route exists), gRPC NOT_FOUND with `x-field` (as the proto says for
+    /// unknown ids).
+    #[error("{field}: {what} `{id}` not found")]
+    UnknownReference { field: String, what: &'static str, id: String },
     /// Results requested before the job has them.
     #[error("{0}")]
     NotReady(String),
@@ -69,6 +74,7 @@ impl ApiError {
             ApiError::InvalidInput { .. } => "invalid_input",
             ApiError::Unprocessable { .. } => "unprocessable",
             ApiError::NotFound { .. } => "not_found",
+            ApiError::UnknownReference { .. } => "unknown_reference",
             ApiError::NotReady(_) => "not_ready",
             ApiError::IdempotencyConflict { .. } => "idempotency_conflict",
             ApiError::Conflict(_) => "conflict",
@@ -86,6 +92,7 @@ impl ApiError {
             ApiError::InvalidInput { .. } => "Invalid input",
             ApiError::Unprocessable { .. } => "Unprocessable request",
             ApiError::NotFound { .. } => "Not found",
+            ApiError::UnknownReference { .. } => "Unknown reference",
             ApiError::NotReady(_) => "Results not ready",
             ApiError::IdempotencyConflict { .. } => "Idempotency key conflict",
             ApiError::Conflict(_) => "Conflict",
@@ -100,9 +107,10 @@ impl ApiError {
     /// The JSON path of the offending field, when known.
     pub fn field(&self) -> Option<&str> {
         match self {
-            ApiError::InvalidInput { field, .. } | ApiError::Unprocessable { field, .. } | ApiError::TooLarge { field, .. } => {
-                Some(field)
-            }
+            ApiError::InvalidInput { field, .. }
+            | ApiError::Unprocessable { field, .. }
+            | ApiError::TooLarge { field, .. }
+            | ApiError::UnknownReference { field, .. } => Some(field),
             _ => None,
         }
     }
@@ -110,7 +118,7 @@ impl ApiError {
     /// The HTTP status of this error.
     pub fn http_status(&self) -> StatusCode {
         match self {
-            ApiError::InvalidInput { .. } => StatusCode::BAD_REQUEST,
+            ApiError::InvalidInput { .. } | ApiError::UnknownReference { .. } => StatusCode::BAD_REQUEST,
             ApiError::Unprocessable { .. } => StatusCode::UNPROCESSABLE_ENTITY,
             ApiError::NotFound { .. } | ApiError::NotReady(_) => StatusCode::NOT_FOUND,
             ApiError::IdempotencyConflict { .. } | ApiError::Conflict(_) => StatusCode::CONFLICT,
@@ -128,7 +136,7 @@ impl ApiError {
         match self {
             ApiError::InvalidInput { .. } => Code::InvalidArgument,
             ApiError::Unprocessable { .. } => Code::FailedPrecondition,
-            ApiError::NotFound { .. } => Code::NotFound,
+            ApiError::NotFound { .. } | ApiError::UnknownReference { .. } => Code::NotFound,
             ApiError::NotReady(_) => Code::FailedPrecondition,
             ApiError::IdempotencyConflict { .. } => Code::Aborted,
             ApiError::Conflict(_) => Code::FailedPrecondition,
@@ -147,10 +155,22 @@ impl ApiError {
         }
     }
 
+    /// The problem type URI: the OGC API – Processes exception type for an unknown job or
+    /// process and for results not ready, ours otherwise.
+    pub fn type_uri(&self) -> String {
+        let ogc = |t: &str| format!("{}{t}", crate::ogc::EXCEPTION_BASE);
+        match self {
+            ApiError::NotFound { what: "job", .. } => ogc("no-such-job"),
+            ApiError::NotFound { what: "process", .. } => ogc("no-such-process"),
+            ApiError::NotReady(_) => ogc("result-not-ready"),
+            _ => format!("{PROBLEM_TYPE_BASE}{}", self.code()),
+        }
+    }
+
     /// The RFC 7807 body.
     pub fn problem_details(&self) -> ProblemDetails {
         ProblemDetails {
-            type_uri: format!("{PROBLEM_TYPE_BASE}{}", self.code()),
+            type_uri: self.type_uri(),
             title: self.title().to_string(),
             status: self.http_status().as_u16(),
             detail: self.to_string(),

@@ -133,7 +133,8 @@ pub fn decode_execute(process_id: &str, body: &Value) -> Result<ExecuteRequest, 
     check_process(process_id)?;
     let map = expect_object(body, "")
         .map_err(|_| ApiError::invalid("", format!("the execute request must be a JSON object, found {}", kind_of(body))))?;
-    check_keys(map, &["inputs", "settings", "compare", "horizon", "grid", "baseline"], "")?;
+    // `response` and `outputs` are the OGC execute members (checked by `ogc::execute_members`).
+    check_keys(map, &["inputs", "settings", "compare", "horizon", "grid", "baseline", "response", "outputs"], "")?;
     let inputs_v = map.get("inputs").ok_or_else(|| ApiError::invalid("inputs", "required"))?;
     let inputs_m = expect_object(inputs_v, "inputs")?;
     let inputs = if inputs_m.contains_key("run") {

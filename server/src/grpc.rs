@@ -90,7 +90,9 @@ impl TryFrom<pb::ListJobsRequest> for ListJobsQuery {
     type Error = ApiError;
     fn try_from(r: pb::ListJobsRequest) -> Result<Self, ApiError> {
         Ok(ListJobsQuery {
-            status: opt(r.status),
+            status: opt(r.status).into_iter().collect(),
+            types: Vec::new(),
+            datetime: None,
             process_id: opt(r.process_id),
             run: opt(r.run),
             created_after: opt(r.created_after),
@@ -147,6 +149,23 @@ fn check_size(len: usize, limit: usize, field: &str) -> Result<(), ApiError> {
     Ok(())
 }
 
+/// An error of the shared job-list parameters with the field named as in `ListJobsRequest`
+/// (REST's `createdAfter` is `created_after` here).
+fn proto_field_names(e: ApiError) -> ApiError {
+    match e {
+        ApiError::InvalidInput { field, reason } => {
+            let field = match field.as_str() {
+                "createdAfter" => "created_after".to_string(),
+                "createdBefore" => "created_before".to_string(),
+                "processID" => "process_id".to_string(),
+                _ => field,
+            };
+            ApiError::InvalidInput { field, reason }
+        }
+        other => other,
+    }
+}
+
 fn record<T>(rpc: &'static str, r: Result<T, ApiError>) -> Result<Response<T>, Status> {
     let code = match &r {
         Ok(_) => "OK".to_string(),
@@ -200,7 +219,7 @@ impl Sdpgd for GrpcService {
     async fn list_jobs(&self, req: Request<pb::ListJobsRequest>) -> Result<Response<pb::ListJobsResponse>, Status> {
         let r = async {
             let q = ListJobsQuery::try_from(req.into_inner())?;
-            let l = ops::list_jobs(&self.ctx, q).await?;
+            let l = ops::list_jobs(&self.ctx, q).await.map_err(proto_field_names)?;
             Ok(pb::ListJobsResponse { jobs: l.jobs.iter().map(pb::JobStatus::from).collect(), next_cursor: l.next_cursor.unwrap_or_default() })
         }
         .await;
@@ -233,11 +252,24 @@ impl Sdpgd for GrpcService {
 
     async fn watch_job(&self, req: Request<pb::WatchJobRequest>) -> Result<Response<Self::WatchJobStream>, Status> {
         let r = req.into_inner();
-        let r = ops::watch_job(&self.ctx, &r.job_id, r.from_sequence).await.map(|rx| {
-            let s = futures::StreamExt::map(tokio_stream::wrappers::ReceiverStream::new(rx), |e: JobEvent| Ok(pb::JobEvent::from(&e)));
-            Box::pin(s) as EventStream
-        });
-        record("WatchJob", r)
+        let w = ops::watch_job(&self.ctx, &r.job_id, r.from_sequence, "from_sequence").await;
+        let code = match &w {
+            Ok(_) => "OK".to_string(),
+            Err(e) => format!("{:?}", e.grpc_code()),
+        };
+        metrics::counter!("sdpgd_grpc_requests_total", "rpc" => "WatchJob", "code" => code).increment(1);
+        match w.map_err(Status::from)? {
+            ops::Watch::Events(rx) => {
+                let s = futures::StreamExt::map(tokio_stream::wrappers::ReceiverStream::new(rx), |e: JobEvent| Ok(pb::JobEvent::from(&e)));
+                Ok(Response::new(Box::pin(s) as EventStream))
+            }
+            ops::Watch::Ended(status) => {
+                // Nothing remains: an empty stream that ends at once, the status in the metadata.
+                let mut resp = Response::new(Box::pin(futures::stream::empty()) as EventStream);
+                resp.metadata_mut().insert("x-job-status", tonic::metadata::MetadataValue::from_static(status.as_str()));
+                Ok(resp)
+            }
+        }
     }
 
     async fn create_run(&self, req: Request<pb::CreateRunRequest>) -> Result<Response<pb::RunSummary>, Status> {
@@ -258,7 +290,7 @@ impl Sdpgd for GrpcService {
             let first = stream
                 .message()
                 .await
-                .map_err(|e| ApiError::invalid("stream", e.message().to_string()))?
+                .map_err(|e| stream_error(e, "stream"))?
                 .ok_or_else(|| ApiError::invalid("start", "the stream is empty; the first message must be `start`"))?;
             let id = match first.item {
                 Some(pb::upload_run_request::Item::Start(s)) => {
@@ -276,7 +308,7 @@ impl Sdpgd for GrpcService {
                 _ => return Err(ApiError::invalid("start", "the first message must be `start`")),
             };
             let mut n = 0usize;
-            while let Some(m) = stream.message().await.map_err(|e| ApiError::invalid("stream", e.message().to_string()))? {
+            while let Some(m) = stream.message().await.map_err(|e| stream_error(e, "stream"))? {
                 n += 1;
                 match m.item {
                     Some(pb::upload_run_request::Item::BatchJson(b)) => {
@@ -344,7 +376,7 @@ impl Sdpgd for GrpcService {
             let first = stream
                 .message()
                 .await
-                .map_err(|e| ApiError::invalid("stream", e.message().to_string()))?
+                .map_err(|e| stream_error(e, "stream"))?
                 .ok_or_else(|| ApiError::invalid("options", "the stream is empty; the first message must be `options`"))?;
             let opts = match first.item {
                 Some(pb::import_run_chunk::Item::Options(o)) => {
@@ -363,7 +395,7 @@ impl Sdpgd for GrpcService {
                 _ => return Err(ApiError::invalid("options", "the first message must be `options`")),
             };
             let mut bytes = Vec::new();
-            while let Some(m) = stream.message().await.map_err(|e| ApiError::invalid("stream", e.message().to_string()))? {
+            while let Some(m) = stream.message().await.map_err(|e| stream_error(e, "stream"))? {
                 match m.item {
                     Some(pb::import_run_chunk::Item::Data(d)) => {
                         if bytes.len() + d.len() > limit {
@@ -381,6 +413,34 @@ impl Sdpgd for GrpcService {
     }
 }
 
+/// A request message over the transport limit is refused by tonic's decoder with OUT_OF_RANGE
+/// before any handler runs; this response map (a layer on the gRPC server) makes it the
+/// documented RESOURCE_EXHAUSTED with `x-field: message`, as the body-limit errors of the
+/// handlers are.
+pub fn over_limit_is_resource_exhausted<B>(mut resp: axum::http::Response<B>) -> axum::http::Response<B> {
+    let h = resp.headers_mut();
+    let out_of_range = h.get("grpc-status").is_some_and(|v| v.as_bytes() == b"11");
+    let too_large = h
+        .get("grpc-message")
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|m| m.replace("%20", " ").contains("message length too large"));
+    if out_of_range && too_large {
+        h.insert("grpc-status", axum::http::HeaderValue::from_static("8"));
+        h.insert("x-field", axum::http::HeaderValue::from_static("message"));
+    }
+    resp
+}
+
+/// A client-stream item that could not be read: over the transport limit (RESOURCE_EXHAUSTED,
+/// as [`over_limit_is_resource_exhausted`]) or broken.
+fn stream_error(e: Status, field: &str) -> ApiError {
+    if e.code() == tonic::Code::OutOfRange {
+        ApiError::TooLarge { field: field.into(), reason: e.message().to_string() }
+    } else {
+        ApiError::invalid(field, e.message().to_string())
+    }
+}
+
 /// The bearer-token check of every sdpgd rpc (health and reflection stay open).
 pub fn auth_interceptor(token: Option<String>) -> impl Fn(Request<()>) -> Result<Request<()>, Status> + Clone {
     move |req: Request<()>| {
@@ -389,7 +449,7 @@ pub fn auth_interceptor(token: Option<String>) -> impl Fn(Request<()>) -> Result
                 .metadata()
                 .get("authorization")
                 .and_then(|v| v.to_str().ok())
-                .and_then(|v| v.strip_prefix("Bearer "))
+                .and_then(crate::rest::bearer_token)
                 .is_some_and(|v| crate::rest::constant_time_eq(v.as_bytes(), t.as_bytes()));
             if !ok {
                 return Err(Status::from(ApiError::Unauthenticated));

@@ -32,6 +32,8 @@ pub mod events;
 pub mod exec;
 pub mod grpc;
 pub mod model;
+pub mod ogc;
+pub mod openapi;
 pub mod ops;
 pub mod profile;
 pub mod rest;
@@ -152,10 +154,15 @@ pub async fn serve(
             }
         })
     };
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(sdpgd_proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()?;
+    // Server reflection in both versions: v1 (grpcurl, current tools) and v1alpha (grpcio-reflection's
+    // client, older tools), from the same descriptors.
+    let reflection_builder = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(sdpgd_proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let reflection = reflection_builder().build_v1()?;
+    let reflection_v1alpha = reflection_builder().build_v1alpha()?;
     let svc = sdpgd_proto::v1::sdpgd_server::SdpgdServer::new(grpc::GrpcService::new(ctx.clone()))
         .max_decoding_message_size(config.max_body_bytes.saturating_mul(2).saturating_add(1 << 20))
         .max_encoding_message_size(usize::MAX);
@@ -163,8 +170,10 @@ pub async fn serve(
     let mut gs = http_stop_rx.clone();
     let grpc_task = tokio::spawn(async move {
         tonic::transport::Server::builder()
+            .layer(tower::util::MapResponseLayer::new(grpc::over_limit_is_resource_exhausted))
             .add_service(health_service)
             .add_service(reflection)
+            .add_service(reflection_v1alpha)
             .add_service(svc)
             .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(grpc), async move {
                 let _ = gs.wait_for(|v| *v).await;

@@ -121,7 +121,7 @@ pub fn list_processes() -> ProcessList {
 
 /// The seabed grid of a successful job as a PNG image (REST `grid.png`, gRPC `GetGridImage`).
 pub async fn get_grid_png(ctx: &Ctx, id: &str) -> Result<Vec<u8>, ApiError> {
-    let doc = get_results(ctx, id).await?;
+    let (_, doc) = get_result_document(ctx, id).await?;
     let grid = match doc.get("grid") {
         Some(g) if g.is_object() => g,
         _ => return Err(ApiError::NotFound { what: "grid of job", id: id.to_string() }),
@@ -129,10 +129,10 @@ pub async fn get_grid_png(ctx: &Ctx, id: &str) -> Result<Vec<u8>, ApiError> {
     crate::profile::grid_png(grid).map_err(|e| ApiError::Internal(format!("grid image: {e}")))
 }
 
-/// One process.
-pub fn get_process(id: &str) -> Result<ProcessSummary, ApiError> {
+/// One process's description: its summary with inputs and outputs (OGC process description).
+pub fn get_process(id: &str) -> Result<crate::ogc::ProcessDescription, ApiError> {
     exec::check_process(id)?;
-    Ok(process(id))
+    Ok(crate::ogc::describe(process(id)))
 }
 
 /// A job submission as the transports hand it over.
@@ -161,6 +161,7 @@ pub async fn submit_job(ctx: &Ctx, req: SubmitRequest) -> Result<Submitted, ApiE
         }
     }
     let parsed = exec::decode_execute(&req.process_id, &req.body)?;
+    crate::ogc::execute_members(&req.process_id, &req.body)?;
     match &parsed.inputs {
         JobInputs::Inline { problem } => {
             let problem = problem.clone();
@@ -172,7 +173,7 @@ pub async fn submit_job(ctx: &Ctx, req: SubmitRequest) -> Result<Submitted, ApiE
             for (field, id) in [("inputs.run", Some(run)), ("inputs.map_run", map_run.as_ref())] {
                 if let Some(id) = id {
                     match ctx.store.get_run(id).await? {
-                        None => return Err(ApiError::invalid(field, format!("run `{id}` not found"))),
+                        None => return Err(ApiError::UnknownReference { field: field.into(), what: "run", id: id.clone() }),
                         Some(s) if s.status == RunState::Open => {
                             return Err(ApiError::unprocessable(field, format!("run `{id}` is still open; close it first")));
                         }
@@ -222,17 +223,26 @@ pub async fn get_job(ctx: &Ctx, id: &str) -> Result<JobView, ApiError> {
     ctx.store.get_job(id).await?.map(|j| JobView::from(&j)).ok_or_else(|| ApiError::job_not_found(id))
 }
 
-/// Job listing query (all optional).
+/// Job listing query (all optional; the OGC job-list parameters and ours).
 #[derive(Clone, Debug, Default, PartialEq, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct ListJobsQuery {
-    /// `accepted`, `running`, `successful`, `failed` or `dismissed`.
-    pub status: Option<String>,
+    /// `accepted`, `running`, `successful`, `failed` or `dismissed`; repeat for any of several.
+    #[serde(default)]
+    pub status: Vec<String>,
+    /// OGC job type; every job here is `process` (repeatable).
+    #[serde(default, rename = "type")]
+    #[param(rename = "type")]
+    pub types: Vec<String>,
     #[serde(rename = "processID")]
     #[param(rename = "processID")]
     pub process_id: Option<String>,
     /// A run id.
     pub run: Option<String>,
+    /// OGC: an RFC 3339 instant or interval `start/end` (`..` = open) the job's creation time
+    /// is in.
+    pub datetime: Option<String>,
     /// RFC 3339.
     #[serde(rename = "createdAfter")]
     #[param(rename = "createdAfter")]
@@ -242,9 +252,52 @@ pub struct ListJobsQuery {
     #[param(rename = "createdBefore")]
     pub created_before: Option<String>,
     /// Page size, 1–1000 (default 50).
+    #[param(minimum = 1, maximum = 1000)]
     pub limit: Option<usize>,
     /// Cursor from the previous page's `next` link.
     pub cursor: Option<String>,
+}
+
+impl ListJobsQuery {
+    /// From a query string's pairs, in order (`status` and `type` may repeat); a bad or
+    /// unknown parameter is named. `f=json` (OGC format selection) is accepted.
+    pub fn from_pairs(pairs: Vec<(String, String)>) -> Result<Self, ApiError> {
+        let mut q = ListJobsQuery::default();
+        for (k, v) in pairs {
+            let once = |slot: &mut Option<String>, v: String| -> Result<(), ApiError> {
+                if slot.is_some() {
+                    return Err(ApiError::invalid(k.clone(), "given twice"));
+                }
+                *slot = Some(v);
+                Ok(())
+            };
+            match k.as_str() {
+                "status" => q.status.push(v),
+                "type" => q.types.push(v),
+                "processID" => once(&mut q.process_id, v)?,
+                "run" => once(&mut q.run, v)?,
+                "datetime" => once(&mut q.datetime, v)?,
+                "createdAfter" => once(&mut q.created_after, v)?,
+                "createdBefore" => once(&mut q.created_before, v)?,
+                "cursor" => once(&mut q.cursor, v)?,
+                "limit" => {
+                    if q.limit.is_some() {
+                        return Err(ApiError::invalid("limit", "given twice"));
+                    }
+                    q.limit = Some(v.trim().parse::<usize>().map_err(|_| ApiError::invalid("limit", "must be an integer between 1 and 1000"))?);
+                }
+                "f" if v == "json" => {}
+                "f" => return Err(ApiError::invalid("f", "only `json` is served here")),
+                other => {
+                    return Err(ApiError::invalid(
+                        other.chars().take(64).collect::<String>(),
+                        "unknown parameter; expected status, type, processID, run, datetime, createdAfter, createdBefore, limit, cursor",
+                    ));
+                }
+            }
+        }
+        Ok(q)
+    }
 }
 
 /// A page of jobs.
@@ -264,12 +317,16 @@ fn limit_of(limit: Option<usize>) -> Result<usize, ApiError> {
     }
 }
 
-/// Jobs, newest first.
+/// Jobs, newest first. Several `status` values: one keyset page per status, merged (the
+/// cursor is the last job shown, so the pages stay exact).
 pub async fn list_jobs(ctx: &Ctx, q: ListJobsQuery) -> Result<JobList, ApiError> {
-    let status = match q.status.as_deref() {
-        None | Some("") => None,
-        Some(s) => Some(s.parse::<JobStatus>().map_err(|e| ApiError::invalid("status", e))?),
-    };
+    let mut statuses: Vec<JobStatus> = Vec::new();
+    for s in q.status.iter().filter(|s| !s.is_empty()) {
+        let st = s.parse::<JobStatus>().map_err(|e| ApiError::invalid("status", e))?;
+        if !statuses.contains(&st) {
+            statuses.push(st);
+        }
+    }
     if let Some(p) = q.process_id.as_deref().filter(|p| !p.is_empty()) {
         if !PROCESSES.contains(&p) {
             return Err(ApiError::invalid("processID", format!("unknown process `{p}`")));
@@ -281,33 +338,66 @@ pub async fn list_jobs(ctx: &Ctx, q: ListJobsQuery) -> Result<JobList, ApiError>
             Some(s) => parse_rfc3339(s).map(Some).ok_or_else(|| ApiError::invalid(f, "must be an RFC 3339 time, e.g. 2026-01-31T12:00:00Z")),
         }
     };
-    let created_after_ms = time(&q.created_after, "createdAfter")?;
-    let created_before_ms = time(&q.created_before, "createdBefore")?;
+    let mut created_after_ms = time(&q.created_after, "createdAfter")?;
+    let mut created_before_ms = time(&q.created_before, "createdBefore")?;
+    if let Some(d) = q.datetime.as_deref().filter(|d| !d.is_empty()) {
+        let (a, b) = crate::ogc::datetime_bounds(d)?;
+        created_after_ms = created_after_ms.max(a);
+        created_before_ms = match (created_before_ms, b) {
+            (Some(x), Some(y)) => Some(x.min(y)),
+            (x, y) => x.or(y),
+        };
+    }
     let cursor = q.cursor.clone().filter(|c| !c.is_empty());
     if let Some(c) = &cursor {
         crate::store::decode_cursor(c).ok_or_else(|| ApiError::invalid("cursor", "not a cursor returned by this service"))?;
     }
+    let limit = limit_of(q.limit)?;
     let filter = JobFilter {
-        status,
+        status: None,
         process_id: q.process_id.clone().filter(|p| !p.is_empty()),
         run: q.run.clone().filter(|r| !r.is_empty()),
         created_after_ms,
         created_before_ms,
-        limit: limit_of(q.limit)?,
+        limit,
         cursor,
     };
-    let page = ctx.store.list_jobs(&filter).await?;
+    let (items, next_cursor) = if !crate::ogc::type_matches(&q.types) {
+        (Vec::new(), None)
+    } else if statuses.len() <= 1 {
+        let page = ctx.store.list_jobs(&JobFilter { status: statuses.first().copied(), ..filter.clone() }).await?;
+        (page.items, page.next_cursor)
+    } else {
+        let mut all = Vec::new();
+        let mut more = false;
+        for st in &statuses {
+            let page = ctx.store.list_jobs(&JobFilter { status: Some(*st), ..filter.clone() }).await?;
+            more |= page.next_cursor.is_some();
+            all.extend(page.items);
+        }
+        all.sort_by(|a, b| (b.created_ms, &b.id).cmp(&(a.created_ms, &a.id)));
+        more |= all.len() > limit;
+        all.truncate(limit);
+        let next = if more { all.last().map(|j| crate::store::encode_cursor(j.created_ms, &j.id)) } else { None };
+        (all, next)
+    };
     let mut links = vec![Link::new("self", "/jobs", Some("application/json"))];
-    if let Some(c) = &page.next_cursor {
-        let mut qs = vec![format!("limit={}", filter.limit), format!("cursor={c}")];
-        for (k, v) in [("status", &q.status), ("processID", &q.process_id), ("run", &q.run), ("createdAfter", &q.created_after), ("createdBefore", &q.created_before)] {
+    if let Some(c) = &next_cursor {
+        let mut qs = vec![format!("limit={limit}"), format!("cursor={c}")];
+        for s in q.status.iter().filter(|v| !v.is_empty()) {
+            qs.push(format!("status={}", urlencode(s)));
+        }
+        for t in q.types.iter().filter(|v| !v.is_empty()) {
+            qs.push(format!("type={}", urlencode(t)));
+        }
+        for (k, v) in [("processID", &q.process_id), ("run", &q.run), ("datetime", &q.datetime), ("createdAfter", &q.created_after), ("createdBefore", &q.created_before)] {
             if let Some(v) = v.as_deref().filter(|v| !v.is_empty()) {
                 qs.push(format!("{k}={}", urlencode(v)));
             }
         }
         links.push(Link::new("next", format!("/jobs?{}", qs.join("&")), Some("application/json")));
     }
-    Ok(JobList { jobs: page.items.iter().map(JobView::from).collect(), next_cursor: page.next_cursor, links })
+    Ok(JobList { jobs: items.iter().map(JobView::from).collect(), next_cursor, links })
 }
 
 fn urlencode(s: &str) -> String {
@@ -343,28 +433,46 @@ pub async fn cancel_job(ctx: &Ctx, id: &str) -> Result<JobView, ApiError> {
 /// Dismiss a job (OGC): cancel it if active, then remove its record, events and results.
 pub async fn delete_job(ctx: &Ctx, id: &str) -> Result<JobView, ApiError> {
     check_id(id, "job")?;
-    let before = cancel_job(ctx, id).await?;
+    cancel_job(ctx, id).await?;
     let job = ctx.store.delete_job(id).await?.ok_or_else(|| ApiError::job_not_found(id))?;
     ctx.hub.close(id);
-    let mut view = JobView::from(&job);
-    if !view.status.is_terminal() {
-        view.status = JobStatus::Dismissed;
-        view.message = "dismissed".into();
-    }
-    let _ = before;
+    // OGC dismiss: the answer is the job's status info with status `dismissed` (whatever it
+    // was: the job and its results are gone).
+    let mut rec = job;
+    rec.status = JobStatus::Dismissed;
+    rec.message = "dismissed".into();
+    rec.updated_ms = now_ms();
+    let mut view = JobView::from(&rec);
+    view.links.clear();
     Ok(view)
 }
 
-/// The results of a successful job.
+/// The results of a successful job, as its request asked for them (`response`, `outputs`;
+/// `ogc::shape_results`).
 pub async fn get_results(ctx: &Ctx, id: &str) -> Result<Value, ApiError> {
+    let (job, doc) = get_result_document(ctx, id).await?;
+    crate::ogc::shape_results(&job.process_id, &job.request, doc)
+}
+
+/// One output of a successful job's results (`GET /jobs/{jobId}/results/{outputId}`).
+pub async fn get_result_output(ctx: &Ctx, id: &str, output_id: &str) -> Result<Value, ApiError> {
+    let (job, doc) = get_result_document(ctx, id).await?;
+    crate::ogc::output_value(&job.process_id, &doc, output_id)
+}
+
+/// A successful job and its whole result document.
+async fn get_result_document(ctx: &Ctx, id: &str) -> Result<(JobRecord, Value), ApiError> {
     check_id(id, "job")?;
     let job = ctx.store.get_job(id).await?.ok_or_else(|| ApiError::job_not_found(id))?;
     match job.status {
-        JobStatus::Successful => ctx
-            .store
-            .get_result(id)
-            .await?
-            .ok_or_else(|| ApiError::Internal(format!("job {id} is successful but its result is missing"))),
+        JobStatus::Successful => {
+            let doc = ctx
+                .store
+                .get_result(id)
+                .await?
+                .ok_or_else(|| ApiError::Internal(format!("job {id} is successful but its result is missing")))?;
+            Ok((job, doc))
+        }
         JobStatus::Accepted | JobStatus::Running => {
             Err(ApiError::NotReady(format!("job {id} is {}; results are available once it is successful", job.status.as_str())))
         }
@@ -376,78 +484,137 @@ pub async fn get_results(ctx: &Ctx, id: &str) -> Result<Value, ApiError> {
     }
 }
 
-/// A job's events after `after`, then live ones, in order without gaps or duplicates; the
-/// stream ends after the terminal status event (or when the job is deleted, or at shutdown).
+/// What a watch gives: the events still to come, or, when the job had already ended at or
+/// before the resume point, nothing but its terminal status (REST answers 204, gRPC ends the
+/// stream at once; both say the status in `x-job-status`).
+#[derive(Debug)]
+pub enum Watch {
+    /// Events after the resume point, live ones following; ends after the terminal status event
+    /// (a job deleted while watched ends with a synthesised `dismissed` status event).
+    Events(mpsc::Receiver<JobEvent>),
+    /// The job had ended: no event remains after the resume point.
+    Ended(JobStatus),
+}
+
+/// Largest resume point: sequence numbers are stored as signed 64-bit integers.
+pub const MAX_SEQUENCE: u64 = i64::MAX as u64;
+
+/// A job's events after `after` (0 = from the start; otherwise the sequence of an event of the
+/// job, the last one the client received), then live ones, in order without gaps or
+/// duplicates; the stream ends after the terminal status event, when the job is deleted (with a
+/// `dismissed` status event) or at shutdown. `field` names `after` in errors (`after`,
+/// `Last-Event-ID`, `from_sequence`): a resume point past the job's last event is invalid.
 ///
 /// The watcher subscribes to the live channel before replaying the store, forwards live events
 /// that continue the sequence, re-reads the store on any gap (and once a second, which also
 /// covers jobs run by another process), and skips what it has already sent.
-pub async fn watch_job(ctx: &Arc<Ctx>, id: &str, after: u64) -> Result<mpsc::Receiver<JobEvent>, ApiError> {
+pub async fn watch_job(ctx: &Arc<Ctx>, id: &str, after: u64, field: &str) -> Result<Watch, ApiError> {
     check_id(id, "job")?;
-    let mut live = ctx.hub.subscribe(id);
+    if after > MAX_SEQUENCE {
+        return Err(ApiError::invalid(field, format!("{after} is out of range: event sequence numbers are 1 to {MAX_SEQUENCE}")));
+    }
+    let live = ctx.hub.subscribe(id);
+    // The job before its events: if it is terminal now, the events read next are complete.
     let job = ctx.store.get_job(id).await?.ok_or_else(|| ApiError::job_not_found(id))?;
+    let mut pending = ctx.store.list_events(id, after.saturating_sub(1)).await?;
+    if after > 0 {
+        if pending.first().map(|e| e.sequence) != Some(after) {
+            let last = ctx.store.list_events(id, 0).await?.last().map_or(0, |e| e.sequence);
+            return Err(ApiError::invalid(
+                field,
+                format!("{after} is past the last event of job {id} ({last}); resume after an event received (0 = from the start)"),
+            ));
+        }
+        pending.remove(0);
+    }
+    if pending.is_empty() && job.status.is_terminal() {
+        drop(live);
+        ctx.hub.drop_if_unwatched(id);
+        return Ok(Watch::Ended(job.status));
+    }
     let (tx, rx) = mpsc::channel::<JobEvent>(256);
-    let ctx = ctx.clone();
-    let id = id.to_string();
-    let _ = job;
-    tokio::spawn(async move {
-        let mut last = after;
-        let mut shutdown = ctx.shutdown.clone();
-        let mut tick = tokio::time::interval(std::time::Duration::from_millis(1000));
-        // Replay everything stored, then follow.
-        let mut resync = true;
-        loop {
-            if resync {
-                resync = false;
-                let events = match ctx.store.list_events(&id, last).await {
-                    Ok(e) => e,
-                    Err(_) => return,
-                };
-                for ev in events {
-                    if ev.sequence <= last {
-                        continue;
-                    }
-                    last = ev.sequence;
-                    let terminal = ev.is_terminal();
-                    if tx.send(ev).await.is_err() || terminal {
-                        return;
-                    }
-                }
-                // A deleted job ends the stream.
-                match ctx.store.get_job(&id).await {
-                    Ok(Some(_)) => {}
-                    _ => return,
-                }
+    tokio::spawn(follow_job(ctx.clone(), job, live, after, pending, tx));
+    Ok(Watch::Events(rx))
+}
+
+/// The watcher task of [`watch_job`]: send `pending` (the store's events after `after`), then
+/// follow the live channel and the store until the terminal event.
+async fn follow_job(
+    ctx: Arc<Ctx>,
+    job: JobRecord,
+    mut live: broadcast::Receiver<JobEvent>,
+    after: u64,
+    pending: Vec<JobEvent>,
+    tx: mpsc::Sender<JobEvent>,
+) {
+    let id = job.id.clone();
+    let mut last = after;
+    let mut shutdown = ctx.shutdown.clone();
+    let mut tick = tokio::time::interval(std::time::Duration::from_millis(1000));
+    tick.tick().await;
+    let mut events = pending;
+    loop {
+        for ev in events.drain(..) {
+            if ev.sequence <= last {
+                continue;
             }
-            tokio::select! {
-                r = live.recv() => match r {
-                    Ok(ev) => {
-                        if ev.sequence <= last {
-                            continue;
-                        }
-                        if ev.sequence != last + 1 {
-                            resync = true;
-                            continue;
-                        }
-                        last = ev.sequence;
-                        let terminal = ev.is_terminal();
-                        if tx.send(ev).await.is_err() || terminal {
-                            return;
-                        }
-                    }
-                    Err(broadcast::error::RecvError::Lagged(_)) => resync = true,
-                    Err(broadcast::error::RecvError::Closed) => {
-                        live = ctx.hub.subscribe(&id);
-                        resync = true;
-                    }
-                },
-                _ = tick.tick() => resync = true,
-                _ = shutdown.changed() => return,
-                _ = tx.closed() => return,
+            last = ev.sequence;
+            let terminal = ev.is_terminal();
+            if tx.send(ev).await.is_err() || terminal {
+                return;
             }
         }
-    });
-    Ok(rx)
+        let mut resync = false;
+        let mut closed = false;
+        tokio::select! {
+            r = live.recv() => match r {
+                Ok(ev) if ev.sequence <= last => {}
+                Ok(ev) if ev.sequence == last + 1 => events.push(ev),
+                Ok(_) | Err(broadcast::error::RecvError::Lagged(_)) => resync = true,
+                Err(broadcast::error::RecvError::Closed) => (resync, closed) = (true, true),
+            },
+            _ = tick.tick() => resync = true,
+            _ = shutdown.changed() => return,
+            _ = tx.closed() => return,
+        }
+        if resync {
+            if closed {
+                // Before re-reading the store, so nothing written meanwhile is missed.
+                live = ctx.hub.subscribe(&id);
+            }
+            events = match ctx.store.list_events(&id, last).await {
+                Ok(e) => e,
+                Err(_) => return,
+            };
+            if events.is_empty() {
+                match ctx.store.get_job(&id).await {
+                    Ok(Some(_)) => {}
+                    Ok(None) => {
+                        // Deleted while watched: its events are gone; say so with a terminal event.
+                        let _ = tx.send(deleted_event(&job, last + 1)).await;
+                        drop(live);
+                        ctx.hub.drop_if_unwatched(&id);
+                        return;
+                    }
+                    Err(_) => return,
+                }
+            }
+        }
+    }
+}
+
+/// The terminal status event a watcher of a deleted job ends with (not stored: the job and its
+/// events are gone).
+fn deleted_event(job: &JobRecord, sequence: u64) -> JobEvent {
+    let now = now_ms();
+    let mut rec = job.clone();
+    rec.status = JobStatus::Dismissed;
+    rec.message = "the job was deleted".into();
+    rec.updated_ms = now;
+    rec.finished_ms.get_or_insert(now);
+    let mut view = JobView::from(&rec);
+    view.links.clear();
+    JobEvent { sequence, kind: "status".into(), data: serde_json::to_value(view).unwrap_or(Value::Null), time: rfc3339(now) }
 }
 
 /// Reply to run creation and batches.
@@ -590,7 +757,7 @@ pub async fn set_run_model(ctx: &Ctx, id: &str, req: RunModelRequest) -> Result<
             let source = match &spec.from_run {
                 Some(from) if from != id => {
                     check_id(from, "identify.from_run")?;
-                    let (_, r) = ctx.store.get_run_data(from).await?.ok_or_else(|| ApiError::invalid("identify.from_run", format!("no run {from}")))?;
+                    let (_, r) = ctx.store.get_run_data(from).await?.ok_or_else(|| ApiError::UnknownReference { field: "identify.from_run".into(), what: "run", id: from.clone() })?;
                     r
                 }
                 _ => target.clone(),

@@ -14,7 +14,6 @@ use axum::middleware::Next;
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
-use futures::Stream;
 use serde::Deserialize;
 use serde_json::{Value, json};
 use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
@@ -40,6 +39,7 @@ pub fn router(ctx: Arc<Ctx>) -> axum::Router {
         .route("/jobs/{job_id}/cancel", post(cancel_job))
         .route("/jobs/{job_id}/results", get(get_results))
         .route("/jobs/{job_id}/results/grid.png", get(get_grid_png))
+        .route("/jobs/{job_id}/results/{output_id}", get(get_result_output))
         .route("/jobs/{job_id}/events", get(job_events))
         .route("/runs", get(list_runs).post(create_run))
         .route("/runs/import", post(import_run))
@@ -53,6 +53,7 @@ pub fn router(ctx: Arc<Ctx>) -> axum::Router {
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics_text))
         .route("/openapi.json", get(openapi_json))
+        .route("/conformance", get(conformance))
         // The browser view (crate::web): `/` for browsers, its assets under /ui/, no token.
         .route("/", get(root))
         .merge(crate::web::router())
@@ -65,12 +66,20 @@ pub fn router(ctx: Arc<Ctx>) -> axum::Router {
 }
 
 /// `GET /`: the browser view's page when the client prefers HTML ([`crate::web::wants_html`]),
-/// else the landing document.
+/// else the OGC landing page (open, like the OpenAPI document).
+#[utoipa::path(get, path = "/", tag = "ogc",
+    params(("f" = Option<String>, Query, description = "`json` (default) or `html` (the browser view; also for Accept: text/html)")),
+    responses((status = 200, body = crate::ogc::LandingPage, description = "links: service-desc, conformance, processes, jobs")))]
 async fn root(req: Request) -> Response {
     if crate::web::wants_html(req.headers(), req.uri().query()) {
         return crate::web::index(req.headers());
     }
-    not_found(req).await.into_response()
+    Json(crate::ogc::landing_page()).into_response()
+}
+
+#[utoipa::path(get, path = "/conformance", tag = "ogc", responses((status = 200, body = crate::ogc::Conformance)))]
+async fn conformance() -> Json<crate::ogc::Conformance> {
+    Json(crate::ogc::conformance())
 }
 
 async fn not_found(req: Request) -> ApiError {
@@ -84,7 +93,7 @@ async fn auth(State(ctx): State<AppState>, req: Request, next: Next) -> Response
             .headers()
             .get(header::AUTHORIZATION)
             .and_then(|v| v.to_str().ok())
-            .and_then(|v| v.strip_prefix("Bearer "))
+            .and_then(bearer_token)
             .is_some_and(|t| constant_time_eq(t.as_bytes(), token.as_bytes()));
         if !ok {
             let mut r = ApiError::Unauthenticated.into_response();
@@ -93,6 +102,13 @@ async fn auth(State(ctx): State<AppState>, req: Request, next: Next) -> Response
         }
     }
     next.run(req).await
+}
+
+/// The token of an `Authorization: Bearer <token>` value; the scheme name is case-insensitive
+/// (RFC 7235 §2.1).
+pub fn bearer_token(value: &str) -> Option<&str> {
+    let (scheme, token) = value.split_once(' ')?;
+    scheme.eq_ignore_ascii_case("bearer").then(|| token.trim_start_matches(' '))
 }
 
 /// Compare without early exit.
@@ -180,7 +196,7 @@ async fn openapi_json() -> Json<Value> {
 
 /// The OpenAPI document of the REST API, as JSON.
 pub fn openapi_value() -> Value {
-    serde_json::to_value(ApiDoc::openapi()).unwrap_or(Value::Null)
+    crate::openapi::complete(serde_json::to_value(ApiDoc::openapi()).unwrap_or(Value::Null))
 }
 
 #[utoipa::path(get, path = "/processes", tag = "processes", responses((status = 200, body = ProcessList)))]
@@ -190,8 +206,8 @@ async fn list_processes() -> Json<ProcessList> {
 
 #[utoipa::path(get, path = "/processes/{processId}", tag = "processes",
     params(("processId" = String, Path, description = "sdpgd, smoother or sonar-slam")),
-    responses((status = 200, body = ProcessSummary), (status = 404, body = ProblemDetails)))]
-async fn get_process(Path(id): Path<String>) -> ApiResult<Json<ProcessSummary>> {
+    responses((status = 200, body = crate::ogc::ProcessDescription), (status = 404, body = ProblemDetails, description = "no-such-process")))]
+async fn get_process(Path(id): Path<String>) -> ApiResult<Json<crate::ogc::ProcessDescription>> {
     Ok(Json(ops::get_process(&id)?))
 }
 
@@ -213,13 +229,30 @@ async fn execute(State(ctx): State<AppState>, Path(id): Path<String>, headers: H
     let sub = ops::submit_job(&ctx, SubmitRequest { process_id: id, body, idempotency_key: key, request_id: request_id(&headers) }).await?;
     let status = if sub.created { StatusCode::CREATED } else { StatusCode::OK };
     let loc = HeaderValue::from_str(&format!("/jobs/{}", sub.job.job_id)).map_err(|e| ApiError::Internal(e.to_string()))?;
-    Ok((status, [(header::LOCATION, loc)], Json(sub.job)).into_response())
+    let mut resp = (status, [(header::LOCATION, loc)], Json(sub.job)).into_response();
+    // Execution is always asynchronous: a `respond-async` preference is honoured (and said so),
+    // `respond-sync` is not (RFC 7240 lets a server ignore a preference).
+    if prefers_async(&headers) {
+        resp.headers_mut().insert("preference-applied", HeaderValue::from_static("respond-async"));
+    }
+    Ok(resp)
+}
+
+/// Whether the `Prefer` header(s) ask for `respond-async` (RFC 7240: comma-separated, the
+/// token case-insensitive).
+fn prefers_async(headers: &HeaderMap) -> bool {
+    headers
+        .get_all("prefer")
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(','))
+        .any(|p| p.split(';').next().unwrap_or("").trim().eq_ignore_ascii_case("respond-async"))
 }
 
 #[utoipa::path(get, path = "/jobs", tag = "jobs", params(ListJobsQuery),
     responses((status = 200, body = JobList), (status = 400, body = ProblemDetails)))]
-async fn list_jobs(State(ctx): State<AppState>, q: Result<Query<ListJobsQuery>, QueryRejection>) -> ApiResult<Json<JobList>> {
-    Ok(Json(ops::list_jobs(&ctx, query(q)?).await?))
+async fn list_jobs(State(ctx): State<AppState>, q: Result<Query<Vec<(String, String)>>, QueryRejection>) -> ApiResult<Json<JobList>> {
+    Ok(Json(ops::list_jobs(&ctx, ListJobsQuery::from_pairs(query(q)?)?).await?))
 }
 
 #[utoipa::path(get, path = "/jobs/{jobId}", tag = "jobs", params(("jobId" = String, Path)),
@@ -247,6 +280,14 @@ async fn get_results(State(ctx): State<AppState>, Path(id): Path<String>) -> Api
     Ok(Json(ops::get_results(&ctx, &id).await?))
 }
 
+#[utoipa::path(get, path = "/jobs/{jobId}/results/{outputId}", tag = "jobs",
+    params(("jobId" = String, Path), ("outputId" = String, Path, description = "an output id of the job's process (its description's `outputs`)")),
+    responses((status = 200, body = Object, description = "the output's value (JSON)"),
+              (status = 404, body = ProblemDetails, description = "no-such-job, result-not-ready, or an output the process does not have or the job did not make")))]
+async fn get_result_output(State(ctx): State<AppState>, Path((id, output)): Path<(String, String)>) -> ApiResult<Json<Value>> {
+    Ok(Json(ops::get_result_output(&ctx, &id, &output).await?))
+}
+
 #[utoipa::path(get, path = "/jobs/{jobId}/results/grid.png", tag = "jobs", params(("jobId" = String, Path)),
     responses((status = 200, description = "the seabed grid as an RGBA PNG of nx × ny pixels (row 0 = largest y; colour-mapped seabed z, NED down; empty cells transparent)", content_type = "image/png"),
               (status = 404, body = ProblemDetails, description = "unknown job, results not ready, or the job made no grid")))]
@@ -258,35 +299,48 @@ async fn get_grid_png(State(ctx): State<AppState>, Path(id): Path<String>) -> Ap
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct EventsQuery {
-    /// Resume after this sequence number (alternative to the Last-Event-ID header).
-    after: Option<u64>,
+    /// Resume after this sequence number (alternative to the Last-Event-ID header); parsed
+    /// here so that a bad value is reported as `after`.
+    after: Option<String>,
+}
+
+/// A resume point: an event sequence number, 0 to [`ops::MAX_SEQUENCE`].
+fn sequence_param(v: &str, field: &str) -> ApiResult<u64> {
+    v.trim().parse::<u64>().map_err(|_| {
+        ApiError::invalid(field, format!("must be an event sequence number (0 to {}), got `{}`", ops::MAX_SEQUENCE, v.chars().take(40).collect::<String>()))
+    })
 }
 
 #[utoipa::path(get, path = "/jobs/{jobId}/events", tag = "jobs",
-    params(("jobId" = String, Path), ("Last-Event-ID" = Option<u64>, Header, description = "resume after this sequence number"),
-           ("after" = Option<u64>, Query, description = "resume after this sequence number")),
-    responses((status = 200, description = "Server-Sent Events: status, progress, row_result, profile, grid, completed; id = sequence", content_type = "text/event-stream"),
-              (status = 404, body = ProblemDetails)))]
+    params(("jobId" = String, Path), ("Last-Event-ID" = Option<u64>, Header, description = "resume after this event (the last one received); wins over `after`"),
+           ("after" = Option<u64>, Query, maximum = 9223372036854775807_u64, description = "resume after this event (0 = from the start)")),
+    responses((status = 200, description = "Server-Sent Events: status, progress, row_result, profile, grid, completed; id = sequence. Ends after the terminal status event (a deleted job: a `dismissed` status event).", content_type = "text/event-stream"),
+              (status = 204, description = "the job had ended at or before the resume point: no event remains (an EventSource stops reconnecting); `x-job-status` is its terminal status"),
+              (status = 400, body = ProblemDetails, content_type = "application/problem+json", description = "`after` / `Last-Event-ID` not a sequence number, or past the job's last event"),
+              (status = 404, body = ProblemDetails, content_type = "application/problem+json")))]
 async fn job_events(
     State(ctx): State<AppState>,
     Path(id): Path<String>,
     headers: HeaderMap,
     q: Result<Query<EventsQuery>, QueryRejection>,
-) -> ApiResult<Sse<impl Stream<Item = Result<Event, Infallible>>>> {
+) -> ApiResult<Response> {
     let q = query(q)?;
-    let after = match headers.get("last-event-id") {
-        Some(v) => v
-            .to_str()
-            .ok()
-            .and_then(|s| s.trim().parse::<u64>().ok())
-            .ok_or_else(|| ApiError::invalid("Last-Event-ID", "must be an event sequence number"))?,
-        None => q.after.unwrap_or(0),
+    let (after, field) = match headers.get("last-event-id") {
+        Some(v) => (sequence_param(v.to_str().unwrap_or("?"), "Last-Event-ID")?, "Last-Event-ID"),
+        None => match q.after.as_deref() {
+            Some(a) => (sequence_param(a, "after")?, "after"),
+            None => (0, "after"),
+        },
     };
-    let rx = ops::watch_job(&ctx, &id, after).await?;
-    let stream = futures::StreamExt::map(tokio_stream::wrappers::ReceiverStream::new(rx), |ev: JobEvent| {
-        Ok(Event::default().id(ev.sequence.to_string()).event(ev.kind.clone()).data(sse_data(&ev)))
-    });
-    Ok(Sse::new(stream).keep_alive(KeepAlive::default()))
+    match ops::watch_job(&ctx, &id, after, field).await? {
+        ops::Watch::Ended(status) => Ok((StatusCode::NO_CONTENT, [("x-job-status", HeaderValue::from_static(status.as_str()))]).into_response()),
+        ops::Watch::Events(rx) => {
+            let stream = futures::StreamExt::map(tokio_stream::wrappers::ReceiverStream::new(rx), |ev: JobEvent| {
+                Ok::<_, Infallible>(Event::default().id(ev.sequence.to_string()).event(ev.kind.clone()).data(sse_data(&ev)))
+            });
+            Ok(Sse::new(stream).keep_alive(KeepAlive::default()).into_response())
+        }
+    }
 }
 
 /// The SSE `data:` of an event: its data as one line of JSON (`id:` is the sequence, `event:` the type).
@@ -295,6 +349,7 @@ pub fn sse_data(ev: &JobEvent) -> String {
 }
 
 #[derive(Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 struct CreateRunQuery {
     /// Create the run open (batches follow).
@@ -352,9 +407,11 @@ async fn delete_run_model(State(ctx): State<AppState>, Path(id): Path<String>) -
 }
 
 #[derive(Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 struct PageQuery {
     /// Page size, 1–1000 (default 50).
+    #[param(minimum = 1, maximum = 1000)]
     limit: Option<usize>,
     /// Cursor from the previous page.
     cursor: Option<String>,
@@ -402,10 +459,10 @@ async fn import_run(State(ctx): State<AppState>, q: Result<Query<Vec<(String, St
 #[derive(OpenApi)]
 #[openapi(
     info(title = "sdpgd", description = "SDP-GD estimation of time-varying output maps as a service (OGC API – Processes style jobs, runs)."),
-    paths(healthz, readyz, metrics_text, list_processes, get_process, execute, list_jobs, get_job, cancel_job, delete_job, get_results,
-          get_grid_png, job_events, create_run, append_batch, close_run, list_runs, get_run, get_run_data, delete_run, import_run,
+    paths(root, conformance, healthz, readyz, metrics_text, list_processes, get_process, execute, list_jobs, get_job, cancel_job, delete_job, get_results,
+          get_result_output, get_grid_png, job_events, create_run, append_batch, close_run, list_runs, get_run, get_run_data, delete_run, import_run,
           set_run_model, get_run_model, delete_run_model),
     components(schemas(ProblemDetails, JobView, JobStatus, JobErrorInfo, Link, JobEvent, RunSummary, RunState, JobList, RunList, ProcessList, ProcessSummary,
-                       RunModelRequest, RunModelView))
+                       RunModelRequest, RunModelView, crate::ogc::LandingPage, crate::ogc::Conformance, crate::ogc::ProcessDescription))
 )]
 pub struct ApiDoc;

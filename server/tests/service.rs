@@ -318,7 +318,12 @@ async fn bad_inputs_get_precise_4xx_and_invalid_argument() {
                 .execute(pb::ExecuteRequest { process_id: process.into(), request_json: body.clone(), idempotency_key: String::new() })
                 .await
                 .unwrap_err();
-            let want = if *status == 422 { tonic::Code::FailedPrecondition } else { tonic::Code::InvalidArgument };
+            // An unknown id named in the request: REST 400 (the request is bad), gRPC NOT_FOUND (the proto's code for unknown ids).
+            let want = match (*status, *what) {
+                (422, _) => tonic::Code::FailedPrecondition,
+                (_, "unknown run") => tonic::Code::NotFound,
+                _ => tonic::Code::InvalidArgument,
+            };
             assert_eq!(e.code(), want, "{what}: {e:?}");
             if !field.is_empty() {
                 let f = e.metadata().get("x-field").map(|v| v.to_str().unwrap().to_string()).unwrap_or_default();
