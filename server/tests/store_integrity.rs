@@ -88,7 +88,9 @@ async fn a_page_of_random_bytes_fails_the_integrity_check() {
     f.write_all(&garbage).unwrap();
     f.sync_all().unwrap();
     drop(f);
-    expect_refused(SqliteStore::open_dir(dir.path()).await, "integrity check");
+    // Refused as damaged: by the integrity check, or by SQLite itself when the damaged page is one
+    // the start-up reads.
+    expect_refused(SqliteStore::open_dir(dir.path()).await, "damaged");
     // `off` skips the check (for a forensic look); the damage then surfaces as a damaged store
     // on the first read that touches it, never as "unavailable".
     let opts = OpenOptions { check: StoreCheck::Off, ..OpenOptions::default() };

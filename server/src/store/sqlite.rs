@@ -66,7 +66,7 @@ async fn integrity_check(pool: &SqlitePool, check: crate::config::StoreCheck) ->
         return Ok(());
     }
     Err(StoreError::Corrupt(format!(
-        "the SQLite store failed its integrity check ({pragma}): {}; stop and restore sdpgd.db from a backup",
+        "the SQLite store is damaged: it failed its integrity check ({pragma}): {}; stop and restore sdpgd.db from a backup",
         rows.join("; ")
     )))
 }
