@@ -27,5 +27,6 @@ pub mod load;
 pub mod plot;
 pub mod report;
 pub mod score;
+pub mod seabed_stats;
 pub mod sim;
 pub mod validate;

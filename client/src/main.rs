@@ -6,6 +6,7 @@
 //! sdpgd watch JOB --server URL [--grpc]
 //! sdpgd demo [--server URL] [--out demo-out]
 //! sdpgd validate [--bags DIR] [--manifest FILE] [--out DIR] [--noise 0,0.1] [--seabeds D0] [--limit N] [--report docs/validation.md] [--sysid]
+//! sdpgd seabed-stats [--recordings ../shared/data/thesis-runs/] [--seeds 8] [--report docs/validation.md] [--check]
 //! sdpgd load --server URL [--grpc] [--token T] --concurrency 8 --jobs 64
 //! ```
 //!
@@ -182,6 +183,30 @@ struct WatchArgs {
     /// Print every event as a JSON line instead of a progress bar.
     #[arg(long)]
     events: bool,
+}
+
+#[derive(clap::Args)]
+struct SeabedStatsArgs {
+    /// Folder of recordings (`.bag` / `.mcap`) to compare with.
+    #[arg(long, default_value = "../shared/data/thesis-runs/")]
+    recordings: PathBuf,
+    /// Manifest (columns `file`, `seabed`); default `RECORDINGS/manifest.csv` when it exists,
+    /// else the seabed label from the file names.
+    #[arg(long)]
+    manifest: Option<PathBuf>,
+    /// Simulated straight runs per level (seeds 1..=N).
+    #[arg(long, default_value_t = 8)]
+    seeds: u64,
+    /// Write the table and the per-run statistics into the `seabeds` section of this file.
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// Exit with an error when a level is out of tolerance.
+    #[arg(long)]
+    check: bool,
+    /// Seabed parameters other than the defaults, as JSON (`SeabedParams` fields, e.g.
+    /// `{"relief": 1.5}`); `distortion` and `seed` are set per level and run.
+    #[arg(long)]
+    seabed: Option<String>,
 }
 
 #[derive(clap::Args)]
@@ -405,6 +430,9 @@ enum Command {
     /// Start an embedded server (unless `--server`), simulate a survey, submit it, follow it,
     /// print the accuracy table and write plots into `./demo-out`.
     Demo(DemoArgs),
+    /// Along-track relief statistics (relief std, γ-ratios) of the simulator's seabeds against
+    /// a folder of recordings, per distortion level.
+    SeabedStats(SeabedStatsArgs),
 }
 
 fn read_run(path: &PathBuf) -> anyhow::Result<Run> {
@@ -714,6 +742,28 @@ fn cmd_simulate(a: &SimulateArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn cmd_seabed_stats(a: &SeabedStatsArgs) -> anyhow::Result<()> {
+    use sdpgd_client::seabed_stats;
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let base: sdpgd_client::sim::seabed::SeabedParams = match &a.seabed {
+        Some(j) => serde_json::from_str(j).map_err(|e| anyhow::anyhow!("--seabed: {e}"))?,
+        None => Default::default(),
+    };
+    base.validate("--seabed").map_err(|e| anyhow::anyhow!("{e}"))?;
+    let (recorded, rows) = seabed_stats::compare_with_recordings(&a.recordings, a.manifest.as_deref(), &base, a.seeds)?;
+    print!("{}", seabed_stats::table_markdown(&rows));
+    if let Some(path) = &a.report {
+        let body = seabed_stats::report_markdown(&command, &a.recordings, &base, a.seeds, &recorded, &rows);
+        sdpgd_client::report::write_section(path, "seabeds", &body)?;
+        eprintln!("wrote the `seabeds` section of {}", path.display());
+    }
+    let out: Vec<&str> = rows.iter().filter(|r| !r.failures.is_empty()).map(|r| r.label.as_str()).collect();
+    if a.check && !out.is_empty() {
+        anyhow::bail!("out of tolerance at {}", out.join(", "));
+    }
+    Ok(())
+}
+
 fn cmd_import(a: &ImportArgs) -> anyhow::Result<()> {
     use sdpgd_server::runs::import::{ImportOptions, import};
     let bytes = std::fs::read(&a.file).map_err(|e| anyhow::anyhow!("reading {}: {e}", a.file.display()))?;
@@ -762,6 +812,7 @@ fn main() -> ExitCode {
     let result = match &cli.command {
         Command::Simulate(a) => cmd_simulate(a),
         Command::Import(a) => cmd_import(a),
+        Command::SeabedStats(a) => cmd_seabed_stats(a),
         other => match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
             Ok(rt) => rt.block_on(async {
                 match other {
@@ -771,7 +822,7 @@ fn main() -> ExitCode {
                     Command::Load(a) => cmd_load(a).await,
                     Command::Accuracy(a) => cmd_accuracy(a).await,
                     Command::Validate(a) => cmd_validate(a).await,
-                    Command::Simulate(_) | Command::Import(_) => unreachable!(),
+                    Command::Simulate(_) | Command::Import(_) | Command::SeabedStats(_) => unreachable!(),
                 }
             }),
             Err(e) => Err(e.into()),

@@ -5,6 +5,7 @@ use sdpgd_client::sim::mission::Mission;
 use sdpgd_client::sim::seabed::SeabedParams;
 use sdpgd_client::sim::sensors::SensorParams;
 use sdpgd_client::sim::{SimConfig, simulate};
+use sdpgd_client::seabed_stats;
 
 /// Speed tolerance of the velocity PID after settling, m/s.
 const SPEED_TOLERANCE: f64 = 0.02;
@@ -48,7 +49,7 @@ fn current_with_the_motion_is_compensated_by_the_controller() {
 }
 
 /// Independent beam geometry: rotation built from elementary rotations multiplied out
-/// numerically, root by a fine uniform scan plus linear interpolation.
+/// numerically, root by a fine uniform scan, then bisection within the bracket.
 fn independent_range(sim: &sdpgd_client::sim::Simulation, pos: [f64; 3], att: [f64; 3], beam: [f64; 3]) -> Option<f64> {
     let (r, p, y) = (att[0], att[1], att[2]);
     let rx = [[1.0, 0.0, 0.0], [0.0, r.cos(), -r.sin()], [0.0, r.sin(), r.cos()]];
@@ -72,7 +73,18 @@ fn independent_range(sim: &sdpgd_client::sim::Simulation, pos: [f64; 3], att: [f
     while s < 40.0 {
         let next = f(s + h);
         if prev < 0.0 && next >= 0.0 {
-            return Some(s + h * (-prev) / (next - prev));
+            // Bisection inside the scan's bracket (the seabed is curved within a scan step where
+            // the beam meets a slope at a grazing angle; one linear step is not enough).
+            let (mut lo, mut hi) = (s, s + h);
+            for _ in 0..50 {
+                let mid = 0.5 * (lo + hi);
+                if f(mid) >= 0.0 {
+                    hi = mid;
+                } else {
+                    lo = mid;
+                }
+            }
+            return Some(0.5 * (lo + hi));
         }
         prev = next;
         s += h;
@@ -112,7 +124,7 @@ fn noise_free_ranges_equal_geometry() {
 fn flat_seabed_ranges_are_altitude_over_cosine() {
     let cfg = SimConfig {
         duration: 10.0,
-        seabed: SeabedParams { distortion: 0, mean_depth: 11.0, ..Default::default() },
+        seabed: SeabedParams { relief: 0.0, mean_depth: 11.0, ..Default::default() },
         sensors: quiet_sensors(),
         ..Default::default()
     };
@@ -202,20 +214,58 @@ fn dropouts_become_null_and_dvl_needs_three_beams() {
 
 #[test]
 fn higher_distortion_gives_rougher_profile_under_the_vehicle() {
-    let mut last = -1.0;
+    // The relief amplitude is the same at every level; the warp makes the profile change faster.
+    let mut last = 0.0;
     for d in [0u8, 3, 7, 12] {
         let cfg = SimConfig { duration: 40.0, seabed: SeabedParams { distortion: d, seed: 9, ..Default::default() }, ..Default::default() };
         let sim = simulate(&cfg).unwrap();
         let z = sim.run.ground_truth.as_ref().unwrap().seabed.as_ref().unwrap().column(0);
         // Roughness of the profile: RMS of the first differences.
         let rough = (z.windows(2).map(|w| (w[1] - w[0]).powi(2)).sum::<f64>() / (z.len() - 1) as f64).sqrt();
-        if d == 0 {
-            assert_eq!(rough, 0.0);
-        } else {
-            assert!(rough > last, "distortion {d}: profile roughness {rough} not above {last}");
-        }
+        assert!(rough > last, "distortion {d}: profile roughness {rough} not above {last}");
         last = rough;
     }
+}
+
+fn runs_dir() -> Option<std::path::PathBuf> {
+    let manifest = std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    [manifest.join("../../shared/data/thesis-runs"), std::path::PathBuf::from("/work/shared/data/thesis-runs")]
+        .into_iter()
+        .find(|d| d.join("manifest.csv").is_file())
+}
+
+/// Simulated straight runs per level in the comparison with the recordings.
+const SEEDS: u64 = 8;
+
+/// The issue-17 tolerance: at every level with recordings, the simulator's mean relief std
+/// within ±25 % of the recorded one and its γ-ratios at 0.5 m and 2 m within ±0.15.
+#[test]
+fn simulated_seabeds_match_the_recorded_levels() {
+    let Some(dir) = runs_dir() else {
+        eprintln!("SKIPPED: ../shared/data/thesis-runs not found beside the checkout");
+        return;
+    };
+    let (recorded, rows) = seabed_stats::compare_with_recordings(&dir, None, &SeabedParams::default(), SEEDS).unwrap();
+    let levels: Vec<u8> = recorded.iter().map(|l| l.level).collect();
+    assert_eq!(levels, [0, 2, 4, 7, 10], "the shared manifest's levels");
+    let table = seabed_stats::table_markdown(&rows);
+    eprintln!("{table}");
+    assert!(rows.iter().all(|r| r.failures.is_empty()), "out of tolerance:\n{table}");
+}
+
+/// Levels without recordings lie on the same curve: the shape statistics rise with the level
+/// (the warp), the relief amplitude does not follow the level.
+#[test]
+fn every_level_is_one_construction() {
+    let base = SeabedParams::default();
+    let stats: Vec<_> = (0..=12u8).step_by(3).map(|d| (d, seabed_stats::simulated_level(&base, d, 4).unwrap())).collect();
+    for w in stats.windows(2) {
+        let ((d0, a), (d1, b)) = (&w[0], &w[1]);
+        assert!(b.gamma_ratio[0] > a.gamma_ratio[0], "γ-ratio at 0.5 m: D{d1} {} not above D{d0} {}", b.gamma_ratio[0], a.gamma_ratio[0]);
+    }
+    let stds: Vec<f64> = stats.iter().map(|(_, s)| s.relief_std).collect();
+    let (lo, hi) = stds.iter().fold((f64::INFINITY, 0.0f64), |(l, h), s| (l.min(*s), h.max(*s)));
+    assert!(hi < 2.5 * lo, "relief std over the levels {stds:?}: the amplitude is not a function of the level");
 }
 
 #[test]
