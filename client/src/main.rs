@@ -744,7 +744,7 @@ fn cmd_simulate(a: &SimulateArgs) -> anyhow::Result<()> {
 
 fn cmd_seabed_stats(a: &SeabedStatsArgs) -> anyhow::Result<()> {
     use sdpgd_client::seabed_stats;
-    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    let command = std::iter::once("sdpgd".to_string()).chain(std::env::args().skip(1)).collect::<Vec<_>>().join(" ");
     let base: sdpgd_client::sim::seabed::SeabedParams = match &a.seabed {
         Some(j) => serde_json::from_str(j).map_err(|e| anyhow::anyhow!("--seabed: {e}"))?,
         None => Default::default(),
