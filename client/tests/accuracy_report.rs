@@ -43,10 +43,14 @@ async fn tiny_grid_through_the_service_makes_the_report() {
         assert!(ss.rmse_depth.is_some() && ss.rmse_x.is_some());
         if prefilter_offered {
             let pf = c.method(SONAR_SLAM_PREFILTERED).expect("the pre-filter variant is in every case");
-            // The low-passed map removes most of the map run's noise: on these flat and smooth
-            // seabeds at σ = 0.5 a better reconstruction than the raw map's.
+            // The low-passed map removes most of the map run's noise and, with it, relief shorter
+            // than about 10 m: on the unwarped D0 seabed (correlation length of metres) at σ = 0.5
+            // a better reconstruction than the raw map's; on the warped D2 it smooths relief away
+            // (the validation report's note on the pre-filter), so only D0 is held to it.
             assert_ne!(pf.rmse_depth, ss.rmse_depth);
-            assert!(pf.rmse_depth.unwrap() < ss.rmse_depth.unwrap(), "{}", accuracy::tables(&cases));
+            if c.distortion == 0 {
+                assert!(pf.rmse_depth.unwrap() < ss.rmse_depth.unwrap(), "{}", accuracy::tables(&cases));
+            }
         }
     }
     for f in ["accuracy.csv", "accuracy.json", "tables.txt", "tables.md", "rmse_vs_noise_reference.png", "r2_vs_noise_control.png", "profile_D2_s0.5_control.png"] {
