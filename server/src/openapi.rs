@@ -1,8 +1,9 @@
 //! The OpenAPI document: utoipa's generation from the handlers' annotations
 //! ([`crate::rest::ApiDoc`]), completed with what is the same for every operation and so is
 //! stated once here: the bearer security scheme (and which operations are open), errors as
-//! `application/problem+json`, the 401 of every protected operation and the 413 of every
-//! operation with a body.
+//! `application/problem+json`, the 401 of every protected operation, the 400 of every operation
+//! with query / header parameters or a body, the 413 of every operation with a body, and
+//! parameters that are absent rather than null.
 
 use serde_json::{Value, json};
 
@@ -34,6 +35,14 @@ pub fn complete(mut doc: Value) -> Value {
                 }
                 let Some(op) = op.as_object_mut() else { continue };
                 let has_body = op.contains_key("requestBody");
+                // A parameter is present or absent, never JSON null.
+                let mut has_input = has_body;
+                for p in op.get_mut("parameters").and_then(Value::as_array_mut).into_iter().flatten() {
+                    has_input |= p.get("in").and_then(Value::as_str) != Some("path");
+                    if let Some(Value::Array(types)) = p.pointer_mut("/schema/type") {
+                        types.retain(|t| t != "null");
+                    }
+                }
                 op.insert("security".into(), if open { json!([]) } else { json!([{BEARER: []}]) });
                 let responses = op.entry("responses").or_insert_with(|| json!({}));
                 let Some(responses) = responses.as_object_mut() else { continue };
@@ -44,6 +53,9 @@ pub fn complete(mut doc: Value) -> Value {
                 }
                 if !open {
                     responses.entry("401").or_insert_with(|| problem("missing or wrong bearer token (WWW-Authenticate: Bearer)"));
+                }
+                if has_input {
+                    responses.entry("400").or_insert_with(|| problem("invalid input: the problem names the field (parameter) and the reason"));
                 }
                 if has_body {
                     responses.entry("413").or_insert_with(|| problem("the body is over SDPGD_MAX_BODY_BYTES"));

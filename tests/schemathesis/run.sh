@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# The OpenAPI document against the live server: schemathesis (PyPI, pinned) generates requests
+# from /openapi.json and runs all its checks (status codes, content types, response schemas,
+# negative data rejection, positive data acceptance, auth, …), a bounded number of examples per
+# operation, with the bearer token; any finding fails the suite. (Not yet run without the token:
+# there an undeclared method gets 401 before 405, issue #11 part 5, still open.)
+# (positive_data_acceptance excluded, see below.) Prints `SKIP: …` and exits 0 where Python or PyPI cannot be had.
+# Runtime bound: SDPGD_SCHEMATHESIS_EXAMPLES (default 25) examples per operation and phase.
+set -euo pipefail
+source "$SDPGD_REPO/tests/lib/python.sh"
+source "$SDPGD_REPO/tests/lib/server.sh"
+# hypothesis pinned: hypothesis-jsonschema 0.23 uses conjecture.utils.many, gone in later hypothesis.
+python_env schemathesis==4.3.2 hypothesis==6.140.2 || { echo "SKIP: schemathesis: Python with schemathesis 4.3.2 cannot be had here"; exit 0; }
+examples=${SDPGD_SCHEMATHESIS_EXAMPLES:-25}
+st="$(dirname "$SDPGD_PY")/schemathesis"
+token=schemathesis-token
+# Small limits so that 413 and 429 are reachable; one worker, so jobs queue.
+start_server SDPGD_AUTH_TOKEN=$token SDPGD_MAX_BODY_BYTES=262144 SDPGD_WORKERS=1 SDPGD_MAX_QUEUED=8
+
+# positive_data_acceptance is excluded: a schema-valid body is not necessarily a solvable request
+# (an inline problem's matrices must agree in n_T, n_x, n_y; runs must exist), which JSON Schema
+# cannot say; every other check runs.
+common=(--checks all --exclude-checks positive_data_acceptance -n "$examples" --seed 11 --no-color --request-timeout 30
+        --report junit --report-dir "$SDPGD_ARTIFACTS/schemathesis")
+echo "schemathesis: with the token"
+"$st" run "$SDPGD_HTTP/openapi.json" "${common[@]}" -H "Authorization: Bearer $token"
