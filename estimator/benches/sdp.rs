@@ -8,6 +8,10 @@
 //! - `sdp_thesis/3rows_nT60_b10`: the service's constant overhead, three output rows (x, y,
 //!   depth) of n_T = 60 solved in parallel, each batched with b = 10.
 //!
+//! - `sdp_forms/...`: the same SDPs in the exact forms of `SdpForm` (reduced: S eliminated,
+//!   second-order cones only; split: the first LMI split, S as an N × N PSD cone): the thesis
+//!   case, and full-horizon / batched solves up to the 1-hour survey (n_T = 24 000).
+//!
 //! `cargo bench -p sdpgd-estimator --bench sdp [-- <filter>]`
 #![allow(non_snake_case)]
 
@@ -17,6 +21,7 @@ use std::time::Duration;
 use criterion::{Criterion, criterion_group, criterion_main};
 use estimator::problem::Problem;
 use estimator::scenario::{SurveyCovariance, survey_line_problem};
+use estimator::settings::SdpForm;
 use estimator::{Control, SdpSettings};
 use rayon::prelude::*;
 
@@ -72,5 +77,39 @@ fn bench_thesis(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, bench_thesis, bench_full, bench_batched);
+fn bench_forms(c: &mut Criterion) {
+    let mut g = c.benchmark_group("sdp_forms");
+    g.sample_size(10).warm_up_time(Duration::from_millis(500)).measurement_time(Duration::from_secs(5));
+    let rows: Vec<Problem> = (0..3).map(|r| depth_problem(1 + r as u64, 60, r)).collect();
+    for form in [SdpForm::Reduced, SdpForm::Split] {
+        let s = SdpSettings { form, ..settings() };
+        g.bench_function(format!("3rows_nT60_b10/{form:?}"), |b| {
+            b.iter(|| {
+                let out: Vec<_> =
+                    rows.par_iter().map(|p| estimator::sdp::warm_start(p, Some(10), &s, &Control::none()).unwrap()).collect();
+                black_box(out)
+            })
+        });
+        g.bench_function(format!("3rows_nT60_full/{form:?}"), |b| {
+            b.iter(|| {
+                let out: Vec<_> =
+                    rows.par_iter().map(|p| estimator::sdp::warm_start(p, None, &s, &Control::none()).unwrap()).collect();
+                black_box(out)
+            })
+        });
+    }
+    let s = SdpSettings { form: SdpForm::Reduced, ..settings() };
+    for n_t in [1_000, 24_000] {
+        let p = depth_problem(1, n_t, 2);
+        g.bench_function(format!("{n_t}/full/Reduced"), |b| {
+            b.iter(|| black_box(estimator::sdp::warm_start(&p, None, &s, &Control::none()).unwrap()))
+        });
+        g.bench_function(format!("{n_t}/b10/Reduced"), |b| {
+            b.iter(|| black_box(estimator::sdp::warm_start(&p, Some(10), &s, &Control::none()).unwrap()))
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, bench_thesis, bench_full, bench_batched, bench_forms);
 criterion_main!(benches);

@@ -111,6 +111,21 @@ pub struct Estimate {
     pub timings: Timings,
     /// Factors applied to Σ_x and Σ_v when the noise scales were chosen automatically.
     pub noise_scale: Option<NoiseScale>,
+    /// Every warm start GD ran from (one, or the candidates of a multi-start, in the order
+    /// tried); `warm_start` names the one kept.
+    pub starts: Vec<StartOutcome>,
+}
+
+/// GD from one warm start.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StartOutcome {
+    pub warm_start: String,
+    /// J at the warm start and after GD from it.
+    pub cost_warm_start: f64,
+    pub cost: f64,
+    pub iterations: usize,
+    pub warm_start_s: f64,
+    pub gd_s: f64,
 }
 
 /// The automatically chosen noise scales.

@@ -19,6 +19,11 @@ pub enum WarmStart {
     Smoother,
     /// A given θ (time-major, n_T·n_θ), plus bias if estimated.
     Given { theta: Vec<f64> },
+    /// Run GD from the SDP (batched with `sdp_batch_size` steps, or over the whole horizon when
+    /// `None`), from the smoother and from the prior mean, and keep the lowest final J (the SDP
+    /// on ties). The estimate names the winner in `warm_start` and lists every start in
+    /// `starts`.
+    MultiStart { sdp_batch_size: Option<usize> },
 }
 
 impl Default for WarmStart {
@@ -51,6 +56,24 @@ pub struct SdpSettings {
     pub memory_budget_bytes: u64,
     /// Solve batches in parallel (rayon).
     pub parallel_batches: bool,
+    /// The smallest exact form of the SDP the solver may use (each form falls back to the
+    /// next larger one where it is not exact).
+    pub form: SdpForm,
+}
+
+/// Exact forms of the SDP surrogate (same optimum, different cones; `estimator::sdp`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SdpForm {
+    /// S eliminated in closed form: only second-order cones, linear in the horizon (independent
+    /// model, one observed output per step, diagonal Σ_v, no matrix scale).
+    #[default]
+    Reduced,
+    /// The first LMI split into an N × N PSD cone and one small second-order cone per
+    /// measurement (independent model, one observed output per step).
+    Split,
+    /// Both LMIs as written (the reference form).
+    Whole,
 }
 
 impl Default for SdpSettings {
@@ -62,6 +85,7 @@ impl Default for SdpSettings {
             tol_feas: 1e-8,
             memory_budget_bytes: 4 << 30,
             parallel_batches: true,
+            form: SdpForm::Reduced,
         }
     }
 }
@@ -159,6 +183,9 @@ impl SolveSettings {
             if batch_size == 0 {
                 return Err(SettingsError::new("warm_start.batch_size", "must be at least 1"));
             }
+        }
+        if let WarmStart::MultiStart { sdp_batch_size: Some(0) } = self.warm_start {
+            return Err(SettingsError::new("warm_start.sdp_batch_size", "must be at least 1"));
         }
         let s = &self.sdp;
         if s.max_iter == 0 {

@@ -9,8 +9,8 @@ use crate::control::{Control, Stage};
 use crate::cost::CostModel;
 use crate::error::EstimatorError;
 use crate::problem::Problem;
-use crate::result::{Estimate, Solution, Timings};
-use crate::settings::{NoiseScaleMode, RowMode, SolveSettings, WarmStart};
+use crate::result::{Estimate, Solution, StartOutcome, Timings};
+use crate::settings::{NoiseScaleMode, RowMode, SdpSettings, SolveSettings, WarmStart};
 
 /// Solve `problem` with SDP-GD: each output row on its own (in parallel) and stacked, or all
 /// rows jointly, as `settings.rows` says. `on_part` is called with each row's estimate as soon
@@ -71,15 +71,46 @@ pub fn solve_part(
         }
     };
     let problem = owned.as_ref().unwrap_or(problem);
-    let (z0, sdp, warm_name) = warm_start(problem, settings, ctl)?;
-    let t_warm = t0.elapsed().as_secs_f64();
-    if ctl.cancelled() {
-        return Err(EstimatorError::Cancelled);
-    }
-    let t1 = Instant::now();
-    let gd = crate::gd::minimize(problem, z0, &settings.gd, ctl)?;
-    let t_gd = t1.elapsed().as_secs_f64();
     let model = CostModel::new(problem)?;
+    let candidates: Vec<WarmStart> = match &settings.warm_start {
+        WarmStart::MultiStart { sdp_batch_size } => vec![
+            match sdp_batch_size {
+                Some(b) => WarmStart::SdpBatched { batch_size: *b },
+                None => WarmStart::SdpFullHorizon,
+            },
+            WarmStart::Smoother,
+            WarmStart::PriorMean,
+        ],
+        other => vec![other.clone()],
+    };
+    let mut starts = Vec::with_capacity(candidates.len());
+    let mut best: Option<(crate::gd::GdOutcome, Option<crate::result::SdpReport>, String)> = None;
+    let (mut t_warm, mut t_gd) = (0.0, 0.0);
+    for start in &candidates {
+        let t1 = Instant::now();
+        let (z0, sdp, warm_name) = warm_start(problem, start, &settings.sdp, ctl)?;
+        let warm_s = t1.elapsed().as_secs_f64();
+        if ctl.cancelled() {
+            return Err(EstimatorError::Cancelled);
+        }
+        let t1 = Instant::now();
+        let gd = crate::gd::minimize_model(&model, z0, &settings.gd, ctl)?;
+        let gd_s = t1.elapsed().as_secs_f64();
+        (t_warm, t_gd) = (t_warm + warm_s, t_gd + gd_s);
+        starts.push(StartOutcome {
+            warm_start: warm_name.clone(),
+            cost_warm_start: gd.cost_start,
+            cost: gd.cost,
+            iterations: gd.iterations,
+            warm_start_s: warm_s,
+            gd_s,
+        });
+        // keep the lowest final J; the first candidate (the SDP) on ties
+        if best.as_ref().is_none_or(|(b, _, _)| gd.cost < b.cost) {
+            best = Some((gd, sdp, warm_name));
+        }
+    }
+    let (gd, sdp, warm_name) = best.expect("at least one warm start");
     let cost_terms = model.terms(&gd.z).ok_or_else(|| EstimatorError::Numerical {
         stage: "gd".into(),
         reason: "Σ_y(θ) is not positive definite at the final point".into(),
@@ -137,25 +168,27 @@ pub fn solve_part(
         gradient_norm: gd.gradient_norm,
         timings: Timings { warm_start_s: t_warm, gd_s: t_gd, posterior_s: t_post, total_s: t0.elapsed().as_secs_f64() },
         noise_scale,
+        starts,
     })
 }
 
 type WarmStartOutcome = (Vec<f64>, Option<crate::result::SdpReport>, String);
 
-fn warm_start(problem: &Problem, settings: &SolveSettings, ctl: &Control) -> Result<WarmStartOutcome, EstimatorError> {
+/// The starting point z0 of GD for one (single) warm start.
+fn warm_start(problem: &Problem, start: &WarmStart, sdp: &SdpSettings, ctl: &Control) -> Result<WarmStartOutcome, EstimatorError> {
     let n = problem.n_decision();
     let prior_mean = || {
         let mut z = problem.prior.mean_vector();
         z.resize(n, 0.0);
         z
     };
-    Ok(match &settings.warm_start {
+    Ok(match start {
         WarmStart::SdpFullHorizon => {
-            let o = crate::sdp::warm_start(problem, None, &settings.sdp, ctl)?;
+            let o = crate::sdp::warm_start(problem, None, sdp, ctl)?;
             (o.z, Some(o.report), "sdp_full_horizon".into())
         }
         WarmStart::SdpBatched { batch_size } => {
-            let o = crate::sdp::warm_start(problem, Some(*batch_size), &settings.sdp, ctl)?;
+            let o = crate::sdp::warm_start(problem, Some(*batch_size), sdp, ctl)?;
             (o.z, Some(o.report), format!("sdp_batched({batch_size})"))
         }
         WarmStart::PriorMean => (prior_mean(), None, "prior_mean".into()),
@@ -172,6 +205,7 @@ fn warm_start(problem: &Problem, settings: &SolveSettings, ctl: &Control) -> Res
             z.resize(n, 0.0);
             (z, None, "given".into())
         }
+        WarmStart::MultiStart { .. } => unreachable!("a multi-start is expanded into its candidates by solve_part"),
     })
 }
 

@@ -1157,6 +1157,7 @@ fn estimate(rows: Vec<usize>, n_t: usize, n_x: usize, offset: f64, stop: StopRea
             total_s: 0.6,
         },
         noise_scale: None,
+        starts: Vec::new(),
     }
 }
 

@@ -66,3 +66,61 @@ fn final_cost_is_no_worse_than_the_reference_port() {
     }
     assert!(checked >= 15, "expected every reference run to be checked, got {checked}");
 }
+
+/// From every warm start we offer — the SDP (full horizon, batched), the prior mean, the dual
+/// Kalman smoother and the multi-start — the final J on each reference problem is no worse than
+/// the best the reference port reached (1e-6 relative), and the multi-start keeps the lowest J
+/// of its candidates and names it.
+#[test]
+fn every_warm_start_reaches_the_reference_cost() {
+    let Some(dir) = shared_dir() else {
+        eprintln!("SKIPPED: shared/data/reference-problems not found beside the checkout");
+        return;
+    };
+    let results: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("results.json")).unwrap()).unwrap();
+    // (the full-horizon SDP of the propagated synthetic problems takes minutes in the dev
+    // profile and is covered by the test above; here it runs on the depth problems only)
+    let starts = [
+        WarmStart::SdpFullHorizon,
+        WarmStart::SdpBatched { batch_size: 10 },
+        WarmStart::PriorMean,
+        WarmStart::Smoother,
+        WarmStart::MultiStart { sdp_batch_size: Some(10) },
+    ];
+    for (name, runs) in results.as_object().unwrap() {
+        let parsed = parse_problem(&load(&dir, name)).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let best_theirs = runs
+            .as_object()
+            .unwrap()
+            .values()
+            .map(|r| r["cost_final"].as_f64().unwrap())
+            .fold(f64::INFINITY, f64::min);
+        for warm_start in &starts {
+            if *warm_start == WarmStart::SdpFullHorizon && !name.starts_with("depth") {
+                continue;
+            }
+            let settings =
+                SolveSettings { warm_start: warm_start.clone(), posterior: false, rows: estimator::RowMode::Joint, ..SolveSettings::default() };
+            let sol = estimator::solve(&parsed.problem, &settings, &Control::none(), &|_| {})
+                .unwrap_or_else(|e| panic!("{name}/{warm_start:?}: {e}"));
+            let part = &sol.parts[0];
+            eprintln!("{name:>22} {:>24}: J_final {:.9} (port's best {best_theirs:.9}), {:.1} ms", part.warm_start, sol.cost, sol.timings.total_s * 1e3);
+            assert!(
+                sol.cost <= best_theirs + 1e-6 * best_theirs.abs().max(1.0),
+                "{name}/{warm_start:?}: final J {} is worse than the reference port's best {best_theirs}",
+                sol.cost
+            );
+            if let WarmStart::MultiStart { .. } = warm_start {
+                assert_eq!(part.starts.len(), 3, "{name}: SDP, smoother, prior mean");
+                let best = part.starts.iter().map(|s| s.cost).fold(f64::INFINITY, f64::min);
+                assert_eq!(part.cost, best, "{name}: the multi-start keeps the lowest J");
+                let winner = part.starts.iter().find(|s| s.cost == best).unwrap();
+                assert_eq!(part.warm_start, winner.warm_start, "{name}: the winner is named");
+                assert!(part.starts[0].warm_start.starts_with("sdp_"), "{name}: the SDP is tried first");
+            } else {
+                assert_eq!(part.starts.len(), 1);
+                assert_eq!(part.starts[0].cost, part.cost);
+            }
+        }
+    }
+}

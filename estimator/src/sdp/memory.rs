@@ -16,6 +16,7 @@
 //! n_T = 10 000, b = 1 / 5 / 10: 15.8 / 6.5 / 6.5 MB (model 20.6 / 9.3 / 10.3 MB).
 
 use crate::problem::{Prior, Problem, StateCovariance};
+use crate::settings::SdpForm;
 
 use super::assemble::tri;
 
@@ -45,10 +46,20 @@ pub struct MemoryEstimate {
     pub concurrent: usize,
 }
 
-/// Estimated bytes of one SDP over `steps` steps with `n_obs` observed scalar measurements.
-fn one_sdp(problem: &Problem, steps: usize, n_obs: usize) -> f64 {
+/// Estimated bytes of one SDP over `steps` steps with `n_obs` observed scalar measurements;
+/// `reduced`: in the reduced form (`reduced.rs`: second-order cones only, no dense block).
+fn one_sdp(problem: &Problem, steps: usize, n_obs: usize, reduced: bool) -> f64 {
     let n_x = problem.n_x();
     let n_theta = problem.n_theta();
+    if reduced {
+        let prior_nnz = match &problem.prior {
+            Prior::RandomWalk { .. } => steps * n_theta * (n_theta + 1),
+            Prior::Dense { .. } => tri(steps * n_theta),
+        };
+        // per measurement: the SOC(n_x + 2) of t_a with L_kᵀ c_a, the SOC(3) of u_a with r_a
+        let rows_nnz = n_obs * (n_x + 2 + tri(n_x) + 3 + 7 + n_x) + 2 * steps * n_theta + prior_nnz;
+        return MARGIN * (BYTES_PER_SOLVE + BYTES_PER_ROW_OR_NONZERO * rows_nnz as f64);
+    }
     let (coupled, factor) = match &problem.state_covariance {
         StateCovariance::Independent { .. } => (0, 1.0),
         StateCovariance::Propagated { .. } => (0, PROPAGATED_FACTOR),
@@ -88,8 +99,15 @@ fn concurrency(batches: usize, parallel: bool) -> usize {
 }
 
 /// Estimated memory of the SDP stage: the full horizon (`batch_size = None`) or batches of
-/// `batch_size` steps (`parallel`: as many batches at once as rayon has threads).
+/// `batch_size` steps (`parallel`: as many batches at once as rayon has threads), in the
+/// default form ([`crate::settings::SdpForm::Reduced`] where it applies).
 pub fn estimate_memory_bytes(problem: &Problem, batch_size: Option<usize>, parallel: bool) -> MemoryEstimate {
+    estimate_for_form(problem, batch_size, parallel, SdpForm::Reduced)
+}
+
+/// [`estimate_memory_bytes`] for the given form.
+pub(crate) fn estimate_for_form(problem: &Problem, batch_size: Option<usize>, parallel: bool, form: SdpForm) -> MemoryEstimate {
+    let reduced = form == SdpForm::Reduced && super::reduced::applies(problem);
     let n_t = problem.n_t();
     let b = batch_size.unwrap_or(n_t).clamp(1, n_t.max(1));
     let mut worst = 0.0f64;
@@ -104,7 +122,7 @@ pub fn estimate_memory_bytes(problem: &Problem, batch_size: Option<usize>, paral
                 n_obs += problem.observed(k, i) as usize;
             }
         }
-        worst = worst.max(one_sdp(problem, len, n_obs));
+        worst = worst.max(one_sdp(problem, len, n_obs, reduced));
         kept += per_batch(problem, len, n_obs);
         batches += 1;
         k0 += len;
@@ -123,6 +141,12 @@ pub fn estimate_memory_bytes(problem: &Problem, batch_size: Option<usize>, paral
 /// The largest batch size whose batched SDP fits in `budget_bytes` (assuming every sample
 /// observed, so the answer is safe with missing data); 0 when not even one step fits.
 pub fn largest_fitting_batch(problem: &Problem, budget_bytes: u64, parallel: bool) -> usize {
+    largest_fitting_batch_for_form(problem, budget_bytes, parallel, SdpForm::Reduced)
+}
+
+/// [`largest_fitting_batch`] for the given form.
+pub(crate) fn largest_fitting_batch_for_form(problem: &Problem, budget_bytes: u64, parallel: bool, form: SdpForm) -> usize {
+    let reduced = form == SdpForm::Reduced && super::reduced::applies(problem);
     let n_t = problem.n_t();
     let n_y = problem.n_y();
     let fits = |b: usize| {
@@ -133,7 +157,7 @@ pub fn largest_fitting_batch(problem: &Problem, budget_bytes: u64, parallel: boo
         if rest > 0 {
             kept += per_batch(problem, rest, rest * n_y);
         }
-        one_sdp(problem, b, b * n_y) * conc + kept <= budget_bytes as f64
+        one_sdp(problem, b, b * n_y, reduced) * conc + kept <= budget_bytes as f64
     };
     // not monotone in b (fewer, larger batches run fewer at once): scan from the largest
     (1..=n_t).rev().find(|&b| fits(b)).unwrap_or(0)

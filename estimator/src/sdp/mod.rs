@@ -30,6 +30,7 @@
 
 mod assemble;
 mod memory;
+mod reduced;
 mod structure;
 
 #[cfg(test)]
@@ -47,7 +48,7 @@ use crate::control::{Control, Stage};
 use crate::error::{EstimatorError, SettingsError};
 use crate::problem::Problem;
 use crate::result::SdpReport;
-use crate::settings::SdpSettings;
+use crate::settings::{SdpForm as Formulation, SdpSettings};
 
 pub use memory::{MemoryEstimate, estimate_memory_bytes, largest_fitting_batch};
 
@@ -99,8 +100,10 @@ pub(crate) struct RunOptions {
     pub max_threads: u32,
     /// Report progress per interior-point iteration.
     pub report_iterations: bool,
-    /// Allow the exact split form of the first LMI (see `assemble::assemble_with`).
-    pub allow_split: bool,
+    /// The smallest exact form allowed.
+    pub formulation: Formulation,
+    /// Return S (N × N) in the solution; the warm start does not need it.
+    pub keep_s: bool,
 }
 
 unsafe extern "C" {
@@ -163,18 +166,27 @@ fn severity(status: &str) -> u8 {
     }
 }
 
-/// Solve one SDP over the whole horizon of `problem` (no memory check: see
-/// [`solve_full_horizon`]).
-pub(crate) fn solve_one(problem: &Problem, settings: &SdpSettings, ctl: &Control, opts: RunOptions) -> Result<SdpSolution, EstimatorError> {
-    let t0 = Instant::now();
-    if ctl.cancelled() {
-        return Err(EstimatorError::Cancelled);
-    }
-    single_threaded_blas();
-    let conic = assemble::assemble_with(problem, opts.allow_split)?;
-    let layout = &conic.layout;
-    let n_obs = layout.n_obs();
+/// What Clarabel returned, with the wall time since the solve began.
+struct RawSolution {
+    x: Vec<f64>,
+    status: String,
+    iterations: u32,
+    solve_time_s: f64,
+}
 
+/// Run Clarabel on one conic program; `cost_offset` is added to its objective for progress.
+#[allow(non_snake_case, clippy::too_many_arguments)]
+fn run_clarabel(
+    P: &clarabel::algebra::CscMatrix<f64>,
+    q: &[f64],
+    A: &clarabel::algebra::CscMatrix<f64>,
+    b: &[f64],
+    cones: &[clarabel::solver::SupportedConeT<f64>],
+    cost_offset: f64,
+    settings: &SdpSettings,
+    ctl: &Control,
+    opts: RunOptions,
+) -> Result<RawSolution, EstimatorError> {
     let mut cs = DefaultSettings::<f64>::default();
     cs.verbose = false;
     cs.max_iter = settings.max_iter;
@@ -185,7 +197,7 @@ pub(crate) fn solve_one(problem: &Problem, settings: &SdpSettings, ctl: &Control
     cs.time_limit = ctl.remaining_s().unwrap_or(f64::INFINITY);
     cs.chordal_decomposition_enable = true;
 
-    let mut solver = DefaultSolver::new(&conic.P, &conic.q, &conic.A, &conic.b, &conic.cones, cs)
+    let mut solver = DefaultSolver::new(P, q, A, b, cones, cs)
         .map_err(|e| EstimatorError::SdpSetup(format!("Clarabel rejected the problem: {e}")))?;
 
     let cancel = ctl.cancel.clone();
@@ -198,7 +210,7 @@ pub(crate) fn solve_one(problem: &Problem, settings: &SdpSettings, ctl: &Control
         std::thread::scope(|scope| {
             scope.spawn(|| {
                 for (it, cost) in rx {
-                    ctl.report(Stage::Sdp, it as usize, cost - n_obs as f64);
+                    ctl.report(Stage::Sdp, it as usize, cost + cost_offset);
                 }
             });
             solver.solve();
@@ -215,23 +227,49 @@ pub(crate) fn solve_one(problem: &Problem, settings: &SdpSettings, ctl: &Control
     if sol.status == SolverStatus::CallbackTerminated {
         return Err(EstimatorError::Cancelled);
     }
-    let status = sol.status.to_string();
-    let x = &sol.x;
-    let n_th = layout.n_theta_total();
-    let theta = x[..n_th].to_vec();
-    let mut bias = vec![0.0; layout.n_y];
-    for (i, v) in layout.bias_var.iter().enumerate() {
+    Ok(RawSolution { x: sol.x.clone(), status: sol.status.to_string(), iterations: sol.iterations, solve_time_s: sol.solve_time })
+}
+
+/// θ and b from the solver's x (θ first, b at `bias_var`); an error if the iterate is unusable.
+fn theta_and_bias(raw: &RawSolution, n_theta_total: usize, bias_var: &[Option<usize>]) -> Result<(Vec<f64>, Vec<f64>), EstimatorError> {
+    let theta = raw.x[..n_theta_total].to_vec();
+    let mut bias = vec![0.0; bias_var.len()];
+    for (i, v) in bias_var.iter().enumerate() {
         if let Some(j) = v {
-            bias[i] = x[*j];
+            bias[i] = raw.x[*j];
         }
     }
     if theta.iter().chain(bias.iter()).any(|v| !v.is_finite()) {
         return Err(EstimatorError::SdpSetup(format!(
-            "Clarabel stopped with status {status} after {} iterations and no usable iterate",
-            sol.iterations
+            "Clarabel stopped with status {} after {} iterations and no usable iterate",
+            raw.status, raw.iterations
         )));
     }
-    let s_matrix = assemble::packed_to_sym(&x[layout.s_offset..layout.s_offset + assemble::tri(n_obs)], n_obs);
+    Ok((theta, bias))
+}
+
+/// Solve one SDP over the whole horizon of `problem` (no memory check: see
+/// [`solve_full_horizon`]), in the smallest exact form `opts.formulation` allows.
+pub(crate) fn solve_one(problem: &Problem, settings: &SdpSettings, ctl: &Control, opts: RunOptions) -> Result<SdpSolution, EstimatorError> {
+    let t0 = Instant::now();
+    if ctl.cancelled() {
+        return Err(EstimatorError::Cancelled);
+    }
+    single_threaded_blas();
+    if opts.formulation == Formulation::Reduced && reduced::applies(problem) {
+        return solve_reduced(problem, settings, ctl, opts, t0);
+    }
+    let conic = assemble::assemble_with(problem, opts.formulation != Formulation::Whole)?;
+    let layout = &conic.layout;
+    let n_obs = layout.n_obs();
+    let raw = run_clarabel(&conic.P, &conic.q, &conic.A, &conic.b, &conic.cones, -(n_obs as f64), settings, ctl, opts)?;
+    let (theta, bias) = theta_and_bias(&raw, layout.n_theta_total(), &layout.bias_var)?;
+    let x = &raw.x;
+    let s_matrix = if opts.keep_s {
+        assemble::packed_to_sym(&x[layout.s_offset..layout.s_offset + assemble::tri(n_obs)], n_obs)
+    } else {
+        Mat::zeros(0, 0)
+    };
     let objective = conic.q.iter().zip(x.iter()).map(|(a, b)| a * b).sum::<f64>() - n_obs as f64;
     Ok(SdpSolution {
         theta,
@@ -242,23 +280,54 @@ pub(crate) fn solve_one(problem: &Problem, settings: &SdpSettings, ctl: &Control
         gamma: x[layout.gamma],
         beta: x[layout.beta],
         objective,
-        status,
-        iterations: sol.iterations,
-        solve_time_s: sol.solve_time,
+        status: raw.status,
+        iterations: raw.iterations,
+        solve_time_s: raw.solve_time_s,
+        wall_time_s: t0.elapsed().as_secs_f64(),
+    })
+}
+
+/// [`solve_one`] in the reduced form (S eliminated, see `reduced.rs`); S and γ are recovered
+/// from the solution, and the objective is evaluated at the recovered point.
+fn solve_reduced(problem: &Problem, settings: &SdpSettings, ctl: &Control, opts: RunOptions, t0: Instant) -> Result<SdpSolution, EstimatorError> {
+    let conic = reduced::assemble(problem)?;
+    let layout = &conic.layout;
+    let raw = run_clarabel(&conic.P, &conic.q, &conic.A, &conic.b, &conic.cones, conic.constant, settings, ctl, opts)?;
+    let (theta, bias) = theta_and_bias(&raw, layout.n_t * layout.n_x * layout.n_y, &layout.bias_var)?;
+    let rec = reduced::recover(problem, layout, &raw.x, &theta, &bias);
+    let beta = raw.x[layout.beta];
+    let objective = rec.trace() - layout.observed.len() as f64 + rec.gamma + beta;
+    Ok(SdpSolution {
+        s_matrix: if opts.keep_s { rec.s_matrix() } else { Mat::zeros(0, 0) },
+        theta,
+        bias,
+        bias_estimated: layout.bias_var.iter().map(|v| v.is_some()).collect(),
+        observed: layout.observed.clone(),
+        gamma: rec.gamma,
+        beta,
+        objective,
+        status: raw.status,
+        iterations: raw.iterations,
+        solve_time_s: raw.solve_time_s,
         wall_time_s: t0.elapsed().as_secs_f64(),
     })
 }
 
 /// Refuse a solve whose estimated memory exceeds the budget.
 fn check_memory(problem: &Problem, batch_size: Option<usize>, settings: &SdpSettings) -> Result<(), EstimatorError> {
-    let est = estimate_memory_bytes(problem, batch_size, settings.parallel_batches);
+    let est = memory::estimate_for_form(problem, batch_size, settings.parallel_batches, settings.form);
     if est.bytes > settings.memory_budget_bytes {
         let steps = batch_size.unwrap_or(problem.n_t()).min(problem.n_t());
         return Err(EstimatorError::SdpTooLarge {
             steps,
             estimated_bytes: est.bytes,
             budget_bytes: settings.memory_budget_bytes,
-            suggested_batch_size: largest_fitting_batch(problem, settings.memory_budget_bytes, settings.parallel_batches),
+            suggested_batch_size: memory::largest_fitting_batch_for_form(
+                problem,
+                settings.memory_budget_bytes,
+                settings.parallel_batches,
+                settings.form,
+            ),
         });
     }
     Ok(())
@@ -267,10 +336,15 @@ fn check_memory(problem: &Problem, batch_size: Option<usize>, settings: &SdpSett
 /// Solve the SDP over the whole horizon and return every variable. Checks the settings, the
 /// problem and the memory budget first. Progress: one event per interior-point iteration.
 pub fn solve_full_horizon(problem: &Problem, settings: &SdpSettings, ctl: &Control) -> Result<SdpSolution, EstimatorError> {
+    full_horizon_with(problem, settings, ctl, true)
+}
+
+fn full_horizon_with(problem: &Problem, settings: &SdpSettings, ctl: &Control, keep_s: bool) -> Result<SdpSolution, EstimatorError> {
     check_settings(None, settings)?;
     problem.validate()?;
     check_memory(problem, None, settings)?;
-    solve_one(problem, settings, ctl, RunOptions { max_threads: 0, report_iterations: true, allow_split: true })
+    let opts = RunOptions { max_threads: 0, report_iterations: true, formulation: settings.form, keep_s };
+    solve_one(problem, settings, ctl, opts)
 }
 
 /// The marginal model of steps `start .. start + len` of `problem` (the batch's own SDP is the
@@ -301,13 +375,23 @@ pub fn solve_batches(
     settings: &SdpSettings,
     ctl: &Control,
 ) -> Result<Vec<SdpSolution>, EstimatorError> {
+    batches_with(problem, batch_size, settings, ctl, true)
+}
+
+fn batches_with(
+    problem: &Problem,
+    batch_size: usize,
+    settings: &SdpSettings,
+    ctl: &Control,
+    keep_s: bool,
+) -> Result<Vec<SdpSolution>, EstimatorError> {
     check_settings(Some(batch_size), settings)?;
     problem.validate()?;
     check_memory(problem, Some(batch_size), settings)?;
     let plan = structure::BatchPlan::new(problem, batch_size);
     let done = AtomicUsize::new(0);
     let done_cost = Mutex::new(0.0f64);
-    let opts = RunOptions { max_threads: 1, report_iterations: false, allow_split: true };
+    let opts = RunOptions { max_threads: 1, report_iterations: false, formulation: settings.form, keep_s };
     let run = |i: usize| -> Result<SdpSolution, EstimatorError> {
         if ctl.cancelled() {
             return Err(EstimatorError::Cancelled);
@@ -361,8 +445,8 @@ fn not_started(problem: &Problem) -> SdpSolution {
 pub fn warm_start(problem: &Problem, batch_size: Option<usize>, settings: &SdpSettings, ctl: &Control) -> Result<SdpOutcome, EstimatorError> {
     let t0 = Instant::now();
     let sols = match batch_size {
-        None => vec![solve_full_horizon(problem, settings, ctl)?],
-        Some(b) => solve_batches(problem, b, settings, ctl)?,
+        None => vec![full_horizon_with(problem, settings, ctl, false)?],
+        Some(b) => batches_with(problem, b, settings, ctl, false)?,
     };
     let n_y = problem.n_y();
     let mut z: Vec<f64> = Vec::with_capacity(problem.n_decision());

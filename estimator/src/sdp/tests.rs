@@ -410,8 +410,8 @@ fn split_first_lmi_gives_the_same_solution() {
         assert!(super::assemble::splits(&p, &super::assemble::observed_list(&p)));
         let ctl = Control::none();
         let s = SdpSettings::default();
-        let run = |split| solve_one(&p, &s, &ctl, RunOptions { max_threads: 1, report_iterations: false, allow_split: split }).unwrap();
-        let (a, b) = (run(true), run(false));
+        let run = |split| solve_one(&p, &s, &ctl, RunOptions { max_threads: 1, report_iterations: false, formulation: split, keep_s: true }).unwrap();
+        let (a, b) = (run(super::Formulation::Split), run(super::Formulation::Whole));
         assert_eq!(a.status, "Solved");
         assert_eq!(b.status, "Solved");
         let dt = a.theta.iter().zip(&b.theta).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
@@ -425,4 +425,62 @@ fn split_first_lmi_gives_the_same_solution() {
     // two outputs observed at a step: not splittable
     let p = random_problem(34, 4, 3, 2, false, false, false);
     assert!(!super::assemble::splits(&p, &super::assemble::observed_list(&p)));
+}
+
+/// The reduced form (S eliminated, second-order cones only) reaches the optimum of the SDP with
+/// both LMIs written whole: same θ, b, β and objective; the recovered S and γ form a feasible
+/// point of the whole SDP (checked against its PSD cones).
+#[test]
+fn reduced_form_gives_the_same_solution_as_the_whole_sdp() {
+    use super::{Formulation, RunOptions, SdpSettings, solve_one};
+    use crate::control::Control;
+    for (seed, n_t, bias, missing, snr) in
+        [(41, 6, false, false, 15.0), (42, 8, true, true, 15.0), (43, 5, true, false, 25.0), (44, 10, false, true, 10.0)]
+    {
+        let mut p = random_problem(seed, n_t, 3, 1, false, bias, missing);
+        p.sdp_scaling.desired_snr = snr;
+        assert!(super::reduced::applies(&p), "seed {seed}");
+        let ctl = Control::none();
+        let s = SdpSettings::default();
+        let run = |f| solve_one(&p, &s, &ctl, RunOptions { max_threads: 1, report_iterations: false, formulation: f, keep_s: true }).unwrap();
+        let (r, w) = (run(Formulation::Reduced), run(Formulation::Whole));
+        assert_eq!(r.status, "Solved");
+        assert_eq!(w.status, "Solved");
+        let dt = r.theta.iter().zip(&w.theta).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+        assert!(dt < 2e-4, "seed {seed}: θ differs by {dt:e}");
+        let db = r.bias.iter().zip(&w.bias).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+        assert!(db < 2e-4, "seed {seed}: b differs by {db:e}");
+        assert!((r.objective - w.objective).abs() < 1e-6 * w.objective.abs().max(1.0), "seed {seed}: {} vs {}", r.objective, w.objective);
+        assert!((r.beta - w.beta).abs() < 1e-4 * w.beta.abs().max(1.0), "seed {seed}: β {} vs {}", r.beta, w.beta);
+        let ds = (&r.s_matrix - &w.s_matrix).norm_max();
+        assert!(ds < 1e-3 * w.s_matrix.norm_max().max(1.0), "seed {seed}: S differs by {ds:e}");
+        // S ⪰ Σ_v + diag(c_aᵀ Σ_x c_a) exactly (by construction), and [S r; rᵀ γ] ⪰ 0
+        let n = r.observed.len();
+        let StateCovariance::Independent { blocks } = &p.state_covariance else { unreachable!() };
+        let mut dmat = Mat::<f64>::zeros(n, n);
+        let mut g2 = Mat::<f64>::zeros(n + 1, n + 1);
+        for (a, &(k, i)) in r.observed.iter().enumerate() {
+            let c: Vec<f64> = (0..3).map(|j| r.theta[k * 3 + j]).collect();
+            let q: f64 = (0..3).map(|j| (0..3).map(|l| c[j] * blocks.at(k)[(j, l)] * c[l]).sum::<f64>()).sum();
+            dmat[(a, a)] = p.measurement_noise.block(k, 1)[(0, 0)] + q;
+            let res = p.measurements[(k, i)] - (0..3).map(|j| c[j] * p.nominal_state[(k, j)]).sum::<f64>() - r.bias[i];
+            g2[(a, n)] = res;
+            g2[(n, a)] = res;
+        }
+        for a in 0..n {
+            for c in 0..n {
+                g2[(a, c)] = r.s_matrix[(a, c)];
+            }
+        }
+        g2[(n, n)] = r.gamma * (1.0 + 1e-9) + 1e-12;
+        let eig = |m: &Mat<f64>| m.self_adjoint_eigenvalues(faer::Side::Lower).unwrap()[0];
+        assert!(eig(&(&r.s_matrix - &dmat)) >= -1e-9 * dmat.norm_max(), "seed {seed}: S ⋡ D");
+        assert!(eig(&g2) >= -1e-9 * g2.norm_max(), "seed {seed}: second LMI violated at the recovered point");
+    }
+    // two outputs observed at a step, or a matrix scale: not reducible
+    let p = random_problem(45, 4, 3, 2, false, false, false);
+    assert!(!super::reduced::applies(&p));
+    let mut p = random_problem(46, 4, 3, 1, false, false, false);
+    p.sdp_scaling.matrix_scale = Some(Mat::identity(4, 4));
+    assert!(!super::reduced::applies(&p));
 }
