@@ -29,7 +29,8 @@
 //! - [`gd`]: L-BFGS with a strong-Wolfe line search, Newton / trust region on the
 //!   block-tridiagonal Hessian.
 //! - [`posterior`]: Laplace error bars and the smoothed reconstruction.
-//! - [`noise_scale`]: automatic choice of the noise scales.
+//! - [`noise_scale`]: automatic choice of the noise scales (Laplace evidence of J);
+//!   [`evidence`]: exact type-II maximum likelihood of one row's noise scales and prior.
 //! - [`solve`]: the pipeline over rows ([`solve()`]).
 //! - [`baselines`]: the thesis' sonar-SLAM baseline; [`metrics`]: RMSE and R².
 //! - [`scenario`]: reproducible thesis-like problems (benchmarks, examples).
@@ -40,6 +41,7 @@
 pub mod baselines;
 pub mod control;
 pub mod cost;
+pub mod evidence;
 pub mod error;
 pub mod format;
 pub mod gd;

@@ -4,9 +4,12 @@
 //!   NaN-gap aware;
 //! - [`sonar_slam`]: the "sonar-based SLAM" baseline after Roman & Singh (2007), reduced to one
 //!   submap as the thesis used it (method note §7): dead reckoning, a linear Kalman filter on
-//!   position and velocity, and a k-nearest-neighbour range lookup in a map from an earlier run.
+//!   position and velocity, and a k-nearest-neighbour range lookup in a map from an earlier run;
+//! - [`smoothing_spline`]: the cubic smoothing spline of each row, its smoothing chosen by
+//!   maximum likelihood (no truth), and its oracle (smoothing chosen against the truth).
 
 pub mod filter;
+pub mod smoothing_spline;
 pub mod sonar_slam;
 
 use thiserror::Error;

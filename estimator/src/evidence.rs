@@ -1,0 +1,527 @@
+//! Noise scales and the output-map prior of one output row chosen by the evidence (type-II
+//! maximum likelihood), exactly, by the Kalman filter's prediction-error decomposition.
+//!
+//! For one output row the model is the dual Kalman smoother's ([`crate::smoother`]): with
+//! d_k = θ_k − μ_k the deviation of the output map from the prior mean,
+//!
+//! ```text
+//! d_0 ~ N(0, Σ_θ0),   d_{k+1} = d_k + η_k,   η_k ~ N(0, Σ_η,k),
+//! y_k − x̄_kᵀ μ_k = x̄_kᵀ d_k + ε_k,   ε_k ~ N(0, r_k),   r_k = σ_v,k² + μ_kᵀ P_k μ_k,
+//! ```
+//!
+//! (P_k the marginal covariance of the state deviation, [`crate::smoother::marginal_state_covariances`]).
+//! The model is linear-Gaussian, so the evidence is exact:
+//!
+//! ```text
+//! −2 log p(y) = Σ_{k observed} [ log 2π S_k + e_k² / S_k ]
+//! ```
+//!
+//! with e_k and S_k the Kalman filter's one-step prediction error and its variance
+//! ([`neg2_log_evidence`], O(n_T·n_x²) per evaluation).
+//!
+//! **What is chosen** ([`choose_row`]): the three scales of the row's problem,
+//!
+//! ```text
+//! σ_v² = s²,   Σ_η = λ_η · (s² / s_0²) · Σ_η⁰,   Σ_θ0 = λ_0 · (s² / s_0²) · Σ_θ0⁰,
+//! ```
+//!
+//! relative to the row's problem as given (s_0 its σ_v, Σ_η⁰ and Σ_θ0⁰ its prior). Written this
+//! way every variance of the model is proportional to s², so for fixed (λ_η, λ_0) the best s² is
+//! closed-form: ŝ² = (1/N) Σ_k e_k²/S̃_k with the filter run at s = 1 (the profile likelihood),
+//! clamped to [floor², (10·std y)²], or the caller's σ_v when given. The search is then over
+//! (log10 λ_η, log10 λ_0) in [`STEP_BOUNDS`] × [`INITIAL_BOUNDS`]: an integer grid on each
+//! coordinate followed by golden-section refinement (tolerance 0.02 in log10), two rounds, about
+//! 70 filter passes in all.
+//!
+//! **Σ_x.** In this model the state deviation only adds μ_kᵀ P_k μ_k to the white output noise:
+//! the evidence cannot tell it from σ_v (the Laplace evidence of the full MAP cost, which can,
+//! drove the Σ_x factor to its lower bound on every recorded run probed in issue #16). The
+//! chosen problem therefore attributes the white part to σ_v and scales Σ_x (factor
+//! `state_factor` ≤ 1) so that its output contribution max_k μ_kᵀ P_k μ_k is at most
+//! [`STATE_SHARE`] of σ_v²; the reported log evidence is the exact one of that final problem.
+//! With Σ_x that small the MAP cost J is the linear-Gaussian model's up to that share, so the
+//! MAP estimate for these scales is (to that share) the posterior mean of the model whose
+//! evidence was maximised.
+
+use crate::error::EstimatorError;
+use crate::problem::{MeasurementNoise, PerStep, Prior, Problem, StateCovariance};
+use faer::Mat;
+use serde::{Deserialize, Serialize};
+
+/// Bounds of log10 λ_η (the step-variance factor relative to the σ_v-scaled prior).
+pub const STEP_BOUNDS: (f64, f64) = (-10.0, 8.0);
+/// Bounds of log10 λ_0 (the initial-spread factor).
+pub const INITIAL_BOUNDS: (f64, f64) = (-6.0, 6.0);
+/// Largest share of σ_v² left to the state deviation's output contribution μ_kᵀ P_k μ_k.
+pub const STATE_SHARE: f64 = 1e-4;
+
+/// Options of [`choose_row`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct EvidenceOptions {
+    /// Lower bound of σ_v (the row's units).
+    pub sigma_v_floor: f64,
+    /// A σ_v given by the caller: used as given, only the prior's scales are chosen.
+    pub sigma_v: Option<f64>,
+}
+
+/// The scales chosen for one row and how.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RowEvidence {
+    /// The chosen measurement-noise std σ_v.
+    pub sigma_v: f64,
+    /// Factor on the given problem's Σ_η.
+    pub step_factor: f64,
+    /// Factor on the given problem's Σ_θ0.
+    pub initial_factor: f64,
+    /// Factor on the given problem's Σ_x.
+    pub state_factor: f64,
+    /// The exact log evidence log p(y) of the chosen problem's linear-Gaussian model.
+    pub log_evidence: f64,
+    /// Kalman filter passes used.
+    pub evaluations: usize,
+    /// σ_v at its floor (the data are reproduced to within the floor).
+    pub sigma_v_at_floor: bool,
+    /// σ_v as the caller gave it.
+    pub sigma_v_given: bool,
+    /// Which search bounds the optimum sits on ("step", "initial"; empty when interior).
+    pub at_bounds: Vec<String>,
+    /// How it was found.
+    pub method: String,
+}
+
+/// The pieces of a single-row problem the filter needs.
+struct RowModel {
+    /// x̄_k, n_T × n_x.
+    h: Mat<f64>,
+    /// y_k − x̄_kᵀ μ_k (NaN = missing).
+    innov: Vec<f64>,
+    /// μ_kᵀ P_k μ_k.
+    q: Vec<f64>,
+    /// σ_v,k².
+    r: Vec<f64>,
+    initial: Mat<f64>,
+    step: PerStep<Mat<f64>>,
+}
+
+fn row_model(problem: &Problem) -> Result<RowModel, EstimatorError> {
+    if problem.n_y() != 1 {
+        return Err(unsupported(format!("the evidence is per output row; the problem has {} rows (use Problem::row)", problem.n_y())));
+    }
+    if problem.estimate_bias {
+        return Err(unsupported("the exact evidence is implemented without an output bias (estimate_bias)".into()));
+    }
+    let (n_t, n_x) = (problem.n_t(), problem.n_x());
+    let Prior::RandomWalk { mean, initial_cov, step_cov } = &problem.prior else {
+        return Err(unsupported("the exact evidence needs the random-walk prior".into()));
+    };
+    let r: Vec<f64> = match &problem.measurement_noise {
+        MeasurementNoise::Blocks(b) => (0..n_t).map(|k| b.at(k)[(0, 0)]).collect(),
+        MeasurementNoise::Dense(_) => return Err(unsupported("the exact evidence needs block-diagonal measurement noise".into())),
+    };
+    if matches!(problem.state_covariance, StateCovariance::Dense(_)) {
+        return Err(unsupported("the exact evidence needs the independent or propagated state covariance".into()));
+    }
+    let p = crate::smoother::marginal_state_covariances(problem);
+    let mut q = Vec::with_capacity(n_t);
+    let mut innov = Vec::with_capacity(n_t);
+    for k in 0..n_t {
+        let mut s = 0.0;
+        let mut m = 0.0;
+        for a in 0..n_x {
+            m += problem.nominal_state[(k, a)] * mean[(k, a)];
+            for b in 0..n_x {
+                s += mean[(k, a)] * p[k][(a, b)] * mean[(k, b)];
+            }
+        }
+        q.push(s.max(0.0));
+        innov.push(problem.measurements[(k, 0)] - m);
+    }
+    Ok(RowModel { h: problem.nominal_state.clone(), innov, q, r, initial: initial_cov.clone(), step: step_cov.clone() })
+}
+
+fn unsupported(reason: String) -> EstimatorError {
+    EstimatorError::Numerical { stage: "evidence".into(), reason }
+}
+
+/// The filter's sums for variances scaled as Σ_θ0·a_0, Σ_η·a_η, r_k·a_r + q_k·a_q:
+/// (N, Σ log S_k, Σ e_k²/S_k). `None` when a variance is not positive.
+fn filter(m: &RowModel, a0: f64, a_eta: f64, a_r: f64, a_q: f64) -> Option<(usize, f64, f64)> {
+    let n_x = m.h.ncols();
+    let n_t = m.h.nrows();
+    let mut d = vec![0.0; n_x];
+    let mut p: Vec<f64> = (0..n_x * n_x).map(|i| a0 * m.initial[(i / n_x, i % n_x)]).collect();
+    let (mut n, mut logdet, mut quad) = (0usize, 0.0, 0.0);
+    let mut ph = vec![0.0; n_x];
+    let mut g = vec![0.0; n_x];
+    for k in 0..n_t {
+        if k > 0 {
+            let s = m.step.at(k - 1);
+            for i in 0..n_x * n_x {
+                p[i] += a_eta * s[(i / n_x, i % n_x)];
+            }
+        }
+        let e0 = m.innov[k];
+        if !e0.is_finite() {
+            continue;
+        }
+        // S = hᵀ P h + r; k = P h / S.
+        let mut s_k = a_r * m.r[k] + a_q * m.q[k];
+        let r_k = s_k;
+        let mut e = e0;
+        for i in 0..n_x {
+            let mut v = 0.0;
+            for j in 0..n_x {
+                v += p[i * n_x + j] * m.h[(k, j)];
+            }
+            ph[i] = v;
+            s_k += m.h[(k, i)] * v;
+            e -= m.h[(k, i)] * d[i];
+        }
+        if !(s_k > 0.0 && s_k.is_finite()) {
+            return None;
+        }
+        n += 1;
+        logdet += s_k.ln();
+        quad += e * e / s_k;
+        for i in 0..n_x {
+            g[i] = ph[i] / s_k;
+            d[i] += g[i] * e;
+        }
+        // Joseph form, in O(n_x²): P⁺ = (I − g hᵀ) P (I − g hᵀ)ᵀ + r g gᵀ.
+        // M = P − g (P h)ᵀ; P⁺ = M − (M h) gᵀ + r g gᵀ.
+        for i in 0..n_x {
+            for j in 0..n_x {
+                p[i * n_x + j] -= g[i] * ph[j];
+            }
+        }
+        let mut mh = vec![0.0; n_x];
+        for i in 0..n_x {
+            for j in 0..n_x {
+                mh[i] += p[i * n_x + j] * m.h[(k, j)];
+            }
+        }
+        for i in 0..n_x {
+            for j in 0..n_x {
+                p[i * n_x + j] += -mh[i] * g[j] + r_k * g[i] * g[j];
+            }
+        }
+        for i in 0..n_x {
+            for j in 0..i {
+                let v = 0.5 * (p[i * n_x + j] + p[j * n_x + i]);
+                p[i * n_x + j] = v;
+                p[j * n_x + i] = v;
+            }
+        }
+    }
+    Some((n, logdet, quad))
+}
+
+/// −2 log p(y) of the row's linear-Gaussian model (module documentation) for the problem as
+/// given: exact, by the prediction-error decomposition. +∞ when a variance is not positive.
+pub fn neg2_log_evidence(problem: &Problem) -> Result<f64, EstimatorError> {
+    let m = row_model(problem)?;
+    Ok(match filter(&m, 1.0, 1.0, 1.0, 1.0) {
+        Some((n, logdet, quad)) => n as f64 * (2.0 * std::f64::consts::PI).ln() + logdet + quad,
+        None => f64::INFINITY,
+    })
+}
+
+/// The row problem with its scales replaced: σ_v² = `sigma_v`², Σ_η·`step_factor`,
+/// Σ_θ0·`initial_factor`, Σ_x·`state_factor` (propagated model: Σ_x0 and Σ_w scaled).
+pub fn rescaled_row(problem: &Problem, sigma_v: f64, step_factor: f64, initial_factor: f64, state_factor: f64) -> Problem {
+    let mut p = crate::noise_scale::rescaled(problem, state_factor, 1.0);
+    p.measurement_noise = MeasurementNoise::Blocks(PerStep::Constant(Mat::from_fn(1, 1, |_, _| sigma_v * sigma_v)));
+    if let Prior::RandomWalk { mean, initial_cov, step_cov } = &problem.prior {
+        p.prior = Prior::RandomWalk {
+            mean: mean.clone(),
+            initial_cov: faer::Scale(initial_factor) * initial_cov,
+            step_cov: step_cov.map(|m| faer::Scale(step_factor) * m),
+        };
+    }
+    p
+}
+
+struct Search<'a> {
+    m: &'a RowModel,
+    /// s_0² (the given problem's σ_v² at step 0).
+    s0_sq: f64,
+    bounds_s_sq: (f64, f64),
+    fixed_s_sq: Option<f64>,
+    best: (f64, f64, f64, f64),
+    seen: Vec<(f64, f64, f64, f64)>,
+    evaluations: usize,
+}
+
+impl Search<'_> {
+    /// −2 log p(y) profiled over s² at (log10 λ_η, log10 λ_0); returns it and the s².
+    fn eval(&mut self, le: f64, l0: f64) -> f64 {
+        if let Some(&(_, _, v, _)) = self.seen.iter().find(|&&(a, b, _, _)| a == le && b == l0) {
+            return v;
+        }
+        let (lam_e, lam_0) = (10f64.powf(le), 10f64.powf(l0));
+        // At s = 1: Σ_η = λ_η Σ_η⁰ / s_0², Σ_θ0 = λ_0 Σ_θ0⁰ / s_0², r = σ_v,k²/s_0² (the row's
+        // relative noise profile), q ignored (see the module documentation).
+        self.evaluations += 1;
+        let v = match filter(self.m, lam_0 / self.s0_sq, lam_e / self.s0_sq, 1.0 / self.s0_sq, 0.0) {
+            Some((n, logdet, quad)) if n > 0 => {
+                let s_sq = match self.fixed_s_sq {
+                    Some(s) => s,
+                    None => (quad / n as f64).clamp(self.bounds_s_sq.0, self.bounds_s_sq.1),
+                };
+                let v = n as f64 * (2.0 * std::f64::consts::PI * s_sq).ln() + logdet + quad / s_sq;
+                self.seen.push((le, l0, v, s_sq));
+                if v < self.best.2 {
+                    self.best = (le, l0, v, s_sq);
+                }
+                v
+            }
+            _ => f64::INFINITY,
+        };
+        if v.is_finite() { v } else { f64::INFINITY }
+    }
+
+    fn at(&mut self, coord: usize, t: f64) -> f64 {
+        if coord == 0 { self.eval(t, self.best.1) } else { self.eval(self.best.0, t) }
+    }
+
+    fn golden(&mut self, coord: usize, lo: f64, hi: f64, tol: f64) {
+        let r = (5f64.sqrt() - 1.0) / 2.0;
+        let (mut a, mut b) = (lo, hi);
+        let mut c = b - r * (b - a);
+        let mut d = a + r * (b - a);
+        let mut fc = self.at(coord, c);
+        let mut fd = self.at(coord, d);
+        while b - a > tol {
+            if fc <= fd {
+                b = d;
+                d = c;
+                fd = fc;
+                c = b - r * (b - a);
+                fc = self.at(coord, c);
+            } else {
+                a = c;
+                c = d;
+                fc = fd;
+                d = a + r * (b - a);
+                fd = self.at(coord, d);
+            }
+        }
+    }
+}
+
+/// Choose σ_v, the Σ_η and Σ_θ0 factors (and the Σ_x factor) of a single-row problem by its
+/// exact evidence (module documentation); returns the rescaled problem and the choice.
+///
+/// Needs one output row, the random-walk prior, block-diagonal Σ_v, no bias; errors say which
+/// is missing.
+pub fn choose_row(problem: &Problem, options: &EvidenceOptions) -> Result<(Problem, RowEvidence), EstimatorError> {
+    problem.validate()?;
+    if !(options.sigma_v_floor.is_finite() && options.sigma_v_floor > 0.0) {
+        return Err(EstimatorError::Numerical { stage: "evidence".into(), reason: "sigma_v_floor must be positive".into() });
+    }
+    let m = row_model(problem)?;
+    let obs: Vec<f64> = (0..problem.n_t()).map(|k| problem.measurements[(k, 0)]).filter(|v| v.is_finite()).collect();
+    if obs.len() < 3 {
+        return Err(EstimatorError::Numerical { stage: "evidence".into(), reason: format!("needs at least 3 observed samples, found {}", obs.len()) });
+    }
+    let mean = obs.iter().sum::<f64>() / obs.len() as f64;
+    let spread = (obs.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / obs.len() as f64).sqrt();
+    let floor_sq = options.sigma_v_floor.powi(2);
+    let upper_sq = (10.0 * spread).powi(2).max(floor_sq);
+    let s0_sq = m.r[0];
+    let mut s = Search {
+        m: &m,
+        s0_sq,
+        bounds_s_sq: (floor_sq, upper_sq),
+        fixed_s_sq: options.sigma_v.map(|v| v * v),
+        best: (0.0, 0.0, f64::INFINITY, s0_sq),
+        seen: Vec::new(),
+        evaluations: 0,
+    };
+    let bounds = [STEP_BOUNDS, INITIAL_BOUNDS];
+    s.eval(0.0, 0.0);
+    for round in 0..2 {
+        for (coord, &(lo, hi)) in bounds.iter().enumerate() {
+            let width = if round == 0 {
+                let mut t = lo;
+                while t <= hi + 1e-9 {
+                    s.at(coord, t);
+                    t += 1.0;
+                }
+                1.0
+            } else {
+                0.5
+            };
+            let centre = if coord == 0 { s.best.0 } else { s.best.1 };
+            s.golden(coord, (centre - width).max(lo), (centre + width).min(hi), 0.02);
+        }
+    }
+    let (le, l0, v, s_sq) = s.best;
+    if !v.is_finite() {
+        return Err(EstimatorError::Numerical { stage: "evidence".into(), reason: "the evidence could not be evaluated at any scale".into() });
+    }
+    let sigma_v = s_sq.sqrt();
+    let ratio = s_sq / s0_sq;
+    let (step_factor, initial_factor) = (10f64.powf(le) * ratio, 10f64.powf(l0) * ratio);
+    let q_max = m.q.iter().copied().fold(0.0, f64::max);
+    let state_factor = if q_max > 0.0 { (STATE_SHARE * s_sq / q_max).min(1.0) } else { 1.0 };
+    let chosen = rescaled_row(problem, sigma_v, step_factor, initial_factor, state_factor);
+    let log_evidence = -0.5 * neg2_log_evidence(&chosen)?;
+    let mut at_bounds = Vec::new();
+    let near = |x: f64, (lo, hi): (f64, f64)| (x - lo).abs() < 0.05 || (x - hi).abs() < 0.05;
+    if near(le, STEP_BOUNDS) {
+        at_bounds.push("step".to_string());
+    }
+    if near(l0, INITIAL_BOUNDS) {
+        at_bounds.push("initial".to_string());
+    }
+    let given = options.sigma_v.is_some();
+    Ok((
+        chosen,
+        RowEvidence {
+            sigma_v,
+            step_factor,
+            initial_factor,
+            state_factor,
+            log_evidence,
+            evaluations: s.evaluations + 1,
+            sigma_v_at_floor: !given && s_sq <= floor_sq * (1.0 + 1e-12),
+            sigma_v_given: given,
+            at_bounds,
+            method: format!(
+                "type-II maximum likelihood, exact (Kalman prediction-error decomposition), {}; \
+                 coordinate search (grid, then golden section) over log10 of the Sigma_eta factor in [{}, {}] and of the \
+                 Sigma_theta0 factor in [{}, {}]",
+                if given { "sigma_v as given" } else { "sigma_v profiled in closed form" },
+                STEP_BOUNDS.0,
+                STEP_BOUNDS.1,
+                INITIAL_BOUNDS.0,
+                INITIAL_BOUNDS.1
+            ),
+        },
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::problem::SdpScaling;
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+
+    /// A depth-like row: x̄ = [1, t] (a constant and a ramp), y = relief + N(0, σ²).
+    fn row_problem(n_t: usize, sigma: f64, seed: u64) -> (Problem, Vec<f64>) {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let noise = Normal::new(0.0, 1.0).unwrap();
+        let truth: Vec<f64> = (0..n_t).map(|k| {
+            let t = k as f64 * 0.15;
+            0.5 * (0.3 * t).sin() + 0.2 * (1.1 * t).sin() + 0.02 * t
+        }).collect();
+        let y = Mat::from_fn(n_t, 1, |k, _| truth[k] + sigma * noise.sample(&mut rng));
+        let nominal = Mat::from_fn(n_t, 2, |k, j| if j == 0 { 1.0 } else { 0.15 * k as f64 / 10.0 });
+        let prior = Prior::random_walk(n_t, &[0.0, 0.0], &[0.0, 0.0], Mat::identity(2, 2), faer::Scale(1e-3) * Mat::<f64>::identity(2, 2));
+        let p = Problem::new(
+            nominal,
+            y,
+            MeasurementNoise::Blocks(PerStep::Constant(Mat::from_fn(1, 1, |_, _| 1e-2))),
+            StateCovariance::Independent { blocks: PerStep::Constant(faer::Scale(1e-2) * Mat::<f64>::identity(2, 2)) },
+            prior,
+            false,
+            SdpScaling::default(),
+        )
+        .unwrap();
+        (p, truth)
+    }
+
+    #[test]
+    fn the_joseph_filter_matches_the_dense_gaussian_evidence() {
+        // Small problem: y ~ N(H μ, H Σ_θ Hᵀ + R) with Σ_θ the random walk's covariance.
+        let (p, _) = row_problem(12, 0.1, 3);
+        let m = row_model(&p).unwrap();
+        let n = 12;
+        let n_x = 2;
+        // Σ_θ of the stacked d: Cov(d_j, d_l) = Σ_θ0 + min(j, l) Σ_η.
+        let Prior::RandomWalk { initial_cov, step_cov, .. } = &p.prior else { unreachable!() };
+        let cov = Mat::from_fn(n, n, |j, l| {
+            let mut s = m.r[j] * (j == l) as usize as f64 + m.q[j] * (j == l) as usize as f64;
+            for a in 0..n_x {
+                for b in 0..n_x {
+                    let c = initial_cov[(a, b)] + j.min(l) as f64 * step_cov.at(0)[(a, b)];
+                    s += m.h[(j, a)] * c * m.h[(l, b)];
+                }
+            }
+            s
+        });
+        let llt = cov.llt(faer::Side::Lower).unwrap();
+        let l = llt.L();
+        let logdet: f64 = (0..n).map(|i| 2.0 * l[(i, i)].ln()).sum();
+        use faer::linalg::solvers::Solve;
+        let e = Mat::from_fn(n, 1, |k, _| m.innov[k]);
+        let w = llt.solve(&e);
+        let quad: f64 = (0..n).map(|k| e[(k, 0)] * w[(k, 0)]).sum();
+        let dense = n as f64 * (2.0 * std::f64::consts::PI).ln() + logdet + quad;
+        let kf = neg2_log_evidence(&p).unwrap();
+        assert!((kf - dense).abs() < 1e-9 * dense.abs().max(1.0), "filter {kf} vs dense {dense}");
+    }
+
+    #[test]
+    fn missing_samples_are_skipped() {
+        let (mut p, _) = row_problem(40, 0.05, 4);
+        let full = neg2_log_evidence(&p).unwrap();
+        p.measurements[(10, 0)] = f64::NAN;
+        let gap = neg2_log_evidence(&p).unwrap();
+        assert!(gap.is_finite() && gap != full);
+    }
+
+    #[test]
+    fn the_evidence_peaks_near_the_true_sigma_v_over_seeds() {
+        for (seed, sigma) in [(1u64, 0.05), (2, 0.1), (3, 0.2), (4, 0.05), (5, 0.1), (6, 0.3)] {
+            let (p, _) = row_problem(1500, sigma, seed);
+            let (_, ev) = choose_row(&p, &EvidenceOptions { sigma_v_floor: 1e-3, sigma_v: None }).unwrap();
+            let rel = ev.sigma_v / sigma - 1.0;
+            assert!(rel.abs() < 0.1, "seed {seed}, sigma {sigma}: chose {} ({:+.1} %)", ev.sigma_v, 100.0 * rel);
+        }
+    }
+
+    #[test]
+    fn without_noise_sigma_v_hits_its_floor() {
+        let (p, _) = row_problem(600, 0.0, 7);
+        let (chosen, ev) = choose_row(&p, &EvidenceOptions { sigma_v_floor: 1e-3, sigma_v: None }).unwrap();
+        assert!(ev.sigma_v_at_floor, "sigma_v = {}", ev.sigma_v);
+        assert_eq!(ev.sigma_v, 1e-3);
+        assert!(ev.log_evidence.is_finite());
+        // The chosen problem's Σ_x contribution is at most STATE_SHARE of σ_v².
+        let m = row_model(&chosen).unwrap();
+        assert!(m.q.iter().all(|q| *q <= STATE_SHARE * 1e-6 * (1.0 + 1e-9)));
+    }
+
+    #[test]
+    fn a_given_sigma_v_is_kept() {
+        let (p, _) = row_problem(300, 0.1, 8);
+        let (_, ev) = choose_row(&p, &EvidenceOptions { sigma_v_floor: 1e-3, sigma_v: Some(0.25) }).unwrap();
+        assert_eq!(ev.sigma_v, 0.25);
+        assert!(ev.sigma_v_given && !ev.sigma_v_at_floor);
+    }
+
+    #[test]
+    fn the_chosen_scales_maximise_the_evidence_locally() {
+        let (p, _) = row_problem(400, 0.1, 9);
+        let (chosen, ev) = choose_row(&p, &EvidenceOptions { sigma_v_floor: 1e-3, sigma_v: None }).unwrap();
+        let at = |sv: f64, fs: f64, fi: f64| -0.5 * neg2_log_evidence(&rescaled_row(&p, sv, fs, fi, ev.state_factor)).unwrap();
+        let best = at(ev.sigma_v, ev.step_factor, ev.initial_factor);
+        assert!((best - ev.log_evidence).abs() < 1e-6 * best.abs());
+        assert!((-0.5 * neg2_log_evidence(&chosen).unwrap() - best).abs() < 1e-9 * best.abs());
+        for (dv, ds, di) in [(1.1, 1.0, 1.0), (0.9, 1.0, 1.0), (1.0, 2.0, 1.0), (1.0, 0.5, 1.0)] {
+            let other = at(ev.sigma_v * dv, ev.step_factor * ds, ev.initial_factor * di);
+            assert!(other <= best + 1e-6, "({dv}, {ds}, {di}): {other} > {best}");
+        }
+    }
+
+    #[test]
+    fn unsupported_problems_say_why() {
+        let (mut p, _) = row_problem(20, 0.1, 1);
+        p.estimate_bias = true;
+        let e = choose_row(&p, &EvidenceOptions { sigma_v_floor: 1e-3, sigma_v: None }).unwrap_err();
+        assert!(e.to_string().contains("bias"), "{e}");
+    }
+}
