@@ -150,8 +150,8 @@ pub fn decode_execute(process_id: &str, body: &Value) -> Result<ExecuteRequest, 
                 decode_json(v.clone(), "inputs.problem")?
             }
         };
-        if !(spec.rate_hz.is_finite() && spec.rate_hz > 0.0) {
-            return Err(ApiError::invalid("inputs.problem.rate_hz", "must be a positive finite rate in Hz"));
+        if spec.rate_hz.is_some_and(|r| !(r.is_finite() && r > 0.0)) {
+            return Err(ApiError::invalid("inputs.problem.rate_hz", "must be a positive finite rate in Hz (or absent: the samples as recorded)"));
         }
         JobInputs::Run { run, map_run, spec }
     } else {

@@ -38,10 +38,15 @@ fn straight_run() -> Run {
     }
 }
 
+/// The thesis' mode: a uniform 2 Hz grid, anti-aliased resampling, the `data` noise preset.
+fn uniform_2hz() -> ProblemSpec {
+    ProblemSpec { rate_hz: Some(2.0), noise: NoisePreset::Data, ..ProblemSpec::default() }
+}
+
 #[test]
 fn straight_run_gives_the_known_problem() {
     let run = straight_run();
-    let b = build_problem(&run, &ProblemSpec::default()).unwrap();
+    let b = build_problem(&run, &uniform_2hz()).unwrap();
     let p = &b.problem;
     assert_eq!(b.row_names, vec!["x", "y", "depth"]);
     assert_eq!((p.n_x(), p.n_y()), (6, 3));
@@ -94,6 +99,48 @@ fn straight_run_gives_the_known_problem() {
     let s = b.summary();
     assert_eq!(s.n_t, 60);
     assert_eq!(s.missing_measurements, 0);
+    assert_eq!(s.sampling, Sampling::Uniform { rate_hz: 2.0 });
+}
+
+#[test]
+fn by_default_the_samples_are_the_beams_own() {
+    let run = straight_run();
+    let b = build_problem(&run, &ProblemSpec::default()).unwrap();
+    let p = &b.problem;
+    let r = run.ranges.as_ref().unwrap();
+    // The model grid is 2 Hz over the common span [0, 29.8] s, i.e. [0, 29.5]; the sample times
+    // are the beam's 5 Hz time stamps inside it.
+    let expect: Vec<f64> = r.t.iter().copied().filter(|t| *t <= 29.5 + 1e-9).collect();
+    assert_eq!(b.times, expect);
+    assert_eq!(b.times.len(), 148);
+    assert!(matches!(&b.sampling, Sampling::Recorded { stream, median_rate_hz } if stream == "ranges" && (median_rate_hz - 5.0).abs() < 1e-9));
+    assert_eq!(b.model.source.as_deref(), Some("given"), "the run's model is at the 2 Hz model rate");
+    let offset = b.depth_offset.unwrap();
+    assert_eq!(offset, r.values[0][0].unwrap());
+    for (k, &t) in b.times.iter().enumerate() {
+        // The depth row is the recorded beam, exactly.
+        assert_eq!(p.measurements[(k, 2)], r.values[k][0].unwrap() - offset);
+        // x̄ brought to the beam's times (the model's motion is linear: exact).
+        let expect = [SPEED * t, 0.0, DEPTH, SPEED, 0.0, 0.0];
+        for j in 0..6 {
+            assert!((p.nominal_state[(k, j)] - expect[j]).abs() < 1e-9, "x̄[{k}][{j}] = {}", p.nominal_state[(k, j)]);
+        }
+        assert!((p.measurements[(k, 0)] - SPEED * t).abs() < 1e-9, "x[{k}]");
+        assert!((b.inputs[(k, 0)] - SPEED).abs() < 1e-12);
+        assert!((b.navigation.ranges[k] - range_at(t)).abs() < 1e-12);
+        let gt = b.ground_truth.as_ref().unwrap();
+        assert!((gt.range[k] - range_at(t)).abs() < 1e-12);
+    }
+    // The evidence chose the scales and says so.
+    let choice = b.noise_choice.as_ref().expect("noise: evidence is the default");
+    assert_eq!(choice.iter().map(|c| c.row.as_str()).collect::<Vec<_>>(), vec!["x", "y", "depth"]);
+    for c in choice {
+        assert!(c.evidence.log_evidence.is_finite() && c.evidence.evaluations > 10, "{c:?}");
+    }
+    assert!(b.noise_note.starts_with("chosen by the evidence"), "{}", b.noise_note);
+    let s = b.summary();
+    assert!((s.rate_hz - 5.0).abs() < 1e-9);
+    assert_eq!(s.noise_choice.as_ref().map(|c| c.len()), Some(3));
 }
 
 #[test]
@@ -114,7 +161,7 @@ fn gaps_and_invalid_ranges_stay_missing() {
         let d = run.dvl_velocity.as_mut().unwrap();
         d.values[30] = vec![None, None, None];
     }
-    let b = build_problem(&run, &ProblemSpec::default()).unwrap();
+    let b = build_problem(&run, &uniform_2hz()).unwrap();
     let p = &b.problem;
     for (k, &t) in b.times.iter().enumerate() {
         let d = p.measurements[(k, 2)];
@@ -134,12 +181,21 @@ fn gaps_and_invalid_ranges_stay_missing() {
     assert!((p.measurements[(k20, 2)] - (range_at(20.0) - range_at(0.0))).abs() < 5e-3);
     assert!(b.navigation.ranges[22].is_nan() && b.navigation.ranges[20].is_finite());
     assert_eq!(b.summary().missing_measurements, 7);
+    // Recorded sampling: every invalid sample is missing, none is interpolated.
+    let rec = build_problem(&run, &ProblemSpec::default()).unwrap();
+    let r = run.ranges.as_ref().unwrap();
+    for (k, &t) in rec.times.iter().enumerate() {
+        let d = rec.problem.measurements[(k, 2)];
+        let valid = r.values[k][0].is_some_and(|v| v > 0.0 && v <= 200.0);
+        assert_eq!(d.is_finite(), valid, "t = {t}: {d}");
+    }
+    assert!(rec.problem.measurements[(100, 2)].is_nan() && rec.problem.measurements[(126, 2)].is_nan());
     // A missing first range: the offset is the first valid one.
     let mut run2 = straight_run();
     for k in 0..5 {
         run2.ranges.as_mut().unwrap().values[k][0] = None;
     }
-    let b2 = build_problem(&run2, &ProblemSpec { max_gap_s: 0.5, ..ProblemSpec::default() }).unwrap();
+    let b2 = build_problem(&run2, &ProblemSpec { max_gap_s: 0.5, ..uniform_2hz() }).unwrap();
     let first_valid = b2.problem.measurements.col(2).iter().position(|v| v.is_finite()).unwrap();
     assert!(first_valid > 0, "the first samples are missing");
     assert_eq!(b2.problem.measurements[(first_valid, 2)], 0.0);
@@ -151,13 +207,16 @@ fn spec_json_has_documented_defaults_and_rejects_unknown_fields() {
     let s: ProblemSpec = serde_json::from_str("{}").unwrap();
     assert_eq!(s, ProblemSpec::default());
     assert_eq!(s.rows, vec![OutputRow::X, OutputRow::Y, OutputRow::Depth]);
-    assert_eq!(s.rate_hz, 2.0);
+    assert_eq!(s.rate_hz, None, "the samples as recorded");
+    assert_eq!(s.model_rate_hz, 2.0);
+    assert_eq!(s.noise, NoisePreset::Evidence);
     let s: ProblemSpec = serde_json::from_str(
         r#"{"rows": ["depth"], "input": "control", "rate_hz": 6, "variant": "two_stage", "noise": "thesis", "model": {"identify": "black_box"}}"#,
     )
     .unwrap();
     assert_eq!(s.model, ModelChoice::Identify(sysid::ModelStructure::BlackBox));
     assert_eq!(s.noise, NoisePreset::Thesis);
+    assert_eq!(s.rate_hz, Some(6.0));
     assert_eq!(s.input, InputChoice::Control);
     let e = serde_json::from_str::<ProblemSpec>(r#"{"rows": ["x"], "rate": 2}"#).unwrap_err();
     assert!(e.to_string().contains("rate"), "{e}");
@@ -190,10 +249,14 @@ fn bad_runs_and_specs_give_errors_naming_the_field() {
     rs.t.truncate(4);
     rs.values.truncate(4);
     assert_eq!(field(&r, &spec), "ranges.t", "a stream too short: too few samples");
-    assert_eq!(field(&run, &ProblemSpec { rate_hz: 0.0, ..spec.clone() }), "problem.rate_hz");
+    assert_eq!(field(&run, &ProblemSpec { rate_hz: Some(0.0), ..spec.clone() }), "problem.rate_hz");
+    assert_eq!(field(&run, &ProblemSpec { model_rate_hz: f64::NAN, ..spec.clone() }), "problem.model_rate_hz");
+    assert_eq!(field(&run, &ProblemSpec { model_rate_hz: 4.0, model: ModelChoice::Run, ..spec.clone() }), "model.dt");
+    assert_eq!(field(&run, &ProblemSpec { estimate_bias: true, ..spec.clone() }), "problem.estimate_bias", "the evidence has no bias");
+    assert!(build_problem(&run, &ProblemSpec { estimate_bias: true, noise: NoisePreset::Data, ..spec.clone() }).is_ok());
     assert_eq!(field(&run, &ProblemSpec { rows: vec![OutputRow::X, OutputRow::X], ..spec.clone() }), "problem.rows[1]");
     assert_eq!(field(&run, &ProblemSpec { range_beam: 4, ..spec.clone() }), "problem.range_beam");
-    assert_eq!(field(&run, &ProblemSpec { rate_hz: 4.0, model: ModelChoice::Run, ..spec.clone() }), "model.dt");
+    assert_eq!(field(&run, &ProblemSpec { rate_hz: Some(4.0), model: ModelChoice::Run, ..spec.clone() }), "model.dt");
     assert_eq!(field(&run, &ProblemSpec { measurement_std: Some(vec![0.1]), ..spec.clone() }), "problem.measurement_std");
     assert_eq!(field(&run, &ProblemSpec { rows: vec![OutputRow::Depth], variant: Variant::TwoStage, ..spec.clone() }), "problem.variant");
     let mut r = run.clone();
@@ -306,7 +369,7 @@ fn thesis_and_data_noise_presets() {
         }
         other => panic!("{other:?}"),
     }
-    let data = build_problem(&run, &ProblemSpec::default()).unwrap();
+    let data = build_problem(&run, &ProblemSpec { noise: NoisePreset::Data, ..ProblemSpec::default() }).unwrap();
     match &data.problem.state_covariance {
         StateCovariance::Independent { blocks } => {
             let q = blocks.at(0);
@@ -325,14 +388,22 @@ fn thesis_and_data_noise_presets() {
         other => panic!("{other:?}"),
     }
     assert!(data.noise_note.contains("from the data"));
-    // Overrides.
-    let o = build_problem(&run, &ProblemSpec { measurement_std: Some(vec![0.5, 0.5, 0.05]), state_std: Some(vec![0.1; 6]), ..ProblemSpec::default() }).unwrap();
-    match (&o.problem.measurement_noise, &o.problem.state_covariance) {
-        (MeasurementNoise::Blocks(b), StateCovariance::Independent { blocks }) => {
-            assert!((b.at(0)[(2, 2)] - 0.0025).abs() < 1e-15);
-            assert!((blocks.at(0)[(4, 4)] - 0.01).abs() < 1e-15);
+    // Overrides, used as given by every preset.
+    for noise in [NoisePreset::Data, NoisePreset::Evidence] {
+        let o = build_problem(&run, &ProblemSpec { measurement_std: Some(vec![0.5, 0.5, 0.05]), state_std: Some(vec![0.1; 6]), noise, ..ProblemSpec::default() }).unwrap();
+        match (&o.problem.measurement_noise, &o.problem.state_covariance) {
+            (MeasurementNoise::Blocks(b), StateCovariance::Independent { blocks }) => {
+                assert!((b.at(0)[(2, 2)] - 0.0025).abs() < 1e-15, "{noise:?}");
+                assert!((blocks.at(0)[(4, 4)] - 0.01).abs() < 1e-15, "{noise:?}");
+            }
+            other => panic!("{other:?}"),
         }
-        other => panic!("{other:?}"),
+    }
+    // The evidence: noise-free data put every σ_v at its floor; Σ_x is scaled down.
+    let ev = build_problem(&run, &ProblemSpec::default()).unwrap();
+    for c in ev.noise_choice.as_ref().unwrap() {
+        assert!(c.evidence.sigma_v_at_floor, "{c:?}");
+        assert_eq!(c.evidence.sigma_v, SIGMA_V_FLOOR);
     }
 }
 
@@ -369,13 +440,19 @@ fn two_stage_and_visual_slam_variants() {
 #[test]
 fn windows_and_rates() {
     let run = straight_run();
-    let b = build_problem(&run, &ProblemSpec { rate_hz: 6.0, start_s: Some(5.0), end_s: Some(15.0), ..ProblemSpec::default() }).unwrap();
+    let b = build_problem(&run, &ProblemSpec { rate_hz: Some(6.0), start_s: Some(5.0), end_s: Some(15.0), ..ProblemSpec::default() }).unwrap();
     assert_eq!(b.times.len(), 61);
     assert!((b.times[0] - 5.0).abs() < 1e-12 && (b.times[60] - 15.0).abs() < 1e-9);
     assert_eq!(b.model.source.as_deref().map(|s| s.starts_with("identified")), Some(true), "run model is at 2 Hz; auto identifies at 6 Hz");
     assert!((b.depth_offset.unwrap() - range_at(5.0)).abs() < 2e-3, "offset by the window's first valid range");
     let b = build_problem(&run, &ProblemSpec { max_steps: Some(10), ..ProblemSpec::default() }).unwrap();
     assert_eq!(b.problem.n_t(), 10);
+    let b = build_problem(&run, &ProblemSpec { max_steps: Some(10), ..uniform_2hz() }).unwrap();
+    assert_eq!(b.problem.n_t(), 10);
+    // Recorded sampling in a window: the beam's stamps in [5, 15] s.
+    let b = build_problem(&run, &ProblemSpec { start_s: Some(5.0), end_s: Some(15.0), ..ProblemSpec::default() }).unwrap();
+    assert_eq!(b.times.len(), 51);
+    assert!((b.times[0] - 5.0).abs() < 1e-9 && (b.times[50] - 15.0).abs() < 1e-9);
 }
 
 #[test]
@@ -432,7 +509,7 @@ fn a_recorded_thesis_run_builds_and_solves() {
     let run = import(&bytes, &ImportOptions::default()).unwrap().run;
     let b = build_problem(&run, &ProblemSpec::default()).unwrap();
     let n_t = b.times.len();
-    assert!(n_t > 80, "50-60 s at 2 Hz, found {n_t}");
+    assert!(n_t > 300, "50-60 s at the beam's 6.7 Hz, found {n_t}");
     let gt = b.ground_truth.as_ref().expect("pose_gt is in the bag");
     // Dead reckoning (DVL + IMU) against pose_gt, and the range against itself (noise-free).
     let dr_err = (0..n_t)
@@ -466,7 +543,16 @@ fn a_recorded_thesis_run_builds_and_solves() {
         .collect();
     let rmse = (pairs.iter().map(|(a, b)| (a - b).powi(2)).sum::<f64>() / pairs.len() as f64).sqrt();
     eprintln!("D0_Test1 depth row: {} steps, RMSE of C_k x̄_k vs the recorded range − offset {rmse:.3e} m", depth.times.len());
-    assert!(rmse.is_finite() && rmse < 0.05, "depth RMSE {rmse}");
+    assert!(rmse.is_finite() && rmse <= 0.005, "σ = 0: the samples as recorded with the evidence's scales come back within 5 mm, found {rmse}");
+    // The same with the service's default solver settings (SDP warm start, GD, posterior),
+    // both reconstructions.
+    let sol_d = estimator::solve(&depth.problem, &SolveSettings::default(), &Control::none(), &|_| {}).unwrap();
+    for (name, m) in [("C_k x̄_k", &sol_d.predicted), ("smoothed", &sol_d.smoothed)] {
+        let p: Vec<f64> = (0..depth.times.len()).filter(|&k| truth[k].is_finite()).map(|k| (m[(k, 0)] - truth[k]).powi(2)).collect();
+        let r = (p.iter().sum::<f64>() / p.len() as f64).sqrt();
+        eprintln!("D0_Test1 depth row, default settings: RMSE of {name} {r:.3e} m");
+        assert!(r <= 0.005, "{name}: {r}");
+    }
     // The thesis' noise settings on the same samples, for comparison (method note §8).
     let thesis = build_problem(&run, &ProblemSpec { rows: vec![OutputRow::Depth], noise: NoisePreset::Thesis, ..ProblemSpec::default() }).unwrap();
     let sol_t = estimator::solve(&thesis.problem, &settings, &Control::none(), &|_| {}).unwrap();

@@ -2,25 +2,33 @@
 //!
 //! [`build_problem`] turns a recorded [`Run`] into an [`estimator::Problem`] with states
 //! `[x y z vx vy vz]` (world frame, the run's `frame`) and one output per requested row
-//! (`x`, `y`, `depth`, in the order asked), sampled on a uniform grid at `rate_hz`.
+//! (`x`, `y`, `depth`, in the order asked). It is a pipeline of named stages
+//! (`stages`, [`noise`]):
 //!
-//! Steps (each a documented function of [`estimator::preprocess`]):
-//! 1. the common time span of the streams the variant needs; the uniform sample times;
-//! 2. invalid values flagged as missing (non-finite, ranges ≤ 0 or > `max_range_m`);
-//! 3. dead reckoning of position from the DVL body velocities and the attitude
-//!    (p_{k+1} = p_k + R_k v_k Δt, at the DVL's own rate), then every stream resampled to the
-//!    sample times with a zero-phase anti-aliasing low-pass; a sample time without valid data on
+//! 1. **select streams**: the streams the variant needs;
+//! 2. **common times**: the common span of those streams, the window, and the sample times —
+//!    by default the depth beam's own time stamps (**recorded sampling**: every sample as
+//!    recorded, an invalid one missing, no low-pass of the signal being estimated), or with
+//!    `rate_hz` a uniform grid onto which every stream is resampled with a zero-phase
+//!    anti-aliasing low-pass (the thesis' preprocessing); a sample time without valid data on
 //!    both sides within `max_gap_s` is **missing** (NaN), never filled;
-//! 4. the vehicle model (the run's, or identified from the run by [`estimator::sysid`]);
-//! 5. the nominal state x̄: the model simulated from the first measured state with the
-//!    resampled inputs (`input = "reference"`: velocity commands and the closed-loop model;
-//!    `"control"`: thruster commands);
-//! 6. the measurements: x and y are the dead-reckoned positions (or, for
+//! 3. **measured state**: dead reckoning of position from the DVL body velocities and the
+//!    attitude (p_{k+1} = p_k + R_k v_k Δt, at the DVL's own rate), brought to the sample times
+//!    (and to the model grid);
+//! 4. **nominal state**: the vehicle model (the run's, or identified from the run by
+//!    [`estimator::sysid`]) on the model grid, uniform at `rate_hz` or `model_rate_hz`; x̄ is the
+//!    model simulated there from the first measured state with the inputs
+//!    (`input = "reference"`: velocity commands and the closed-loop model; `"control"`: thruster
+//!    commands), brought to the sample times by linear interpolation;
+//! 5. **measurements**: x and y are the dead-reckoned positions (or, for
 //!    `variant = "visual_slam"`, the run's `positions` stream); **depth is the beam range
 //!    (`ranges` column `range_beam`, 0 = the thesis' `dvl_sonar0`) minus its first valid value**,
 //!    as the thesis did; the offset is kept in [`BuiltProblem::depth_offset`] so results can be
 //!    turned back into ranges and seabed elevations;
-//! 7. noise scales and the prior ([`NoisePreset`]).
+//! 6. **ground truth** at the sample times, when the run has it;
+//! 7. **noise scales and prior** ([`NoisePreset`]: by default chosen by the evidence), and the
+//!    problem;
+//! 8. the sonar-SLAM baseline's **navigation input** on the same samples.
 
 #![allow(non_snake_case)]
 
@@ -28,12 +36,17 @@ use faer::Mat;
 use serde::{Deserialize, Serialize};
 
 use estimator::baselines::sonar_slam::Navigation;
-use estimator::preprocess::{self, ResampleOptions};
-use estimator::problem::{MeasurementNoise, PerStep, Prior, SdpScaling, StateCovariance};
-use estimator::sysid::{self, IdData, IdOptions, IdentificationReport, ModelStructure};
+use estimator::preprocess;
+use estimator::sysid::{IdentificationReport, ModelStructure};
 use estimator::{Problem, Solution};
 
 use super::model::{Run, RunError, VehicleModel};
+
+pub mod noise;
+mod stages;
+
+pub use noise::{RowNoiseChoice, SIGMA_V_FLOOR, smooth_fit_noise_std};
+use stages::spec_err;
 
 /// One output row of the problem.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -103,6 +116,13 @@ pub enum NoisePreset {
     /// range while the smoothed reconstruction stayed on it.)
     #[default]
     Data,
+    /// Chosen by the evidence: σ_v, the prior's Σ_η and Σ_θ0 per row by type-II maximum
+    /// likelihood, exact by the Kalman prediction-error decomposition
+    /// ([`estimator::evidence`]), starting from the `data` preset's values; Σ_x scaled so that
+    /// its output contribution is at most 1e-4 of σ_v² (the evidence cannot tell it from
+    /// σ_v). A `measurement_std` or `state_std` given by the caller is used as given. The
+    /// choices are in [`BuiltProblem::noise_choice`] and the note.
+    Evidence,
     /// The thesis' settings: independent Σ_x = 5·I per step, σ_v = 0.01 (Σ_v = 1e-4),
     /// random-walk prior with Σ_η = I, Σ_θ0 = I and prior C = [1 … 1]. Kept for reproducing
     /// the thesis; it gives reconstructions about 1 m off on synthetic depth profiles (§8).
@@ -117,7 +137,8 @@ pub enum ModelChoice {
     /// from the run.
     #[default]
     Auto,
-    /// The run's model (error if it has none or its `dt` is not 1/`rate_hz`).
+    /// The run's model (error if it has none or its `dt` is not 1 / the model rate: `rate_hz`
+    /// when given, else `model_rate_hz`).
     Run,
     /// Identify from the run itself (`{"identify": "grey_box"}` or `"black_box"`).
     Identify(ModelStructure),
@@ -132,11 +153,18 @@ pub struct ProblemSpec {
     pub rows: Vec<OutputRow>,
     /// Input; default `"reference"`.
     pub input: InputChoice,
-    /// Sample rate of the problem, Hz; default 2.0 (the thesis used 2–6 Hz).
-    pub rate_hz: f64,
+    /// Sample the problem on a uniform grid at this rate, Hz, every stream resampled with a
+    /// zero-phase anti-aliasing low-pass (the thesis' mode; it used 2–6 Hz). Default: absent,
+    /// the samples as recorded (the depth beam's own time stamps; with no depth row the
+    /// `positions` of `visual_slam` or the DVL's).
+    pub rate_hz: Option<f64>,
+    /// The model's rate when `rate_hz` is absent, Hz: the model's dt = 1/model_rate_hz, the
+    /// model is identified and the nominal state simulated on a uniform grid at this rate and
+    /// brought to the sample times by linear interpolation; default 2.0.
+    pub model_rate_hz: f64,
     /// Variation; default `"direct"`.
     pub variant: Variant,
-    /// Noise scales; default `"data"`.
+    /// Noise scales; default `"evidence"`.
     pub noise: NoisePreset,
     /// Override σ_v per row (standard deviations, one per entry of `rows`).
     pub measurement_std: Option<Vec<f64>>,
@@ -172,9 +200,10 @@ impl Default for ProblemSpec {
         ProblemSpec {
             rows: vec![OutputRow::X, OutputRow::Y, OutputRow::Depth],
             input: InputChoice::Reference,
-            rate_hz: 2.0,
+            rate_hz: None,
+            model_rate_hz: 2.0,
             variant: Variant::Direct,
-            noise: NoisePreset::Data,
+            noise: NoisePreset::Evidence,
             measurement_std: None,
             state_std: None,
             max_steps: None,
@@ -222,7 +251,7 @@ impl Default for IdentifySpec {
         IdentifySpec {
             structure: ModelStructure::GreyBox,
             from_run: None,
-            rate_hz: p.rate_hz,
+            rate_hz: p.model_rate_hz,
             input: p.input,
             start_s: None,
             end_s: None,
@@ -239,7 +268,7 @@ pub fn identify_model(run: &Run, spec: &IdentifySpec) -> Result<(VehicleModel, I
     let ps = ProblemSpec {
         rows: vec![OutputRow::X, OutputRow::Y],
         input: spec.input,
-        rate_hz: spec.rate_hz,
+        rate_hz: Some(spec.rate_hz),
         start_s: spec.start_s,
         end_s: spec.end_s,
         model: ModelChoice::Identify(spec.structure),
@@ -300,7 +329,7 @@ pub struct BuiltProblem {
     pub depth_offset: Option<f64>,
     /// Ground truth at the sample times, when the run has any.
     pub ground_truth: Option<GroundTruthOutputs>,
-    /// The model used (A, B at dt = 1/rate_hz).
+    /// The model used (A, B at dt = 1 / the model rate).
     pub model: VehicleModel,
     /// Its identification report, when identified here.
     pub identification: Option<IdentificationReport>,
@@ -313,6 +342,10 @@ pub struct BuiltProblem {
     /// the energy): the minimum sample rate that keeps the seabed's band (the thesis
     /// justified 6 Hz this way). `None` without a depth row or with too few samples.
     pub range_spectrum: Option<preprocess::SpectralReport>,
+    /// How the sample times were chosen.
+    pub sampling: Sampling,
+    /// The evidence's per-row choice of the noise scales (`noise: "evidence"`).
+    pub noise_choice: Option<Vec<RowNoiseChoice>>,
     /// The depth row's measurement-noise std (m) under `noise: "data"`: estimated on the depth
     /// beam at its own rate (where a 7-point local fit spans the least seabed relief) and
     /// carried through the resampling chain ([`preprocess::resample_noise_gain`]). `None`
@@ -326,7 +359,9 @@ pub struct BuiltProblem {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct BuiltSummary {
     pub n_t: usize,
+    /// The sample rate: `rate_hz` (uniform sampling) or the median rate of the recorded times.
     pub rate_hz: f64,
+    pub sampling: Sampling,
     pub t_start: f64,
     pub t_end: f64,
     pub rows: Vec<String>,
@@ -338,7 +373,28 @@ pub struct BuiltSummary {
     pub model: VehicleModel,
     pub identification: Option<IdentificationReport>,
     pub noise_note: String,
+    pub noise_choice: Option<Vec<RowNoiseChoice>>,
     pub range_spectrum: Option<preprocess::SpectralReport>,
+}
+
+/// How the sample times of a problem were chosen.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "mode", rename_all = "snake_case")]
+pub enum Sampling {
+    /// The time stamps of `stream` as recorded (median rate `median_rate_hz`).
+    Recorded { stream: String, median_rate_hz: f64 },
+    /// A uniform grid at `rate_hz` (anti-aliased resampling).
+    Uniform { rate_hz: f64 },
+}
+
+impl Sampling {
+    /// The sample rate (uniform) or the median rate of the recorded times.
+    pub fn rate_hz(&self) -> f64 {
+        match self {
+            Sampling::Recorded { median_rate_hz, .. } => *median_rate_hz,
+            Sampling::Uniform { rate_hz } => *rate_hz,
+        }
+    }
 }
 
 impl BuiltProblem {
@@ -353,7 +409,8 @@ impl BuiltProblem {
         }
         BuiltSummary {
             n_t: self.times.len(),
-            rate_hz: self.spec.rate_hz,
+            rate_hz: self.sampling.rate_hz(),
+            sampling: self.sampling.clone(),
             t_start: self.times[0],
             t_end: *self.times.last().unwrap(),
             rows: self.row_names.clone(),
@@ -365,6 +422,7 @@ impl BuiltProblem {
             model: self.model.clone(),
             identification: self.identification.clone(),
             noise_note: self.noise_note.clone(),
+            noise_choice: self.noise_choice.clone(),
             range_spectrum: self.range_spectrum.clone(),
         }
     }
@@ -416,23 +474,9 @@ impl BuiltProblem {
             }
         }
         let y = Mat::from_fn(n_t, 1, |k, _| depth[k]);
-        let (noise, _) = noise_model(&self.spec, &[OutputRow::Depth], &y, &nominal, &self.measured_state, self.depth_noise_std)?;
-        assemble(nominal, y, noise, self.spec.estimate_bias)
+        let (p, _, _) = noise::problem_with_noise(&self.spec, &[OutputRow::Depth], &y, &nominal, &self.measured_state, self.depth_noise_std)?;
+        Ok(p)
     }
-}
-
-fn rows_to_mat(rows: &[Vec<f64>]) -> Mat<f64> {
-    let n = rows.len();
-    let m = rows.first().map_or(0, |r| r.len());
-    Mat::from_fn(n, m, |i, j| rows[i][j])
-}
-
-fn mat_to_rows(m: &Mat<f64>) -> Vec<Vec<f64>> {
-    (0..m.nrows()).map(|i| (0..m.ncols()).map(|j| m[(i, j)]).collect()).collect()
-}
-
-fn spec_err(field: &str, reason: impl Into<String>) -> RunError {
-    RunError::new(format!("problem.{field}"), reason)
 }
 
 fn check_spec(spec: &ProblemSpec) -> Result<(), RunError> {
@@ -444,8 +488,13 @@ fn check_spec(spec: &ProblemSpec) -> Result<(), RunError> {
             return Err(spec_err(&format!("rows[{i}]"), format!("\"{}\" is listed twice", r.name())));
         }
     }
-    if !(spec.rate_hz.is_finite() && spec.rate_hz > 0.0 && spec.rate_hz <= 100.0) {
-        return Err(spec_err("rate_hz", "must be in (0, 100] Hz (the thesis used 2 to 6 Hz)"));
+    if let Some(r) = spec.rate_hz {
+        if !(r.is_finite() && r > 0.0 && r <= 100.0) {
+            return Err(spec_err("rate_hz", "must be in (0, 100] Hz (the thesis used 2 to 6 Hz), or absent for the samples as recorded"));
+        }
+    }
+    if !(spec.model_rate_hz.is_finite() && spec.model_rate_hz > 0.0 && spec.model_rate_hz <= 100.0) {
+        return Err(spec_err("model_rate_hz", "must be in (0, 100] Hz"));
     }
     if !(spec.max_range_m.is_finite() && spec.max_range_m > 0.0) {
         return Err(spec_err("max_range_m", "must be a positive number of metres"));
@@ -508,697 +557,53 @@ fn check_spec(spec: &ProblemSpec) -> Result<(), RunError> {
     Ok(())
 }
 
-/// A required stream, or an error naming it.
-fn need<'a>(s: &'a Option<super::model::Stream>, field: &str, why: &str) -> Result<&'a super::model::Stream, RunError> {
-    let s = s.as_ref().ok_or_else(|| RunError::new(field, format!("missing: {why}")))?;
-    if s.len() < 2 {
-        return Err(RunError::new(format!("{field}.t"), format!("needs at least 2 samples ({why}), found {}", s.len())));
-    }
-    Ok(s)
-}
 
-fn pre_err(field: &str) -> impl Fn(preprocess::PreprocessError) -> RunError + '_ {
-    move |e| RunError::new(field, e.to_string())
-}
-
-/// Resample every column of a stream to `targets` (flagging non-finite values first).
-fn resample_stream(
-    s: &super::model::Stream,
-    field: &str,
-    targets: &[f64],
-    opts: &ResampleOptions,
-    angles: &[usize],
-) -> Result<Vec<Vec<f64>>, RunError> {
-    (0..s.columns.len())
-        .map(|j| {
-            let mut c = s.column(j);
-            preprocess::flag_non_finite(&mut c);
-            if angles.contains(&j) {
-                c = preprocess::unwrap_angles(&c);
-            }
-            preprocess::resample(&s.t, &c, targets, opts).map_err(pre_err(field))
-        })
-        .collect()
-}
-
-/// Build the problem `spec` asks for from `run`. Errors name the run field (or
-/// `problem.<field>` for a bad spec) and the reason.
+/// Build the problem `spec` asks for from `run`: the stages of the module documentation in
+/// order. Errors name the run field (or `problem.<field>` for a bad spec) and the reason.
 pub fn build_problem(run: &Run, spec: &ProblemSpec) -> Result<BuiltProblem, RunError> {
     run.validate()?;
     check_spec(spec)?;
-    let wants_depth = spec.rows.contains(&OutputRow::Depth);
-
-    // --- the streams the variant needs --------------------------------------------------------
-    let dvl = need(&run.dvl_velocity, "dvl_velocity", "dead reckoning and the measured velocities need the DVL")?;
-    let att = need(&run.attitude, "attitude", "dead reckoning needs the attitude")?;
-    let inputs = need(&run.inputs, "inputs", "the nominal state needs the inputs")?;
-    let expected_kind = match spec.input {
-        InputChoice::Reference => super::model::InputKind::VelocityCommand,
-        InputChoice::Control => super::model::InputKind::ThrusterCommand,
-    };
-    if run.input_kind != Some(expected_kind) {
-        return Err(RunError::new(
-            "input_kind",
-            format!(
-                "input = \"{}\" needs {} inputs, the run has {:?}",
-                match spec.input {
-                    InputChoice::Reference => "reference",
-                    InputChoice::Control => "control",
-                },
-                match expected_kind {
-                    super::model::InputKind::VelocityCommand => "velocity_command",
-                    super::model::InputKind::ThrusterCommand => "thruster_command",
-                },
-                run.input_kind
-            ),
-        ));
-    }
-    let ranges = if wants_depth {
-        let r = need(&run.ranges, "ranges", "the depth row is the beam range")?;
-        if spec.range_beam >= r.columns.len() {
-            return Err(spec_err("range_beam", format!("is {}, but `ranges` has {} columns", spec.range_beam, r.columns.len())));
-        }
-        Some(r)
-    } else {
-        None
-    };
-    let slam = if spec.variant == Variant::VisualSlam {
-        Some(need(&run.positions, "positions", "the visual_slam variant measures x / y from the `positions` stream")?)
-    } else {
-        None
-    };
-
-    // --- common span and sample times ----------------------------------------------------------
-    let mut spans: Vec<(&str, (f64, f64))> = vec![
-        ("dvl_velocity", (dvl.t[0], *dvl.t.last().unwrap())),
-        ("attitude", (att.t[0], *att.t.last().unwrap())),
-        ("inputs", (inputs.t[0], *inputs.t.last().unwrap())),
-    ];
-    if let Some(r) = ranges {
-        spans.push(("ranges", (r.t[0], *r.t.last().unwrap())));
-    }
-    if let Some(p) = slam {
-        spans.push(("positions", (p.t[0], *p.t.last().unwrap())));
-    }
-    let span_list: Vec<(f64, f64)> = spans.iter().map(|s| s.1).collect();
-    let latest_start = spans.iter().max_by(|a, b| a.1.0.total_cmp(&b.1.0)).unwrap();
-    let earliest_end = spans.iter().min_by(|a, b| a.1.1.total_cmp(&b.1.1)).unwrap();
-    let (c0, c1) = preprocess::common_span(&span_list).ok_or_else(|| {
-        RunError::new(format!("{}.t", latest_start.0), "does not overlap in time with the other streams the problem needs")
-    })?;
-    let (mut t0, mut t1) = (c0, c1);
-    if let Some(s) = spec.start_s {
-        t0 = t0.max(s);
-    }
-    if let Some(e) = spec.end_s {
-        t1 = t1.min(e);
-    }
-    // Which field to blame for a span that is too short: the user's window when it cut the
-    // span, else the stream that ends first (or starts last).
-    let blame = || -> String {
-        if spec.end_s.is_some_and(|e| e < c1) {
-            "problem.end_s".into()
-        } else if spec.start_s.is_some_and(|s| s > c0) {
-            "problem.start_s".into()
-        } else if earliest_end.1.1 - earliest_end.1.0 <= latest_start.1.1 - latest_start.1.0 {
-            format!("{}.t", earliest_end.0)
-        } else {
-            format!("{}.t", latest_start.0)
-        }
-    };
-    if t1 < t0 {
-        return Err(RunError::new(blame(), format!("the window [{t0}, {t1}] s is outside the streams' common span [{c0}, {c1}] s")));
-    }
-    let mut times = preprocess::uniform_times(t0, t1, spec.rate_hz).map_err(pre_err("problem.rate_hz"))?;
-    if let Some(n) = spec.max_steps {
-        times.truncate(n);
-    }
-    let n_t = times.len();
-    if n_t < 3 {
-        return Err(RunError::new(
-            blame(),
-            format!("the streams the problem needs overlap over [{t0:.3}, {t1:.3}] s: {n_t} samples at {} Hz, need at least 3", spec.rate_hz),
-        ));
-    }
-    let opts = ResampleOptions { max_gap_s: spec.max_gap_s, ..ResampleOptions::new(spec.rate_hz) };
-
-    // --- dead reckoning at the DVL's own rate -----------------------------------------------
-    let dvl_rate = 1.0 / preprocess::median_interval(&dvl.t);
-    let at_dvl = ResampleOptions { max_gap_s: spec.max_gap_s, ..ResampleOptions::new(dvl_rate) };
-    let att_dvl = resample_stream(att, "attitude", &dvl.t, &at_dvl, &[0, 1, 2])?;
-    let vel_body: Vec<[f64; 3]> = (0..dvl.len())
-        .map(|k| {
-            let mut v = [0.0; 3];
-            for (j, vj) in v.iter_mut().enumerate() {
-                *vj = dvl.values[k][j].filter(|x| x.is_finite()).unwrap_or(f64::NAN);
-            }
-            v
-        })
-        .collect();
-    let att_rows: Vec<[f64; 3]> = (0..dvl.len()).map(|k| [att_dvl[0][k], att_dvl[1][k], att_dvl[2][k]]).collect();
-    let depth_at = |t: &[f64]| -> Result<Option<Vec<f64>>, RunError> {
-        match &run.depth {
-            Some(d) if d.len() >= 2 => Ok(Some(resample_stream(d, "depth", t, &opts, &[])?.remove(0))),
-            _ => Ok(None),
-        }
-    };
-    let gt_pos_at = |t: &[f64], o: &ResampleOptions| -> Result<Option<Vec<Vec<f64>>>, RunError> {
-        match run.ground_truth.as_ref().and_then(|g| g.position.as_ref()) {
-            Some(p) if p.len() >= 2 && p.columns.len() >= 3 => Ok(Some(resample_stream(p, "ground_truth.position", t, o, &[])?)),
-            _ => Ok(None),
-        }
-    };
-    let initial = match spec.initial_position {
-        Some(p) => p,
-        None => {
-            let t_first = [dvl.t[0]];
-            let no_filter = ResampleOptions { anti_alias: false, ..at_dvl.clone() };
-            let gt = gt_pos_at(&t_first, &no_filter)?.map(|c| [c[0][0], c[1][0], c[2][0]]);
-            let from_slam = run.positions.as_ref().filter(|p| p.len() >= 2).map(|p| {
-                let c = resample_stream(p, "positions", &t_first, &no_filter, &[]);
-                c.map(|c| [c[0][0], c[1][0], c[2][0]])
-            });
-            match (gt, from_slam) {
-                (Some(g), _) if g.iter().all(|v| v.is_finite()) => g,
-                (_, Some(Ok(s))) if s.iter().all(|v| v.is_finite()) => s,
-                _ => {
-                    let z = match &run.depth {
-                        Some(d) if d.len() >= 2 => {
-                            let c = resample_stream(d, "depth", &t_first, &no_filter, &[])?;
-                            if c[0][0].is_finite() { c[0][0] } else { 0.0 }
-                        }
-                        _ => 0.0,
-                    };
-                    [0.0, 0.0, z]
-                }
-            }
-        }
-    };
-    let dr = preprocess::dead_reckon(&dvl.t, &vel_body, &att_rows, initial, spec.max_gap_s).map_err(pre_err("dvl_velocity"))?;
-    let col = |v: &[[f64; 3]], j: usize| -> Vec<f64> { v.iter().map(|p| p[j]).collect() };
-    let mut pos = Vec::with_capacity(3);
-    let mut vel = Vec::with_capacity(3);
-    for j in 0..3 {
-        pos.push(preprocess::resample(&dvl.t, &col(&dr.positions, j), &times, &opts).map_err(pre_err("dvl_velocity"))?);
-        vel.push(preprocess::resample(&dvl.t, &col(&dr.world_velocity, j), &times, &opts).map_err(pre_err("dvl_velocity"))?);
-    }
-    let dead_reckoned = Mat::from_fn(n_t, 3, |k, j| pos[j][k]);
-    let depth_sensor = depth_at(&times)?;
-    let measured_state = Mat::from_fn(n_t, 6, |k, j| match j {
-        0..=1 => pos[j][k],
-        2 => match &depth_sensor {
-            Some(d) if d[k].is_finite() => match run.frame {
-                super::model::Frame::Ned => d[k],
-                super::model::Frame::Enu => -d[k],
-            },
-            _ => pos[2][k],
-        },
-        _ => vel[j - 3][k],
-    });
-
-    // --- inputs on the sample times -------------------------------------------------------
-    let u_cols = resample_stream(inputs, "inputs", &times, &opts, &[])?;
-    let n_u = u_cols.len();
-    for k in 0..n_t {
-        for (j, c) in u_cols.iter().enumerate() {
-            if !c[k].is_finite() {
-                return Err(RunError::new(
-                    format!("inputs.values[{j}]"),
-                    format!(
-                        "missing at t = {:.3} s (column \"{}\"): the nominal state needs every input; choose a window without the gap (start_s / end_s)",
-                        times[k], inputs.columns[j]
-                    ),
-                ));
-            }
-        }
-    }
-    let u = Mat::from_fn(n_t, n_u, |k, j| u_cols[j][k]);
-    // The attitude at the sample times (the velocity frame of body-frame models).
-    let att_cols = resample_stream(att, "attitude", &times, &opts, &[0, 1, 2])?;
-    let sample_attitude: Vec<[f64; 3]> = (0..n_t).map(|k| [att_cols[0][k], att_cols[1][k], att_cols[2][k]]).collect();
-    let attitude_gap = sample_attitude.iter().position(|a| !a.iter().all(|v| v.is_finite()));
-    if (0..6).any(|j| !measured_state[(0, j)].is_finite()) {
+    let streams = stages::select_streams(run, spec)?;
+    let t = stages::sample_times(&streams, spec)?;
+    let dr = stages::dead_reckon(run, &streams, spec)?;
+    let measured = stages::measured_state(run, &streams, &dr, &t.times, &t.opts)?;
+    let on_grid = if t.model_grid_is_sampling() { measured.clone() } else { stages::measured_state(run, &streams, &dr, &t.model_times, &t.model_opts)? };
+    if (0..6).any(|j| !on_grid.state[(0, j)].is_finite()) {
         return Err(RunError::new(
             "dvl_velocity",
-            format!("no valid velocity / attitude at the first sample time t = {:.3} s: the nominal state starts there", times[0]),
+            format!("no valid velocity / attitude at the first model step t = {:.3} s: the nominal state starts there", t.model_times[0]),
         ));
     }
-
-    // --- the model -------------------------------------------------------------------------
-    let dt = 1.0 / spec.rate_hz;
-    let run_model_ok = |m: &VehicleModel| -> Result<(), RunError> {
-        if m.states.len() != 6 {
-            return Err(RunError::new("model.states", format!("must be the 6 states [x y z vx vy vz], found {}", m.states.len())));
-        }
-        if m.inputs.len() != n_u {
-            return Err(RunError::new("model.inputs", format!("has {} inputs, the input stream has {n_u} columns", m.inputs.len())));
-        }
-        if (m.dt - dt).abs() > 1e-6 * dt {
-            return Err(RunError::new("model.dt", format!("is {} s, the problem samples at {dt} s (rate_hz = {})", m.dt, spec.rate_hz)));
-        }
-        if let (sysid::VelocityFrame::Body, Some(k)) = (m.velocity_frame, attitude_gap) {
-            return Err(RunError::new(
-                "attitude",
-                format!("missing at t = {:.3} s: the body-frame model needs the attitude at every sample time; choose a window without the gap (start_s / end_s)", times[k]),
-            ));
-        }
-        Ok(())
-    };
-    let identify = |structure: ModelStructure| -> Result<(VehicleModel, IdentificationReport), RunError> {
-        // The body frame when the attitude is known at every sample time, else the world frame
-        // (the model's `source` says which, and why).
-        let data = IdData { states: measured_state.clone(), inputs: u.clone(), dt, attitude: attitude_gap.is_none().then(|| sample_attitude.clone()) };
-        let options = IdOptions { structure, ..IdOptions::default() };
-        let needed = 2 * (structure.parameter_count(n_u) / 6 + 4);
-        let (id, val) = if spec.identification_fraction < 1.0 && n_t >= 2 * needed {
-            let (a, b) = data.split(spec.identification_fraction).map_err(|e| RunError::new("problem.identification_fraction", e.to_string()))?;
-            (a, Some(b))
-        } else {
-            (data, None)
-        };
-        let m = sysid::identify(&id, val.as_ref(), &options).map_err(|e| RunError::new("problem.model", format!("identification failed: {e}")))?;
-        let fit = |r: &sysid::FitReport| r.fit_percent.iter().map(|f| format!("{f:.1}")).collect::<Vec<_>>().join(", ");
-        let source = format!(
-            "identified from the run: {}, {} parameters, {}, fit % [x y z vx vy vz] identification [{}]{}",
-            match structure {
-                ModelStructure::GreyBox => "grey box",
-                ModelStructure::BlackBox => "black box",
-            },
-            m.report.parameters,
-            match attitude_gap {
-                None => "body-frame velocities".to_string(),
-                Some(k) => format!("world-frame velocities (the attitude is missing at t = {:.3} s)", times[k]),
-            },
-            fit(&m.report.identification),
-            m.report.validation.as_ref().map(|v| format!(", validation [{}]", fit(v))).unwrap_or_default()
-        );
-        let vm = VehicleModel {
-            states: sysid::STATE_NAMES.iter().map(|s| s.to_string()).collect(),
-            inputs: inputs.columns.clone(),
-            dt,
-            A: mat_to_rows(&m.A),
-            B: mat_to_rows(&m.B),
-            source: Some(source),
-            velocity_frame: m.velocity_frame,
-        };
-        Ok((vm, m.report))
-    };
-    let (model, identification) = match spec.model {
-        ModelChoice::Run => {
-            let m = run.model.as_ref().ok_or_else(|| {
-                RunError::new("model", "the run has no model; use \"model\": {\"identify\": \"grey_box\"} (or \"black_box\")")
-            })?;
-            run_model_ok(m)?;
-            (m.clone(), None)
-        }
-        ModelChoice::Auto => match &run.model {
-            Some(m) if run_model_ok(m).is_ok() => (m.clone(), None),
-            _ => {
-                let (m, r) = identify(ModelStructure::GreyBox)?;
-                (m, Some(r))
-            }
-        },
-        ModelChoice::Identify(s) => {
-            let (m, r) = identify(s)?;
-            (m, Some(r))
-        }
-    };
-    let A = rows_to_mat(&model.A);
-    let B = rows_to_mat(&model.B);
-
-    // --- nominal state ------------------------------------------------------------------------
-    let x0: Vec<f64> = (0..6).map(|j| measured_state[(0, j)]).collect();
-    let nominal = match model.velocity_frame {
-        sysid::VelocityFrame::World => sysid::simulate(&A, &B, &x0, &u),
-        sysid::VelocityFrame::Body => sysid::simulate_in_frame(&A, &B, &x0, &u, Some(&sample_attitude)),
-    };
-    if (0..n_t).any(|k| (0..6).any(|j| !nominal[(k, j)].is_finite())) {
-        return Err(RunError::new("model", "the model's simulation overflows over the horizon (unstable A); use a shorter window"));
-    }
-
-    // --- measurements -----------------------------------------------------------------------
-    let xy_source: [Vec<f64>; 2] = match slam {
-        Some(p) => {
-            let c = resample_stream(p, "positions", &times, &opts, &[])?;
-            [c[0].clone(), c[1].clone()]
-        }
-        None => [pos[0].clone(), pos[1].clone()],
-    };
-    let mut range_spectrum = None;
-    let mut depth_noise_std = None;
-    let (range_raw, depth_offset, depth_measurement) = match ranges {
-        Some(r) => {
-            let mut c = r.column(spec.range_beam);
-            preprocess::flag_ranges(&mut c, spec.max_range_m);
-            range_spectrum = spectrum_in_window(&r.t, &c, times[0], *times.last().unwrap());
-            let res = preprocess::resample(&r.t, &c, &times, &opts).map_err(pre_err("ranges"))?;
-            depth_noise_std = native_rate_noise_std(&r.t, &c, &times, &opts);
-            let offset = res.iter().copied().find(|v| v.is_finite()).ok_or_else(|| {
-                RunError::new(format!("ranges.values[{}]", spec.range_beam), "no valid range (all ≤ 0, above max_range_m or missing) in the window")
-            })?;
-            let dm: Vec<f64> = res.iter().map(|v| v - offset).collect();
-            (Some(res), Some(offset), Some(dm))
-        }
-        None => (None, None, None),
-    };
-    let rows: Vec<OutputRow> = match spec.variant {
-        Variant::TwoStage => spec.rows.iter().copied().filter(|r| *r != OutputRow::Depth).collect(),
-        _ => spec.rows.clone(),
-    };
-    let row_values = |r: OutputRow| -> &Vec<f64> {
-        match r {
-            OutputRow::X => &xy_source[0],
-            OutputRow::Y => &xy_source[1],
-            OutputRow::Depth => depth_measurement.as_ref().unwrap(),
-        }
-    };
-    let y = Mat::from_fn(n_t, rows.len(), |k, i| row_values(rows[i])[k]);
-    for (i, r) in rows.iter().enumerate() {
-        if (0..n_t).all(|k| !y[(k, i)].is_finite()) {
-            return Err(RunError::new(
-                match r {
-                    OutputRow::X | OutputRow::Y if slam.is_some() => "positions",
-                    OutputRow::X | OutputRow::Y => "dvl_velocity",
-                    OutputRow::Depth => "ranges",
-                },
-                format!("no valid measurement for row \"{}\" in the window", r.name()),
-            ));
-        }
-    }
-
-    // --- ground truth --------------------------------------------------------------------------
-    let gt_pos = gt_pos_at(&times, &opts)?;
-    let gt_range = match (run.ground_truth.as_ref().and_then(|g| g.ranges.as_ref()), ranges) {
-        (Some(gr), Some(_)) if gr.len() >= 2 && spec.range_beam < gr.columns.len() => {
-            let mut c = gr.column(spec.range_beam);
-            preprocess::flag_ranges(&mut c, spec.max_range_m);
-            Some(preprocess::resample(&gr.t, &c, &times, &opts).map_err(pre_err("ground_truth.ranges"))?)
-        }
-        _ => None,
-    };
-    let ground_truth = if gt_pos.is_some() || gt_range.is_some() {
-        let position = Mat::from_fn(n_t, 3, |k, j| gt_pos.as_ref().map_or(f64::NAN, |p| p[j][k]));
-        let range = gt_range.clone().unwrap_or_else(|| vec![f64::NAN; n_t]);
-        let outputs = Mat::from_fn(n_t, rows.len(), |k, i| match rows[i] {
-            OutputRow::X => position[(k, 0)],
-            OutputRow::Y => position[(k, 1)],
-            OutputRow::Depth => range[k] - depth_offset.unwrap_or(0.0),
-        });
-        Some(GroundTruthOutputs { outputs, position, range })
-    } else {
-        None
-    };
-
-    // --- noise, prior, problem -------------------------------------------------------------
-    let (noise, noise_note) = noise_model(spec, &rows, &y, &nominal, &measured_state, depth_noise_std)?;
-    let problem = assemble(nominal, y, noise, spec.estimate_bias)?;
-
-    // --- the sonar-SLAM baseline's input (NED) ------------------------------------------------
-    let vb = resample_stream(dvl, "dvl_velocity", &times, &opts, &[])?;
-    let at = resample_stream(att, "attitude", &times, &opts, &[0, 1, 2])?;
-    let to_ned = |p: [f64; 3]| match run.frame {
-        super::model::Frame::Ned => p,
-        super::model::Frame::Enu => preprocess::enu_to_ned(p),
-    };
-    let (velocity_body, attitude) = match run.frame {
-        super::model::Frame::Ned => (Mat::from_fn(n_t, 3, |k, j| vb[j][k]), Mat::from_fn(n_t, 3, |k, j| at[j][k])),
-        super::model::Frame::Enu => {
-            // FLU body in ENU → FRD body in NED.
-            let v = Mat::from_fn(n_t, 3, |k, j| if j == 0 { vb[0][k] } else { -vb[j][k] });
-            let a: Vec<[f64; 3]> = (0..n_t).map(|k| preprocess::attitude_enu_to_ned([at[0][k], at[1][k], at[2][k]])).collect();
-            (v, Mat::from_fn(n_t, 3, |k, j| a[k][j]))
-        }
-    };
-    let navigation = Navigation {
-        time: times.clone(),
-        body_velocity: velocity_body,
-        attitude,
-        depth: depth_sensor.map(|d| match run.frame {
-            super::model::Frame::Ned => d,
-            super::model::Frame::Enu => d.iter().map(|v| -v).collect(),
-        }),
-        ranges: range_raw.unwrap_or_else(|| vec![f64::NAN; n_t]),
-        initial_position: to_ned([dead_reckoned[(0, 0)], dead_reckoned[(0, 1)], dead_reckoned[(0, 2)]]),
-    };
-
+    let u_grid = stages::inputs_at(&streams, &t.model_times, &t.model_opts, true)?;
+    let inputs = if t.model_grid_is_sampling() { u_grid.clone() } else { stages::inputs_at(&streams, &t.times, &t.opts, false)? };
+    let (model, identification) = stages::vehicle_model(run, &streams, spec, &t.model_times, &on_grid, &u_grid)?;
+    let nominal = stages::nominal_state(&model, &on_grid, &u_grid, &t.model_times, &t.times)?;
+    let m = stages::measurements(spec, &streams, &t, &measured)?;
+    let ground_truth = stages::ground_truth(run, spec, &streams, &t, &m.rows, m.depth_offset)?;
+    let (problem, noise_note, noise_choice) = noise::problem_with_noise(spec, &m.rows, &m.y, &nominal, &measured.state, m.depth_noise_std)?;
+    let navigation = stages::navigation_input(run, &streams, &t, &measured, m.range.clone())?;
     Ok(BuiltProblem {
         problem,
-        times,
-        row_names: rows.iter().map(|r| r.name().to_string()).collect(),
-        rows,
-        dead_reckoned,
-        measured_state,
-        attitude: sample_attitude,
-        inputs: u,
-        depth_measurement,
-        depth_offset,
+        times: t.times,
+        row_names: m.rows.iter().map(|r| r.name().to_string()).collect(),
+        rows: m.rows,
+        dead_reckoned: measured.dead_reckoned,
+        measured_state: measured.state,
+        attitude: measured.attitude,
+        inputs,
+        depth_measurement: m.depth_measurement,
+        depth_offset: m.depth_offset,
         ground_truth,
         model,
         identification,
         navigation,
         noise_note,
-        range_spectrum,
-        depth_noise_std,
+        range_spectrum: m.range_spectrum,
+        depth_noise_std: m.depth_noise_std,
+        sampling: t.sampling,
+        noise_choice,
         spec: spec.clone(),
     })
-}
-
-/// The spectral check of a signal restricted to [t0, t1] (see [`BuiltProblem::range_spectrum`]).
-fn spectrum_in_window(t: &[f64], v: &[f64], t0: f64, t1: f64) -> Option<preprocess::SpectralReport> {
-    let idx: Vec<usize> = (0..t.len()).filter(|&k| t[k] >= t0 && t[k] <= t1).collect();
-    let (a, b) = (*idx.first()?, *idx.last()? + 1);
-    let (s, e) = preprocess::longest_valid_run(&v[a..b]);
-    let (s, e) = (a + s, a + e);
-    let s = s.max(e.saturating_sub(8192));
-    if e - s < 16 {
-        return None;
-    }
-    let rate = 1.0 / preprocess::median_interval(&t[s..e]);
-    preprocess::spectral_check(&v[s..e], rate, 0.99, preprocess::Detrend::Linear).ok()
-}
-
-/// The noise scales and prior of a problem.
-struct NoiseModel {
-    measurement_var: Vec<f64>,
-    state: StateCovariance,
-    prior: Prior,
-}
-
-fn assemble(nominal: Mat<f64>, y: Mat<f64>, noise: NoiseModel, estimate_bias: bool) -> Result<Problem, RunError> {
-    let n_y = y.ncols();
-    let sv = Mat::from_fn(n_y, n_y, |i, j| if i == j { noise.measurement_var[i] } else { 0.0 });
-    Problem::new(
-        nominal,
-        y,
-        MeasurementNoise::Blocks(PerStep::Constant(sv)),
-        noise.state,
-        noise.prior,
-        estimate_bias,
-        SdpScaling::default(),
-    )
-    .map_err(|e| RunError::new(format!("problem.{}", e.field()), e.to_string()))
-}
-
-fn diag(v: &[f64]) -> Mat<f64> {
-    Mat::from_fn(v.len(), v.len(), |i, j| if i == j { v[i] } else { 0.0 })
-}
-
-/// Robust noise level of a signal from the residual of a local quadratic fit (7-point
-/// Savitzky–Golay, weights (−2, 3, 6, 7, 6, 3, −2)/21): for white noise of std σ that residual
-/// has variance σ²·2/3, so σ̂ = 1.4826·median|r|·√(3/2). NaN when fewer than 5 full windows.
-pub fn smooth_fit_noise_std(y: &[f64]) -> f64 {
-    const W: [f64; 7] = [-2.0, 3.0, 6.0, 7.0, 6.0, 3.0, -2.0];
-    let mut r: Vec<f64> = Vec::new();
-    for k in 3..y.len().saturating_sub(3) {
-        let win = &y[k - 3..=k + 3];
-        if win.iter().all(|v| v.is_finite()) {
-            let fit: f64 = win.iter().zip(W.iter()).map(|(v, w)| v * w).sum::<f64>() / 21.0;
-            r.push((y[k] - fit).abs());
-        }
-    }
-    if r.len() < 5 {
-        return f64::NAN;
-    }
-    r.sort_by(|a, b| a.total_cmp(b));
-    let med = if r.len() % 2 == 1 { r[r.len() / 2] } else { 0.5 * (r[r.len() / 2 - 1] + r[r.len() / 2]) };
-    1.4826 * med * 1.5f64.sqrt()
-}
-
-/// The noise std of a stream (NaN = missing) after resampling to `targets`: the 7-point
-/// local-fit estimate ([`smooth_fit_noise_std`]) on the samples inside the targets' span, at the
-/// stream's own rate, times the resampling chain's white-noise gain. Why at the stream's rate:
-/// at 2 Hz and 1 m/s a 7-point fit spans 3 m of seabed and takes relief for noise (σ_v came out
-/// at 0.18–0.20 m on noise-free rough simulated seabeds); at the beam's 6.7 Hz it spans 0.9 m.
-/// `None` when either factor is not finite.
-fn native_rate_noise_std(t: &[f64], values: &[f64], targets: &[f64], opts: &ResampleOptions) -> Option<f64> {
-    let (t0, t1) = (*targets.first()?, *targets.last()?);
-    let inside: Vec<f64> = t.iter().zip(values).filter(|(ti, _)| **ti >= t0 && **ti <= t1).map(|(_, v)| *v).collect();
-    let native = smooth_fit_noise_std(&inside);
-    // 8 draws: the gain's Monte Carlo error is about 1/√(16·n_T), under 3 % from 50 steps on.
-    let gain = preprocess::resample_noise_gain(t, values, targets, opts, 8, 0x5eab_ed).ok()?;
-    let s = native * gain;
-    s.is_finite().then_some(s)
-}
-
-/// Measurement-noise floor (m): below the resolution of a beam range.
-const SIGMA_V_FLOOR: f64 = 1e-3;
-
-fn noise_model(
-    spec: &ProblemSpec,
-    rows: &[OutputRow],
-    y: &Mat<f64>,
-    nominal: &Mat<f64>,
-    measured: &Mat<f64>,
-    depth_noise_std: Option<f64>,
-) -> Result<(NoiseModel, String), RunError> {
-    let (n_t, n_y, n_x) = (y.nrows(), y.ncols(), 6);
-    let n_theta = n_y * n_x;
-    let col = |i: usize| -> Vec<f64> { (0..n_t).map(|k| y[(k, i)]).collect() };
-    let user_sv = spec.measurement_std.as_ref().map(|s| {
-        rows.iter()
-            .map(|r| s[spec.rows.iter().position(|q| q == r).unwrap()])
-            .map(|v| v * v)
-            .collect::<Vec<f64>>()
-    });
-    let user_sx = spec.state_std.as_ref().map(|s| {
-        StateCovariance::Independent { blocks: PerStep::Constant(diag(&s.iter().map(|v| v * v).collect::<Vec<_>>())) }
-    });
-    let mut note = String::new();
-    let model = match spec.noise {
-        NoisePreset::Thesis => {
-            let sv = user_sv.unwrap_or_else(|| vec![1e-4; n_y]);
-            let state = user_sx.unwrap_or_else(|| StateCovariance::Independent { blocks: PerStep::Constant(diag(&[5.0; 6])) });
-            let ones = vec![1.0; n_theta];
-            let prior = Prior::random_walk(n_t, &ones, &vec![0.0; n_theta], diag(&ones), diag(&ones));
-            note.push_str(
-                "thesis settings: independent Sigma_x = 5 I per step, sigma_v = 0.01 (Sigma_v = 1e-4), random-walk prior \
-                 Sigma_eta = I, Sigma_theta0 = I, prior C = [1 ... 1]; method note section 8: these let the model explain the \
-                 data as state deviation, expect reconstructions far from the truth",
-            );
-            NoiseModel { measurement_var: sv, state, prior }
-        }
-        NoisePreset::Data => {
-            // σ_v per row from a smooth fit's residual.
-            let sv: Vec<f64> = match user_sv {
-                Some(v) => v,
-                None => (0..n_y)
-                    .map(|i| {
-                        let s = match (rows[i], depth_noise_std) {
-                            (OutputRow::Depth, Some(s)) => s,
-                            _ => smooth_fit_noise_std(&col(i)),
-                        };
-                        let s = if s.is_finite() { s.max(SIGMA_V_FLOOR) } else { SIGMA_V_FLOOR };
-                        s * s
-                    })
-                    .collect(),
-            };
-            // Σ_x: Cov(x_k − x̄_k) estimated from this run, the mean squared deviation of the
-            // measured state from the nominal (free-run) state, per state, as independent blocks.
-            let mut sx = [0.0f64; 6];
-            let mut cnt = [0usize; 6];
-            for k in 0..n_t {
-                for j in 0..6 {
-                    let d = measured[(k, j)] - nominal[(k, j)];
-                    if d.is_finite() {
-                        sx[j] += d * d;
-                        cnt[j] += 1;
-                    }
-                }
-            }
-            let sx: Vec<f64> = (0..6).map(|j| if cnt[j] > 0 { (sx[j] / cnt[j] as f64).max(1e-8) } else { 1e-4 }).collect();
-            let state = match user_sx {
-                Some(s) => s,
-                None => StateCovariance::Independent { blocks: PerStep::Constant(diag(&sx)) },
-            };
-            // Prior: the least-squares constant map per row, with scales matched to the misfit.
-            let scale: Vec<f64> = (0..n_x)
-                .map(|j| ((0..n_t).map(|k| nominal[(k, j)].powi(2)).sum::<f64>() / n_t as f64).sqrt().max(1e-3))
-                .collect();
-            let mut mean0 = vec![0.0; n_theta];
-            let mut cov0 = vec![0.0; n_theta];
-            let mut step = vec![0.0; n_theta];
-            let mut parts = Vec::new();
-            for i in 0..n_y {
-                let c = constant_map(&col(i), nominal, rows[i]);
-                let mis: Vec<f64> = (0..n_t)
-                    .map(|k| y[(k, i)] - (0..n_x).map(|j| c[j] * nominal[(k, j)]).sum::<f64>())
-                    .collect();
-                let fin: Vec<f64> = mis.iter().copied().filter(|v| v.is_finite()).collect();
-                let sd = std_dev(&fin).max(sv[i].sqrt());
-                let diffs: Vec<f64> = mis.windows(2).filter(|w| w[0].is_finite() && w[1].is_finite()).map(|w| w[1] - w[0]).collect();
-                let sd_step = std_dev(&diffs).max(0.1 * sv[i].sqrt());
-                for j in 0..n_x {
-                    mean0[i * n_x + j] = c[j];
-                    cov0[i * n_x + j] = (sd / scale[j]).powi(2);
-                    step[i * n_x + j] = (sd_step / scale[j]).powi(2) / n_x as f64;
-                }
-                parts.push(format!("{}: sigma_v = {:.3e}, misfit std {:.3e}, step std {:.3e}", rows[i].name(), sv[i].sqrt(), sd, sd_step));
-            }
-            let prior = Prior::random_walk(n_t, &mean0, &vec![0.0; n_theta], diag(&cov0), diag(&step));
-            note.push_str(&format!(
-                "from the data: sigma_v per row from the residual of a 7-point local quadratic fit (floor {SIGMA_V_FLOOR} m; \
-                 for depth on the beam at its own rate, times the resampling's noise gain); \
-                 {}; random-walk prior centred on the least-squares constant output map, Sigma_theta0 and Sigma_eta scaled to \
-                 the misfit of that map and to its step-to-step change. {}",
-                if spec.state_std.is_some() {
-                    "independent Sigma_x = diag(state_std^2) as given".to_string()
-                } else {
-                    format!(
-                        "independent Sigma_x = diag({}) per step, the mean squared deviation of the measured state from the nominal state on this run",
-                        sx.iter().map(|v| format!("{v:.2e}")).collect::<Vec<_>>().join(", ")
-                    )
-                },
-                parts.join("; ")
-            ));
-            NoiseModel { measurement_var: sv, state, prior }
-        }
-    };
-    Ok((model, note))
-}
-
-fn std_dev(v: &[f64]) -> f64 {
-    if v.len() < 2 {
-        return 0.0;
-    }
-    let m = v.iter().sum::<f64>() / v.len() as f64;
-    (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() - 1) as f64).sqrt()
-}
-
-/// The constant output map c minimising Σ_k (y_k − c·x̄_k)² + ε‖D(c − c_0)‖² over the observed
-/// steps, with c_0 the row's natural map (e_x, e_y, 0 for depth) and a tiny ridge ε relative to
-/// the regressors' scale (it only decides directions the nominal state does not excite).
-fn constant_map(y: &[f64], nominal: &Mat<f64>, row: OutputRow) -> Vec<f64> {
-    use faer::linalg::solvers::Solve;
-    let n_x = nominal.ncols();
-    let mut c0 = vec![0.0; n_x];
-    match row {
-        OutputRow::X => c0[0] = 1.0,
-        OutputRow::Y => c0[1] = 1.0,
-        OutputRow::Depth => {}
-    }
-    let obs: Vec<usize> = (0..y.len()).filter(|&k| y[k].is_finite()).collect();
-    if obs.len() < 2 {
-        return c0;
-    }
-    let mut g = Mat::<f64>::zeros(n_x, n_x);
-    let mut b = Mat::<f64>::zeros(n_x, 1);
-    for &k in &obs {
-        for a in 0..n_x {
-            b[(a, 0)] += nominal[(k, a)] * y[k];
-            for c in 0..n_x {
-                g[(a, c)] += nominal[(k, a)] * nominal[(k, c)];
-            }
-        }
-    }
-    let tr = (0..n_x).map(|a| g[(a, a)]).sum::<f64>() / n_x as f64;
-    let eps = 1e-8 * tr.max(1e-12);
-    for a in 0..n_x {
-        g[(a, a)] += eps;
-        b[(a, 0)] += eps * c0[a];
-    }
-    let sol = g.partial_piv_lu().solve(&b);
-    let c: Vec<f64> = (0..n_x).map(|a| sol[(a, 0)]).collect();
-    if c.iter().all(|v| v.is_finite()) { c } else { c0 }
 }
 
 /// Re-export for callers that hold a first-stage [`Solution`]: the two-stage variant's second
