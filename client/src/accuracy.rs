@@ -114,7 +114,8 @@ pub struct AccuracyOptions {
     /// Pass length, s.
     pub duration: f64,
     pub seed: u64,
-    pub rate_hz: f64,
+    /// Uniform problem sample rate (the thesis' mode); `None`: the samples as recorded.
+    pub rate_hz: Option<f64>,
     pub out: PathBuf,
     pub quiet: bool,
     /// Baseline processes compared with SDP-GD in every job (`compare`); default
@@ -141,7 +142,7 @@ impl Default for AccuracyOptions {
             inputs: vec!["reference".into(), "control".into()],
             duration: 55.0,
             seed: 1,
-            rate_hz: 2.0,
+            rate_hz: None,
             out: PathBuf::from("accuracy-out"),
             quiet: true,
             baselines: default_baselines(),
@@ -202,7 +203,7 @@ fn check_options(o: &AccuracyOptions) -> anyhow::Result<()> {
     if !(o.duration.is_finite() && o.duration >= 5.0 && o.duration <= 3600.0) {
         anyhow::bail!("duration: {} s is outside 5..=3600 s", o.duration);
     }
-    if !(o.rate_hz.is_finite() && o.rate_hz > 0.0) {
+    if o.rate_hz.is_some_and(|r| !(r.is_finite() && r > 0.0)) {
         anyhow::bail!("rate_hz: must be a positive rate in Hz");
     }
     if let Some(b) = o.baselines.iter().find(|b| !b.starts_with("sonar-slam")) {
@@ -710,6 +711,14 @@ fn findings(cases: &[CaseResult], rows: &[SummaryRow]) -> String {
     s
 }
 
+/// How a job samples, in words: the recorded samples, or the thesis' uniform grid.
+pub fn sampling_words(rate_hz: Option<f64>) -> String {
+    match rate_hz {
+        None => "the samples as recorded (the depth beam's own time stamps, no resampling)".to_string(),
+        Some(r) => format!("a uniform {r} Hz grid (anti-aliased resampling, the thesis' mode)"),
+    }
+}
+
 /// The `accuracy` section of `docs/validation.md`: how it was made, the thesis' published
 /// numbers (or why they are absent), the four tables, the means over distortions, and a
 /// discussion whose numbers are computed from `cases`.
@@ -721,7 +730,7 @@ pub fn report_markdown(cases: &[CaseResult], o: &AccuracyOptions, meta: &ReportM
     let _ = writeln!(
         s,
         "on {} — {}; server: {}. Grid: {} cases (distortion {} × σ {} m × input {}), {} s passes, seed {}, \
-         problem rate {} Hz, the service's default problem options (rows x, y, depth; `noise: \"data\"`). \
+         {}, the service's default problem options otherwise (rows x, y, depth; noise scales chosen by the evidence). \
          Wall time of the whole grid **{:.0} s** (simulating and submitting {:.0} s; the jobs' own run time summed \
          over the server's workers {:.0} s).\n",
         meta.machine,
@@ -733,7 +742,7 @@ pub fn report_markdown(cases: &[CaseResult], o: &AccuracyOptions, meta: &ReportM
         o.inputs.join(", "),
         o.duration,
         o.seed,
-        o.rate_hz,
+        sampling_words(o.rate_hz),
         meta.timing.wall_s,
         meta.timing.submit_s,
         meta.timing.jobs_s,

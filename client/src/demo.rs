@@ -166,7 +166,7 @@ pub async fn run_demo(o: &DemoOptions) -> anyhow::Result<DemoOutcome> {
         let mut api = Api::connect(&url, o.protocol).await?;
         let map_id = jobs::upload(&mut api, &map.run).await.context("uploading the map run")?;
         let test_id = jobs::upload(&mut api, &test.run).await.context("uploading the test run")?;
-        let spec = JobSpec { rate_hz: o.rate_hz, compare: vec!["sonar-slam".into()], ..Default::default() };
+        let spec = JobSpec { rate_hz: Some(o.rate_hz), compare: vec!["sonar-slam".into()], ..Default::default() };
         let mut body = jobs::execute_body(&test_id, Some(&map_id), &spec);
         // The service grids the SDP-GD reconstruction (results `grid`, and `grid.png`).
         body["grid"] = json!({"cell_size": 0.5});

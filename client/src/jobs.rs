@@ -16,8 +16,8 @@ pub struct JobSpec {
     pub rows: Vec<String>,
     /// `"reference"` or `"control"`.
     pub input: String,
-    /// Problem sample rate, Hz.
-    pub rate_hz: f64,
+    /// Uniform problem sample rate, Hz (the thesis' mode); `None`: the samples as recorded.
+    pub rate_hz: Option<f64>,
     /// Methods to compare with (e.g. `["sonar-slam"]`).
     pub compare: Vec<String>,
     /// Solver settings JSON (`estimator::SolveSettings`), if not the defaults.
@@ -28,13 +28,17 @@ pub struct JobSpec {
 
 impl Default for JobSpec {
     fn default() -> Self {
-        JobSpec { rows: vec!["x".into(), "y".into(), "depth".into()], input: "reference".into(), rate_hz: 2.0, compare: vec![], settings: None, horizon: None }
+        JobSpec { rows: vec!["x".into(), "y".into(), "depth".into()], input: "reference".into(), rate_hz: None, compare: vec![], settings: None, horizon: None }
     }
 }
 
 /// The execute request body for an `sdpgd` job on `run_id` (map from `map_run_id`).
 pub fn execute_body(run_id: &str, map_run_id: Option<&str>, spec: &JobSpec) -> Value {
-    let mut inputs = json!({"run": run_id, "problem": {"rows": spec.rows, "input": spec.input, "rate_hz": spec.rate_hz}});
+    let mut problem = json!({"rows": spec.rows, "input": spec.input});
+    if let Some(r) = spec.rate_hz {
+        problem["rate_hz"] = json!(r);
+    }
+    let mut inputs = json!({"run": run_id, "problem": problem});
     if let Some(m) = map_run_id {
         inputs["map_run"] = json!(m);
     }

@@ -180,7 +180,7 @@ async fn one_job(api: &mut Api, opts: &LoadOptions, pool: &[PoolRun], i: usize, 
     let kind = format!("{process}/{}s", run.length_s);
     let result = async {
         let spec = JobSpec {
-            rate_hz: opts.rate_hz,
+            rate_hz: Some(opts.rate_hz),
             horizon: opts.max_steps.map(|n| serde_json::json!({"mode": "truncate", "max_steps": n})),
             ..Default::default()
         };

@@ -131,9 +131,9 @@ struct SubmitArgs {
     /// Input variant.
     #[arg(long, value_enum, default_value = "reference")]
     input: InputVariant,
-    /// Problem sample rate, Hz.
-    #[arg(long, default_value_t = 2.0)]
-    rate_hz: f64,
+    /// Uniform problem sample rate, Hz (the thesis' mode; default: the samples as recorded).
+    #[arg(long)]
+    rate_hz: Option<f64>,
     /// Methods to compare with (e.g. `sonar-slam`, `smoother`).
     #[arg(long, value_delimiter = ',')]
     compare: Vec<String>,
@@ -273,9 +273,9 @@ struct AccuracyArgs {
     duration: f64,
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// Problem sample rate, Hz.
-    #[arg(long, default_value_t = 2.0)]
-    rate_hz: f64,
+    /// Uniform problem sample rate, Hz (the thesis' mode; default: the samples as recorded).
+    #[arg(long)]
+    rate_hz: Option<f64>,
     /// Output folder.
     #[arg(long, default_value = "accuracy-out")]
     out: PathBuf,
@@ -371,9 +371,9 @@ struct ValidateArgs {
     /// Input variant.
     #[arg(long, value_enum, default_value = "reference")]
     input: InputVariant,
-    /// Problem sample rate, Hz.
-    #[arg(long, default_value_t = 2.0)]
-    rate_hz: f64,
+    /// Uniform problem sample rate, Hz (the thesis' mode; default: the samples as recorded).
+    #[arg(long)]
+    rate_hz: Option<f64>,
     /// Write the summary into the `recorded` section of this file (e.g. docs/validation.md).
     #[arg(long)]
     report: Option<PathBuf>,
@@ -443,7 +443,7 @@ async fn cmd_submit(a: &SubmitArgs) -> anyhow::Result<()> {
             InputVariant::Reference => "reference",
             InputVariant::Control => "control",
         };
-        let req = serde_json::json!({"identify": {"from_run": source_id, "structure": structure, "rate_hz": a.rate_hz, "input": input}});
+        let req = serde_json::json!({"identify": {"from_run": source_id, "structure": structure, "rate_hz": a.rate_hz.unwrap_or(2.0), "input": input}});
         let m = api.set_run_model(&run_id, &req).await?;
         let fit = |k: &str| m["identification"][k]["fit_percent"].as_array().map(|v| v.iter().map(|f| format!("{:.1}", f.as_f64().unwrap_or(f64::NAN))).collect::<Vec<_>>().join(" "));
         eprintln!(

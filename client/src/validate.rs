@@ -89,7 +89,9 @@ pub struct ValidateOptions {
     pub seed: u64,
     /// `"reference"` or `"control"`.
     pub input: String,
-    pub rate_hz: f64,
+    /// Uniform problem sample rate (the thesis' mode); `None`: the samples as recorded. The
+    /// identification comparison (`sysid`) uses it as its rate (default 2 Hz).
+    pub rate_hz: Option<f64>,
     /// Jobs submitted ahead of the one being followed.
     pub window: usize,
     /// Write the `recorded` section of this file.
@@ -115,7 +117,7 @@ impl Default for ValidateOptions {
             limit: None,
             seed: 1,
             input: "reference".into(),
-            rate_hz: 2.0,
+            rate_hz: None,
             window: 4,
             report: None,
             sysid: false,
@@ -371,7 +373,7 @@ pub async fn run_validate(o: &ValidateOptions) -> anyhow::Result<ValidationOutco
     if o.input != "reference" && o.input != "control" {
         bail!("--input: `{}` is neither `reference` nor `control`", o.input);
     }
-    if !(o.rate_hz.is_finite() && o.rate_hz > 0.0) {
+    if o.rate_hz.is_some_and(|r| !(r.is_finite() && r > 0.0)) {
         bail!("--rate-hz: must be a positive number");
     }
     let (recs, grouping, mut notes) = recordings(&o.bags, o.manifest.as_deref())?;
@@ -731,12 +733,12 @@ fn report_section(o: &ValidateOptions, v: &ValidationOutcome) -> String {
         s,
         "Method (module docs of `client/src/validate.rs`): every ordered pair of different runs over the same seabed (map from one, test \
          on the other); range noise N(0, σ²) added to every beam range of both runs (seed {}); one `sdpgd` job per case through the \
-         service, {} input at {} Hz, rows x, y, depth, default problem options, with the sonar-SLAM baseline without (`sonar-slam`) and \
+         service, {} input on {}, rows x, y, depth, default problem options, with the sonar-SLAM baseline without (`sonar-slam`) and \
          with its Butterworth pre-filter (`sonar-slam-prefiltered`). Scores are against **ground truth**, not against the noisy \
          measurements as in the thesis: x, y against `pose_gt`; depth as the range of `dvl_sonar0` against the recorded range (the \
          simulator adds no range noise), at the problem's sample times. `sdpgd (C_k x̄_k)` is the thesis' reconstruction; \
          `raw measurement` is the noisy range itself, interpolated to the sample times like the truth (so its RMSE is about 0.8 σ, 0 at σ = 0). Mean over the pairs of each seabed:\n",
-        o.seed, o.input, o.rate_hz
+        o.seed, o.input, crate::accuracy::sampling_words(o.rate_hz)
     );
     s.push_str(&summary_markdown(&rows));
     s.push('\n');
@@ -831,7 +833,7 @@ fn report_section(o: &ValidateOptions, v: &ValidationOutcome) -> String {
 /// Identification data (measured state, inputs) of a run at `rate_hz`, as the problem builder
 /// prepares it (dead reckoning, resampling).
 pub fn id_data(run: &Run, input: InputChoice, rate_hz: f64) -> anyhow::Result<IdData> {
-    let spec = ProblemSpec { input, rate_hz, ..Default::default() };
+    let spec = ProblemSpec { input, rate_hz: Some(rate_hz), ..Default::default() };
     let b = build_problem(run, &spec).map_err(|e| anyhow!("{}: {e}", run.name))?;
     // Body-frame velocities when the attitude is known at every sample (as the problem builder
     // identifies), else world-frame.
@@ -912,7 +914,7 @@ pub fn sysid_cases(o: &ValidateOptions, recs: &[Recording], pairs: &[Pair], runs
         Ok(crate::sim::simulate(&cfg)?.run)
     };
     let (a, b) = (chirp(o.seed)?, chirp(o.seed + 1)?);
-    cases.extend(identify_both("simulated chirp runs", &a.name, &b.name, None, &id_data(&a, input, o.rate_hz)?, &id_data(&b, input, o.rate_hz)?)?);
+    cases.extend(identify_both("simulated chirp runs", &a.name, &b.name, None, &id_data(&a, input, o.rate_hz.unwrap_or(2.0))?, &id_data(&b, input, o.rate_hz.unwrap_or(2.0))?)?);
     let mut seen = Vec::new();
     for p in pairs {
         let s = &recs[p.test].seabed;
@@ -925,7 +927,7 @@ pub fn sysid_cases(o: &ValidateOptions, recs: &[Recording], pairs: &[Pair], runs
             (Some(a), Some(b)) => Some((a.clone(), b.clone())),
             _ => None,
         };
-        cases.extend(identify_both(&format!("recorded runs, seabed {s}"), &m.name, &t.name, currents, &id_data(m, input, o.rate_hz)?, &id_data(t, input, o.rate_hz)?)?);
+        cases.extend(identify_both(&format!("recorded runs, seabed {s}"), &m.name, &t.name, currents, &id_data(m, input, o.rate_hz.unwrap_or(2.0))?, &id_data(t, input, o.rate_hz.unwrap_or(2.0))?)?);
     }
     Ok(cases)
 }
@@ -952,7 +954,7 @@ fn sysid_markdown(o: &ValidateOptions, cases: &[SysIdCase]) -> String {
         crate::accuracy::machine_description(),
         sdpgd_server::model::rfc3339(sdpgd_server::model::now_ms()),
         o.input,
-        o.rate_hz
+        o.rate_hz.unwrap_or(2.0)
     );
     for c in cases {
         let r = &c.report;
