@@ -16,7 +16,7 @@ fn smoother_job(seed: u64, n_t: usize) -> Value {
 
 /// A job that runs for seconds (full-horizon SDP over 40 steps, then GD).
 fn long_job() -> Value {
-    json!({"inputs": {"problem": random_problem(9, 40, 3, 2)}, "settings": {"warm_start": {"kind": "sdp_full_horizon"}}})
+    json!({"inputs": {"problem": random_problem(9, 40, 3, 2)}, "settings": {"warm_start": {"kind": "sdp_full_horizon"}, "sdp": {"form": "split"}}})
 }
 
 /// How long a watch that should end at once may take.

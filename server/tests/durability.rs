@@ -42,8 +42,8 @@ fn start(dir: &std::path::Path) -> Proc {
 async fn kill_9_while_queued_and_running_then_every_job_ends_exactly_once() {
     let dir = tempfile::tempdir().unwrap();
     let mut p = start(dir.path());
-    // One long job (full-horizon SDP, then GD with the Laplace posterior) holds the only worker; the rest queue.
-    let long = json!({"inputs": {"problem": random_problem(11, 40, 3, 2)}, "settings": {"warm_start": {"kind": "sdp_full_horizon"}}});
+    // One long job (full-horizon SDP in its split PSD form, so that it stays long whatever the default form; then GD with the Laplace posterior) holds the only worker; the rest queue.
+    let long = json!({"inputs": {"problem": random_problem(11, 40, 3, 2)}, "settings": {"warm_start": {"kind": "sdp_full_horizon"}, "sdp": {"form": "split"}}});
     let (st, _, v) = submit(&p.http, "sdpgd", &long, Some("long")).await;
     assert_eq!(st, 201, "{v}");
     let long_id = v["jobID"].as_str().unwrap().to_string();
@@ -192,7 +192,7 @@ async fn graceful_shutdown_requeues_running_jobs_after_the_grace_period() {
         c.shutdown_grace_s = 0.2;
     })
     .await;
-    let long = json!({"inputs": {"problem": random_problem(12, 40, 3, 2)}, "settings": {"warm_start": {"kind": "sdp_full_horizon"}}});
+    let long = json!({"inputs": {"problem": random_problem(12, 40, 3, 2)}, "settings": {"warm_start": {"kind": "sdp_full_horizon"}, "sdp": {"form": "split"}}});
     let (_, _, v) = submit(&s.http, "sdpgd", &long, None).await;
     let id = v["jobID"].as_str().unwrap().to_string();
     let t0 = Instant::now();

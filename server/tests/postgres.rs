@@ -518,10 +518,10 @@ async fn kill_9_one_replica_the_other_finishes_its_jobs_exactly_once() {
     let Some(db) = fresh_db("kill_9_one_replica_the_other_finishes_its_jobs_exactly_once").await else { return };
     let mut a = Replica::start(&db.url, 2, 2.0, &[]);
     a.wait_ready(Duration::from_secs(30)).await;
-    // Two long jobs (full-horizon SDP) occupy A's two workers; quick ones queue behind them.
+    // Two long jobs (full-horizon SDP in its split PSD form: long whatever the default form) occupy A's two workers; quick ones queue behind them.
     let mut ids = Vec::new();
     for i in 0..2 {
-        let long = json!({"inputs": {"problem": random_problem(21 + i, 45, 3, 2)}, "settings": {"warm_start": {"kind": "sdp_full_horizon"}}});
+        let long = json!({"inputs": {"problem": random_problem(21 + i, 45, 3, 2)}, "settings": {"warm_start": {"kind": "sdp_full_horizon"}, "sdp": {"form": "split"}}});
         let (st, _, v) = submit(&a.http, "sdpgd", &long, Some(&format!("long-{i}"))).await;
         assert_eq!(st, 201, "{v}");
         ids.push(v["jobID"].as_str().unwrap().to_string());

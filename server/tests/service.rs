@@ -211,7 +211,7 @@ const CANCEL_BOUND: Duration = Duration::from_secs(3);
 async fn cancel_while_running_stops_the_solver_within_the_bound() {
     let s = TestServer::start(|c| c.workers = 1).await;
     // A big problem: full-horizon SDP over 40 steps (seconds of Clarabel), then GD.
-    let body = json!({"inputs": {"problem": random_problem(9, 40, 3, 2)}, "settings": {"warm_start": {"kind": "sdp_full_horizon"}}});
+    let body = json!({"inputs": {"problem": random_problem(9, 40, 3, 2)}, "settings": {"warm_start": {"kind": "sdp_full_horizon"}, "sdp": {"form": "split"}}});
     let (st, _, v) = submit(&s.http, "sdpgd", &body, None).await;
     assert_eq!(st, 201, "{v}");
     let id = v["jobID"].as_str().unwrap().to_string();
