@@ -5,18 +5,23 @@ import { el, badge, when, duration, errorBox, announce, num, seconds } from './f
 import { drawProfile } from './profile.js';
 import { drawMap } from './map.js';
 
+/** The grid as an image (`GET /jobs/{id}/results/grid.png`): not an OGC output (the description
+ * lists the JSON members), but an export of every job with a grid. */
+const GRID_PNG = { output: 'grid.png', label: 'Grid image (grid.png)' };
+
 /**
  * The job's outputs (`GET /jobs/{id}/results/{output}`), from its process description's
- * `outputs` (OGC); grid.png alone when the description lists none.
+ * `outputs` (OGC), and the grid image.
  */
 async function outputsOf(processId) {
   try {
     const d = await api(`/processes/${encodeURIComponent(processId)}`);
     if (d.outputs && typeof d.outputs === 'object' && !Array.isArray(d.outputs)) {
-      return Object.entries(d.outputs).map(([id, o]) => ({ output: id, label: `${(o && o.title) || id} (${id})` }));
+      const listed = Object.entries(d.outputs).map(([id, o]) => ({ output: id, label: `${(o && o.title) || id} (${id})` }));
+      return listed.some((x) => x.output === GRID_PNG.output) ? listed : [GRID_PNG, ...listed];
     }
   } catch { /* fall through */ }
-  return [{ output: 'grid.png', label: 'Grid image (grid.png)' }];
+  return [GRID_PNG];
 }
 /** Whether a result document has what an output is made from (no request for what cannot exist). */
 function hasOutput(doc, id) {
