@@ -720,6 +720,16 @@ fn run_method(
                 .map_err(|m| JobFailure::new("internal", format!("smoother panicked: {m}")))??;
             smoother_json(problem, &z, t0.elapsed().as_secs_f64())
         }
+        "smoothing-spline" => {
+            let t0 = Instant::now();
+            let times = spline_times(problem, built)?;
+            let mut doc = guarded(|| smoothing_spline_json(problem, &times, built.map(|b| b.row_names.as_slice())))
+                .map_err(|m| JobFailure::new("internal", format!("smoothing spline panicked: {m}")))??;
+            if let Value::Object(o) = &mut doc {
+                o.insert("timings".into(), json!({"total": t0.elapsed().as_secs_f64()}));
+            }
+            Ok(doc)
+        }
         "sonar-slam" | "sonar-slam-prefiltered" => {
             let prefilter = method == "sonar-slam-prefiltered";
             // (map run, test run, settings): from the runs, or from the inline problem's
@@ -838,6 +848,58 @@ fn solve_depth_stage(
         smoothed_std: join_opt(&sol.smoothed_std, &sol2.smoothed_std),
     };
     Ok((doc, combined))
+}
+
+/// The sample times the smoothing spline runs on: a run's sample times (s on the run's clock,
+/// the horizon's first n_T), or for an inline problem, which has no times, the step index
+/// (uniform steps of 1).
+fn spline_times(problem: &Problem, built: Option<&BuiltProblem>) -> Result<Vec<f64>, JobFailure> {
+    let n_t = problem.n_t();
+    match built {
+        Some(b) if b.times.len() >= n_t => Ok(b.times[..n_t].to_vec()),
+        Some(b) => Err(JobFailure::new("internal", format!("the built problem has {} sample times for {n_t} steps", b.times.len()))),
+        None => Ok((0..n_t).map(|k| k as f64).collect()),
+    }
+}
+
+/// The `smoothing-spline` process: each measurement row smoothed on its own by the cubic
+/// smoothing spline, λ chosen by the diffuse marginal likelihood (no truth used), σ floored at
+/// the problem builder's σ_v floor. The result document: `predicted` (n_T × n_y, the spline of
+/// each row, missing samples filled), `predicted_std` (its posterior std), `rows` (per row:
+/// name, λ, log10 λ/Δ³ with Δ the median step, σ, log likelihood, the criterion, filter
+/// passes). On a run job the document's `times`, `row_names` and `depth_offset` are the job's
+/// (the top level of the results); `horizon.windows` does not apply (the whole horizon).
+pub fn smoothing_spline_json(problem: &Problem, times: &[f64], row_names: Option<&[String]>) -> Result<Value, JobFailure> {
+    use estimator::baselines::smoothing_spline;
+    let (n_t, n_y) = (problem.n_t(), problem.n_y());
+    let mut predicted = Mat::<f64>::zeros(n_t, n_y);
+    let mut std = Mat::<f64>::zeros(n_t, n_y);
+    let mut rows = Vec::with_capacity(n_y);
+    for i in 0..n_y {
+        let name = row_names.and_then(|r| r.get(i).cloned()).unwrap_or_else(|| format!("row {i}"));
+        let y: Vec<f64> = (0..n_t).map(|k| problem.measurements[(k, i)]).collect();
+        let fit = smoothing_spline::fit(times, &y, crate::runs::problem::SIGMA_V_FLOOR)
+            .map_err(|e| JobFailure::new("baseline_error", format!("smoothing-spline, row {name}: {e}")))?;
+        for k in 0..n_t {
+            predicted[(k, i)] = fit.smoothed[k];
+            std[(k, i)] = fit.smoothed_std[k];
+        }
+        let step = smoothing_spline::median_step(times);
+        rows.push(json!({
+            "row": name,
+            "lambda": fit.lambda,
+            "log10_lambda_per_step_cubed": (fit.lambda / step.powi(3)).log10(),
+            "sigma": fit.sigma,
+            "log_likelihood": finite(fit.log_likelihood),
+            "criterion": fit.criterion,
+            "evaluations": fit.evaluations,
+        }));
+    }
+    Ok(json!({
+        "predicted": mat_to_json(&predicted),
+        "predicted_std": mat_to_json(&std),
+        "rows": rows,
+    }))
 }
 
 /// The smoother's θ as a result document (θ, bias, C_k, the nominal reconstruction and J at θ).

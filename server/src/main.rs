@@ -1,5 +1,5 @@
 //! `sdpgd-server`: `serve` runs the service; `estimate PROBLEM.json` solves one problem file
-//! without a server (SDP-GD, the smoother, or the sonar-SLAM baseline on the file's `navigation`
+//! without a server (SDP-GD, the smoother, the smoothing spline, or the sonar-SLAM baseline on the file's `navigation`
 //! block) and prints one JSON object. Exit codes: 0 ok, 2 bad input, 1 other failures.
 
 use std::path::PathBuf;
@@ -19,6 +19,9 @@ struct Cli {
 enum Method {
     Sdpgd,
     Smoother,
+    /// The cubic smoothing spline of each measurement row (λ by maximum likelihood), on the
+    /// step index as time (a problem file has no sample times).
+    SmoothingSpline,
     SonarSlam,
 }
 
@@ -191,6 +194,18 @@ fn estimate(
             Ok(z) => serde_json::json!({"method": "smoother", "structure": parsed.structure, "z": z}),
             Err(e) => return fail(e),
         },
+        Method::SmoothingSpline => {
+            let times: Vec<f64> = (0..parsed.problem.n_t()).map(|k| k as f64).collect();
+            match sdpgd_server::exec::smoothing_spline_json(&parsed.problem, &times, None) {
+                Ok(mut j) => {
+                    if let serde_json::Value::Object(o) = &mut j {
+                        o.insert("method".into(), "smoothing-spline".into());
+                    }
+                    j
+                }
+                Err(e) => return bad(format!("{}: {}", path.display(), e.message)),
+            }
+        }
         Method::SonarSlam => {
             let Some(nav) = &parsed.navigation else {
                 return bad(format!(

@@ -139,6 +139,11 @@ pub fn outputs_of(process_id: &str) -> Vec<(&'static str, &'static str, Value)> 
     match process_id {
         "sdpgd" => estimate(true),
         "smoother" => estimate(false),
+        "smoothing-spline" => vec![
+            ("predicted", "each measurement row smoothed by the cubic smoothing spline (n_T × n_y)", series("n_T rows of n_y numbers")),
+            ("predicted_std", "the spline's posterior standard deviation (n_T × n_y)", series("n_T rows of n_y numbers")),
+            ("rows", "per row: λ, how it was chosen, σ and the log likelihood", json!({"type": "array", "items": {"type": "object"}})),
+        ],
         _ => vec![
             ("positions", "the test run's Kalman-filtered NED positions (n × 3)", series("n rows of 3 numbers")),
             ("ranges", "the range looked up in the map at each position", json!({"type": "array", "items": number_or_null()})),

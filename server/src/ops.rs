@@ -92,6 +92,10 @@ fn process(id: &str) -> ProcessSummary {
             "MAP estimation of the time-varying output maps C_k (SDP warm start with Clarabel PSD cones, quasi-Newton refinement) of an inline problem or a run.",
         ),
         "smoother" => ("Dual Kalman smoother", "The closed-form dual Kalman (RTS) smoother for θ with the output covariance held fixed."),
+        "smoothing-spline" => (
+            "Smoothing spline of each row",
+            "The classical reference: each measurement row smoothed on its own by the cubic smoothing spline at the samples' times (Kalman filter and RTS smoother of the integrated-Wiener prior, O(n)), λ chosen by the diffuse marginal likelihood (generalised ML / REML, no truth used). Results: `predicted`, `predicted_std`, and per row λ, σ and the log likelihood in `rows`.",
+        ),
         "sonar-slam-prefiltered" => (
             "Sonar-based SLAM baseline with a pre-filtered map",
             "As sonar-slam, with the map run's ranges low-passed first (4th-order Butterworth, zero phase; the thesis' 'SLAM + filter'). Settings in `baseline`; needs runs or an inline problem with `navigation`.",

@@ -185,7 +185,7 @@ async fn landing_page_conformance_and_process_descriptions() {
         assert!(classes.contains(&format!("http://www.opengis.net/spec/ogcapi-processes-1/1.0/conf/{cl}").as_str()), "{classes:?}");
     }
     // Descriptions: inputs and outputs with JSON Schemas; unknown process = no-such-process.
-    for p in ["sdpgd", "smoother", "sonar-slam", "sonar-slam-prefiltered"] {
+    for p in ["sdpgd", "smoother", "smoothing-spline", "sonar-slam", "sonar-slam-prefiltered"] {
         let d: Value = c.get(format!("{}/processes/{p}", s.http)).bearer_auth("tok").send().await.unwrap().json().await.unwrap();
         assert_eq!(d["id"], p);
         for io in ["inputs", "outputs"] {

@@ -35,6 +35,11 @@ const DIFFUSE_OBS: usize = 2;
 pub struct SplineFit {
     /// The smoothed signal at every sample time (missing samples filled).
     pub smoothed: Vec<f64>,
+    /// Posterior standard deviation of the smoothed signal, σ·sqrt(P_s[0][0]) from the RTS
+    /// smoother's covariance at the chosen λ and σ (empty for [`oracle`] fits, whose σ is not
+    /// estimated).
+    #[serde(default)]
+    pub smoothed_std: Vec<f64>,
     /// λ of the penalty λ ∫ f''² (units of time³).
     pub lambda: f64,
     /// The measurement-noise std σ at the optimum.
@@ -134,12 +139,15 @@ fn filter(t: &[f64], y: &[f64], q: f64, r: f64, p0: f64, keep: bool) -> Pass {
     out
 }
 
-/// The RTS smoother's means of f from a kept filter pass.
-fn rts(t: &[f64], pass: &Pass) -> Vec<f64> {
+/// The RTS smoother's means of f and their variances (relative to σ² = 1) from a kept filter pass.
+fn rts(t: &[f64], pass: &Pass) -> (Vec<f64>, Vec<f64>) {
     let n_t = t.len();
     let mut ms = pass.mf[n_t - 1];
+    let mut ps = pass.pf[n_t - 1];
     let mut out = vec![0.0; n_t];
+    let mut var = vec![0.0; n_t];
     out[n_t - 1] = ms[0];
+    var[n_t - 1] = ps[0][0];
     for k in (0..n_t - 1).rev() {
         let d = t[k + 1] - t[k];
         let pf = pass.pf[k];
@@ -156,8 +164,19 @@ fn rts(t: &[f64], pass: &Pass) -> Vec<f64> {
         let mf = pass.mf[k];
         ms = [mf[0] + c[0][0] * dm[0] + c[0][1] * dm[1], mf[1] + c[1][0] * dm[0] + c[1][1] * dm[1]];
         out[k] = ms[0];
+        // P_s,k = P_f,k + C (P_s,k+1 − P_p,k+1) Cᵀ.
+        let dp = [[ps[0][0] - pp[0][0], ps[0][1] - pp[0][1]], [ps[1][0] - pp[1][0], ps[1][1] - pp[1][1]]];
+        let cd = [
+            [c[0][0] * dp[0][0] + c[0][1] * dp[1][0], c[0][0] * dp[0][1] + c[0][1] * dp[1][1]],
+            [c[1][0] * dp[0][0] + c[1][1] * dp[1][0], c[1][0] * dp[0][1] + c[1][1] * dp[1][1]],
+        ];
+        let p00 = pf[0][0] + cd[0][0] * c[0][0] + cd[0][1] * c[0][1];
+        let p01 = pf[0][1] + cd[0][0] * c[1][0] + cd[0][1] * c[1][1];
+        let p11 = pf[1][1] + cd[1][0] * c[1][0] + cd[1][1] * c[1][1];
+        ps = [[p00, p01], [p01, p11]];
+        var[k] = p00.max(0.0);
     }
-    out
+    (out, var)
 }
 
 fn scale(y: &[f64]) -> (f64, f64) {
@@ -165,6 +184,11 @@ fn scale(y: &[f64]) -> (f64, f64) {
     let mean = v.iter().sum::<f64>() / v.len() as f64;
     let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / v.len() as f64;
     (mean, var)
+}
+
+/// The median sample interval of `t` (the unit λ's bounds are relative to: λ / Δ³).
+pub fn median_step(t: &[f64]) -> f64 {
+    median_dt(t)
 }
 
 fn median_dt(t: &[f64]) -> f64 {
@@ -179,9 +203,14 @@ pub fn smooth(t: &[f64], y: &[f64], lambda: f64) -> Result<Vec<f64>, BaselineErr
     if !(lambda.is_finite() && lambda > 0.0) {
         return Err(BaselineError::setting("lambda", "must be positive"));
     }
+    Ok(smooth_with_variance(t, y, lambda).0)
+}
+
+/// The smoothing spline's mean and its variance relative to σ² (unchecked input).
+fn smooth_with_variance(t: &[f64], y: &[f64], lambda: f64) -> (Vec<f64>, Vec<f64>) {
     let (_, var) = scale(y);
     let pass = filter(t, y, 1.0 / lambda, 1.0, DIFFUSE * (var + 1.0), true);
-    Ok(rts(t, &pass))
+    rts(t, &pass)
 }
 
 /// −2 log L profiled over σ² at log10 u = log10(λ/Δ³); returns (value, σ²).
@@ -254,8 +283,10 @@ pub fn fit(t: &[f64], y: &[f64], sigma_floor: f64) -> Result<SplineFit, Baseline
     let (u, v, evals) = search(LOG10_LAMBDA_BOUNDS.0, LOG10_LAMBDA_BOUNDS.1, |u| profiled(t, y, 10f64.powf(u) * d3, floor_sq, p0).0);
     let lambda = 10f64.powf(u) * d3;
     let (_, s_sq) = profiled(t, y, lambda, floor_sq, p0);
+    let (smoothed, rel_var) = smooth_with_variance(t, y, lambda);
     Ok(SplineFit {
-        smoothed: smooth(t, y, lambda)?,
+        smoothed,
+        smoothed_std: rel_var.iter().map(|v| (v * s_sq).sqrt()).collect(),
         lambda,
         sigma: s_sq.sqrt(),
         log_likelihood: -0.5 * v,
@@ -286,6 +317,7 @@ pub fn oracle(t: &[f64], y: &[f64], truth: &[f64]) -> Result<SplineFit, Baseline
     let lambda = 10f64.powf(u) * d3;
     Ok(SplineFit {
         smoothed: smooth(t, y, lambda)?,
+        smoothed_std: Vec::new(),
         lambda,
         sigma: f64::NAN,
         log_likelihood: f64::NAN,
@@ -341,6 +373,28 @@ mod tests {
         let dense = &kk * &w;
         for i in 0..n {
             assert!((fast[i] - (dense[(i, 0)] + mean)).abs() < 1e-5, "{i}: {} vs {}", fast[i], dense[(i, 0)] + mean);
+        }
+        // The posterior variance (σ² = 1): K − K (K + I)⁻¹ K, against the RTS smoother's.
+        let (_, var) = smooth_with_variance(&t, &y, lambda);
+        let kinv_k = ky.partial_piv_lu().solve(&kk);
+        for i in 0..n {
+            let post = kk[(i, i)] - (0..n).map(|j| kk[(i, j)] * kinv_k[(j, i)]).sum::<f64>();
+            assert!((var[i] - post).abs() < 1e-4 * post.max(1e-3), "{i}: variance {} vs dense {post}", var[i]);
+            assert!(var[i] > 0.0 && var[i] < 1.0, "{i}: the posterior variance is below the noise variance: {}", var[i]);
+        }
+    }
+
+    /// The posterior std is calibrated: the standardised errors against the truth have a mean
+    /// square near 1 (between 0.5 and 2 over seeds), and it is smaller than σ.
+    #[test]
+    fn the_posterior_std_covers_the_error() {
+        for (seed, sigma) in [(5u64, 0.05), (6, 0.2)] {
+            let (t, y, truth) = signal(1500, sigma, seed);
+            let f = fit(&t, &y, 1e-3).unwrap();
+            assert_eq!(f.smoothed_std.len(), t.len());
+            let z2 = (0..t.len()).map(|k| ((f.smoothed[k] - truth[k]) / f.smoothed_std[k]).powi(2)).sum::<f64>() / t.len() as f64;
+            assert!(z2 > 0.5 && z2 < 2.0, "seed {seed}: mean squared standardised error {z2}");
+            assert!(f.smoothed_std.iter().all(|s| *s > 0.0 && *s < f.sigma), "seed {seed}: std within (0, σ)");
         }
     }
 
