@@ -74,12 +74,6 @@ pub fn smooth_fit_noise_std(y: &[f64]) -> f64 {
     1.4826 * med * 1.5f64.sqrt()
 }
 
-/// The noise std of a stream (NaN = missing) after resampling to `targets`: the 7-point
-/// local-fit estimate ([`smooth_fit_noise_std`]) on the samples inside the targets' span, at the
-/// stream's own rate, times the resampling chain's white-noise gain. Why at the stream's rate:
-/// at 2 Hz and 1 m/s a 7-point fit spans 3 m of seabed and takes relief for noise (σ_v came out
-/// at 0.18–0.20 m on noise-free rough simulated seabeds); at the beam's 6.7 Hz it spans 0.9 m.
-/// `None` when either factor is not finite.
 /// The noise std of a row taken at its stream's own time stamps (recorded sampling): the
 /// 7-point local-fit estimate ([`smooth_fit_noise_std`]) on those samples, no resampling gain.
 pub(super) fn recorded_noise_std(values: &[f64]) -> Option<f64> {
@@ -87,6 +81,12 @@ pub(super) fn recorded_noise_std(values: &[f64]) -> Option<f64> {
     s.is_finite().then_some(s)
 }
 
+/// The noise std of a stream (NaN = missing) after resampling to `targets`: the 7-point
+/// local-fit estimate ([`smooth_fit_noise_std`]) on the samples inside the targets' span, at the
+/// stream's own rate, times the resampling chain's white-noise gain. Why at the stream's rate:
+/// at 2 Hz and 1 m/s a 7-point fit spans 3 m of seabed and takes relief for noise (σ_v came out
+/// at 0.18–0.20 m on noise-free rough simulated seabeds); at the beam's 6.7 Hz it spans 0.9 m.
+/// `None` when either factor is not finite.
 pub(super) fn native_rate_noise_std(t: &[f64], values: &[f64], targets: &[f64], opts: &ResampleOptions) -> Option<f64> {
     let (t0, t1) = (*targets.first()?, *targets.last()?);
     let inside: Vec<f64> = t.iter().zip(values).filter(|(ti, _)| **ti >= t0 && **ti <= t1).map(|(_, v)| *v).collect();
@@ -138,10 +138,7 @@ pub(super) fn problem_with_noise(
 /// `measurement_std` given by the caller is used as given).
 fn evidence_scales(base: Problem, spec: &ProblemSpec, rows: &[OutputRow], base_note: &str) -> Result<(Problem, String, Option<Vec<RowNoiseChoice>>), RunError> {
     let (n_y, n_x) = (base.n_y(), base.n_x());
-    let given: Option<Vec<f64>> = spec
-        .measurement_std
-        .as_ref()
-        .map(|s| rows.iter().map(|r| s[spec.rows.iter().position(|q| q == r).unwrap()]).collect());
+    let given = given_measurement_std(spec, rows);
     let mut choices = Vec::with_capacity(n_y);
     for (i, row) in rows.iter().enumerate() {
         let options = EvidenceOptions { sigma_v_floor: SIGMA_V_FLOOR, sigma_v: given.as_ref().map(|g| g[i]) };
@@ -193,6 +190,13 @@ fn evidence_scales(base: Problem, spec: &ProblemSpec, rows: &[OutputRow], base_n
     Ok((p, note, Some(choices)))
 }
 
+/// The caller's `measurement_std` (one per entry of `spec.rows`) in the order of `rows` (the
+/// problem's rows, e.g. the depth stage's `[depth]`), if given.
+pub(super) fn given_measurement_std(spec: &ProblemSpec, rows: &[OutputRow]) -> Option<Vec<f64>> {
+    let s = spec.measurement_std.as_ref()?;
+    Some(rows.iter().map(|r| s[spec.rows.iter().position(|q| q == r).expect("a problem row is one of the spec's rows")]).collect())
+}
+
 pub(super) fn noise_model(
     spec: &ProblemSpec,
     rows: &[OutputRow],
@@ -204,12 +208,7 @@ pub(super) fn noise_model(
     let (n_t, n_y, n_x) = (y.nrows(), y.ncols(), 6);
     let n_theta = n_y * n_x;
     let col = |i: usize| -> Vec<f64> { (0..n_t).map(|k| y[(k, i)]).collect() };
-    let user_sv = spec.measurement_std.as_ref().map(|s| {
-        rows.iter()
-            .map(|r| s[spec.rows.iter().position(|q| q == r).unwrap()])
-            .map(|v| v * v)
-            .collect::<Vec<f64>>()
-    });
+    let user_sv = given_measurement_std(spec, rows).map(|s| s.iter().map(|v| v * v).collect::<Vec<f64>>());
     let user_sx = spec.state_std.as_ref().map(|s| {
         StateCovariance::Independent { blocks: PerStep::Constant(diag(&s.iter().map(|v| v * v).collect::<Vec<_>>())) }
     });
@@ -351,3 +350,109 @@ fn constant_map(y: &[f64], nominal: &Mat<f64>, row: OutputRow) -> Vec<f64> {
     if c.iter().all(|v| v.is_finite()) { c } else { c0 }
 }
 
+
+#[cfg(test)]
+mod tests {
+    //! The noise stage on its own: a straight track's nominal state, a depth row over a smooth
+    //! seabed with seeded noise, and the presets' choices.
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    const N: usize = 300;
+
+    /// x̄ = [t, 0, 5, 1, 0, 0] at 5 Hz, the measured state 2 cm beside it, the depth row
+    /// 0.5 sin(0.3 t) + N(0, σ²).
+    fn data(sigma: f64, seed: u64) -> (Mat<f64>, Mat<f64>, Mat<f64>) {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        // Box–Muller: a standard normal from two uniforms.
+        let mut normal = move || (-2.0 * (1.0 - rng.random::<f64>()).ln()).sqrt() * (std::f64::consts::TAU * rng.random::<f64>()).cos();
+        let t = |k: usize| k as f64 / 5.0;
+        let nominal = Mat::from_fn(N, 6, |k, j| [t(k), 0.0, 5.0, 1.0, 0.0, 0.0][j]);
+        let measured = Mat::from_fn(N, 6, |k, j| nominal[(k, j)] + if j < 3 { 0.02 } else { 0.0 });
+        let y = Mat::from_fn(N, 1, |k, _| 0.5 * (0.3 * t(k)).sin() + sigma * normal());
+        (nominal, y, measured)
+    }
+
+    #[test]
+    fn a_given_measurement_std_follows_the_problems_rows() {
+        let spec = ProblemSpec { measurement_std: Some(vec![1.0, 2.0, 3.0]), ..ProblemSpec::default() };
+        assert_eq!(given_measurement_std(&spec, &[OutputRow::Depth]), Some(vec![3.0]), "the depth stage's one row");
+        assert_eq!(given_measurement_std(&spec, &[OutputRow::X, OutputRow::Depth]), Some(vec![1.0, 3.0]));
+        assert_eq!(given_measurement_std(&ProblemSpec::default(), &[OutputRow::X]), None);
+        // Used as given by both the data preset's model and the evidence.
+        let (nominal, y, measured) = data(0.05, 1);
+        let spec = ProblemSpec { rows: vec![OutputRow::Depth], measurement_std: Some(vec![0.2]), ..ProblemSpec::default() };
+        let (m, _) = noise_model(&ProblemSpec { noise: NoisePreset::Data, ..spec.clone() }, &[OutputRow::Depth], &y, &nominal, &measured, None).unwrap();
+        assert_eq!(m.measurement_var, vec![0.2f64 * 0.2]);
+        let (p, note, choice) = problem_with_noise(&spec, &[OutputRow::Depth], &y, &nominal, &measured, None).unwrap();
+        let c = &choice.unwrap()[0];
+        assert!(c.evidence.sigma_v_given && c.evidence.sigma_v == 0.2, "{c:?}");
+        assert!(note.contains("(as given)"), "{note}");
+        assert!(matches!(&p.measurement_noise, MeasurementNoise::Blocks(PerStep::Constant(m)) if (m[(0, 0)] - 0.04).abs() < 1e-15));
+    }
+
+    #[test]
+    fn the_thesis_preset_is_the_thesis_settings() {
+        let (nominal, y, measured) = data(0.05, 2);
+        let spec = ProblemSpec { rows: vec![OutputRow::Depth], noise: NoisePreset::Thesis, ..ProblemSpec::default() };
+        let (m, note) = noise_model(&spec, &[OutputRow::Depth], &y, &nominal, &measured, None).unwrap();
+        assert_eq!(m.measurement_var, vec![1e-4]);
+        assert!(matches!(&m.state, StateCovariance::Independent { blocks: PerStep::Constant(b) } if (0..6).all(|i| b[(i, i)] == 5.0)));
+        match &m.prior {
+            Prior::RandomWalk { mean, initial_cov, step_cov } => {
+                assert!((0..6).all(|j| mean[(0, j)] == 1.0), "prior C = [1 … 1]");
+                assert!((0..6).all(|j| initial_cov[(j, j)] == 1.0 && step_cov.at(0)[(j, j)] == 1.0));
+            }
+            other => panic!("{other:?}"),
+        }
+        assert!(note.starts_with("thesis settings"), "{note}");
+    }
+
+    #[test]
+    fn the_data_preset_scales_to_the_run() {
+        let (nominal, y, measured) = data(0.05, 3);
+        let spec = ProblemSpec { rows: vec![OutputRow::Depth], noise: NoisePreset::Data, ..ProblemSpec::default() };
+        let (m, _) = noise_model(&spec, &[OutputRow::Depth], &y, &nominal, &measured, None).unwrap();
+        let sv = m.measurement_var[0].sqrt();
+        assert!((sv / 0.05 - 1.0).abs() < 0.25, "σ_v from the local fit's residual: {sv}");
+        // Σ_x: the mean squared deviation of the measured from the nominal state (floor 1e-8).
+        match &m.state {
+            StateCovariance::Independent { blocks: PerStep::Constant(b) } => {
+                for j in 0..3 {
+                    assert!((b[(j, j)] - 4e-4).abs() < 1e-12, "position {j}: {}", b[(j, j)]);
+                }
+                assert_eq!(b[(3, 3)], 1e-8, "no velocity deviation: the floor");
+            }
+            other => panic!("{other:?}"),
+        }
+        // A noise-free row: σ_v at its floor; a depth noise estimate from the beam wins.
+        let (nominal, y0, measured) = data(0.0, 3);
+        let (m0, _) = noise_model(&spec, &[OutputRow::Depth], &y0, &nominal, &measured, None).unwrap();
+        assert_eq!(m0.measurement_var, vec![SIGMA_V_FLOOR * SIGMA_V_FLOOR]);
+        let (m1, _) = noise_model(&spec, &[OutputRow::Depth], &y0, &nominal, &measured, Some(0.03)).unwrap();
+        assert!((m1.measurement_var[0] - 9e-4).abs() < 1e-15);
+    }
+
+    /// What the evidence chooses on this stage's own model. Measured (and kept here as a
+    /// property, not hidden): on a straight track the nominal x grows along the track, so the
+    /// random walk on the output map lets C_k x̄_k step by about |η_x|·x_k, more at the end
+    /// than at the start; the evidence then explains part of the noise as relief late in the
+    /// track and σ_v comes out below the truth (0.006 m at σ = 0.02 with seed 4). It never
+    /// comes out above it, nor below the floor.
+    #[test]
+    fn the_evidence_chooses_sigma_v_at_most_the_truth_and_refuses_a_bias() {
+        for (seed, sigma) in [(4u64, 0.02), (5, 0.1)] {
+            let (nominal, y, measured) = data(sigma, seed);
+            let spec = ProblemSpec { rows: vec![OutputRow::Depth], ..ProblemSpec::default() };
+            assert_eq!(spec.noise, NoisePreset::Evidence, "the default");
+            let (p, note, choice) = problem_with_noise(&spec, &[OutputRow::Depth], &y, &nominal, &measured, None).unwrap();
+            let c = &choice.unwrap()[0].evidence;
+            assert!(c.sigma_v <= 1.2 * sigma && c.sigma_v > SIGMA_V_FLOOR, "seed {seed}: σ_v {} vs {sigma}", c.sigma_v);
+            assert!(c.log_evidence.is_finite() && note.starts_with("chosen by the evidence"), "{note}");
+            p.validate().unwrap();
+        }
+        let (nominal, y, measured) = data(0.05, 6);
+        let spec = ProblemSpec { rows: vec![OutputRow::Depth], estimate_bias: true, ..ProblemSpec::default() };
+        assert_eq!(problem_with_noise(&spec, &[OutputRow::Depth], &y, &nominal, &measured, None).err().unwrap().field, "problem.estimate_bias");
+    }
+}

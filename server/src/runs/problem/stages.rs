@@ -641,3 +641,258 @@ pub(super) fn navigation_input(run: &Run, s: &Streams, t: &Times, measured: &Mea
         initial_position: to_ned([dr[(0, 0)], dr[(0, 1)], dr[(0, 2)]]),
     })
 }
+
+#[cfg(test)]
+mod tests {
+    //! Each stage on its own, on a synthetic straight run: 1 m/s north at 5 m depth, yaw 0, the
+    //! DVL and the beam at 5 Hz, attitude and inputs at 10 Hz, over a seabed z = 10 + 0.5 sin(0.3 x).
+    use super::*;
+    use crate::runs::model::GroundTruth;
+
+    const SPEED: f64 = 1.0;
+    const DEPTH: f64 = 5.0;
+
+    fn range_at(t: f64) -> f64 {
+        10.0 + 0.5 * (0.3 * SPEED * t).sin() - DEPTH
+    }
+
+    fn times(rate: f64, t0: f64, duration: f64) -> Vec<f64> {
+        (0..(duration * rate).round() as usize).map(|k| t0 + k as f64 / rate).collect()
+    }
+
+    /// The closed-loop grey box at dt: v_{k+1} = 0.8 v_k + 0.2 u, p_{k+1} = p_k + dt v_k.
+    fn model(dt: f64) -> VehicleModel {
+        let mut a = vec![vec![0.0; 6]; 6];
+        let mut b = vec![vec![0.0; 3]; 6];
+        for i in 0..3 {
+            a[i][i] = 1.0;
+            a[i][3 + i] = dt;
+            a[3 + i][3 + i] = 0.8;
+        }
+        b[3][0] = 0.2;
+        b[5][1] = 0.2;
+        VehicleModel {
+            states: ["x", "y", "z", "vx", "vy", "vz"].iter().map(|s| s.to_string()).collect(),
+            inputs: vec!["surge".into(), "heave".into(), "yaw_rate".into()],
+            dt,
+            A: a,
+            B: b,
+            source: Some("given".into()),
+            velocity_frame: Default::default(),
+        }
+    }
+
+    /// The straight run; the beam starts 0.1 s after the DVL (so the common span starts there).
+    fn run() -> Run {
+        let t_dvl = times(5.0, 0.0, 20.0);
+        let t_beam = times(5.0, 0.1, 19.8);
+        let t_att = times(10.0, 0.0, 20.0);
+        let beam: Vec<Vec<f64>> = t_beam.iter().map(|&t| vec![range_at(t)]).collect();
+        Run {
+            name: "stages".into(),
+            frame: Frame::Ned,
+            input_kind: Some(InputKind::VelocityCommand),
+            inputs: Some(Stream::new(&["surge", "heave", "yaw_rate"], t_att.clone(), t_att.iter().map(|_| vec![SPEED, 0.0, 0.0]).collect())),
+            dvl_velocity: Some(Stream::new(&["u", "v", "w"], t_dvl.clone(), t_dvl.iter().map(|_| vec![SPEED, 0.0, 0.0]).collect())),
+            ranges: Some(Stream::new(&["beam0"], t_beam.clone(), beam.clone())),
+            attitude: Some(Stream::new(&["roll", "pitch", "yaw"], t_att.clone(), t_att.iter().map(|_| vec![0.0; 3]).collect())),
+            depth: Some(Stream::new(&["depth"], t_dvl.clone(), t_dvl.iter().map(|_| vec![DEPTH]).collect())),
+            ground_truth: Some(GroundTruth {
+                position: Some(Stream::new(&["x", "y", "z"], t_dvl.clone(), t_dvl.iter().map(|&t| vec![SPEED * t, 0.0, DEPTH]).collect())),
+                ranges: Some(Stream::new(&["beam0"], t_beam, beam)),
+                ..GroundTruth::default()
+            }),
+            model: Some(model(0.5)),
+            ..Run::default()
+        }
+    }
+
+    fn spec() -> ProblemSpec {
+        ProblemSpec::default()
+    }
+
+    #[test]
+    fn select_streams_takes_what_the_variant_needs_and_names_what_is_missing() {
+        let r = run();
+        let s = select_streams(&r, &spec()).unwrap();
+        assert!(s.ranges.is_some() && s.slam.is_none());
+        let no_depth = ProblemSpec { rows: vec![OutputRow::X, OutputRow::Y], ..spec() };
+        assert!(select_streams(&r, &no_depth).unwrap().ranges.is_none(), "no depth row, no ranges read");
+        let mut bad = run();
+        bad.dvl_velocity = None;
+        assert_eq!(select_streams(&bad, &spec()).err().unwrap().field, "dvl_velocity");
+        let e = select_streams(&r, &ProblemSpec { input: InputChoice::Control, ..spec() }).err().unwrap();
+        assert_eq!(e.field, "input_kind");
+        assert!(e.reason.contains("thruster_command"), "{}", e.reason);
+        assert_eq!(select_streams(&r, &ProblemSpec { range_beam: 1, ..spec() }).err().unwrap().field, "problem.range_beam");
+        assert_eq!(select_streams(&r, &ProblemSpec { variant: Variant::VisualSlam, ..spec() }).err().unwrap().field, "positions");
+        let mut short = run();
+        short.attitude = Some(Stream::new(&["roll", "pitch", "yaw"], vec![0.0], vec![vec![0.0; 3]]));
+        assert_eq!(select_streams(&short, &spec()).err().unwrap().field, "attitude.t");
+    }
+
+    #[test]
+    fn sample_times_are_the_beams_own_stamps_or_a_uniform_grid() {
+        let r = run();
+        let s = select_streams(&r, &spec()).unwrap();
+        // Recorded: the beam's stamps inside the model grid (which starts at the common span's
+        // start, the beam's first stamp 0.1 s, and steps at 2 Hz).
+        let t = sample_times(&s, &spec()).unwrap();
+        let beam = &r.ranges.as_ref().unwrap().t;
+        assert_eq!(t.times[0], beam[0]);
+        assert!(t.times.iter().all(|x| beam.contains(x)), "only the beam's own stamps");
+        assert!(matches!(&t.sampling, Sampling::Recorded { stream, median_rate_hz } if stream == "ranges" && (median_rate_hz - 5.0).abs() < 1e-6));
+        assert!(!t.opts.anti_alias, "no low-pass of the signal being estimated");
+        assert!(!t.model_grid_is_sampling());
+        let dt_model: Vec<f64> = t.model_times.windows(2).map(|w| w[1] - w[0]).collect();
+        assert!(dt_model.iter().all(|d| (d - 0.5).abs() < 1e-9), "the model grid steps at model_rate_hz");
+        assert!(*t.model_times.last().unwrap() >= *t.times.last().unwrap(), "the model grid covers every sample");
+        assert!(t.model_times[0] <= t.times[0]);
+        // Uniform (the thesis' mode): the grid itself, anti-aliased, the model on it.
+        let u = sample_times(&s, &ProblemSpec { rate_hz: Some(2.0), ..spec() }).unwrap();
+        assert_eq!(u.times, u.model_times);
+        assert!(u.model_grid_is_sampling() && u.opts.anti_alias);
+        assert!((u.times[1] - u.times[0] - 0.5).abs() < 1e-12);
+        // The window and max_steps cut the samples.
+        let w = sample_times(&s, &ProblemSpec { start_s: Some(5.0), end_s: Some(10.0), max_steps: Some(10), ..spec() }).unwrap();
+        assert_eq!(w.times.len(), 10);
+        assert!(w.times[0] >= 5.0 && *w.times.last().unwrap() <= 10.0);
+        // A window outside the span names the window's field.
+        assert_eq!(sample_times(&s, &ProblemSpec { start_s: Some(30.0), ..spec() }).err().unwrap().field, "problem.start_s");
+        assert_eq!(sample_times(&s, &ProblemSpec { end_s: Some(0.3), ..spec() }).err().unwrap().field, "problem.end_s");
+    }
+
+    #[test]
+    fn dead_reckoning_and_the_measured_state_follow_the_track() {
+        let r = run();
+        let s = select_streams(&r, &spec()).unwrap();
+        let t = sample_times(&s, &spec()).unwrap();
+        let dr = dead_reckon(&r, &s, &spec()).unwrap();
+        assert_eq!(dr.t, r.dvl_velocity.as_ref().unwrap().t, "at the DVL's own rate");
+        for (k, p) in dr.positions.iter().enumerate() {
+            assert!((p[0] - SPEED * dr.t[k]).abs() < 1e-9 && p[1].abs() < 1e-12, "{k}: {p:?}");
+        }
+        let m = measured_state(&r, &s, &dr, &t.times, &t.opts).unwrap();
+        for (k, &tk) in t.times.iter().enumerate().take(t.times.len() - 1) {
+            assert!((m.state[(k, 0)] - SPEED * tk).abs() < 1e-9, "x at {tk}");
+            assert_eq!(m.state[(k, 2)], DEPTH, "z from the depth sensor");
+            assert!((m.state[(k, 3)] - SPEED).abs() < 1e-12, "world vx");
+            assert_eq!(m.attitude[k], [0.0; 3]);
+        }
+        // A given initial position moves the whole track.
+        let moved = dead_reckon(&r, &s, &ProblemSpec { initial_position: Some([3.0, -2.0, 1.0]), ..spec() }).unwrap();
+        assert!((moved.positions[10][0] - (3.0 + SPEED * moved.t[10])).abs() < 1e-9 && (moved.positions[10][1] + 2.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_nominal_state_is_the_model_on_its_grid_brought_to_the_sample_times() {
+        let r = run();
+        let s = select_streams(&r, &spec()).unwrap();
+        let t = sample_times(&s, &spec()).unwrap();
+        let dr = dead_reckon(&r, &s, &spec()).unwrap();
+        let grid = measured_state(&r, &s, &dr, &t.model_times, &t.model_opts).unwrap();
+        let u = inputs_at(&s, &t.model_times, &t.model_opts, true).unwrap();
+        assert_eq!((u.nrows(), u.ncols()), (t.model_times.len(), 3));
+        let (m, id) = vehicle_model(&r, &s, &spec(), &t.model_times, &grid, &u).unwrap();
+        assert!(id.is_none() && m.dt == 0.5, "auto takes the run's model at the model rate");
+        let x = nominal_state(&m, &grid, &u, &t.model_times, &t.times).unwrap();
+        assert_eq!(x.nrows(), t.times.len());
+        // On the grid: the model's own recursion from the first measured state (v = u steady).
+        let on_grid = nominal_state(&m, &grid, &u, &t.model_times, &t.model_times).unwrap();
+        for k in 1..on_grid.nrows() {
+            let want = on_grid[(k - 1, 0)] + 0.5 * on_grid[(k - 1, 3)];
+            assert!((on_grid[(k, 0)] - want).abs() < 1e-12, "x recursion at {k}");
+        }
+        // Between grid steps: linear interpolation of the grid's x̄.
+        for (k, &tk) in t.times.iter().enumerate() {
+            let j = t.model_times.partition_point(|g| *g <= tk).clamp(1, t.model_times.len() - 1);
+            let (g0, g1) = (t.model_times[j - 1], t.model_times[j]);
+            let w = (tk - g0) / (g1 - g0);
+            let want = on_grid[(j - 1, 0)] * (1.0 - w) + on_grid[(j, 0)] * w;
+            assert!((x[(k, 0)] - want).abs() < 1e-9, "sample {k} at {tk}: {} vs {want}", x[(k, 0)]);
+        }
+        // A model at another rate is refused by `run`, identified by `auto`.
+        let (m2, id2) = vehicle_model(&r, &s, &ProblemSpec { model_rate_hz: 4.0, ..spec() }, &t.model_times, &grid, &u).unwrap();
+        assert!(id2.is_some() && m2.dt == 0.25);
+        assert_eq!(vehicle_model(&r, &s, &ProblemSpec { model: ModelChoice::Run, model_rate_hz: 4.0, ..spec() }, &t.model_times, &grid, &u).err().unwrap().field, "model.dt");
+        // A gap in the inputs on the model grid is refused, naming the column.
+        let mut gap = run();
+        gap.inputs.as_mut().unwrap().values[40][0] = None;
+        gap.inputs.as_mut().unwrap().values[41][0] = None;
+        let sg = select_streams(&gap, &spec()).unwrap();
+        let o = ResampleOptions { max_gap_s: 0.1, ..t.model_opts.clone() };
+        let e = inputs_at(&sg, &t.model_times, &o, true).err().unwrap();
+        assert_eq!(e.field, "inputs.values[0]");
+        assert!(inputs_at(&sg, &t.model_times, &o, false).is_ok(), "at the sample times a gap is missing data, not an error");
+    }
+
+    #[test]
+    fn measurements_keep_the_beams_samples_and_mark_invalid_ones_missing() {
+        let mut r = run();
+        r.ranges.as_mut().unwrap().values[7][0] = Some(-1.0);
+        let s = select_streams(&r, &spec()).unwrap();
+        let t = sample_times(&s, &spec()).unwrap();
+        let dr = dead_reckon(&r, &s, &spec()).unwrap();
+        let m_state = measured_state(&r, &s, &dr, &t.times, &t.opts).unwrap();
+        let m = measurements(&spec(), &s, &t, &m_state).unwrap();
+        assert_eq!(m.rows, vec![OutputRow::X, OutputRow::Y, OutputRow::Depth]);
+        let offset = m.depth_offset.unwrap();
+        assert_eq!(offset, range_at(t.times[0]), "the first valid range");
+        for (k, &tk) in t.times.iter().enumerate() {
+            if k == 7 {
+                assert!(m.y[(k, 2)].is_nan(), "a range ≤ 0 is missing, not interpolated");
+            } else {
+                assert_eq!(m.y[(k, 2)], range_at(tk) - offset, "sample {k}: the beam's own value");
+            }
+            assert_eq!(m.y[(k, 0)], m_state.state[(k, 0)], "x is the dead-reckoned position");
+        }
+        assert!(m.depth_noise_std.is_some_and(|s| s < 0.01), "the smooth seabed's noise estimate: {:?}", m.depth_noise_std);
+        // The two-stage variant's first stage has no depth row; the depth measurement stays.
+        let m2 = measurements(&ProblemSpec { variant: Variant::TwoStage, ..spec() }, &s, &t, &m_state).unwrap();
+        assert_eq!(m2.rows, vec![OutputRow::X, OutputRow::Y]);
+        assert!(m2.depth_measurement.is_some());
+        // No valid range at all names the beam.
+        let mut none = run();
+        for v in &mut none.ranges.as_mut().unwrap().values {
+            v[0] = Some(500.0);
+        }
+        let s3 = select_streams(&none, &spec()).unwrap();
+        assert_eq!(measurements(&spec(), &s3, &t, &m_state).err().unwrap().field, "ranges.values[0]");
+    }
+
+    #[test]
+    fn the_ground_truth_and_the_baselines_input_are_on_the_same_samples() {
+        let r = run();
+        let s = select_streams(&r, &spec()).unwrap();
+        let t = sample_times(&s, &spec()).unwrap();
+        let dr = dead_reckon(&r, &s, &spec()).unwrap();
+        let m_state = measured_state(&r, &s, &dr, &t.times, &t.opts).unwrap();
+        let m = measurements(&spec(), &s, &t, &m_state).unwrap();
+        let g = ground_truth(&r, &spec(), &s, &t, &m.rows, m.depth_offset).unwrap().expect("the run has a truth");
+        for (k, &tk) in t.times.iter().enumerate() {
+            assert!((g.position[(k, 0)] - SPEED * tk).abs() < 1e-9);
+            assert!((g.outputs[(k, 2)] - m.y[(k, 2)]).abs() < 1e-12, "noise-free: the truth is the measurement");
+            assert!((g.range[k] - range_at(tk)).abs() < 1e-12);
+        }
+        let mut no_truth = run();
+        no_truth.ground_truth = None;
+        assert!(ground_truth(&no_truth, &spec(), &s, &t, &m.rows, m.depth_offset).unwrap().is_none());
+        let nav = navigation_input(&r, &s, &t, &m_state, m.range.clone()).unwrap();
+        assert_eq!(nav.time, t.times);
+        assert_eq!(nav.ranges, m.range.unwrap(), "ranges not offset");
+        assert!((nav.body_velocity[(3, 0)] - SPEED).abs() < 1e-12);
+        let d0 = &m_state.dead_reckoned;
+        assert_eq!(nav.initial_position, [d0[(0, 0)], d0[(0, 1)], d0[(0, 2)]], "NED: the dead-reckoned position at the first sample");
+        assert_eq!(nav.depth.as_ref().unwrap()[0], DEPTH);
+        // An ENU run: FLU body velocities and ENU positions turned to NED.
+        let mut enu = run();
+        enu.frame = Frame::Enu;
+        enu.dvl_velocity = Some(Stream::new(&["u", "v", "w"], enu.dvl_velocity.as_ref().unwrap().t.clone(), vec![vec![SPEED, 0.5, 0.0]; 100]));
+        let se = select_streams(&enu, &spec()).unwrap();
+        let dre = dead_reckon(&enu, &se, &spec()).unwrap();
+        let me = measured_state(&enu, &se, &dre, &t.times, &t.opts).unwrap();
+        let ne = navigation_input(&enu, &se, &t, &me, None).unwrap();
+        assert!((ne.body_velocity[(3, 1)] + 0.5).abs() < 1e-12, "FLU v → FRD −v");
+        assert!(ne.ranges.iter().all(|v| v.is_nan()), "no depth row: no ranges");
+    }
+}
