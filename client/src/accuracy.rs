@@ -32,15 +32,11 @@ pub const THESIS_DISTORTIONS: [u8; 10] = [0, 1, 2, 3, 4, 6, 7, 8, 10, 12];
 pub const THESIS_NOISES: [f64; 5] = [0.0, 0.01, 0.1, 0.5, 1.0];
 
 /// Method labels as [`score::score_results`] names them, in table order.
-pub const SDPGD_PREDICTED: &str = "sdpgd (C_k x̄_k)";
-/// The SDP-GD output map applied to the smoothed state.
-pub const SDPGD_SMOOTHED: &str = "sdpgd (smoothed)";
+pub use crate::score::{ORACLE, RAW, SDPGD_PREDICTED, SDPGD_SMOOTHED, SPLINE};
 /// The sonar-SLAM baseline without the pre-filter.
 pub const SONAR_SLAM: &str = "sonar-slam";
 /// The sonar-SLAM baseline with the Butterworth pre-filter on the map's ranges.
 pub const SONAR_SLAM_PREFILTERED: &str = "sonar-slam-prefiltered";
-/// The raw (noisy) range, interpolated at the sample times.
-pub const RAW: &str = "raw measurement";
 /// Prefix of the rows that hold published values (`--published`), e.g. `thesis: sdpgd`.
 pub const PUBLISHED_PREFIX: &str = "thesis: ";
 
@@ -123,10 +119,11 @@ pub struct AccuracyOptions {
     pub baselines: Vec<String>,
 }
 
-/// The sonar-SLAM baselines this build's service offers: `sonar-slam` and, when the service
-/// has it, `sonar-slam-prefiltered` (the Butterworth pre-filter on the map's ranges).
+/// The baselines this build's service offers: `sonar-slam` and, when the service has them,
+/// `sonar-slam-prefiltered` (the Butterworth pre-filter on the map's ranges) and
+/// `smoothing-spline` (the classical smoother of each row, no truth used).
 pub fn default_baselines() -> Vec<String> {
-    [SONAR_SLAM, SONAR_SLAM_PREFILTERED].iter().filter(|p| sdpgd_server::model::PROCESSES.contains(p)).map(|p| p.to_string()).collect()
+    [SONAR_SLAM, SONAR_SLAM_PREFILTERED, SPLINE].iter().filter(|p| sdpgd_server::model::PROCESSES.contains(p)).map(|p| p.to_string()).collect()
 }
 
 impl Default for AccuracyOptions {
@@ -206,8 +203,8 @@ fn check_options(o: &AccuracyOptions) -> anyhow::Result<()> {
     if o.rate_hz.is_some_and(|r| !(r.is_finite() && r > 0.0)) {
         anyhow::bail!("rate_hz: must be a positive rate in Hz");
     }
-    if let Some(b) = o.baselines.iter().find(|b| !b.starts_with("sonar-slam")) {
-        anyhow::bail!("baselines: `{b}` is not a sonar-SLAM process (sonar-slam, sonar-slam-prefiltered)");
+    if let Some(b) = o.baselines.iter().find(|b| !(b.starts_with("sonar-slam") || *b == SPLINE)) {
+        anyhow::bail!("baselines: `{b}` is not a baseline process (sonar-slam, sonar-slam-prefiltered, smoothing-spline)");
     }
     if o.distortions.len() * o.noises.len() * o.inputs.len() > 1000 {
         anyhow::bail!("the grid has more than 1000 cases");
@@ -335,6 +332,8 @@ fn methods_of(cases: &[CaseResult]) -> Vec<String> {
         SDPGD_SMOOTHED => 1,
         RAW => 9,
         m if is_published(m) => 8,
+        ORACLE => 7,
+        SPLINE => 3,
         m if m.starts_with("sonar-slam") => 2,
         _ => 5,
     };
@@ -407,7 +406,7 @@ fn fmt_sigma(s: f64) -> String {
 
 /// One Markdown table of `metric` in the thesis' shape: rows distortion × method, columns
 /// input × σ; the best reconstruction per column and distortion in bold (the raw measurement
-/// is a reference row, never bold). Missing values are `—`, failed cases `failed`.
+/// and the oracle smoother, which uses the truth, are reference rows, never bold). Missing values are `—`, failed cases `failed`.
 pub fn markdown_table(cases: &[CaseResult], metric: Metric) -> String {
     let inputs = inputs_of(cases);
     let noises = sorted_distinct(cases.iter().map(|c| c.noise));
@@ -436,7 +435,7 @@ pub fn markdown_table(cases: &[CaseResult], metric: Metric) -> String {
                         Some(c) => match c.method(m).and_then(|x| metric.of(x)) {
                             None => " — |".to_string(),
                             Some(v) => {
-                                let ours = |name: &str| name != RAW && !is_published(name);
+                                let ours = |name: &str| !score::is_unranked(name) && !is_published(name);
                                 let best = ours(m)
                                     && c.scores.iter().filter(|o| ours(&o.method)).filter_map(|o| metric.of(o)).all(|o| if metric.higher_is_better() { v >= o } else { v <= o });
                                 if best { format!(" **{v:.3}** |") } else { format!(" {v:.3} |") }
@@ -581,6 +580,26 @@ pub fn sigma_v_markdown(cases: &[CaseResult]) -> String {
         s.push('\n');
     }
     s
+}
+
+/// The targets of issue 16 per seabed (distortion and input), met or not
+/// ([`score::target_table`]; one case per σ, so the "mean over pairs" is that case).
+pub fn targets_markdown(cases: &[CaseResult]) -> String {
+    let mut seabeds = Vec::new();
+    let mut keys = Vec::new();
+    for input in inputs_of(cases) {
+        for d in sorted_distinct(cases.iter().filter(|c| c.input == input).map(|c| c.distortion)) {
+            seabeds.push(format!("D{d} ({input})"));
+            keys.push((format!("D{d} ({input})"), d, input.clone()));
+        }
+    }
+    let noises = sorted_distinct(cases.iter().map(|c| c.noise));
+    let sonar: Vec<String> = methods_of(cases).into_iter().filter(|m| m.starts_with("sonar-slam")).collect();
+    let lookup = |s: &str, n: f64, m: &str| -> Option<f64> {
+        let (_, d, input) = keys.iter().find(|k| k.0 == s)?;
+        cases.iter().find(|c| c.distortion == *d && &c.input == input && c.noise == n && c.error.is_none())?.method(m)?.rmse_depth
+    };
+    score::target_table(&seabeds, &noises, &sonar, &lookup)
 }
 
 /// What the accuracy section says about how it was made.
@@ -790,6 +809,9 @@ pub fn report_markdown(cases: &[CaseResult], o: &AccuracyOptions, meta: &ReportM
     }
     let _ = writeln!(s, "### Means over the distortions\n");
     s.push_str(&summary_markdown(&rows));
+    let _ = writeln!(s, "\n### Targets (issue 16)\n");
+    s.push_str(TARGETS_NOTE);
+    s.push_str(&targets_markdown(cases));
     let _ = writeln!(s, "\n### What the numbers show\n");
     s.push_str(&findings(cases, &rows));
     s.push('\n');
@@ -804,44 +826,57 @@ pub fn report_markdown(cases: &[CaseResult], o: &AccuracyOptions, meta: &ReportM
     s
 }
 
-/// The fixed part of the discussion: why these numbers differ from the thesis', and the
-/// low-noise behaviour of the derived σ_v (the σ_v table under it is generated).
+/// How the target table is read (accuracy and validate).
+pub const TARGETS_NOTE: &str = "\
+Each target of issue 16 per seabed, on the depth RMSE against the truth. SDP-GD is `sdpgd (smoothed)`, \
+the reconstruction the service grids as its map (C_k x̄_k has its own rows in the tables). `raw` is the noisy range at the sample times; `oracle` the smoothing \
+spline of the raw range with its λ chosen against the truth (it uses the truth: a bound, never a \
+competitor); `smoothing-spline` the service's process of that name (λ by the marginal likelihood, \
+no truth). A cell says `met`, or how many σ miss and the worst ratio; `—`: nothing to judge.\n\n";
+
+/// The fixed part of the discussion: why these numbers differ from the thesis', what the
+/// simulated seabeds are, and how the default chooses the noise scales (the σ_v table under it
+/// and the target table above are generated).
 const DISCUSSION: &str = "\
 **Where and why this differs from the thesis.** (1) *Scoring*: the thesis scored against the noisy \
 measurement and dead-reckoned positions, so its depth RMSE at σ = 0.5 and 1.0 is dominated by the \
 noise it added; here the truth is the simulator's, so a reconstruction that removes noise scores \
-below σ. The `raw measurement` row is the noisy range linearly interpolated at the problem's sample \
-times, which averages two neighbouring samples: its RMSE is about 0.8·σ, not σ. (2) *Noise scales*: \
-the thesis used Σ_x = 5·I, σ_v = 0.01 at every noise level (method note §8: with those scales C_k x̄_k \
-stays about 1 m from the truth); the service derives them from each run (`noise: \"data\"`). \
-(3) *Simulator*: our Fossen-style ROV and Perlin seabeds, not Gazebo/UUV Simulator meshes; the \
-relief per distortion level is a choice of this simulator, so the same level is not the same seabed. \
-(4) *Positions*: SDP-GD and the baseline both start from dead reckoning of the DVL and IMU, so x and y \
-errors are small over a 55 s pass (centimetres to decimetres) and much alike. (5) *R² on flat \
-seabeds*: at D = 0 the true range is constant, so R² is 0 or undefined whatever the method; read \
-the RMSE there. (6) *Pre-filter*: the Butterworth pre-filter (cutoff 0.1 Hz, i.e. features longer \
-than about 10 m at 1 m/s) removes noise from the map and with it the relief, so it wins on flat or \
-smooth seabeds with noise and loses on rough ones. (7) *Inputs*: the reference and control passes \
-of a case are the same simulated trajectories (same seeds) recorded with a different input, so \
-their differences isolate the input variant; the x row is where it shows.\n\n\
-**Low noise (σ ≤ 0.1): relief that looks like noise.** On rough seabeds SDP-GD's depth RMSE is \
-already well above zero at σ = 0: the error there is relief smoothed away, not noise left in. \
-The `noise: \"data\"` preset (`server/src/runs/problem.rs`) derives σ_v of the depth row from the \
-robust residual of a 7-point local quadratic fit of the beam's ranges **at the beam's own rate** \
-(0.15 m apart at 1 m/s), scaled by the white-noise gain of the resampling chain to the problem's \
-2 Hz (`estimator::preprocess::resample_noise_gain`, measured on the run's own time stamps and \
-gaps). An earlier build made the same fit on the 2 Hz depth row (samples 0.5 m apart), where a \
-rough seabed's curvature between samples passed for noise: σ_v came out at 0.18 to 0.20 m on \
-noise-free D10 to D12 seabeds and up to five times the real noise at σ = 0.1, and SDP-GD beat the \
-raw measurement in 4 of 10 cases at σ = 0.1 (reference input; mean depth RMSE 0.122 m at σ = 0.1 \
-and 0.112 m at σ = 0, against the values in the table above with the native-rate estimate). The \
-table below shows what the service derives now: at D ≤ 4 about 0.49·σ (the noise the anti-aliasing \
-low-pass leaves), and on rough seabeds still more than that at low σ, because this simulator's \
-relief decorrelates within one sensor sample (the range's semivariogram is flat from a 0.3 m lag \
-on): in one pass relief and noise cannot be told apart at any rate, and against a point truth that \
-contains that relief the raw measurement is as good as any smoother at low noise. At σ ≥ 0.5 the \
-noise dominates and SDP-GD beats the raw measurement in every case (counts above). Callers who know \
-their sensor's noise can pass `measurement_std`.\n";
+below σ. With the samples as recorded (the default) the sample times are the depth beam's own time \
+stamps, so the `raw measurement` row is the noisy sample itself and its RMSE is about σ; with \
+`--rate-hz` it is the range linearly interpolated to a uniform grid, which averages two neighbouring \
+samples (about 0.8·σ). (2) *Noise scales*: the thesis used Σ_x = 5·I, σ_v = 0.01 at every noise level \
+(method note §8: with those scales C_k x̄_k stays about 1 m from the truth); the service chooses them \
+for each run by the evidence (`noise: \"evidence\"`, the default): σ_v, the output-map prior's Σ_η \
+and Σ_θ0 per row by exact type-II maximum likelihood (Kalman prediction-error decomposition, \
+`estimator::evidence`), Σ_x scaled to at most 1e-4 of σ_v². (3) *Simulator*: our Fossen-style ROV \
+over seabeds built the way the thesis built its Blender seabeds, fractal Perlin noise (10 octaves \
+of detail, roughness 0.5) with a domain warp that grows with the distortion level, so that a higher \
+level is rougher (shorter correlation length), not taller; its scale (0.08 texture units per \
+metre), warp (0.5 per level) and amplitude law A(D) = A∞·(1 − (1 − a₀)·e^(−D)) (A∞ = 4.8 m, a₀ = \
+0.56: the unwarped D0 has about half the relief of the warped levels) are calibrated on the shared \
+recordings (`client/src/sim/seabed.rs`; section *Seabeds* compares relief std and semivariograms). \
+A simulated level has the recorded level's statistics, not its surface. (4) *Positions*: SDP-GD and \
+the baseline both start from dead reckoning of the DVL and IMU, so x and y errors are small over a \
+55 s pass (centimetres to decimetres) and much alike. (5) *R²*: every level has relief (D0 too), so \
+R² is defined everywhere; it rewards following the relief's shape and ignores a constant offset, \
+so read it beside the RMSE. (6) *Pre-filter*: the Butterworth pre-filter (cutoff 0.1 Hz, i.e. \
+features longer than about 10 m at 1 m/s) removes noise from the map and with it the relief \
+shorter than that: it can help on the smooth unwarped D0 at high noise and loses on the warped, \
+rougher levels. (7) *Inputs*: the reference and control passes of a case are the same simulated \
+trajectories (same seeds) recorded with a different input, so their differences isolate the input \
+variant; the x row is where it shows.\n\n\
+**Low noise (σ ≤ 0.1): relief against noise.** The default estimates on every depth-beam sample \
+as recorded (6.67 Hz, 0.15 m apart at 1 m/s), with no low-pass before the estimator and the model \
+on a 2 Hz grid brought to the sample times. The simulated relief is correlated over metres at low \
+levels and over about a metre at the roughest (section *Seabeds*), i.e. over several samples, so a \
+smoother can follow it; how far the map may follow it is the output-map prior's step variance Σ_η, \
+which the evidence chooses with σ_v. At σ = 0 the evidence should put σ_v at its 1 mm floor and the \
+map reproduce the samples (target ≤ 0.005 m); at σ = 0.01 and 0.1 the question is whether it tells \
+the relief between samples from the noise. The target table above says where that holds; the \
+table below is the depth row's σ_v the evidence chose per case. The `smoothing-spline` row is the \
+classical answer to the same question (a cubic smoothing spline of the range, λ by the marginal \
+likelihood) and the `oracle smoother` row the best that spline could do with λ chosen against the \
+truth. Callers who know their sensor's noise can pass `measurement_std`.\n";
 
 fn write_outputs(o: &AccuracyOptions, cases: &[CaseResult]) -> anyhow::Result<()> {
     let mut csv = String::from("input,distortion,noise,snr_db,method,rmse_x,rmse_y,rmse_depth,r2_depth,n_depth,job,job_seconds,error\n");

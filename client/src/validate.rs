@@ -29,12 +29,15 @@
 //!    by the problem builder. The ground truth keeps the recorded ranges.
 //! 5. **Jobs** through the service (an embedded server on loopback by default, `--server URL`
 //!    for a running one): both noisy runs are uploaded, and one `sdpgd` job per case on the test
-//!    run with `compare: ["sonar-slam", "sonar-slam-prefiltered"]` and the map run (rows x, y,
+//!    run with `compare: ["sonar-slam", "sonar-slam-prefiltered", "smoothing-spline"]` and the map run (rows x, y,
 //!    depth; `--input`, `--rate-hz`; every other problem option the service's default).
 //! 6. **Scores** ([`crate::score::score_results`]): RMSE of x, y and of the depth beam's range
 //!    (m), and R² of the range, against the ground truth at the problem's sample times, for
-//!    SDP-GD (C_k x̄_k, the thesis' reconstruction, and the smoothed one), the sonar-SLAM baseline
-//!    without and with its Butterworth pre-filter, and the raw noisy range as a reference.
+//!    SDP-GD (C_k x̄_k, the thesis' reconstruction, and the smoothed one), the `smoothing-spline`
+//!    process, the sonar-SLAM baseline without and with its Butterworth pre-filter, the raw noisy
+//!    range as a reference, and the diagnostic `oracle smoother (uses the truth)` (the spline with
+//!    λ chosen against the truth; never ranked). The report states the targets of issue 16 per
+//!    seabed ([`crate::score::target_table`]).
 //!
 //! Output folder: `cases.csv` and `cases.json` (every case and method), `tables.md` (the full
 //! tables, per seabed, and the summary), `summary.csv`, `rmse_depth_vs_noise_<seabed>.png`,
@@ -65,7 +68,7 @@ use crate::score::{self, MethodScores};
 /// The thesis' noise levels σ, m.
 pub const THESIS_NOISES: [f64; 5] = [0.0, 0.01, 0.1, 0.5, 1.0];
 /// The baselines each job compares with.
-pub const COMPARE: [&str; 2] = ["sonar-slam", "sonar-slam-prefiltered"];
+pub const COMPARE: [&str; 3] = ["sonar-slam", "sonar-slam-prefiltered", "smoothing-spline"];
 
 /// Options of a validation.
 #[derive(Clone, Debug)]
@@ -697,6 +700,27 @@ fn write_outputs(o: &ValidateOptions, recs: &[Recording], cases: &[ValidationCas
     Ok(files)
 }
 
+/// The targets of issue 16 per seabed from the summary (means over each seabed's pairs).
+pub fn targets_markdown(rows: &[SummaryRow]) -> String {
+    let mut seabeds: Vec<String> = Vec::new();
+    let mut noises: Vec<f64> = Vec::new();
+    let mut sonar: Vec<String> = Vec::new();
+    for r in rows {
+        if !seabeds.contains(&r.seabed) {
+            seabeds.push(r.seabed.clone());
+        }
+        if !noises.contains(&r.noise) {
+            noises.push(r.noise);
+        }
+        if r.method.starts_with("sonar-slam") && !sonar.contains(&r.method) {
+            sonar.push(r.method.clone());
+        }
+    }
+    noises.sort_by(f64::total_cmp);
+    let lookup = |s: &str, n: f64, m: &str| rows.iter().find(|r| r.seabed == s && r.noise == n && r.method == m).and_then(|r| r.rmse_depth);
+    score::target_table(&seabeds, &noises, &sonar, &lookup)
+}
+
 fn build_profile() -> &'static str {
     if cfg!(debug_assertions) { "debug build" } else { "release build" }
 }
@@ -734,13 +758,20 @@ fn report_section(o: &ValidateOptions, v: &ValidationOutcome) -> String {
         "Method (module docs of `client/src/validate.rs`): every ordered pair of different runs over the same seabed (map from one, test \
          on the other); range noise N(0, σ²) added to every beam range of both runs (seed {}); one `sdpgd` job per case through the \
          service, {} input on {}, rows x, y, depth, default problem options, with the sonar-SLAM baseline without (`sonar-slam`) and \
-         with its Butterworth pre-filter (`sonar-slam-prefiltered`). Scores are against **ground truth**, not against the noisy \
+         with its Butterworth pre-filter (`sonar-slam-prefiltered`) and the `smoothing-spline` process (each row smoothed by a cubic \
+         smoothing spline, λ by the marginal likelihood, no truth used). Scores are against **ground truth**, not against the noisy \
          measurements as in the thesis: x, y against `pose_gt`; depth as the range of `dvl_sonar0` against the recorded range (the \
          simulator adds no range noise), at the problem's sample times. `sdpgd (C_k x̄_k)` is the thesis' reconstruction; \
-         `raw measurement` is the noisy range itself, interpolated to the sample times like the truth (so its RMSE is about 0.8 σ, 0 at σ = 0). Mean over the pairs of each seabed:\n",
+         `raw measurement` is the noisy range itself at the sample times (with the samples as recorded, the beam's own samples: its RMSE is about σ, 0 at σ = 0); \
+         `oracle smoother (uses the truth)` is the smoothing spline of that raw range with λ chosen against the truth, the best any \
+         smoothing spline could do: a diagnostic, never ranked. Mean over the pairs of each seabed:\n",
         o.seed, o.input, crate::accuracy::sampling_words(o.rate_hz)
     );
     s.push_str(&summary_markdown(&rows));
+    s.push('\n');
+    let _ = writeln!(s, "### Targets (issue 16)\n");
+    s.push_str(crate::accuracy::TARGETS_NOTE);
+    s.push_str(&targets_markdown(&rows));
     s.push('\n');
     // Discussion: facts computed from the table.
     let mut lines = Vec::new();
@@ -754,14 +785,18 @@ fn report_section(o: &ValidateOptions, v: &ValidationOutcome) -> String {
         let sm = by("sdpgd (smoothed)", n);
         let ss = by("sonar-slam", n);
         let sp = by("sonar-slam-prefiltered", n);
+        let sl = by(score::SPLINE, n);
+        let or = by(score::ORACLE, n);
         let raw = by("raw measurement", n);
         lines.push(format!(
-            "σ = {n} m: depth RMSE, mean over seabeds: SDP-GD C_k x̄_k {:.3} m, smoothed {:.3} m, sonar-SLAM {:.3} m, pre-filtered {:.3} m, raw {:.3} m",
+            "σ = {n} m: depth RMSE, mean over seabeds: SDP-GD C_k x̄_k {:.3} m, smoothed {:.3} m, smoothing-spline {:.3} m, sonar-SLAM {:.3} m, pre-filtered {:.3} m, raw {:.3} m (oracle smoother, uses the truth: {:.3} m)",
             avg(&sd),
             avg(&sm),
+            avg(&sl),
             avg(&ss),
             avg(&sp),
-            avg(&raw)
+            avg(&raw),
+            avg(&or)
         ));
     }
     let mut wins = (0, 0);

@@ -4,7 +4,7 @@
 //! and the report section has the thesis' table shape. The server requires a bearer token, which
 //! the options carry.
 
-use sdpgd_client::accuracy::{self, AccuracyOptions, Metric, RAW, ReportMeta, SDPGD_PREDICTED, SONAR_SLAM, SONAR_SLAM_PREFILTERED};
+use sdpgd_client::accuracy::{self, AccuracyOptions, Metric, ORACLE, RAW, ReportMeta, SDPGD_PREDICTED, SONAR_SLAM, SONAR_SLAM_PREFILTERED, SPLINE};
 use sdpgd_client::api::Protocol;
 use sdpgd_client::demo::EmbeddedServer;
 
@@ -41,6 +41,11 @@ async fn tiny_grid_through_the_service_makes_the_report() {
         assert!(sdpgd.rmse_x.unwrap() < 0.5 && sdpgd.rmse_y.unwrap() < 0.5);
         let ss = c.method(SONAR_SLAM).unwrap();
         assert!(ss.rmse_depth.is_some() && ss.rmse_x.is_some());
+        // The smoothing spline (no truth) and the oracle (λ against the truth): the oracle is as
+        // close to the truth (to its search tolerance), and both remove most of the σ = 0.5 noise.
+        let spline = c.method(SPLINE).expect("smoothing-spline in every case").rmse_depth.unwrap();
+        let oracle = c.method(ORACLE).expect("the oracle row in every case").rmse_depth.unwrap();
+        assert!(oracle <= 1.02 * spline && spline < 0.8 * raw, "oracle {oracle}, spline {spline}, raw {raw}");
         if prefilter_offered {
             let pf = c.method(SONAR_SLAM_PREFILTERED).expect("the pre-filter variant is in every case");
             // The low-passed map removes most of the map run's noise and, with it, relief shorter
@@ -58,7 +63,7 @@ async fn tiny_grid_through_the_service_makes_the_report() {
         assert!(p.metadata().map(|m| m.len() > 0).unwrap_or(false), "{} missing", p.display());
     }
     let csv = std::fs::read_to_string(out.path().join("accuracy.csv")).unwrap();
-    let methods = 3 + prefilter_offered as usize + 1; // C_k x̄_k, smoothed, sonar-slam, [prefiltered], raw
+    let methods = 3 + prefilter_offered as usize + 3; // C_k x̄_k, smoothed, sonar-slam, [prefiltered], spline, oracle, raw
     assert_eq!(csv.lines().count(), 1 + 4 * methods, "{csv}");
 
     // The report: title once, the section, four tables of 2 distortions × methods rows and
@@ -74,6 +79,20 @@ async fn tiny_grid_through_the_service_makes_the_report() {
     if prefilter_offered {
         assert!(text.contains("`sonar-slam-prefiltered` is the baseline with the 4th-order Butterworth"));
     }
+    // The target table: one row per seabed (distortion, input) and the counts; σ = 0.5 judges
+    // the σ ≥ 0.1 and σ > 0 targets, not the σ = 0 and 0.01 ones.
+    let targets = accuracy::targets_markdown(&cases);
+    assert!(text.contains(&targets));
+    let lines: Vec<&str> = targets.lines().collect();
+    assert_eq!(lines.len(), 2 + 4 + 1, "{targets}");
+    for l in &lines[2..6] {
+        let cells: Vec<&str> = l.split('|').map(str::trim).collect();
+        assert_eq!(&cells[2..4], ["—", "—"], "{l}");
+        assert!(cells[4..8].iter().all(|c| *c == "met" || c.starts_with("**not met**")), "{l}");
+    }
+    // The oracle is never bold.
+    let table = accuracy::markdown_table(&cases, Metric::RmseDepth);
+    assert!(table.lines().filter(|l| l.contains(ORACLE)).all(|l| !l.contains("**")), "{table}");
     let table = accuracy::markdown_table(&cases, Metric::RmseDepth);
     let rows: Vec<&str> = table.lines().collect();
     assert_eq!(rows.len(), 2 + 2 * methods, "{table}");

@@ -121,15 +121,17 @@ fn one_recorded_pair_validates_through_the_service() {
             .as_f64()
             .unwrap_or(f64::NAN)
     };
-    for m in ["sdpgd (C_k x̄_k)", "sdpgd (smoothed)", "sonar-slam", "sonar-slam-prefiltered"] {
+    for m in ["sdpgd (C_k x̄_k)", "sdpgd (smoothed)", "smoothing-spline", "sonar-slam", "sonar-slam-prefiltered"] {
         for k in ["rmse_x", "rmse_y", "rmse_depth", "r2_depth"] {
             assert!(score(m, k).is_finite(), "{m} {k} not finite");
         }
     }
-    // The raw noisy range, interpolated to the sample times like the truth (which averages
-    // neighbouring noise samples), scores somewhat below σ against the recorded range.
+    // The raw noisy range at the sample times (the beam's own samples) scores about σ.
     let raw = score("raw measurement", "rmse_depth");
-    assert!(raw > 0.04 && raw < 0.12, "raw measurement depth RMSE {raw}");
+    assert!(raw > 0.07 && raw < 0.13, "raw measurement depth RMSE {raw}");
+    // The oracle smoother (λ against the truth) is as close as the spline (no truth), to its search tolerance.
+    let (spline, oracle) = (score("smoothing-spline", "rmse_depth"), score("oracle smoother (uses the truth)", "rmse_depth"));
+    assert!(oracle <= 1.02 * spline && spline < raw, "oracle {oracle}, spline {spline}, raw {raw}");
     // SDP-GD's depth row: within a sensible bound of the truth (σ = 0.1 m noise, a 55 s run).
     let sd = score("sdpgd (C_k x̄_k)", "rmse_depth");
     assert!(sd < 0.5, "SDP-GD depth RMSE {sd} m");
@@ -140,6 +142,7 @@ fn one_recorded_pair_validates_through_the_service() {
     assert!(text.contains("<!-- BEGIN GENERATED: recorded -->") && text.contains("<!-- END GENERATED: recorded -->"));
     assert!(text.contains("other section"), "the accuracy section is left alone");
     assert!(text.contains("sonar-slam-prefiltered"));
+    assert!(text.contains("### Targets (issue 16)") && text.contains("| D0 |"), "the target table");
 }
 
 /// The vehicle-model identification of `validate --sysid` on the simulated chirp runs (no
