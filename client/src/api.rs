@@ -185,6 +185,12 @@ pub fn parse_sse_block(block: &str) -> anyhow::Result<Option<JobEvent>> {
     Ok(Some(JobEvent { sequence, kind: kind.unwrap_or_else(|| "message".into()), data: v, time: String::new() }))
 }
 
+/// Whether an SSE block is the server's `interrupted` event (no `id:`; the stream ends after it
+/// and the watch resumes after the last job event).
+pub fn is_interruption(block: &str) -> bool {
+    block.lines().any(|l| matches!(l.split_once(':'), Some(("event", v)) if v.trim() == "interrupted"))
+}
+
 impl Api {
     /// Connect to `url` (`http://host:port`) with `protocol`, without a token.
     pub async fn connect(url: &str, protocol: Protocol) -> anyhow::Result<Api> {
@@ -435,6 +441,11 @@ impl Api {
                     while let Some(end) = buf.windows(2).position(|w| w == b"\n\n") {
                         let raw: Vec<u8> = buf.drain(..end + 2).collect();
                         let block = String::from_utf8_lossy(&raw).replace("\r\n", "\n");
+                        if is_interruption(&block) {
+                            // The server could not go on (its store is unreadable): resume later.
+                            tracing::warn!(job, last = *last, "the server interrupted the event stream: {}", block.trim());
+                            return Ok(false);
+                        }
                         let Some(ev) = parse_sse_block(&block)? else {
                             continue; // keep-alive comment or retry hint
                         };
@@ -491,5 +502,8 @@ mod tests {
         assert!(parse_sse_block(": keep-alive\n\n").unwrap().is_none());
         assert!(parse_sse_block("event: x\ndata: {}\n").is_err(), "no id");
         assert!(parse_sse_block("id: 1\ndata: not json\n").is_err());
+        let interrupted = "event: interrupted\nretry: 3000\ndata: {\"reason\":\"store\"}\n";
+        assert!(is_interruption(interrupted));
+        assert!(!is_interruption("id: 7\nevent: progress\ndata: {}\n"));
     }
 }

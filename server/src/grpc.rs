@@ -260,7 +260,11 @@ impl Sdpgd for GrpcService {
         metrics::counter!("sdpgd_grpc_requests_total", "rpc" => "WatchJob", "code" => code).increment(1);
         match w.map_err(Status::from)? {
             ops::Watch::Events(rx) => {
-                let s = futures::StreamExt::map(tokio_stream::wrappers::ReceiverStream::new(rx), |e: JobEvent| Ok(pb::JobEvent::from(&e)));
+                // An interrupted watch ends with UNAVAILABLE: resume after the last sequence received.
+                let s = futures::StreamExt::map(tokio_stream::wrappers::ReceiverStream::new(rx), |w| match w {
+                    ops::Watched::Event(e) => Ok(pb::JobEvent::from(&e)),
+                    ops::Watched::Interrupted { reason } => Err(Status::unavailable(reason)),
+                });
                 Ok(Response::new(Box::pin(s) as EventStream))
             }
             ops::Watch::Ended(status) => {

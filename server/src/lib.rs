@@ -36,6 +36,7 @@ pub mod ogc;
 pub mod openapi;
 pub mod ops;
 pub mod profile;
+pub mod readiness;
 pub mod rest;
 pub mod runs;
 pub mod store;
@@ -76,12 +77,7 @@ pub async fn serve(
     config.validate()?;
     telemetry::init_metrics();
     let store = open_store(&config).await?;
-    // A store only this process uses: every job left running was interrupted. A shared store
-    // (PostgreSQL): only expired leases; the other replicas' running jobs are theirs.
-    let recovery = store.recover(config.max_attempts, !store.is_shared()).await?;
-    if !recovery.requeued.is_empty() || !recovery.failed.is_empty() {
-        tracing::info!(requeued = recovery.requeued.len(), failed = recovery.failed.len(), "recovered interrupted jobs");
-    }
+    recover_interrupted(store.as_ref(), &config).await?;
     let (stop_tx, stop_rx) = watch::channel(false);
     let ctx = Arc::new(ops::Ctx {
         config: config.clone(),
@@ -92,117 +88,31 @@ pub async fn serve(
         instance_id: uuid::Uuid::new_v4().simple().to_string()[..12].to_string(),
         shutting_down: Default::default(),
         shutdown: stop_rx.clone(),
+        readiness: Default::default(),
     });
     let workers = worker::spawn_workers(ctx.clone(), stop_rx.clone());
     // Live events of jobs running on other replicas (shared stores only).
     let relay = ctx.store.clone().relay_events(ctx.hub.clone(), ctx.queued.clone(), stop_rx.clone());
+    let maintenance = spawn_maintenance(ctx.clone(), stop_rx.clone());
 
-    // Maintenance: expired leases (other processes sharing a store) and retention.
-    let maint = {
-        let ctx = ctx.clone();
-        let mut stop = stop_rx.clone();
-        tokio::spawn(async move {
-            loop {
-                tokio::select! {
-                    _ = tokio::time::sleep(Duration::from_secs_f64(ctx.config.lease_s.max(1.0))) => {}
-                    _ = stop.changed() => return,
-                }
-                if let Ok(r) = ctx.store.recover(ctx.config.max_attempts, false).await {
-                    if !r.requeued.is_empty() {
-                        ctx.queued.notify_waiters();
-                    }
-                }
-                let before = model::now_ms() - (ctx.config.retention_s as i64).saturating_mul(1000);
-                let _ = ctx.store.purge_finished(before).await;
-            }
-        })
-    };
-
-    let (http_stop_tx, http_stop_rx) = watch::channel(false);
-    let app = rest::router(ctx.clone());
-    let mut hs = http_stop_rx.clone();
-    let http_task = tokio::spawn(async move {
-        axum::serve(http, app)
-            .with_graceful_shutdown(async move {
-                let _ = hs.wait_for(|v| *v).await;
-            })
-            .await
-    });
-
+    // The listeners stop on their own signal, after the workers were told to stop claiming.
+    let (listen_stop_tx, listen_stop_rx) = watch::channel(false);
+    let http_task = spawn_http(ctx.clone(), http, listen_stop_rx.clone());
     let (health_reporter, health_service) = tonic_health::server::health_reporter();
-    health_reporter.set_serving::<sdpgd_proto::v1::sdpgd_server::SdpgdServer<grpc::GrpcService>>().await;
-    // gRPC health follows `/readyz`: NOT_SERVING while the store does not answer its ping.
-    let health_task = {
-        let reporter = health_reporter.clone();
-        let ctx = ctx.clone();
-        let mut stop = stop_rx.clone();
-        tokio::spawn(async move {
-            let mut serving = true;
-            loop {
-                tokio::select! {
-                    _ = tokio::time::sleep(Duration::from_secs(2)) => {}
-                    _ = stop.changed() => return,
-                }
-                let ok = ctx.store.ping().await.is_ok();
-                if ok != serving {
-                    serving = ok;
-                    if ok {
-                        tracing::info!("store reachable again: gRPC health SERVING");
-                        reporter.set_serving::<sdpgd_proto::v1::sdpgd_server::SdpgdServer<grpc::GrpcService>>().await;
-                    } else {
-                        tracing::warn!("store unreachable: gRPC health NOT_SERVING");
-                        reporter.set_not_serving::<sdpgd_proto::v1::sdpgd_server::SdpgdServer<grpc::GrpcService>>().await;
-                    }
-                }
-            }
-        })
-    };
-    // Server reflection in both versions: v1 (grpcurl, current tools) and v1alpha (grpcio-reflection's
-    // client, older tools), from the same descriptors.
-    let reflection_builder = || {
-        tonic_reflection::server::Builder::configure()
-            .register_encoded_file_descriptor_set(sdpgd_proto::FILE_DESCRIPTOR_SET)
-            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-    };
-    let reflection = reflection_builder().build_v1()?;
-    let reflection_v1alpha = reflection_builder().build_v1alpha()?;
-    let svc = sdpgd_proto::v1::sdpgd_server::SdpgdServer::new(grpc::GrpcService::new(ctx.clone()))
-        .max_decoding_message_size(config.max_body_bytes.saturating_mul(2).saturating_add(1 << 20))
-        .max_encoding_message_size(usize::MAX);
-    let svc = tonic::service::interceptor::InterceptedService::new(svc, grpc::auth_interceptor(config.auth_token.clone()));
-    let mut gs = http_stop_rx.clone();
-    let grpc_task = tokio::spawn(async move {
-        tonic::transport::Server::builder()
-            .layer(tower::util::MapResponseLayer::new(grpc::over_limit_is_resource_exhausted))
-            .add_service(health_service)
-            .add_service(reflection)
-            .add_service(reflection_v1alpha)
-            .add_service(svc)
-            .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(grpc), async move {
-                let _ = gs.wait_for(|v| *v).await;
-            })
-            .await
-    });
+    health_reporter.set_serving::<SdpgdServer>().await;
+    let health_task = spawn_grpc_health(ctx.clone(), health_reporter.clone(), stop_rx.clone());
+    let grpc_task = spawn_grpc(ctx.clone(), grpc, health_service, listen_stop_rx)?;
 
     tracing::info!(workers = config.workers, "sdpgd-server ready");
     shutdown.await;
     tracing::info!("shutting down: no new requests, running jobs get {} s", config.shutdown_grace_s);
     ctx.shutting_down.store(true, Ordering::SeqCst);
     let _ = stop_tx.send(true);
-    let _ = http_stop_tx.send(true);
-    health_reporter.set_not_serving::<sdpgd_proto::v1::sdpgd_server::SdpgdServer<grpc::GrpcService>>().await;
+    let _ = listen_stop_tx.send(true);
+    health_reporter.set_not_serving::<SdpgdServer>().await;
 
-    // Let running jobs finish for the grace period, then cancel them (they are re-queued).
-    let grace = Duration::from_secs_f64(config.shutdown_grace_s);
-    let all = futures::future::join_all(workers);
-    tokio::pin!(all);
-    if tokio::time::timeout(grace, &mut all).await.is_err() {
-        for t in ctx.running.lock().unwrap_or_else(|e| e.into_inner()).values() {
-            t.cancel();
-        }
-        let _ = all.await;
-    }
-    maint.abort();
+    drain_workers(&ctx, workers).await;
+    maintenance.abort();
     health_task.abort();
     if let Some(r) = relay {
         r.abort();
@@ -213,4 +123,125 @@ pub async fn serve(
         tracing::warn!(error = %e, "could not close the store cleanly");
     }
     Ok(())
+}
+
+/// The gRPC service type, as gRPC health names it.
+type SdpgdServer = sdpgd_proto::v1::sdpgd_server::SdpgdServer<grpc::GrpcService>;
+
+/// Start-up recovery. A store only this process uses: every job left running was interrupted.
+/// A shared store (PostgreSQL): only expired leases; the other replicas' running jobs are theirs.
+async fn recover_interrupted(store: &dyn store::JobStore, config: &Config) -> anyhow::Result<()> {
+    let recovery = store.recover(config.max_attempts, !store.is_shared()).await?;
+    if !recovery.requeued.is_empty() || !recovery.failed.is_empty() {
+        tracing::info!(requeued = recovery.requeued.len(), failed = recovery.failed.len(), "recovered interrupted jobs");
+    }
+    Ok(())
+}
+
+/// Maintenance, once a lease period: expired leases (other processes sharing a store) and
+/// retention of finished jobs.
+fn spawn_maintenance(ctx: Arc<ops::Ctx>, mut stop: watch::Receiver<bool>) -> tokio::task::JoinHandle<()> {
+    tokio::spawn(async move {
+        loop {
+            tokio::select! {
+                _ = tokio::time::sleep(Duration::from_secs_f64(ctx.config.lease_s.max(1.0))) => {}
+                _ = stop.changed() => return,
+            }
+            if let Ok(r) = ctx.store.recover(ctx.config.max_attempts, false).await {
+                if !r.requeued.is_empty() {
+                    ctx.queued.notify_waiters();
+                }
+            }
+            let before = model::now_ms() - (ctx.config.retention_s as i64).saturating_mul(1000);
+            let _ = ctx.store.purge_finished(before).await;
+        }
+    })
+}
+
+/// The REST listener, until `stop` turns true (requests in flight finish).
+fn spawn_http(ctx: Arc<ops::Ctx>, http: TcpListener, mut stop: watch::Receiver<bool>) -> tokio::task::JoinHandle<std::io::Result<()>> {
+    let app = rest::router(ctx);
+    tokio::spawn(async move {
+        axum::serve(http, app)
+            .with_graceful_shutdown(async move {
+                let _ = stop.wait_for(|v| *v).await;
+            })
+            .await
+    })
+}
+
+/// gRPC health follows `/readyz` (the same shared probe, [`readiness`]): NOT_SERVING while the
+/// store does not take writes.
+fn spawn_grpc_health(
+    ctx: Arc<ops::Ctx>,
+    reporter: tonic_health::server::HealthReporter,
+    mut stop: watch::Receiver<bool>,
+) -> tokio::task::JoinHandle<()> {
+    tokio::spawn(async move {
+        let mut serving = true;
+        loop {
+            tokio::select! {
+                _ = tokio::time::sleep(Duration::from_secs(2)) => {}
+                _ = stop.changed() => return,
+            }
+            let ok = ctx.readiness.check(ctx.store.as_ref()).await.is_ok();
+            if ok != serving {
+                serving = ok;
+                if ok {
+                    tracing::info!("store takes writes again: gRPC health SERVING");
+                    reporter.set_serving::<SdpgdServer>().await;
+                } else {
+                    tracing::warn!("store does not take writes: gRPC health NOT_SERVING");
+                    reporter.set_not_serving::<SdpgdServer>().await;
+                }
+            }
+        }
+    })
+}
+
+/// The gRPC listener: health, reflection (v1 for grpcurl and current tools, v1alpha for
+/// grpcio-reflection's client and older tools, from the same descriptors) and the service behind
+/// the token check, until `stop` turns true.
+fn spawn_grpc<H: tonic_health::pb::health_server::Health>(
+    ctx: Arc<ops::Ctx>,
+    grpc: TcpListener,
+    health: tonic_health::pb::health_server::HealthServer<H>,
+    mut stop: watch::Receiver<bool>,
+) -> anyhow::Result<tokio::task::JoinHandle<Result<(), tonic::transport::Error>>> {
+    let reflection_builder = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(sdpgd_proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let reflection = reflection_builder().build_v1()?;
+    let reflection_v1alpha = reflection_builder().build_v1alpha()?;
+    let token = ctx.config.auth_token.clone();
+    let max_decoding = ctx.config.max_body_bytes.saturating_mul(2).saturating_add(1 << 20);
+    let svc = SdpgdServer::new(grpc::GrpcService::new(ctx)).max_decoding_message_size(max_decoding).max_encoding_message_size(usize::MAX);
+    let svc = tonic::service::interceptor::InterceptedService::new(svc, grpc::auth_interceptor(token));
+    Ok(tokio::spawn(async move {
+        tonic::transport::Server::builder()
+            .layer(tower::util::MapResponseLayer::new(grpc::over_limit_is_resource_exhausted))
+            .add_service(health)
+            .add_service(reflection)
+            .add_service(reflection_v1alpha)
+            .add_service(svc)
+            .serve_with_incoming_shutdown(tokio_stream::wrappers::TcpListenerStream::new(grpc), async move {
+                let _ = stop.wait_for(|v| *v).await;
+            })
+            .await
+    }))
+}
+
+/// Let running jobs finish for the grace period, then cancel them (they are re-queued).
+async fn drain_workers(ctx: &ops::Ctx, workers: Vec<tokio::task::JoinHandle<()>>) {
+    let grace = Duration::from_secs_f64(ctx.config.shutdown_grace_s);
+    let all = futures::future::join_all(workers);
+    tokio::pin!(all);
+    if tokio::time::timeout(grace, &mut all).await.is_err() {
+        for t in ctx.running.lock().unwrap_or_else(|e| e.into_inner()).values() {
+            t.cancel();
+        }
+        let _ = all.await;
+    }
 }

@@ -57,6 +57,8 @@ pub struct Ctx {
     pub shutting_down: AtomicBool,
     /// Becomes true at shutdown (ends event streams).
     pub shutdown: watch::Receiver<bool>,
+    /// The store's readiness probe, shared by `/readyz` and gRPC health.
+    pub readiness: crate::readiness::Readiness,
 }
 
 impl Ctx {
@@ -494,11 +496,27 @@ async fn get_result_document(ctx: &Ctx, id: &str) -> Result<(JobRecord, Value), 
 #[derive(Debug)]
 pub enum Watch {
     /// Events after the resume point, live ones following; ends after the terminal status event
-    /// (a job deleted while watched ends with a synthesised `dismissed` status event).
-    Events(mpsc::Receiver<JobEvent>),
+    /// (a job deleted while watched ends with a synthesised `dismissed` status event), or, when
+    /// the store stays unreadable for [`WATCH_STORE_OUTAGE`], with [`Watched::Interrupted`].
+    Events(mpsc::Receiver<Watched>),
     /// The job had ended: no event remains after the resume point.
     Ended(JobStatus),
 }
+
+/// One item of a watch.
+#[derive(Debug, Clone)]
+pub enum Watched {
+    /// The next event.
+    Event(JobEvent),
+    /// The watch cannot go on (the store has been unreadable for [`WATCH_STORE_OUTAGE`]); the
+    /// last item. Resume after the last event received once the service is ready again (REST:
+    /// an `interrupted` SSE event with a `retry:` hint; gRPC: UNAVAILABLE).
+    Interrupted { reason: String },
+}
+
+/// How long a watcher rides out a store that cannot be read (it retries once a second) before
+/// it ends the watch with [`Watched::Interrupted`] instead of holding the connection silently.
+pub const WATCH_STORE_OUTAGE: std::time::Duration = std::time::Duration::from_secs(10);
 
 /// Largest resume point: sequence numbers are stored as signed 64-bit integers.
 pub const MAX_SEQUENCE: u64 = i64::MAX as u64;
@@ -536,20 +554,22 @@ pub async fn watch_job(ctx: &Arc<Ctx>, id: &str, after: u64, field: &str) -> Res
         ctx.hub.drop_if_unwatched(id);
         return Ok(Watch::Ended(job.status));
     }
-    let (tx, rx) = mpsc::channel::<JobEvent>(256);
+    let (tx, rx) = mpsc::channel::<Watched>(256);
     tokio::spawn(follow_job(ctx.clone(), job, live, after, pending, tx));
     Ok(Watch::Events(rx))
 }
 
 /// The watcher task of [`watch_job`]: send `pending` (the store's events after `after`), then
-/// follow the live channel and the store until the terminal event.
+/// follow the live channel and the store until the terminal event. A store that fails is
+/// retried at every tick; after [`WATCH_STORE_OUTAGE`] of failures the watch ends with
+/// [`Watched::Interrupted`].
 async fn follow_job(
     ctx: Arc<Ctx>,
     job: JobRecord,
     mut live: broadcast::Receiver<JobEvent>,
     after: u64,
     pending: Vec<JobEvent>,
-    tx: mpsc::Sender<JobEvent>,
+    tx: mpsc::Sender<Watched>,
 ) {
     let id = job.id.clone();
     let mut last = after;
@@ -557,6 +577,7 @@ async fn follow_job(
     let mut tick = tokio::time::interval(std::time::Duration::from_millis(1000));
     tick.tick().await;
     let mut events = pending;
+    let mut failing_since: Option<std::time::Instant> = None;
     loop {
         for ev in events.drain(..) {
             if ev.sequence <= last {
@@ -564,7 +585,7 @@ async fn follow_job(
             }
             last = ev.sequence;
             let terminal = ev.is_terminal();
-            if tx.send(ev).await.is_err() || terminal {
+            if tx.send(Watched::Event(ev)).await.is_err() || terminal {
                 return;
             }
         }
@@ -586,21 +607,31 @@ async fn follow_job(
                 // Before re-reading the store, so nothing written meanwhile is missed.
                 live = ctx.hub.subscribe(&id);
             }
-            events = match ctx.store.list_events(&id, last).await {
-                Ok(e) => e,
-                Err(_) => return,
+            let read = match ctx.store.list_events(&id, last).await {
+                Ok(e) if e.is_empty() => ctx.store.get_job(&id).await.map(|j| (e, j.is_some())),
+                Ok(e) => Ok((e, true)),
+                Err(e) => Err(e),
             };
-            if events.is_empty() {
-                match ctx.store.get_job(&id).await {
-                    Ok(Some(_)) => {}
-                    Ok(None) => {
-                        // Deleted while watched: its events are gone; say so with a terminal event.
-                        let _ = tx.send(deleted_event(&job, last + 1)).await;
-                        drop(live);
-                        ctx.hub.drop_if_unwatched(&id);
+            match read {
+                Ok((_, false)) => {
+                    // Deleted while watched: its events are gone; say so with a terminal event.
+                    let _ = tx.send(Watched::Event(deleted_event(&job, last + 1))).await;
+                    drop(live);
+                    ctx.hub.drop_if_unwatched(&id);
+                    return;
+                }
+                Ok((e, true)) => {
+                    failing_since = None;
+                    events = e;
+                }
+                Err(e) => {
+                    let since = *failing_since.get_or_insert_with(std::time::Instant::now);
+                    if since.elapsed() >= WATCH_STORE_OUTAGE {
+                        tracing::warn!(job = %id, error = %e, "watch interrupted: the store has been unreadable for {WATCH_STORE_OUTAGE:?}");
+                        let reason = format!("the job store has been unreadable for {} s ({e}); resume after event {last} when the service is ready", WATCH_STORE_OUTAGE.as_secs());
+                        let _ = tx.send(Watched::Interrupted { reason }).await;
                         return;
                     }
-                    Err(_) => return,
                 }
             }
         }

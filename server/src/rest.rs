@@ -30,25 +30,29 @@ type ApiResult<T> = Result<T, ApiError>;
 /// The REST router.
 pub fn router(ctx: Arc<Ctx>) -> axum::Router {
     let limit = ctx.config.max_body_bytes;
+    // The token is checked per method router with `route_layer`: after method routing, so a
+    // method a route does not have gets its 405 (and an unknown path its 404) without a token,
+    // as the OpenAPI document says.
+    let auth = axum::middleware::from_fn_with_state(ctx.clone(), auth);
+    let secured = |m: axum::routing::MethodRouter<AppState>| m.route_layer(auth.clone());
     axum::Router::new()
-        .route("/processes", get(list_processes))
-        .route("/processes/{process_id}", get(get_process))
-        .route("/processes/{process_id}/execution", post(execute))
-        .route("/jobs", get(list_jobs))
-        .route("/jobs/{job_id}", get(get_job).delete(delete_job))
-        .route("/jobs/{job_id}/cancel", post(cancel_job))
-        .route("/jobs/{job_id}/results", get(get_results))
-        .route("/jobs/{job_id}/results/grid.png", get(get_grid_png))
-        .route("/jobs/{job_id}/results/{output_id}", get(get_result_output))
-        .route("/jobs/{job_id}/events", get(job_events))
-        .route("/runs", get(list_runs).post(create_run))
-        .route("/runs/import", post(import_run))
-        .route("/runs/{run_id}", get(get_run).delete(delete_run))
-        .route("/runs/{run_id}/data", get(get_run_data))
-        .route("/runs/{run_id}/batches", post(append_batch))
-        .route("/runs/{run_id}/close", post(close_run))
-        .route("/runs/{run_id}/model", get(get_run_model).put(set_run_model).delete(delete_run_model))
-        .layer(axum::middleware::from_fn_with_state(ctx.clone(), auth))
+        .route("/processes", secured(get(list_processes)))
+        .route("/processes/{process_id}", secured(get(get_process)))
+        .route("/processes/{process_id}/execution", secured(post(execute)))
+        .route("/jobs", secured(get(list_jobs)))
+        .route("/jobs/{job_id}", secured(get(get_job).delete(delete_job)))
+        .route("/jobs/{job_id}/cancel", secured(post(cancel_job)))
+        .route("/jobs/{job_id}/results", secured(get(get_results)))
+        .route("/jobs/{job_id}/results/grid.png", secured(get(get_grid_png)))
+        .route("/jobs/{job_id}/results/{output_id}", secured(get(get_result_output)))
+        .route("/jobs/{job_id}/events", secured(get(job_events)))
+        .route("/runs", secured(get(list_runs).post(create_run)))
+        .route("/runs/import", secured(post(import_run)))
+        .route("/runs/{run_id}", secured(get(get_run).delete(delete_run)))
+        .route("/runs/{run_id}/data", secured(get(get_run_data)))
+        .route("/runs/{run_id}/batches", secured(post(append_batch)))
+        .route("/runs/{run_id}/close", secured(post(close_run)))
+        .route("/runs/{run_id}/model", secured(get(get_run_model).put(set_run_model).delete(delete_run_model)))
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics_text))
@@ -173,7 +177,7 @@ async fn healthz() -> Json<Value> {
 #[utoipa::path(get, path = "/readyz", tag = "operations",
     responses((status = 200, description = "the store is reachable"), (status = 503, body = ProblemDetails)))]
 async fn readyz(State(ctx): State<AppState>) -> ApiResult<Json<Value>> {
-    ctx.store.ping().await?;
+    ctx.readiness.check(ctx.store.as_ref()).await?;
     if ctx.is_shutting_down() {
         return Err(ApiError::Unavailable("shutting down".into()));
     }
@@ -335,11 +339,25 @@ async fn job_events(
     match ops::watch_job(&ctx, &id, after, field).await? {
         ops::Watch::Ended(status) => Ok((StatusCode::NO_CONTENT, [("x-job-status", HeaderValue::from_static(status.as_str()))]).into_response()),
         ops::Watch::Events(rx) => {
-            let stream = futures::StreamExt::map(tokio_stream::wrappers::ReceiverStream::new(rx), |ev: JobEvent| {
-                Ok::<_, Infallible>(Event::default().id(ev.sequence.to_string()).event(ev.kind.clone()).data(sse_data(&ev)))
-            });
+            let stream = futures::StreamExt::map(tokio_stream::wrappers::ReceiverStream::new(rx), |w| Ok::<_, Infallible>(sse_event(w)));
             Ok(Sse::new(stream).keep_alive(KeepAlive::default()).into_response())
         }
+    }
+}
+
+/// How long an `EventSource` should wait before it reconnects after an interrupted watch.
+const SSE_RETRY_AFTER_INTERRUPTION: std::time::Duration = std::time::Duration::from_secs(3);
+
+/// One watch item as an SSE event: a job event with its sequence as `id:`; an interruption as
+/// an `interrupted` event without `id:` (so `Last-Event-ID` stays the last job event) and a
+/// `retry:` hint, after which the stream ends and the client resumes.
+fn sse_event(w: ops::Watched) -> Event {
+    match w {
+        ops::Watched::Event(ev) => Event::default().id(ev.sequence.to_string()).event(ev.kind.clone()).data(sse_data(&ev)),
+        ops::Watched::Interrupted { reason } => Event::default()
+            .event("interrupted")
+            .retry(SSE_RETRY_AFTER_INTERRUPTION)
+            .data(json!({"reason": reason, "retry_after_ms": SSE_RETRY_AFTER_INTERRUPTION.as_millis() as u64}).to_string()),
     }
 }
 

@@ -119,16 +119,7 @@ async fn deleting_a_running_job_ends_its_watchers_with_a_terminal_event() {
     let (st, _, v) = submit(&s.http, "sdpgd", &long_job(), None).await;
     assert_eq!(st, 201, "{v}");
     let id = v["jobID"].as_str().unwrap().to_string();
-    let t0 = Instant::now();
-    loop {
-        let (_, j) = get_json(&format!("{}/jobs/{id}", s.http)).await;
-        if j["status"] == "running" {
-            break;
-        }
-        assert!(j["status"] == "accepted", "job ended before it could be deleted: {j}");
-        assert!(t0.elapsed() < Duration::from_secs(30));
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    wait_running(&s.http, &id, Duration::from_secs(30)).await;
     let sse = tokio::spawn({
         let url = format!("{}/jobs/{id}/events", s.http);
         async move { read_sse(&url, None, Duration::from_secs(30)).await }
@@ -450,5 +441,33 @@ async fn a_grpc_message_over_the_transport_limit_is_resource_exhausted_naming_th
     assert_eq!(e.metadata().get("x-field").unwrap(), "message");
     // The connection still serves.
     g.list_processes(pb::ListProcessesRequest {}).await.expect("still serving");
+    s.stop().await;
+}
+
+/// The token is checked on the routes that exist: a method a route does not have is 405 with its
+/// `Allow` (with or without a token, as the OpenAPI document says), an unknown path 404, and a
+/// declared operation without the token 401.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_undeclared_method_is_405_with_or_without_the_token() {
+    let s = TestServer::start(|c| c.auth_token = Some("tok".into())).await;
+    let c = reqwest::Client::new();
+    for token in [None, Some("tok"), Some("wrong")] {
+        let with = |r: reqwest::RequestBuilder| match token {
+            Some(t) => r.bearer_auth(t),
+            None => r,
+        };
+        for (method, path) in [(reqwest::Method::PUT, "/jobs"), (reqwest::Method::PATCH, "/processes/sdpgd"), (reqwest::Method::GET, "/runs/import")] {
+            let r = with(c.request(method.clone(), format!("{}{path}", s.http))).send().await.unwrap();
+            assert_eq!(r.status(), 405, "{method} {path} with {token:?}");
+            assert!(r.headers().contains_key("allow"), "{method} {path}: Allow header");
+        }
+        let r = with(c.get(format!("{}/no/such/route", s.http))).send().await.unwrap();
+        assert_eq!(r.status(), 404, "unknown path with {token:?}");
+    }
+    let r = c.get(format!("{}/jobs", s.http)).send().await.unwrap();
+    assert_eq!(r.status(), 401, "a declared operation still needs the token");
+    assert_eq!(r.headers()["www-authenticate"], "Bearer");
+    let r = c.get(format!("{}/jobs", s.http)).bearer_auth("tok").send().await.unwrap();
+    assert_eq!(r.status(), 200);
     s.stop().await;
 }

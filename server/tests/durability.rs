@@ -59,16 +59,7 @@ async fn kill_9_while_queued_and_running_then_every_job_ends_exactly_once() {
         ids.push(v["jobID"].as_str().unwrap().to_string());
     }
     // Wait until the long job runs, then kill -9.
-    let t0 = Instant::now();
-    loop {
-        let (_, j) = get_json(&format!("{}/jobs/{long_id}", p.http)).await;
-        if j["status"] == "running" {
-            break;
-        }
-        assert_eq!(j["status"], "accepted", "{j}");
-        assert!(t0.elapsed() < Duration::from_secs(30));
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    wait_running(&p.http, &long_id, Duration::from_secs(30)).await;
     tokio::time::sleep(Duration::from_millis(200)).await;
     let (_, queued) = get_json(&format!("{}/jobs?status=accepted", p.http)).await;
     assert!(!queued["jobs"].as_array().unwrap().is_empty(), "some jobs must still be queued at the kill");
@@ -195,15 +186,7 @@ async fn graceful_shutdown_requeues_running_jobs_after_the_grace_period() {
     let long = json!({"inputs": {"problem": random_problem(12, 40, 3, 2)}, "settings": {"warm_start": {"kind": "sdp_full_horizon"}, "sdp": {"form": "split"}}});
     let (_, _, v) = submit(&s.http, "sdpgd", &long, None).await;
     let id = v["jobID"].as_str().unwrap().to_string();
-    let t0 = Instant::now();
-    loop {
-        let (_, j) = get_json(&format!("{}/jobs/{id}", s.http)).await;
-        if j["status"] == "running" {
-            break;
-        }
-        assert!(t0.elapsed() < Duration::from_secs(30));
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    wait_running(&s.http, &id, Duration::from_secs(30)).await;
     let dir = s.dir.path().to_path_buf();
     let stopping = Instant::now();
     // Keep the temp dir alive past `stop`.

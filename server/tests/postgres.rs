@@ -279,7 +279,7 @@ async fn bad_postgres_urls_are_refused_clearly() {
 }
 
 /// Concurrent start-ups migrate once: sqlx's migrator waits for its advisory lock (held here by
-/// the test, so the four openers provably queue behind it), then exactly one applies version 1.
+/// the test, so the four openers provably queue behind it), then exactly one applies each version.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn concurrent_startups_migrate_once_under_the_advisory_lock() {
     let Some(db) = fresh_db("concurrent_startups_migrate_once_under_the_advisory_lock").await else { return };
@@ -309,13 +309,118 @@ async fn concurrent_startups_migrate_once_under_the_advisory_lock() {
         store.ping().await.unwrap();
     }
     let rows: Vec<(i64, bool)> = sqlx::query_as("SELECT version, success FROM _sqlx_migrations ORDER BY version").fetch_all(&mut holder).await.unwrap();
-    assert_eq!(rows, vec![(1, true)], "version 1 applied once");
+    assert_eq!(rows, vec![(1, true), (2, true)], "each version applied once");
     // And without the test holding the lock: four more at once on the migrated database.
     let again = futures::future::join_all((0..4).map(|_| PgStore::open(&db.url))).await;
     assert!(again.iter().all(|r| r.is_ok()));
     let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM _sqlx_migrations").fetch_one(&mut holder).await.unwrap();
-    assert_eq!(n, 1);
+    assert_eq!(n, 2);
     let _ = holder.close().await;
+}
+
+/// Readiness is a write: a database that still answers `SELECT 1` but refuses writes (a
+/// read-only standby after a failover, here `default_transaction_read_only`) is not ready; it is
+/// ready again once it takes writes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_database_that_refuses_writes_is_not_ready() {
+    let Some(db) = fresh_db("a_database_that_refuses_writes_is_not_ready").await else { return };
+    use sqlx::Connection;
+    let store = PgStore::open(&db.url).await.unwrap();
+    store.ping().await.expect("ready on a writable database");
+    let mut admin = sqlx::postgres::PgConnection::connect(&db.url).await.unwrap();
+    // Connections opened from now on are read-only; end the store's current ones so that it
+    // reconnects into the new setting (as after a failover).
+    let read_only = |on: bool| format!("ALTER DATABASE {} SET default_transaction_read_only = {}", db.name, if on { "on" } else { "off" });
+    let reconnect = "SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = current_database() AND pid <> pg_backend_pid()";
+    sqlx::query(sqlx::AssertSqlSafe(read_only(true))).execute(&mut admin).await.unwrap();
+    sqlx::query(reconnect).execute(&mut admin).await.unwrap();
+    let refused = wait_for_ping(&store, |r| matches!(r, Err(e) if e.to_string().contains("read-only"))).await;
+    assert!(refused, "the readiness write fails on a read-only database");
+    let answers: i32 = sqlx::query_scalar("SELECT 1").fetch_one(store.pool()).await.expect("it still answers reads");
+    assert_eq!(answers, 1);
+    sqlx::query(sqlx::AssertSqlSafe(read_only(false))).execute(&mut admin).await.unwrap();
+    sqlx::query(reconnect).execute(&mut admin).await.unwrap();
+    assert!(wait_for_ping(&store, |r| r.is_ok()).await, "ready again once it takes writes");
+    let _ = admin.close().await;
+}
+
+/// A watch through a database outage: the SSE stream of a running job stays open while the
+/// store cannot be read, and after `WATCH_STORE_OUTAGE` ends with an `interrupted` event (no
+/// `id:`, a `retry:` hint) instead of going silent; resumed with `Last-Event-ID` once the
+/// database is back, it delivers the rest up to the terminal event, every event once.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_watch_through_a_database_outage_is_interrupted_then_resumes() {
+    let Some(db) = fresh_db("a_watch_through_a_database_outage_is_interrupted_then_resumes").await else { return };
+    let proxy = Proxy::start(postgres_addr()).await;
+    // A lease longer than the outage: the job stays with its worker.
+    let r = Replica::start(&db.url_via(proxy.addr), 1, 60.0, &[]);
+    r.wait_ready(Duration::from_secs(30)).await;
+    let long = json!({"inputs": {"problem": random_problem(9, 40, 3, 2)}, "settings": {"warm_start": {"kind": "sdp_full_horizon"}, "sdp": {"form": "split"}}});
+    let (st, _, v) = submit(&r.http, "sdpgd", &long, None).await;
+    assert_eq!(st, 201, "{v}");
+    let id = v["jobID"].as_str().unwrap().to_string();
+    wait_running(&r.http, &id, Duration::from_secs(60)).await;
+    let url = format!("{}/jobs/{id}/events", r.http);
+    let reader = tokio::spawn(sse_blocks(url.clone(), Duration::from_secs(90)));
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    proxy.cut();
+    let cut = Instant::now();
+    let blocks = reader.await.unwrap();
+    let held = cut.elapsed();
+    let outage = sdpgd_server::ops::WATCH_STORE_OUTAGE;
+    let last_block = blocks.last().expect("some events");
+    assert!(last_block.contains("event: interrupted") || last_block.contains("event:interrupted"), "ends with `interrupted`: {blocks:?}");
+    assert!(last_block.contains("retry:"), "with a retry hint: {last_block}");
+    assert!(!last_block.lines().any(|l| l.starts_with("id:")), "no id, so Last-Event-ID stays the last job event: {last_block}");
+    assert!(held >= outage - Duration::from_secs(1), "the watch rode out the first {outage:?} (ended after {held:?})");
+    assert!(held < outage + Duration::from_secs(20), "and then ended ({held:?})");
+    let ids: Vec<u64> = blocks.iter().filter_map(|b| parse_sse_block(b)).map(|e| e.id).collect();
+    let last_id = *ids.last().expect("events before the cut");
+    assert_eq!(ids, (1..=last_id).collect::<Vec<_>>());
+
+    proxy.restore();
+    r.wait_ready(Duration::from_secs(60)).await;
+    let rest = read_sse(&url, Some(last_id), Duration::from_secs(300)).await;
+    let rest_ids: Vec<u64> = rest.iter().map(|e| e.id).collect();
+    assert_eq!(rest_ids, (last_id + 1..last_id + 1 + rest.len() as u64).collect::<Vec<_>>(), "the rest, every event once");
+    let end = rest.last().expect("the terminal event");
+    assert_eq!((end.event.as_str(), end.data["status"].as_str()), ("status", Some("successful")), "{end:?}");
+}
+
+/// Every SSE block of a stream (comments and keep-alives left out) until the server ends it.
+async fn sse_blocks(url: String, timeout: Duration) -> Vec<String> {
+    use futures::StreamExt;
+    let resp = reqwest::Client::new().get(&url).send().await.expect("sse");
+    assert_eq!(resp.status(), 200, "{url}");
+    let mut stream = resp.bytes_stream();
+    let (mut buf, mut out) = (String::new(), Vec::new());
+    let deadline = Instant::now() + timeout;
+    loop {
+        let next = tokio::time::timeout_at(deadline.into(), stream.next()).await.unwrap_or_else(|_| panic!("sse {url} did not end"));
+        let Some(Ok(chunk)) = next else { break };
+        buf.push_str(&String::from_utf8_lossy(&chunk));
+        while let Some(pos) = buf.find("\n\n") {
+            let block: String = buf[..pos].to_string();
+            buf.drain(..pos + 2);
+            if block.lines().any(|l| !l.starts_with(':')) {
+                out.push(block);
+            }
+        }
+    }
+    out
+}
+
+/// Ping until `done` holds for its outcome (a terminated connection fails once before the pool
+/// reconnects); false after 10 s.
+async fn wait_for_ping(store: &PgStore, done: impl Fn(&Result<(), sdpgd_server::store::StoreError>) -> bool) -> bool {
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while Instant::now() < deadline {
+        if done(&store.ping().await) {
+            return true;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    false
 }
 
 /// A job queued (or re-queued) through one store wakes an idle worker of another replica
@@ -533,16 +638,8 @@ async fn kill_9_one_replica_the_other_finishes_its_jobs_exactly_once() {
         assert_eq!(st, 201, "{v}");
         ids.push(v["jobID"].as_str().unwrap().to_string());
     }
-    let t0 = Instant::now();
     for id in &long_ids {
-        loop {
-            let (_, j) = get_json(&format!("{}/jobs/{id}", a.http)).await;
-            if j["status"] == "running" {
-                break;
-            }
-            assert!(t0.elapsed() < Duration::from_secs(60), "{j}");
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        }
+        wait_running(&a.http, id, Duration::from_secs(60)).await;
     }
     // The survivor starts; watchers connect to it while A runs the long jobs.
     let b = Replica::start(&db.url, 2, 2.0, &[]);

@@ -215,16 +215,7 @@ async fn cancel_while_running_stops_the_solver_within_the_bound() {
     let (st, _, v) = submit(&s.http, "sdpgd", &body, None).await;
     assert_eq!(st, 201, "{v}");
     let id = v["jobID"].as_str().unwrap().to_string();
-    let t0 = Instant::now();
-    loop {
-        let (_, j) = get_json(&format!("{}/jobs/{id}", s.http)).await;
-        if j["status"] == "running" {
-            break;
-        }
-        assert!(j["status"] == "accepted", "job ended before it could be cancelled: {j}");
-        assert!(t0.elapsed() < Duration::from_secs(30));
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
+    wait_running(&s.http, &id, Duration::from_secs(30)).await;
     tokio::time::sleep(Duration::from_millis(300)).await;
     let c = reqwest::Client::new();
     let asked = Instant::now();

@@ -142,13 +142,13 @@ impl PgStore {
 /// `_sqlx_migrations` table, so concurrent start-ups apply each version once.
 pub fn migrator() -> sqlx::migrate::Migrator {
     use sqlx::migrate::{Migration, MigrationType};
-    sqlx::migrate::Migrator::with_migrations(vec![Migration::new(
-        1,
-        "init".into(),
-        MigrationType::Simple,
-        sqlx::AssertSqlSafe(include_str!("../../migrations/postgres/0001_init.sql")).into_sql_str(),
-        false,
-    )])
+    let migration = |version, name: &str, sql: &'static str| {
+        Migration::new(version, name.to_string().into(), MigrationType::Simple, sqlx::AssertSqlSafe(sql).into_sql_str(), false)
+    };
+    sqlx::migrate::Migrator::with_migrations(vec![
+        migration(1, "init", include_str!("../../migrations/postgres/0001_init.sql")),
+        migration(2, "store_meta", include_str!("../../migrations/postgres/0002_store_meta.sql")),
+    ])
 }
 
 
@@ -371,10 +371,17 @@ impl PgStore {
 
 #[async_trait]
 impl JobStore for PgStore {
+    /// Readiness: a committed write of the probe row (fails on a read-only standby, a full disk,
+    /// a lost connection), given up after [`PING_TIMEOUT`].
     async fn ping(&self) -> Result<(), StoreError> {
-        match tokio::time::timeout(PING_TIMEOUT, sqlx::query("SELECT 1").execute(&self.pool)).await {
+        let probe = sqlx::query(
+            "INSERT INTO store_meta (key, value) VALUES ('ready_probe', $1) ON CONFLICT (key) DO UPDATE SET value = excluded.value",
+        )
+        .bind(format!("{} {}", now_ms(), self.origin))
+        .execute(&self.pool);
+        match tokio::time::timeout(PING_TIMEOUT, probe).await {
             Ok(r) => r.map(|_| ()).map_err(unavailable),
-            Err(_) => Err(StoreError::Unavailable(format!("PostgreSQL did not answer within {PING_TIMEOUT:?}"))),
+            Err(_) => Err(StoreError::Unavailable(format!("PostgreSQL did not take the readiness write within {PING_TIMEOUT:?}"))),
         }
     }
 

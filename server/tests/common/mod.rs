@@ -108,6 +108,21 @@ pub async fn get_json(url: &str) -> (u16, Value) {
     (s, resp.json::<Value>().await.unwrap_or(Value::Null))
 }
 
+/// Poll a job until it runs; panic if it is anything but queued or running on the way (a job
+/// that ended first took the test's premise with it) or after `timeout`.
+pub async fn wait_running(http: &str, job: &str, timeout: Duration) -> Value {
+    let t0 = Instant::now();
+    loop {
+        let (_, j) = get_json(&format!("{http}/jobs/{job}")).await;
+        if j["status"] == "running" {
+            return j;
+        }
+        assert_eq!(j["status"], "accepted", "job {job} ended before the test could act on it while running: {j}");
+        assert!(t0.elapsed() < timeout, "job {job} not running after {timeout:?}: {j}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
 /// Poll a job until it is terminal (or panic after `timeout`).
 pub async fn wait_terminal(http: &str, job: &str, timeout: Duration) -> Value {
     let t0 = Instant::now();
