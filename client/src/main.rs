@@ -764,9 +764,35 @@ fn cmd_seabed_stats(a: &SeabedStatsArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The file to read for `sdpgd import PATH`: the path itself, or, for a ROS 2 bag directory (as
+/// `ros2 bag record` leaves it: `metadata.yaml` beside its storage files), its one storage file.
+fn recording_file(path: &std::path::Path) -> anyhow::Result<PathBuf> {
+    if !path.is_dir() {
+        return Ok(path.to_path_buf());
+    }
+    if !path.join("metadata.yaml").is_file() {
+        anyhow::bail!("{} is a directory without metadata.yaml: give a ROS1 bag, an MCAP file, or a ROS 2 bag directory", path.display());
+    }
+    let mut storage: Vec<PathBuf> = std::fs::read_dir(path)?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| matches!(p.extension().and_then(|e| e.to_str()), Some("mcap" | "db3" | "zstd" | "zst")))
+        .collect();
+    storage.sort();
+    match storage.as_slice() {
+        [one] => Ok(one.clone()),
+        [] => anyhow::bail!("the ROS 2 bag directory {} holds no storage file (.mcap or .db3)", path.display()),
+        many => anyhow::bail!(
+            "the ROS 2 bag directory {} is split into {} storage files; import them one by one (or merge them with `mcap merge`)",
+            path.display(),
+            many.len()
+        ),
+    }
+}
+
 fn cmd_import(a: &ImportArgs) -> anyhow::Result<()> {
     use sdpgd_server::runs::import::{ImportOptions, import};
-    let bytes = std::fs::read(&a.file).map_err(|e| anyhow::anyhow!("reading {}: {e}", a.file.display()))?;
+    let file = recording_file(&a.file)?;
+    let bytes = std::fs::read(&file).map_err(|e| anyhow::anyhow!("reading {}: {e}", file.display()))?;
     let mut options = ImportOptions::default();
     if let Some(stem) = a.file.file_stem() {
         options.name = Some(stem.to_string_lossy().into_owned());

@@ -726,6 +726,43 @@ fn compressed_chunks_give_the_same_run() {
     }
 }
 
+/// A whole-file compressed recording (zstd as in `.mcap.zstd` / `.bag.zst`, bzip2, an LZ4 frame)
+/// is decompressed and gives the run of the uncompressed file, said so in the notes; gzip and a
+/// ROS 2 sqlite3 storage file are refused with what to do.
+#[test]
+fn whole_file_compression_is_read_and_the_unreadable_is_named() {
+    use std::io::Write;
+    let raw = bag(&Synthetic::default(), Compression::None, 1);
+    let reference = import::import(&raw, &ImportOptions::default()).unwrap();
+    let zstd = zstd::encode_all(raw.as_slice(), 3).unwrap();
+    let bz2 = {
+        let mut e = bzip2::write::BzEncoder::new(Vec::new(), bzip2::Compression::best());
+        e.write_all(&raw).unwrap();
+        e.finish().unwrap()
+    };
+    let lz4 = {
+        let mut e = lz4::EncoderBuilder::new().build(Vec::new()).unwrap();
+        e.write_all(&raw).unwrap();
+        let (v, r) = e.finish();
+        r.unwrap();
+        v
+    };
+    for (kind, bytes) in [("zstd", zstd), ("bzip2", bz2), ("lz4", lz4)] {
+        let out = import::import(&bytes, &ImportOptions::default()).unwrap_or_else(|e| panic!("{kind}: {e}"));
+        assert_eq!(out.run, reference.run, "{kind}");
+        assert!(out.report.notes[0].contains(&format!("{kind}-compressed as a whole")), "{kind}: {:?}", out.report.notes);
+    }
+    let damaged = [0x28, 0xB5, 0x2F, 0xFD, 1, 2, 3, 4, 5];
+    let e = import::import(&damaged, &ImportOptions::default()).unwrap_err().to_string();
+    assert!(e.contains("zstd-compressed file") && e.contains("cannot decompress"), "{e}");
+    let e = import::import(&[0x1F, 0x8B, 8, 0, 0, 0], &ImportOptions::default()).unwrap_err().to_string();
+    assert!(e.contains("gzip") && e.contains("gunzip"), "{e}");
+    let mut db3 = b"SQLite format 3\0".to_vec();
+    db3.resize(4096, 0);
+    let e = import::import(&db3, &ImportOptions::default()).unwrap_err().to_string();
+    assert!(e.contains("sqlite3") && e.contains(".db3") && e.contains("MCAP"), "{e}");
+}
+
 #[test]
 fn header_time_option_uses_the_stamps() {
     let bytes = bag(&Synthetic::default(), Compression::None, 2);

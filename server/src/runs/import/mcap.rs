@@ -91,6 +91,21 @@ struct State {
     out: RawBag,
 }
 
+/// How a channel's messages are decoded: ROS 2 (`cdr` messages, `ros2msg` schemas) or ROS 1
+/// inside MCAP (`ros1` messages, `ros1msg` schemas, as `mcap convert` and mcap-ros1-support write
+/// them; decoded like a ROS1 bag's). Anything else is kept as unsupported and fails an import
+/// only when a role needs it.
+fn channel_encoding(message_encoding: &str, schema_encoding: &str) -> MessageEncoding {
+    match (message_encoding, schema_encoding) {
+        ("cdr", "ros2msg") => MessageEncoding::Cdr,
+        ("ros1", "ros1msg") => MessageEncoding::Ros1,
+        ("cdr" | "ros1", other) => MessageEncoding::Unsupported(format!(
+            "schema encoding `{other}` with message encoding `{message_encoding}` (`ros2msg` with `cdr`, `ros1msg` with `ros1` are read)"
+        )),
+        (other, _) => MessageEncoding::Unsupported(format!("message encoding `{other}` (`cdr` and `ros1` are decoded)")),
+    }
+}
+
 /// Walk records in `buf` (file offset `base` of `buf[0]`); `in_chunk` forbids nested chunks.
 /// Returns the position after a footer record, if one was met.
 fn walk(buf: &[u8], base: u64, in_chunk: bool, st: &mut State) -> Result<Option<usize>, ImportError> {
@@ -175,18 +190,7 @@ fn walk(buf: &[u8], base: u64, in_chunk: bool, st: &mut State) -> Result<Option<
                             ))
                         }
                         Some(s) => {
-                            let enc = if message_encoding != "cdr" {
-                                MessageEncoding::Unsupported(format!(
-                                    "message encoding `{message_encoding}` (only `cdr` is decoded)"
-                                ))
-                            } else if s.encoding != "ros2msg" {
-                                MessageEncoding::Unsupported(format!(
-                                    "schema encoding `{}` (only `ros2msg` is read)",
-                                    s.encoding
-                                ))
-                            } else {
-                                MessageEncoding::Cdr
-                            };
+                            let enc = channel_encoding(&message_encoding, &s.encoding);
                             (s.name.clone(), s.data.clone(), enc)
                         }
                     };

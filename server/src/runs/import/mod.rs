@@ -426,9 +426,73 @@ pub struct ImportedRun {
     pub report: ImportReport,
 }
 
-/// Import a recording. All or nothing: on any error no run is returned.
+/// Largest recording a whole-file compressed input may expand to.
+pub const MAX_DECOMPRESSED_BYTES: u64 = 4 << 30;
+
+/// Whole-file compression, by magic bytes: zstd (`.mcap.zstd`, `.bag.zst`), bzip2 and LZ4
+/// frames are decompressed (to at most [`MAX_DECOMPRESSED_BYTES`]); gzip is refused with what to
+/// do. `None` for anything else (the container formats are told apart afterwards).
+fn decompress_whole_file(bytes: &[u8]) -> Result<Option<(Vec<u8>, &'static str)>, ImportError> {
+    use std::io::Read;
+    let kind = if bytes.starts_with(&[0x28, 0xB5, 0x2F, 0xFD]) {
+        "zstd"
+    } else if bytes.starts_with(b"BZh") {
+        "bzip2"
+    } else if bytes.starts_with(&[0x04, 0x22, 0x4D, 0x18]) {
+        "lz4"
+    } else if bytes.starts_with(&[0x1F, 0x8B]) {
+        return Err(ImportError::UnsupportedFormat {
+            format: "gzip-compressed".into(),
+            detail: "the whole file is gzip-compressed; decompress it first (`gunzip FILE`), or recompress with zstd, which is read directly".into(),
+        });
+    } else {
+        return Ok(None);
+    };
+    let mut out = Vec::new();
+    let limited = |r: &mut dyn Read, out: &mut Vec<u8>| r.take(MAX_DECOMPRESSED_BYTES + 1).read_to_end(out).map(|_| ());
+    let read = match kind {
+        "zstd" => zstd::stream::read::Decoder::new(bytes).and_then(|mut d| limited(&mut d, &mut out)),
+        "bzip2" => limited(&mut bzip2::read::MultiBzDecoder::new(bytes), &mut out),
+        _ => lz4::Decoder::new(bytes).and_then(|mut d| limited(&mut d, &mut out)),
+    };
+    read.map_err(|e| ImportError::Corrupt { what: format!("{kind}-compressed file"), offset: 0, detail: format!("cannot decompress: {e}") })?;
+    if out.len() as u64 > MAX_DECOMPRESSED_BYTES {
+        return Err(ImportError::UnsupportedFormat {
+            format: format!("{kind}-compressed"),
+            detail: format!("it expands to more than {} GiB; split the recording", MAX_DECOMPRESSED_BYTES >> 30),
+        });
+    }
+    Ok(Some((out, kind)))
+}
+
+/// Import a recording. All or nothing: on any error no run is returned. A whole-file
+/// compressed recording (zstd, bzip2, LZ4 frame) is decompressed first and said so in the
+/// report's notes.
 pub fn import(bytes: &[u8], options: &ImportOptions) -> Result<ImportedRun, ImportError> {
+    match decompress_whole_file(bytes)? {
+        Some((inner, kind)) => {
+            let mut imported = import_container(&inner, options)?;
+            imported.report.notes.insert(0, format!("the file was {kind}-compressed as a whole ({} → {} bytes) and decompressed first", bytes.len(), inner.len()));
+            Ok(imported)
+        }
+        None => import_container(bytes, options),
+    }
+}
+
+/// The SQLite database header: a ROS 2 bag's `sqlite3` storage file (`.db3`).
+const SQLITE_MAGIC: &[u8] = b"SQLite format 3\0";
+
+/// Import an uncompressed container: a ROS1 bag or an MCAP file.
+fn import_container(bytes: &[u8], options: &ImportOptions) -> Result<ImportedRun, ImportError> {
     validate_options(options)?;
+    if bytes.starts_with(SQLITE_MAGIC) {
+        return Err(ImportError::UnsupportedFormat {
+            format: "ROS 2 sqlite3 storage (.db3)".into(),
+            detail: "this is an SQLite database, the storage of ROS 2 bags before Iron; convert it to MCAP \
+                     (`ros2 bag convert -i BAG_DIR -o out.yaml` with `storage_id: mcap`, or `rosbags-convert`) and import the .mcap"
+                .into(),
+        });
+    }
     let detected = if bytes.starts_with(bag::ROSBAG_MAGIC) {
         Format::RosBag
     } else if bytes.starts_with(MCAP_MAGIC) {
@@ -1364,7 +1428,8 @@ fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<Import
         let mut md5 = Md5Check::Ok;
         for c in &t.conns {
             match ctx.schemas.get(&c.id) {
-                Some(Ok(_)) if c.encoding != MessageEncoding::Ros1 => md5 = Md5Check::NotApplicable,
+                // ROS2 has no md5sums; ROS 1 inside MCAP carries none either.
+                Some(Ok(_)) if c.encoding != MessageEncoding::Ros1 || c.md5sum.is_empty() => md5 = Md5Check::NotApplicable,
                 Some(Ok(s)) => {
                     if s.md5sum(s.root) != c.md5sum {
                         md5 = Md5Check::Mismatch;
