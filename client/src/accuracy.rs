@@ -861,8 +861,9 @@ the baseline both start from dead reckoning of the DVL and IMU, so x and y error
 R² is defined everywhere; it rewards following the relief's shape and ignores a constant offset, \
 so read it beside the RMSE. (6) *Pre-filter*: the Butterworth pre-filter (cutoff 0.1 Hz, i.e. \
 features longer than about 10 m at 1 m/s) removes noise from the map and with it the relief \
-shorter than that: it can help on the smooth unwarped D0 at high noise and loses on the warped, \
-rougher levels. (7) *Inputs*: the reference and control passes of a case are the same simulated \
+shorter than that: it helps the baseline where the noise exceeds the relief it removes (high σ, \
+most of all on the smoother low levels) and makes it worse wherever the relief dominates (low σ \
+on every level); the tables show where the two cross. (7) *Inputs*: the reference and control passes of a case are the same simulated \
 trajectories (same seeds) recorded with a different input, so their differences isolate the input \
 variant; the x row is where it shows.\n\n\
 **Low noise (σ ≤ 0.1): relief against noise.** The default estimates on every depth-beam sample \
