@@ -471,3 +471,30 @@ async fn an_undeclared_method_is_405_with_or_without_the_token() {
     assert_eq!(r.status(), 200);
     s.stop().await;
 }
+
+/// Every operation the OpenAPI document marks as secured answers 401 without the token (and the
+/// open ones do not): a route added without the token check, or documented as open while it is
+/// checked, fails here.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn every_secured_operation_needs_the_token_and_the_open_ones_do_not() {
+    let s = TestServer::start(|c| c.auth_token = Some("tok".into())).await;
+    let c = reqwest::Client::new();
+    let doc: Value = c.get(format!("{}/openapi.json", s.http)).send().await.unwrap().json().await.unwrap();
+    let mut secured = 0;
+    for (path, ops) in doc["paths"].as_object().unwrap() {
+        let concrete: String = path.split('/').map(|seg| if seg.starts_with('{') { "x" } else { seg }).collect::<Vec<_>>().join("/");
+        for (method, op) in ops.as_object().unwrap() {
+            let Ok(m) = reqwest::Method::from_bytes(method.to_uppercase().as_bytes()) else { continue };
+            let needs_token = op["security"].as_array().is_some_and(|a| !a.is_empty());
+            let st = c.request(m.clone(), format!("{}{concrete}", s.http)).send().await.unwrap().status();
+            if needs_token {
+                secured += 1;
+                assert_eq!(st, 401, "{method} {path} is documented as secured");
+            } else {
+                assert_ne!(st, 401, "{method} {path} is documented as open");
+            }
+        }
+    }
+    assert!(secured >= 15, "only {secured} secured operations found");
+    s.stop().await;
+}
