@@ -2,8 +2,11 @@
 # The OpenAPI document against the live server: schemathesis (PyPI, pinned) generates requests
 # from /openapi.json and runs all its checks (status codes, content types, response schemas,
 # negative data rejection, positive data acceptance, auth, …), a bounded number of examples per
-# operation, with the bearer token; any finding fails the suite. (Not yet run without the token:
-# there an undeclared method gets 401 before 405, issue #11 part 5, still open.)
+# operation, with the bearer token; any finding fails the suite. Not run without the token: its
+# auth fuzzing then sends Authorization values that hyper refuses as malformed HTTP (an empty 400
+# before the application sees the request), which schemathesis reports as undocumented. The
+# token semantics are tested in server/tests/api.rs instead (every secured operation 401 without
+# it, undeclared methods 405 with or without it).
 # (positive_data_acceptance excluded, see below.) Prints `SKIP: …` and exits 0 where Python or PyPI cannot be had.
 # Runtime bound: SDPGD_SCHEMATHESIS_EXAMPLES (default 25) examples per operation and phase.
 set -euo pipefail
