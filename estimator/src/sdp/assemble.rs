@@ -56,6 +56,50 @@ pub(crate) fn svec_scale(a: usize, c: usize) -> f64 {
     if a == c { 1.0 } else { SQRT2 }
 }
 
+/// L_k (lower Cholesky factor) of each block Σ_x,k of the independent state model.
+pub(crate) fn state_cholesky(blocks: &PerStep<Mat<f64>>) -> Result<PerStep<Mat<f64>>, EstimatorError> {
+    Ok(match blocks {
+        PerStep::Constant(m) => PerStep::Constant(cholesky_lower(m, "state_covariance.blocks")?),
+        PerStep::Varying(v) => PerStep::Varying(
+            v.iter()
+                .enumerate()
+                .map(|(k, m)| cholesky_lower(m, &format!("state_covariance.blocks[{k}]")))
+                .collect::<Result<_, _>>()?,
+        ),
+    })
+}
+
+/// The second-order cone ‖(t − 1, 2 Lᵀc)‖ ≤ t + 1 (⇔ t ≥ cᵀ L Lᵀ c = c_aᵀ Σ_x,k c_a) in rows
+/// `row0 .. row0 + n_x + 2`: `t_var` is t's column, `theta_var(j)` the column of c_j.
+pub(crate) fn push_variance_cone(a_mat: &mut Triplets, b: &mut [f64], row0: usize, t_var: usize, l: &Mat<f64>, theta_var: impl Fn(usize) -> usize) {
+    let n_x = l.nrows();
+    b[row0] = 1.0;
+    a_mat.push(row0, t_var, -1.0);
+    b[row0 + 1] = -1.0;
+    a_mat.push(row0 + 1, t_var, -1.0);
+    for m in 0..n_x {
+        // (Lᵀ c)_m = Σ_{j ≥ m} L[j, m] c_j
+        for j in m..n_x {
+            a_mat.push(row0 + 2 + m, theta_var(j), -2.0 * l[(j, m)]);
+        }
+    }
+}
+
+/// The prior's second-order cone ‖(β − 1, 2w)‖ ≤ β + 1 (⇔ β ≥ ‖w‖², w = L⁻¹(θ − μ_θ)) in rows
+/// `row0 .. row0 + 2 + n_w`.
+pub(crate) fn push_prior_cone(a_mat: &mut Triplets, b: &mut [f64], row0: usize, beta: usize, whitening: &Whitening) {
+    b[row0] = 1.0;
+    a_mat.push(row0, beta, -1.0);
+    b[row0 + 1] = -1.0;
+    a_mat.push(row0 + 1, beta, -1.0);
+    for (r, (row, &off)) in whitening.rows.iter().zip(&whitening.offset).enumerate() {
+        b[row0 + 2 + r] = 2.0 * off;
+        for &(j, coef) in row {
+            a_mat.push(row0 + 2 + r, j, -2.0 * coef);
+        }
+    }
+}
+
 /// The symmetric matrix whose svec is `v` (n × n).
 #[cfg(test)]
 pub(crate) fn svec_to_mat(v: &[f64], n: usize) -> Mat<f64> {
@@ -340,30 +384,11 @@ pub(crate) fn assemble_with(problem: &Problem, allow_split: bool) -> Result<Coni
         if split {
             // 10^p (S − Σ_v − diag(t)) ⪰ 0 and ‖(t_a − 1, 2 L_kᵀ c_a)‖ ≤ t_a + 1
             let StateCovariance::Independent { blocks } = &problem.state_covariance else { unreachable!() };
-            let chol = match blocks {
-                PerStep::Constant(m) => PerStep::Constant(cholesky_lower(m, "state_covariance.blocks")?),
-                PerStep::Varying(v) => PerStep::Varying(
-                    v.iter()
-                        .enumerate()
-                        .map(|(k, m)| cholesky_lower(m, &format!("state_covariance.blocks[{k}]")))
-                        .collect::<Result<_, _>>()?,
-                ),
-            };
+            let chol = state_cholesky(blocks)?;
             let width = n_x + 2;
             for (a, &(k, i)) in observed.iter().enumerate() {
                 A.push(svec_index(a, a), t_offset + a, f1);
-                let row0 = base_t + a * width;
-                b[row0] = 1.0;
-                A.push(row0, t_offset + a, -1.0);
-                b[row0 + 1] = -1.0;
-                A.push(row0 + 1, t_offset + a, -1.0);
-                let l = chol.at(k);
-                for m in 0..n_x {
-                    // (L_kᵀ c)_m = Σ_{j ≥ m} L[j, m] θ_{k,i,j}
-                    for j in m..n_x {
-                        A.push(row0 + 2 + m, theta_var(k, i, j), -2.0 * l[(j, m)]);
-                    }
-                }
+                push_variance_cone(&mut A, &mut b, base_t + a * width, t_offset + a, chol.at(k), |j| theta_var(k, i, j));
             }
         } else {
             for (a, &(k, i)) in observed.iter().enumerate() {
@@ -401,16 +426,7 @@ pub(crate) fn assemble_with(problem: &Problem, allow_split: bool) -> Result<Coni
     }
 
     // ---- cone 3: ‖(β − 1, 2w)‖ ≤ β + 1
-    b[base3] = 1.0;
-    A.push(base3, beta, -1.0);
-    b[base3 + 1] = -1.0;
-    A.push(base3 + 1, beta, -1.0);
-    for (r, (row, &off)) in whitening.rows.iter().zip(&whitening.offset).enumerate() {
-        b[base3 + 2 + r] = 2.0 * off;
-        for &(j, coef) in row {
-            A.push(base3 + 2 + r, j, -2.0 * coef);
-        }
-    }
+    push_prior_cone(&mut A, &mut b, base3, beta, &whitening);
 
     // ---- objective
     let mut q = vec![0.0; n_vars];

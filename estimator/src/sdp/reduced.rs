@@ -39,10 +39,10 @@ use clarabel::solver::SupportedConeT;
 use faer::Mat;
 
 use crate::error::EstimatorError;
-use crate::problem::{MeasurementNoise, PerStep, Problem, StateCovariance};
+use crate::problem::{MeasurementNoise, Problem, StateCovariance};
 
-use super::assemble::{Triplets, observed_list, splits};
-use super::structure::{cholesky_lower, prior_whitening};
+use super::assemble::{Triplets, observed_list, push_prior_cone, push_variance_cone, splits, state_cholesky};
+use super::structure::prior_whitening;
 
 /// Where the variables of the reduced program live.
 #[derive(Clone, Debug)]
@@ -134,15 +134,7 @@ pub(crate) fn assemble(problem: &Problem) -> Result<ReducedConic, EstimatorError
 
     let whitening = prior_whitening(problem)?;
     let n_w = whitening.rows.len();
-    let chol = match blocks {
-        PerStep::Constant(m) => PerStep::Constant(cholesky_lower(m, "state_covariance.blocks")?),
-        PerStep::Varying(v) => PerStep::Varying(
-            v.iter()
-                .enumerate()
-                .map(|(k, m)| cholesky_lower(m, &format!("state_covariance.blocks[{k}]")))
-                .collect::<Result<_, _>>()?,
-        ),
-    };
+    let chol = state_cholesky(blocks)?;
 
     // ---- rows: α ≥ 0 | per measurement SOC(n_x + 2) for t_a, SOC(3) for u_a | prior SOC
     let width_t = n_x + 2;
@@ -157,17 +149,8 @@ pub(crate) fn assemble(problem: &Problem) -> Result<ReducedConic, EstimatorError
     a_mat.push(0, alpha, -1.0);
     for (a, &(k, i)) in observed.iter().enumerate() {
         // ‖(t_a − 1, 2 L_kᵀ c_a)‖ ≤ t_a + 1
-        let (t, row0) = (t_offset + a, base_t + a * width_t);
-        b[row0] = 1.0;
-        a_mat.push(row0, t, -1.0);
-        b[row0 + 1] = -1.0;
-        a_mat.push(row0 + 1, t, -1.0);
-        let l = chol.at(k);
-        for m in 0..n_x {
-            for j in m..n_x {
-                a_mat.push(row0 + 2 + m, theta_var(k, i, j), -2.0 * l[(j, m)]);
-            }
-        }
+        let t = t_offset + a;
+        push_variance_cone(&mut a_mat, &mut b, base_t + a * width_t, t, chol.at(k), |j| theta_var(k, i, j));
         // ‖(u_a − δ_a, 2 r_a)‖ ≤ u_a + δ_a,  δ_a = σ²_a + t_a + α,  r_a = y − c_aᵀ x̄_k − b_i
         let (u, row0) = (u_offset + a, base_u + 3 * a);
         b[row0] = noise_var[a];
@@ -187,16 +170,7 @@ pub(crate) fn assemble(problem: &Problem) -> Result<ReducedConic, EstimatorError
         }
     }
     // ‖(β − 1, 2w)‖ ≤ β + 1
-    b[base_p] = 1.0;
-    a_mat.push(base_p, beta, -1.0);
-    b[base_p + 1] = -1.0;
-    a_mat.push(base_p + 1, beta, -1.0);
-    for (r, (row, &off)) in whitening.rows.iter().zip(&whitening.offset).enumerate() {
-        b[base_p + 2 + r] = 2.0 * off;
-        for &(j, coef) in row {
-            a_mat.push(base_p + 2 + r, j, -2.0 * coef);
-        }
-    }
+    push_prior_cone(&mut a_mat, &mut b, base_p, beta, &whitening);
 
     let mut q = vec![0.0; n_vars];
     for v in &mut q[t_offset..alpha] {
