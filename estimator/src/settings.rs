@@ -59,6 +59,10 @@ pub struct SdpSettings {
     /// The smallest exact form of the SDP the solver may use (each form falls back to the
     /// next larger one where it is not exact).
     pub form: SdpForm,
+    /// Batched reduced form: keep one Clarabel solver for several consecutive batches of the
+    /// same structure and update its data instead of setting up a new one per batch
+    /// (`estimator::sdp`); `false` sets up every batch afresh (for comparison).
+    pub reuse_solver: bool,
 }
 
 /// Exact forms of the SDP surrogate (same optimum, different cones; `estimator::sdp`).
@@ -86,6 +90,7 @@ impl Default for SdpSettings {
             memory_budget_bytes: 4 << 30,
             parallel_batches: true,
             form: SdpForm::Reduced,
+            reuse_solver: true,
         }
     }
 }

@@ -174,7 +174,56 @@ struct RawSolution {
     solve_time_s: f64,
 }
 
+/// One Clarabel solver kept for the next program of the same structure (the same sparsity
+/// pattern of A, the same cones, no P): the batches of a batched reduced SDP differ only in
+/// their numbers, so Clarabel's setup (equilibration, KKT assembly, ordering and symbolic
+/// factorisation) is done once and the data updated in place (`update_q/A/b`) for the next
+/// batch. The equilibration is the first program's, so a reused solve takes a slightly
+/// different path to the same optimum; which programs share a solver is fixed by the batch
+/// plan (see `batches_with`), never by the thread schedule, so results stay reproducible.
+#[derive(Default)]
+pub(crate) struct SolverCache {
+    cached: Option<CachedSolver>,
+    /// Solves that reused the cached solver (tests).
+    pub reuses: usize,
+}
+
+struct CachedSolver {
+    colptr: Vec<usize>,
+    rowval: Vec<usize>,
+    n_rows: usize,
+    cones: Vec<clarabel::solver::SupportedConeT<f64>>,
+    solver: DefaultSolver<f64>,
+}
+
+impl CachedSolver {
+    fn fits(&self, a: &clarabel::algebra::CscMatrix<f64>, cones: &[clarabel::solver::SupportedConeT<f64>]) -> bool {
+        self.n_rows == a.m && self.colptr == a.colptr && self.rowval == a.rowval && self.cones == cones
+    }
+}
+
+/// Whether a program may share a solver: only second-order and nonnegative cones (PSD cones
+/// are chordally decomposed, after which Clarabel refuses data updates).
+fn reusable(cones: &[clarabel::solver::SupportedConeT<f64>]) -> bool {
+    use clarabel::solver::SupportedConeT::*;
+    cones.iter().all(|c| matches!(c, SecondOrderConeT(_) | NonnegativeConeT(_) | ZeroConeT(_)))
+}
+
+fn clarabel_settings(settings: &SdpSettings, ctl: &Control, opts: RunOptions) -> DefaultSettings<f64> {
+    let mut cs = DefaultSettings::<f64>::default();
+    cs.verbose = false;
+    cs.max_iter = settings.max_iter;
+    cs.tol_gap_abs = settings.tol_gap_abs;
+    cs.tol_gap_rel = settings.tol_gap_rel;
+    cs.tol_feas = settings.tol_feas;
+    cs.max_threads = opts.max_threads;
+    cs.time_limit = ctl.remaining_s().unwrap_or(f64::INFINITY);
+    cs.chordal_decomposition_enable = true;
+    cs
+}
+
 /// Run Clarabel on one conic program; `cost_offset` is added to its objective for progress.
+/// With a `cache`, a solver of the same structure is reused (and this one kept for the next).
 #[allow(non_snake_case, clippy::too_many_arguments)]
 fn run_clarabel(
     P: &clarabel::algebra::CscMatrix<f64>,
@@ -186,20 +235,40 @@ fn run_clarabel(
     settings: &SdpSettings,
     ctl: &Control,
     opts: RunOptions,
+    cache: Option<&mut SolverCache>,
 ) -> Result<RawSolution, EstimatorError> {
-    let mut cs = DefaultSettings::<f64>::default();
-    cs.verbose = false;
-    cs.max_iter = settings.max_iter;
-    cs.tol_gap_abs = settings.tol_gap_abs;
-    cs.tol_gap_rel = settings.tol_gap_rel;
-    cs.tol_feas = settings.tol_feas;
-    cs.max_threads = opts.max_threads;
-    cs.time_limit = ctl.remaining_s().unwrap_or(f64::INFINITY);
-    cs.chordal_decomposition_enable = true;
+    let mut cs = clarabel_settings(settings, ctl, opts);
+    let rejected = |e: String| EstimatorError::SdpSetup(format!("Clarabel rejected the problem: {e}"));
+    match cache {
+        Some(cache) if P.nnz() == 0 && reusable(cones) => {
+            // no presolve (it would change the structure and forbid updates)
+            cs.presolve_enable = false;
+            let hit = match &mut cache.cached {
+                Some(c) if c.fits(A, cones) => {
+                    let updated = c.solver.update_q(&q.to_vec()).and_then(|_| c.solver.update_A(&A.nzval)).and_then(|_| c.solver.update_b(&b.to_vec()));
+                    updated.is_ok() && c.solver.update_settings(cs.clone()).is_ok()
+                }
+                _ => false,
+            };
+            if hit {
+                cache.reuses += 1;
+            } else {
+                let solver = DefaultSolver::new(P, q, A, b, cones, cs).map_err(|e| rejected(e.to_string()))?;
+                cache.cached = Some(CachedSolver { colptr: A.colptr.clone(), rowval: A.rowval.clone(), n_rows: A.m, cones: cones.to_vec(), solver });
+            }
+            let c = cache.cached.as_mut().expect("just filled");
+            solve_with(&mut c.solver, cost_offset, ctl, opts)
+        }
+        _ => {
+            let mut solver = DefaultSolver::new(P, q, A, b, cones, cs).map_err(|e| rejected(e.to_string()))?;
+            solve_with(&mut solver, cost_offset, ctl, opts)
+        }
+    }
+}
 
-    let mut solver = DefaultSolver::new(P, q, A, b, cones, cs)
-        .map_err(|e| EstimatorError::SdpSetup(format!("Clarabel rejected the problem: {e}")))?;
-
+/// Solve with a set-up solver (cancellation through the termination callback; progress per
+/// interior-point iteration when `opts.report_iterations`).
+fn solve_with(solver: &mut DefaultSolver<f64>, cost_offset: f64, ctl: &Control, opts: RunOptions) -> Result<RawSolution, EstimatorError> {
     let cancel = ctl.cancel.clone();
     if opts.report_iterations {
         let (tx, rx) = std::sync::mpsc::channel::<(u32, f64)>();
@@ -251,18 +320,30 @@ fn theta_and_bias(raw: &RawSolution, n_theta_total: usize, bias_var: &[Option<us
 /// Solve one SDP over the whole horizon of `problem` (no memory check: see
 /// [`solve_full_horizon`]), in the smallest exact form `opts.formulation` allows.
 pub(crate) fn solve_one(problem: &Problem, settings: &SdpSettings, ctl: &Control, opts: RunOptions) -> Result<SdpSolution, EstimatorError> {
+    solve_one_cached(problem, settings, ctl, opts, None)
+}
+
+/// [`solve_one`], reusing a Clarabel solver from `cache` where the program's structure allows
+/// (the reduced form's second-order cones).
+pub(crate) fn solve_one_cached(
+    problem: &Problem,
+    settings: &SdpSettings,
+    ctl: &Control,
+    opts: RunOptions,
+    cache: Option<&mut SolverCache>,
+) -> Result<SdpSolution, EstimatorError> {
     let t0 = Instant::now();
     if ctl.cancelled() {
         return Err(EstimatorError::Cancelled);
     }
     single_threaded_blas();
     if opts.formulation == Formulation::Reduced && reduced::applies(problem) {
-        return solve_reduced(problem, settings, ctl, opts, t0);
+        return solve_reduced(problem, settings, ctl, opts, t0, cache);
     }
     let conic = assemble::assemble_with(problem, opts.formulation != Formulation::Whole)?;
     let layout = &conic.layout;
     let n_obs = layout.n_obs();
-    let raw = run_clarabel(&conic.P, &conic.q, &conic.A, &conic.b, &conic.cones, -(n_obs as f64), settings, ctl, opts)?;
+    let raw = run_clarabel(&conic.P, &conic.q, &conic.A, &conic.b, &conic.cones, -(n_obs as f64), settings, ctl, opts, None)?;
     let (theta, bias) = theta_and_bias(&raw, layout.n_theta_total(), &layout.bias_var)?;
     let x = &raw.x;
     let s_matrix = if opts.keep_s {
@@ -289,10 +370,17 @@ pub(crate) fn solve_one(problem: &Problem, settings: &SdpSettings, ctl: &Control
 
 /// [`solve_one`] in the reduced form (S eliminated, see `reduced.rs`); S and γ are recovered
 /// from the solution, and the objective is evaluated at the recovered point.
-fn solve_reduced(problem: &Problem, settings: &SdpSettings, ctl: &Control, opts: RunOptions, t0: Instant) -> Result<SdpSolution, EstimatorError> {
+fn solve_reduced(
+    problem: &Problem,
+    settings: &SdpSettings,
+    ctl: &Control,
+    opts: RunOptions,
+    t0: Instant,
+    cache: Option<&mut SolverCache>,
+) -> Result<SdpSolution, EstimatorError> {
     let conic = reduced::assemble(problem)?;
     let layout = &conic.layout;
-    let raw = run_clarabel(&conic.P, &conic.q, &conic.A, &conic.b, &conic.cones, conic.constant, settings, ctl, opts)?;
+    let raw = run_clarabel(&conic.P, &conic.q, &conic.A, &conic.b, &conic.cones, conic.constant, settings, ctl, opts, cache)?;
     let (theta, bias) = theta_and_bias(&raw, layout.n_t * layout.n_x * layout.n_y, &layout.bias_var)?;
     let rec = reduced::recover(problem, layout, &raw.x, &theta, &bias);
     let beta = raw.x[layout.beta];
@@ -392,12 +480,13 @@ fn batches_with(
     let done = AtomicUsize::new(0);
     let done_cost = Mutex::new(0.0f64);
     let opts = RunOptions { max_threads: 1, report_iterations: false, formulation: settings.form, keep_s };
-    let run = |i: usize| -> Result<SdpSolution, EstimatorError> {
+    let run = |i: usize, cache: &mut SolverCache| -> Result<SdpSolution, EstimatorError> {
         if ctl.cancelled() {
             return Err(EstimatorError::Cancelled);
         }
         let sub = plan.problem(problem, i);
-        let sol = if ctl.past_deadline() { not_started(&sub) } else { solve_one(&sub, settings, ctl, opts)? };
+        let cache = if settings.reuse_solver { Some(cache) } else { None };
+        let sol = if ctl.past_deadline() { not_started(&sub) } else { solve_one_cached(&sub, settings, ctl, opts, cache)? };
         let n = done.fetch_add(1, Ordering::SeqCst) + 1;
         let total = {
             let mut c = done_cost.lock().unwrap_or_else(|e| e.into_inner());
@@ -409,12 +498,26 @@ fn batches_with(
         ctl.report(Stage::Sdp, n, total);
         Ok(sol)
     };
-    if settings.parallel_batches && plan.len() > 1 {
-        (0..plan.len()).into_par_iter().map(run).collect()
+    // Consecutive runs of `BATCHES_PER_SOLVER` batches share one Clarabel solver (one chunk, in
+    // order, on one thread); chunks run in parallel. The chunking depends on the plan only, so
+    // parallel and serial solves give the same bits.
+    let chunks = plan.len().div_ceil(BATCHES_PER_SOLVER);
+    let run_chunk = |c: usize| -> Result<Vec<SdpSolution>, EstimatorError> {
+        let mut cache = SolverCache::default();
+        (c * BATCHES_PER_SOLVER..((c + 1) * BATCHES_PER_SOLVER).min(plan.len())).map(|i| run(i, &mut cache)).collect()
+    };
+    let nested: Vec<Vec<SdpSolution>> = if settings.parallel_batches && chunks > 1 {
+        (0..chunks).into_par_iter().map(run_chunk).collect::<Result<_, _>>()?
     } else {
-        (0..plan.len()).map(run).collect()
-    }
+        (0..chunks).map(run_chunk).collect::<Result<_, _>>()?
+    };
+    Ok(nested.into_iter().flatten().collect())
 }
+
+/// How many consecutive batches share one Clarabel solver (see [`SolverCache`]): enough that
+/// the setup is paid once per several batches, few enough that a short horizon still splits
+/// into parallel chunks.
+const BATCHES_PER_SOLVER: usize = 4;
 
 /// The placeholder of a batch skipped at the deadline: θ = prior mean, status `MaxTime`.
 fn not_started(problem: &Problem) -> SdpSolution {

@@ -484,3 +484,66 @@ fn reduced_form_gives_the_same_solution_as_the_whole_sdp() {
     p.sdp_scaling.matrix_scale = Some(Mat::identity(4, 4));
     assert!(!super::reduced::applies(&p));
 }
+
+/// A Clarabel solver reused across batches of the same structure (data updated in place) gives
+/// the solution of a fresh setup per batch to solver tolerance; a batch of another structure
+/// gets its own setup.
+#[test]
+fn a_reused_solver_gives_the_fresh_setups_solution() {
+    use super::{Formulation, RunOptions, SdpSettings, SolverCache, batch_problem, solve_one, solve_one_cached};
+    use crate::control::Control;
+    use crate::scenario::{SurveyCovariance, survey_line_problem};
+    let ctl = Control::none();
+    let s = SdpSettings::default();
+    let opts = RunOptions { max_threads: 1, report_iterations: false, formulation: Formulation::Reduced, keep_s: false };
+    for (row, n_t) in [(2usize, 36usize), (0, 36)] {
+        let p = survey_line_problem(3, n_t, row, SurveyCovariance::Independent);
+        let mut cache = SolverCache::default();
+        let batches: Vec<(usize, usize)> = vec![(0, 10), (10, 10), (20, 10), (30, 6)];
+        for (i, &(k0, len)) in batches.iter().enumerate() {
+            let sub = batch_problem(&p, k0, len);
+            assert!(super::reduced::applies(&sub));
+            let fresh = solve_one(&sub, &s, &ctl, opts).unwrap();
+            let reused = solve_one_cached(&sub, &s, &ctl, opts, Some(&mut cache)).unwrap();
+            assert_eq!(fresh.status, "Solved");
+            assert_eq!(reused.status, "Solved", "row {row} batch {i}");
+            let scale = fresh.theta.iter().fold(1.0f64, |m, v| m.max(v.abs()));
+            let dt = fresh.theta.iter().zip(&reused.theta).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+            assert!(dt < 1e-4 * scale, "row {row} batch {i}: θ differs by {dt:e} (scale {scale})");
+            assert!(
+                (fresh.objective - reused.objective).abs() < 1e-6 * fresh.objective.abs().max(1.0),
+                "row {row} batch {i}: objective {} vs {}",
+                fresh.objective,
+                reused.objective
+            );
+        }
+        // batches 1 and 2 reuse batch 0's solver (same length and pattern); the last, shorter
+        // batch needs its own setup
+        assert_eq!(cache.reuses, 2, "row {row}");
+    }
+}
+
+/// The batched reduced SDP with shared solvers: parallel and serial give the same bits (which
+/// batches share a solver depends on the plan only), and the warm start matches fresh setups.
+#[test]
+fn shared_solvers_are_reproducible_and_match_fresh_setups() {
+    use super::{SdpSettings, warm_start};
+    use crate::control::Control;
+    use crate::scenario::{SurveyCovariance, survey_line_problem};
+    let p = survey_line_problem(5, 95, 2, SurveyCovariance::Independent);
+    let serial = SdpSettings { parallel_batches: false, ..SdpSettings::default() };
+    let parallel = SdpSettings::default();
+    let fresh = SdpSettings { reuse_solver: false, ..SdpSettings::default() };
+    let a = warm_start(&p, Some(10), &serial, &Control::none()).unwrap();
+    let f = warm_start(&p, Some(10), &fresh, &Control::none()).unwrap();
+    for _ in 0..3 {
+        let b = warm_start(&p, Some(10), &parallel, &Control::none()).unwrap();
+        assert_eq!(a.z, b.z);
+        assert_eq!(a.report.iterations, b.report.iterations);
+    }
+    assert_eq!(a.report.batches, 10);
+    let scale = f.z.iter().fold(1.0f64, |m, v| m.max(v.abs()));
+    let dz = a.z.iter().zip(&f.z).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+    assert!(dz < 1e-4 * scale, "shared vs fresh setups: z differs by {dz:e}");
+    assert!((a.report.objective - f.report.objective).abs() < 1e-6 * f.report.objective.abs().max(1.0));
+}
