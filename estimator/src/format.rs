@@ -1902,6 +1902,27 @@ fn common(values: impl Iterator<Item = Value>) -> Value {
     }
 }
 
+/// Every warm start GD ran from (one, or each candidate of a multi-start in the order tried):
+/// its name, J at the start and after GD, GD's iterations and the two stages' seconds. The part's
+/// `warm_start` names the one kept (the lowest final J).
+pub fn starts_json(starts: &[crate::result::StartOutcome]) -> Value {
+    Value::Array(
+        starts
+            .iter()
+            .map(|s| {
+                json!({
+                    "warm_start": s.warm_start,
+                    "cost_warm_start": num(s.cost_warm_start),
+                    "cost": num(s.cost),
+                    "iterations": s.iterations,
+                    "warm_start_s": num(s.warm_start_s),
+                    "gd_s": num(s.gd_s),
+                })
+            })
+            .collect(),
+    )
+}
+
 fn part_json(p: &Estimate) -> Value {
     json!({
         "rows": p.rows,
@@ -1919,6 +1940,7 @@ fn part_json(p: &Estimate) -> Value {
         "gradient_norm": num(p.gradient_norm),
         "posterior_note": p.posterior_note,
         "noise_scale": p.noise_scale.as_ref().map_or(Value::Null, to_value),
+        "starts": starts_json(&p.starts),
         "timings_s": {
             "warm_start": num(p.timings.warm_start_s),
             "gd": num(p.timings.gd_s),

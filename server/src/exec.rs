@@ -502,21 +502,32 @@ pub fn structure_json(s: &estimator::format::Structure) -> Value {
     serde_json::to_value(s).unwrap_or(Value::Null)
 }
 
+/// The longest horizon whose per-step arrays (θ, predicted, smoothed, predicted_std) a
+/// `row_result` event carries; longer parts send the summary only (`steps`, `arrays_in_results`)
+/// and the arrays are in the job's results. An event is stored and fanned out to every watcher,
+/// so an hour-long run (24 000 steps, about 4 MB of JSON per row) must not put them there.
+pub const ROW_RESULT_MAX_STEPS: usize = 5_000;
+
 /// One row's (or the joint) estimate as a `row_result` event.
 pub fn estimate_event(e: &Estimate, window: Option<usize>) -> Value {
+    let steps = e.theta.nrows();
+    let arrays = steps <= ROW_RESULT_MAX_STEPS;
     json!({
         "rows": e.rows,
         "window": window,
-        "theta": mat_to_json(&e.theta),
+        "steps": steps,
+        "arrays_in_results": !arrays,
+        "theta": arrays.then(|| mat_to_json(&e.theta)),
         "bias": e.bias,
-        "predicted": mat_to_json(&e.predicted),
-        "smoothed": mat_to_json(&e.smoothed),
-        "predicted_std": e.predicted_std.as_ref().map(mat_to_json),
+        "predicted": arrays.then(|| mat_to_json(&e.predicted)),
+        "smoothed": arrays.then(|| mat_to_json(&e.smoothed)),
+        "predicted_std": if arrays { e.predicted_std.as_ref().map(mat_to_json) } else { None },
         "cost": finite(e.cost),
         "cost_warm_start": finite(e.cost_warm_start),
         "iterations": e.iterations,
         "stop_reason": e.stop_reason,
         "warm_start": e.warm_start,
+        "starts": estimator::format::starts_json(&e.starts),
         "evaluator": e.evaluator,
     })
 }
