@@ -21,6 +21,9 @@ pub fn complete(mut doc: Value) -> Value {
             "securitySchemes".into(),
             json!({BEARER: {"type": "http", "scheme": "bearer", "description": "SDPGD_AUTH_TOKEN, when the server has one (RFC 6750; the scheme name is case-insensitive)"}}),
         );
+        if let Some(schemas) = c.entry("schemas").or_insert_with(|| json!({})).as_object_mut() {
+            schemas.insert("SolveSettings".into(), solve_settings_schema());
+        }
     }
     let problem = |description: &str| {
         json!({"description": description, "content": {"application/problem+json": {"schema": {"$ref": "#/components/schemas/ProblemDetails"}}}})
@@ -71,6 +74,75 @@ pub fn complete(mut doc: Value) -> Value {
     doc
 }
 
+/// The `settings` member of an execute request (`estimator::SolveSettings`; every member
+/// optional, defaults as listed). The request body itself is described as an object (its
+/// `inputs` depend on the process), so this schema documents `settings` without constraining
+/// the body.
+pub fn solve_settings_schema() -> Value {
+    let kind = |k: &str, description: &str, props: Value, required: &[&str]| {
+        let mut p = props.as_object().cloned().unwrap_or_default();
+        p.insert("kind".into(), json!({"type": "string", "enum": [k]}));
+        let mut req = vec!["kind".to_string()];
+        req.extend(required.iter().map(|s| s.to_string()));
+        json!({"type": "object", "description": description, "properties": p, "required": req, "additionalProperties": false})
+    };
+    let tol = |d: &str| json!({"type": "number", "exclusiveMinimum": 0, "description": d});
+    json!({
+        "type": "object",
+        "additionalProperties": false,
+        "description": "Solver settings (estimator::SolveSettings); every member optional.",
+        "properties": {
+            "warm_start": {
+                "description": "How the GD stage is started (default sdp_batched with batch_size 10). The result's `warm_start` names the start kept and `parts[].starts` lists every start GD ran from (name, J at the start and after GD, iterations, seconds).",
+                "oneOf": [
+                    kind("sdp_batched", "the SDP surrogate on consecutive batches of batch_size steps, in parallel, concatenated", json!({"batch_size": {"type": "integer", "minimum": 1}}), &["batch_size"]),
+                    kind("sdp_full_horizon", "the SDP surrogate over the whole horizon", json!({}), &[]),
+                    kind("smoother", "the dual Kalman smoother's θ (output covariance held fixed)", json!({}), &[]),
+                    kind("prior_mean", "the prior mean μ_θ (no SDP)", json!({}), &[]),
+                    kind("given", "a given θ (time-major n_T·n_θ, bias appended if estimated)", json!({"theta": {"type": "array", "items": {"type": "number"}}}), &["theta"]),
+                    kind("multi_start", "GD from the SDP (batched with sdp_batch_size steps, or the whole horizon when null), from the smoother and from the prior mean; the lowest final J is kept (the SDP on ties)", json!({"sdp_batch_size": {"type": ["integer", "null"], "minimum": 1}}), &[]),
+                ]
+            },
+            "rows": {"type": "string", "enum": ["separate", "joint"], "default": "separate", "description": "each output row its own problem (in parallel) or all rows jointly"},
+            "sdp": {
+                "type": "object",
+                "additionalProperties": false,
+                "description": "The SDP stage (Clarabel).",
+                "properties": {
+                    "max_iter": {"type": "integer", "minimum": 1, "default": 200},
+                    "tol_gap_abs": tol("absolute duality-gap tolerance (default 1e-8)"),
+                    "tol_gap_rel": tol("relative duality-gap tolerance (default 1e-8)"),
+                    "tol_feas": tol("feasibility tolerance (default 1e-8)"),
+                    "memory_budget_bytes": {"type": "integer", "minimum": 1, "description": "refuse an SDP whose estimated solver memory exceeds this (default 4 GiB)"},
+                    "parallel_batches": {"type": "boolean", "default": true},
+                    "reuse_solver": {"type": "boolean", "default": true, "description": "batched reduced form: one Clarabel setup shared by consecutive batches of the same structure (data updated in place)"},
+                    "form": {"type": "string", "enum": ["reduced", "split", "whole"], "default": "reduced", "description": "the smallest exact form of the SDP the solver may use: reduced (S eliminated, second-order cones only, linear in the horizon), split (the first LMI split, S an N × N PSD cone), whole (both LMIs as written); each falls back to the next larger one where it is not exact"}
+                }
+            },
+            "gd": {
+                "type": "object",
+                "additionalProperties": false,
+                "description": "The GD stage on the exact cost J.",
+                "properties": {
+                    "method": {"type": "string", "enum": ["auto", "lbfgs", "newton"], "default": "auto"},
+                    "grad_tol": {"type": "number", "minimum": 0},
+                    "cost_rel_tol": {"type": "number", "minimum": 0},
+                    "max_iter": {"type": "integer", "minimum": 0},
+                    "lbfgs_memory": {"type": "integer", "minimum": 1},
+                    "wolfe_c1": {"type": "number", "exclusiveMinimum": 0, "exclusiveMaximum": 1},
+                    "wolfe_c2": {"type": "number", "exclusiveMinimum": 0, "exclusiveMaximum": 1}
+                }
+            },
+            "time_limit_s": {"type": ["number", "null"], "exclusiveMinimum": 0, "description": "wall-time limit of the solve, s"},
+            "posterior": {"type": "boolean", "default": true, "description": "compute the Laplace posterior (error bars)"},
+            "noise_scale": {
+                "description": "as_given: solve the problem as given; evidence: scale Σ_x and Σ_v to maximise the Laplace evidence",
+                "oneOf": [kind("as_given", "the problem as given", json!({}), &[]), kind("evidence", "noise scales chosen by the evidence", json!({}), &[])]
+            }
+        }
+    })
+}
+
 /// An error response's JSON content served as `application/problem+json`.
 fn problem_content(r: &mut Value) {
     let Some(content) = r.get_mut("content").and_then(Value::as_object_mut) else { return };
@@ -93,5 +165,67 @@ fn default_description(code: &str) -> &'static str {
         "429" => "queue full; see Retry-After",
         "503" => "unavailable",
         _ => "response",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::solve_settings_schema;
+    use estimator::settings::SdpForm;
+    use estimator::{GdMethod, NoiseScaleMode, SolveSettings, WarmStart};
+    use serde_json::Value;
+
+    fn keys(v: &Value) -> Vec<String> {
+        let mut k: Vec<String> = v.as_object().expect("object").keys().cloned().collect();
+        k.sort();
+        k
+    }
+
+    /// The schema lists exactly the members the settings serialise to, every warm start and
+    /// noise-scale kind with its fields, every SDP form and GD method; and what the schema
+    /// describes decodes.
+    #[test]
+    fn the_settings_schema_matches_the_settings() {
+        let schema = solve_settings_schema();
+        let defaults = serde_json::to_value(SolveSettings::default()).unwrap();
+        assert_eq!(keys(&schema["properties"]), keys(&defaults));
+        for member in ["sdp", "gd"] {
+            assert_eq!(keys(&schema["properties"][member]["properties"]), keys(&defaults[member]), "{member}");
+        }
+        let variants = |member: &str| -> Vec<(String, Vec<String>)> {
+            schema["properties"][member]["oneOf"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| (v["properties"]["kind"]["enum"][0].as_str().unwrap().to_string(), keys(&v["properties"])))
+                .collect()
+        };
+        let starts = [
+            WarmStart::SdpBatched { batch_size: 3 },
+            WarmStart::SdpFullHorizon,
+            WarmStart::Smoother,
+            WarmStart::PriorMean,
+            WarmStart::Given { theta: vec![1.0] },
+            WarmStart::MultiStart { sdp_batch_size: Some(5) },
+        ];
+        let listed = variants("warm_start");
+        assert_eq!(listed.len(), starts.len());
+        for w in &starts {
+            let v = serde_json::to_value(w).unwrap();
+            let kind = v["kind"].as_str().unwrap();
+            let found = listed.iter().find(|(k, _)| k == kind).unwrap_or_else(|| panic!("warm start {kind} not in the schema"));
+            assert_eq!(found.1, keys(&v), "{kind}");
+            let back: WarmStart = serde_json::from_value(v.clone()).unwrap();
+            assert_eq!(&back, w);
+        }
+        for n in [NoiseScaleMode::AsGiven, NoiseScaleMode::Evidence] {
+            let v = serde_json::to_value(&n).unwrap();
+            assert!(variants("noise_scale").iter().any(|(k, f)| k == v["kind"].as_str().unwrap() && *f == keys(&v)), "{v}");
+        }
+        let forms: Vec<Value> = [SdpForm::Reduced, SdpForm::Split, SdpForm::Whole].iter().map(|f| serde_json::to_value(f).unwrap()).collect();
+        assert_eq!(schema["properties"]["sdp"]["properties"]["form"]["enum"].as_array().unwrap(), &forms);
+        let methods: Vec<Value> = [GdMethod::Auto, GdMethod::Lbfgs, GdMethod::Newton].iter().map(|m| serde_json::to_value(m).unwrap()).collect();
+        assert_eq!(schema["properties"]["gd"]["properties"]["method"]["enum"].as_array().unwrap(), &methods);
+        assert_eq!(schema["properties"]["sdp"]["properties"]["form"]["default"], serde_json::to_value(SdpForm::default()).unwrap());
     }
 }

@@ -218,7 +218,7 @@ async fn get_process(Path(id): Path<String>) -> ApiResult<Json<crate::ogc::Proce
 #[utoipa::path(post, path = "/processes/{processId}/execution", tag = "jobs",
     params(("processId" = String, Path, description = "sdpgd, smoother or sonar-slam"),
            ("Idempotency-Key" = Option<String>, Header, pattern = "^[!-~]{1,200}$", description = "1 to 200 visible ASCII characters; same key + same body: the same job; different body: 409")),
-    request_body(content = Object, description = "execute request: {inputs: {problem} | {run, map_run, problem}, settings, compare, horizon, grid, baseline}"),
+    request_body(content = Object, description = "execute request: {inputs: {problem} | {run, map_run, problem}, settings (schema: #/components/schemas/SolveSettings), compare, horizon, grid, baseline}"),
     responses((status = 201, body = JobView, description = "accepted; Location: /jobs/{jobId}"),
               (status = 200, body = JobView, description = "an idempotent retry: the existing job"),
               (status = 400, body = ProblemDetails), (status = 404, body = ProblemDetails), (status = 409, body = ProblemDetails),
