@@ -208,8 +208,24 @@ fn spawn_heartbeat(ctx: &Arc<Ctx>, id: &str, owner: &str, cancel: CancelToken) -
     (task, lost)
 }
 
-/// Run the solve on the blocking pool, sending its events to the pump: `progress` at most every
-/// 100 ms per (row, stage), `row_result` also as the job's progress percentage.
+/// The first pause between two `progress` events of one (row, stage); each later pause is twice
+/// the one before, so a stage that runs for T seconds emits at most about log2(T / 0.1 s) + 1
+/// progress events (a 5 s stage 6, an hour 16), however many batches or iterations it reports.
+const PROGRESS_FIRST_PAUSE: Duration = Duration::from_millis(100);
+
+/// Whether a `progress` event of a (row, stage) is due now: the first always; afterwards when
+/// the pause since the last one has passed, the pause doubling each time.
+fn progress_due(last: Option<&(Instant, Duration)>, now: Instant) -> Option<(Instant, Duration)> {
+    match last {
+        None => Some((now, PROGRESS_FIRST_PAUSE)),
+        Some(&(t, pause)) if now.duration_since(t) >= pause => Some((now, pause * 2)),
+        Some(_) => None,
+    }
+}
+
+/// Run the solve on the blocking pool, sending its events to the pump: `progress` per (row,
+/// stage) with doubling pauses ([`progress_due`]: a number per job that grows with the log of
+/// its duration, not with its batches), `row_result` also as the job's progress percentage.
 async fn solve_on_blocking_pool(
     req: ExecuteRequest,
     runs: Option<LoadedRuns>,
@@ -220,17 +236,12 @@ async fn solve_on_blocking_pool(
     tokio::task::spawn_blocking(move || {
         let parts_total = Mutex::new(None::<usize>);
         let parts_done = AtomicUsize::new(0);
-        let last_emit: Mutex<HashMap<(Option<usize>, Stage), Instant>> = Mutex::new(HashMap::new());
+        let last_emit: Mutex<HashMap<(Option<usize>, Stage), (Instant, Duration)>> = Mutex::new(HashMap::new());
         let progress = |p: &ProgressEvent| {
             let key = (p.row, p.stage);
-            let now = Instant::now();
             let mut m = last_emit.lock().unwrap_or_else(|e| e.into_inner());
-            let due = match m.get(&key) {
-                None => true,
-                Some(t) => now.duration_since(*t) >= Duration::from_millis(100),
-            };
-            if due {
-                m.insert(key, now);
+            if let Some(next) = progress_due(m.get(&key), Instant::now()) {
+                m.insert(key, next);
                 let cost = if p.cost.is_finite() { json!(p.cost) } else { Value::Null };
                 let _ = tx.send(Msg::Event(
                     "progress".into(),
@@ -368,5 +379,34 @@ async fn store_finish(ctx: &Ctx, id: &str, owner: &str, fin: Finish) -> Option<F
                 return None;
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{PROGRESS_FIRST_PAUSE, progress_due};
+    use std::time::{Duration, Instant};
+
+    /// Reports every millisecond for an hour of (simulated) time: the events stay few, the
+    /// pauses double, and the first report always goes out.
+    #[test]
+    fn progress_events_grow_with_the_log_of_the_duration() {
+        let t0 = Instant::now();
+        let mut last = None;
+        let mut emitted = vec![];
+        for ms in 0..3_600_000u64 {
+            let now = t0 + Duration::from_millis(ms);
+            if let Some(next) = progress_due(last.as_ref(), now) {
+                emitted.push(ms);
+                last = Some(next);
+            }
+        }
+        assert_eq!(emitted[0], 0);
+        assert_eq!(emitted[1], PROGRESS_FIRST_PAUSE.as_millis() as u64);
+        for w in emitted.windows(3) {
+            assert_eq!(w[2] - w[1], 2 * (w[1] - w[0]), "pauses double: {emitted:?}");
+        }
+        // 0.1 s · (2^16 − 1) ≈ 1.8 h > 1 h: at most 16 events, plus the first
+        assert!(emitted.len() <= 17, "{} events: {emitted:?}", emitted.len());
     }
 }
