@@ -12,7 +12,7 @@
 //!   second-order cones only; split: the first LMI split, S as an N × N PSD cone): the thesis
 //!   case, and full-horizon / batched solves up to the 1-hour survey (n_T = 24 000).
 //!
-//! `cargo bench -p sdpgd-estimator --bench sdp [-- <filter>]`
+//! `cargo bench --workspace --bench sdp [-- <filter>]`
 #![allow(non_snake_case)]
 
 use std::hint::black_box;
@@ -98,15 +98,40 @@ fn bench_forms(c: &mut Criterion) {
             })
         });
     }
-    let s = SdpSettings { form: SdpForm::Reduced, ..settings() };
+    // the thesis-size job (100 samples, 3 rows): one Clarabel setup per batch vs one shared by
+    // consecutive batches, and a tolerance matched to a warm start
+    let rows: Vec<Problem> = (0..3).map(|r| depth_problem(1 + r as u64, 100, r)).collect();
+    let variants = [
+        ("fresh_setup", SdpSettings { reuse_solver: false, ..settings() }),
+        ("reused_setup", settings()),
+        ("reused_setup_tol1e-5", SdpSettings { tol_gap_abs: 1e-5, tol_gap_rel: 1e-5, tol_feas: 1e-5, ..settings() }),
+    ];
+    for (name, s) in &variants {
+        g.bench_function(format!("3rows_nT100_b10/Reduced/{name}"), |b| {
+            b.iter(|| {
+                let out: Vec<_> =
+                    rows.par_iter().map(|p| estimator::sdp::warm_start(p, Some(10), s, &Control::none()).unwrap()).collect();
+                black_box(out)
+            })
+        });
+    }
+    g.bench_function("3rows_nT100_full/Reduced", |b| {
+        b.iter(|| {
+            let out: Vec<_> =
+                rows.par_iter().map(|p| estimator::sdp::warm_start(p, None, &settings(), &Control::none()).unwrap()).collect();
+            black_box(out)
+        })
+    });
     for n_t in [1_000, 24_000] {
         let p = depth_problem(1, n_t, 2);
         g.bench_function(format!("{n_t}/full/Reduced"), |b| {
-            b.iter(|| black_box(estimator::sdp::warm_start(&p, None, &s, &Control::none()).unwrap()))
+            b.iter(|| black_box(estimator::sdp::warm_start(&p, None, &settings(), &Control::none()).unwrap()))
         });
-        g.bench_function(format!("{n_t}/b10/Reduced"), |b| {
-            b.iter(|| black_box(estimator::sdp::warm_start(&p, Some(10), &s, &Control::none()).unwrap()))
-        });
+        for (name, s) in &variants {
+            g.bench_function(format!("{n_t}/b10/Reduced/{name}"), |b| {
+                b.iter(|| black_box(estimator::sdp::warm_start(&p, Some(10), s, &Control::none()).unwrap()))
+            });
+        }
     }
     g.finish();
 }
