@@ -146,6 +146,14 @@ impl Triplets {
         }
     }
 
+    /// Push an entry even when it is zero: a structural entry whose value is data (x̄, y), so
+    /// programs built from different data keep one sparsity pattern (a reused solver needs it).
+    pub fn push_structural(&mut self, row: usize, col: usize, val: f64) {
+        self.rows.push(row);
+        self.cols.push(col);
+        self.vals.push(val);
+    }
+
     pub fn into_csc(self, m: usize, n: usize) -> CscMatrix<f64> {
         let mut colptr = vec![0usize; n + 1];
         for &c in &self.cols {

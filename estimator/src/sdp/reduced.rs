@@ -163,7 +163,8 @@ pub(crate) fn assemble(problem: &Problem) -> Result<ReducedConic, EstimatorError
         a_mat.push(row0 + 1, alpha, 1.0);
         b[row0 + 2] = 2.0 * problem.measurements[(k, i)];
         for j in 0..n_x {
-            a_mat.push(row0 + 2, theta_var(k, i, j), 2.0 * problem.nominal_state[(k, j)]);
+            // kept when x̄_kj = 0 (e.g. the first position): the batches share one pattern
+            a_mat.push_structural(row0 + 2, theta_var(k, i, j), 2.0 * problem.nominal_state[(k, j)]);
         }
         if let Some(bv) = bias_var[i] {
             a_mat.push(row0 + 2, bv, 2.0);
