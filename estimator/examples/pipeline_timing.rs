@@ -1,13 +1,15 @@
 //! Per-stage timings and final J per warm start, one output row (part) per line:
 //!
-//! `cargo run --release --workspace --example pipeline_timing [-- <n_T> [lbfgs] [synthetic] [reps=<r>]]`
+//! `cargo run --release --workspace --example pipeline_timing [-- <n_T> [lbfgs] [synthetic] [reps=<r>] [fresh] [tol=<t>] [sdp-only]]`
 //!
 //! - default: the thesis-like problem (`estimator::scenario::thesis_like_problem`: 6 states, rows
 //!   x, y, depth solved separately and in parallel) with n_T = 100 samples (the thesis-size job);
 //!   24 000 is about an hour at the beam rate;
 //! - `synthetic`: the SDP-GD authors' synthetic example (`estimator::testing::synthetic_example`,
 //!   propagated covariance, 2 outputs) solved jointly, e.g. `-- 60 synthetic` (`synthetic_nT60`);
-//! - `reps=<r>`: the median of r timed solves (after one untimed), default 5 (1 above n_T = 5 000).
+//! - `reps=<r>`: the median of r timed solves (after one untimed), default 5 (1 above n_T = 5 000);
+//! - `fresh`: a new Clarabel setup per SDP batch (`SdpSettings::reuse_solver = false`, the state
+//!   before the shared solver); `tol=<t>`: Clarabel's gap and feasibility tolerances (1e-8).
 //!
 //! Each line gives the whole solve's wall time and J, then per part the warm-start stage and the
 //! GD stage (seconds summed over the starts of a multi-start) and their ratio.
@@ -19,6 +21,8 @@ fn main() {
     let n_t: usize = args.first().and_then(|a| a.parse().ok()).unwrap_or(100);
     let method = if args.iter().any(|a| a == "lbfgs") { estimator::GdMethod::Lbfgs } else { estimator::GdMethod::Auto };
     let synthetic = args.iter().any(|a| a == "synthetic");
+    let reuse_solver = !args.iter().any(|a| a == "fresh");
+    let tol: f64 = args.iter().find_map(|a| a.strip_prefix("tol=").and_then(|r| r.parse().ok())).unwrap_or(1e-8);
     let reps: usize = args
         .iter()
         .find_map(|a| a.strip_prefix("reps=").and_then(|r| r.parse().ok()))
@@ -29,10 +33,11 @@ fn main() {
         (estimator::scenario::thesis_like_problem(7, n_t), RowMode::Separate)
     };
     println!(
-        "{} n_T = {n_t}, rows {rows:?}, median of {reps} solve(s); OPENBLAS_NUM_THREADS={}",
+        "{} n_T = {n_t}, rows {rows:?}, median of {reps} solve(s), reuse_solver {reuse_solver}, tol {tol:e}; OPENBLAS_NUM_THREADS={}",
         if synthetic { "synthetic_example" } else { "thesis_like_problem" },
         std::env::var("OPENBLAS_NUM_THREADS").unwrap_or_default()
     );
+    let only_sdp = args.iter().any(|a| a == "sdp-only");
     let mut starts = vec![
         ("sdp_batched(10)", WarmStart::SdpBatched { batch_size: 10 }, SdpForm::Reduced),
         ("sdp_full_horizon", WarmStart::SdpFullHorizon, SdpForm::Reduced),
@@ -52,11 +57,14 @@ fn main() {
             }
         });
     }
+    if only_sdp {
+        starts.retain(|(name, _, _)| name.starts_with("sdp_batched"));
+    }
     for (name, w, form) in starts {
         let s = SolveSettings {
             warm_start: w.clone(),
             rows,
-            sdp: SdpSettings { form, ..Default::default() },
+            sdp: SdpSettings { form, reuse_solver, tol_gap_abs: tol, tol_gap_rel: tol, tol_feas: tol, ..Default::default() },
             gd: estimator::GdSettings { method, ..Default::default() },
             ..Default::default()
         };
