@@ -29,4 +29,5 @@ pub mod report;
 pub mod score;
 pub mod seabed_stats;
 pub mod sim;
+pub mod survey;
 pub mod validate;

@@ -433,6 +433,75 @@ enum Command {
     /// Along-track relief statistics (relief std, γ-ratios) of the simulator's seabeds against
     /// a folder of recordings, per distortion level.
     SeabedStats(SeabedStatsArgs),
+    /// A simulated lawnmower survey gridded from each sounding set (all beams, SDP-GD beam,
+    /// raw beams, vertical), each grid scored against the true seabed: coverage, RMSE, bias,
+    /// calibration.
+    Survey(SurveyArgs),
+}
+
+#[derive(clap::Args)]
+struct SurveyArgs {
+    #[command(flatten)]
+    server: ServerArgs,
+    /// Start an embedded server on loopback instead of using `--server`.
+    #[arg(long)]
+    embedded: bool,
+    #[arg(long, default_value_t = 4)]
+    distortion: u8,
+    /// Range noise σ, m.
+    #[arg(long, default_value_t = 0.1)]
+    noise: f64,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    #[arg(long, default_value_t = 4)]
+    tracks: usize,
+    /// Track length, m.
+    #[arg(long, default_value_t = 40.0)]
+    track_length: f64,
+    /// Distance between tracks, m.
+    #[arg(long, default_value_t = 5.0)]
+    track_spacing: f64,
+    /// Grid cell size, m.
+    #[arg(long, default_value_t = 1.0)]
+    cell_size: f64,
+    /// Also write the report as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    #[arg(long)]
+    quiet: bool,
+}
+
+async fn cmd_survey(a: &SurveyArgs) -> anyhow::Result<()> {
+    use sdpgd_client::survey::{SurveyOptions, markdown, run_survey};
+    let embedded = if a.embedded { Some(sdpgd_client::demo::EmbeddedServer::start().await?) } else { None };
+    let server = match &embedded {
+        Some(e) => if a.server.grpc { e.grpc_url.clone() } else { e.http_url.clone() },
+        None => a.server.server.clone(),
+    };
+    let o = SurveyOptions {
+        server,
+        protocol: a.server.protocol(),
+        token: if a.embedded { None } else { a.server.token.clone() },
+        distortion: a.distortion,
+        noise: a.noise,
+        seed: a.seed,
+        tracks: a.tracks,
+        track_length: a.track_length,
+        track_spacing: a.track_spacing,
+        cell_size: a.cell_size,
+        quiet: a.quiet,
+    };
+    let r = run_survey(&o).await;
+    if let Some(e) = embedded {
+        e.stop().await?;
+    }
+    let r = r?;
+    print!("{}", markdown(&r));
+    println!("\n{} grids in {:.1} s", r.grids.len(), r.wall_s);
+    if let Some(p) = &a.json {
+        std::fs::write(p, serde_json::to_vec_pretty(&r)?).map_err(|e| anyhow::anyhow!("writing {}: {e}", p.display()))?;
+    }
+    Ok(())
 }
 
 fn read_run(path: &PathBuf) -> anyhow::Result<Run> {
@@ -848,6 +917,7 @@ fn main() -> ExitCode {
                     Command::Load(a) => cmd_load(a).await,
                     Command::Accuracy(a) => cmd_accuracy(a).await,
                     Command::Validate(a) => cmd_validate(a).await,
+                    Command::Survey(a) => cmd_survey(a).await,
                     Command::Simulate(_) | Command::Import(_) | Command::SeabedStats(_) => unreachable!(),
                 }
             }),

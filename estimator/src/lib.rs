@@ -43,6 +43,7 @@ pub mod control;
 pub mod cost;
 pub mod evidence;
 pub mod error;
+pub mod footprint;
 pub mod format;
 pub mod gd;
 pub mod grid;

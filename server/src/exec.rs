@@ -39,6 +39,10 @@ pub struct GridRequest {
     /// `[xmin, xmax, ymin, ymax]`, m; default the soundings' bounding box padded by one cell.
     #[serde(default)]
     pub extent: Option<[f64; 4]>,
+    /// Which soundings to grid (`all`, `estimated`, `measured`, `vertical`; default `vertical`):
+    /// [`crate::profile::SoundingSet`].
+    #[serde(default)]
+    pub soundings: crate::profile::SoundingSet,
 }
 
 impl GridRequest {
@@ -586,9 +590,15 @@ pub fn execute(req: &ExecuteRequest, runs: Option<&LoadedRuns>, hooks: &JobHooks
     if let Some(g) = &req.grid {
         grid_doc = Some(match &profile {
             None => (Value::Null, Some("no seabed profile: the problem has no depth row".to_string())),
-            Some(p) => match guarded(|| p.grid(&g.spec())).map_err(|m| JobFailure::new("internal", format!("gridding panicked: {m}")))? {
+            Some(p) => match guarded(|| grid_soundings(p, built.as_ref(), runs, g)).map_err(|m| JobFailure::new("internal", format!("gridding panicked: {m}")))? {
                 Ok(grid) => {
-                    let v = serde_json::to_value(&grid).unwrap_or(Value::Null);
+                    let mut v = serde_json::to_value(&grid).unwrap_or(Value::Null);
+                    // Where the grid lies (for the exports, `crate::export`): the run's frame
+                    // and geodetic origin.
+                    if let (Value::Object(o), Some(r)) = (&mut v, runs) {
+                        o.insert("frame".into(), serde_json::to_value(r.run.frame).unwrap_or(Value::Null));
+                        o.insert("origin".into(), serde_json::to_value(r.run.origin).unwrap_or(Value::Null));
+                    }
                     (hooks.event)("grid", v.clone());
                     (v, None)
                 }
@@ -619,6 +629,15 @@ pub fn execute(req: &ExecuteRequest, runs: Option<&LoadedRuns>, hooks: &JobHooks
         }
     }
     Ok(doc)
+}
+
+/// The grid of a profile's soundings as `g` asks (`soundings`: which beams, where).
+fn grid_soundings(p: &SeabedProfile, built: Option<&BuiltProblem>, runs: Option<&LoadedRuns>, g: &GridRequest) -> Result<estimator::grid::SeabedGrid, String> {
+    let soundings = match (built, runs) {
+        (Some(b), Some(r)) => p.beam_soundings(b, &r.run, g.soundings)?,
+        _ => p.soundings(),
+    };
+    estimator::grid::grid(&soundings, &g.spec()).map_err(|e| e.to_string())
 }
 
 #[allow(clippy::too_many_arguments)]

@@ -248,6 +248,24 @@ impl Sdpgd for GrpcService {
         record("GetGridImage", r)
     }
 
+    async fn get_grid_export(&self, req: Request<pb::GridExportRequest>) -> Result<Response<pb::GridExport>, Status> {
+        use crate::export::Format;
+        let r = req.into_inner();
+        let format = match pb::GridFormat::try_from(r.format) {
+            Ok(pb::GridFormat::Geotiff) => Format::GeoTiff,
+            Ok(pb::GridFormat::EsriAscii) => Format::Asc,
+            Ok(pb::GridFormat::Xyz) => Format::Xyz,
+            _ => return record("GetGridExport", Err(ApiError::invalid("format", "required: GRID_FORMAT_GEOTIFF, GRID_FORMAT_ESRI_ASCII or GRID_FORMAT_XYZ"))),
+        };
+        let out = ops::get_grid_export(&self.ctx, &r.job_id, format).await.map(|data| pb::GridExport {
+            job_id: r.job_id.clone(),
+            file_name: format.file_name().into(),
+            content_type: format.content_type().into(),
+            data,
+        });
+        record("GetGridExport", out)
+    }
+
     type WatchJobStream = EventStream;
 
     async fn watch_job(&self, req: Request<pb::WatchJobRequest>) -> Result<Response<Self::WatchJobStream>, Status> {

@@ -29,6 +29,7 @@
 pub mod config;
 pub mod error;
 pub mod events;
+pub mod export;
 pub mod exec;
 pub mod grpc;
 pub mod model;

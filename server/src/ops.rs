@@ -28,6 +28,7 @@ pub const CORE_OPERATIONS: &[(&str, &str)] = &[
     ("delete_job", "DeleteJob"),
     ("get_results", "GetResults"),
     ("get_grid_png", "GetGridImage"),
+    ("get_grid_export", "GetGridExport"),
     ("watch_job", "WatchJob"),
     ("create_run", "CreateRun"),
     ("upload_run", "UploadRun"),
@@ -133,6 +134,17 @@ pub async fn get_grid_png(ctx: &Ctx, id: &str) -> Result<Vec<u8>, ApiError> {
         _ => return Err(ApiError::NotFound { what: "grid of job", id: id.to_string() }),
     };
     crate::profile::grid_png(grid).map_err(|e| ApiError::Internal(format!("grid image: {e}")))
+}
+
+/// The seabed grid of a successful job as a file for GIS (REST `grid.tif` / `grid.asc` /
+/// `grid.xyz`, gRPC `GetGridExport`; formats and conventions in [`crate::export`]).
+pub async fn get_grid_export(ctx: &Ctx, id: &str, format: crate::export::Format) -> Result<Vec<u8>, ApiError> {
+    let (_, doc) = get_result_document(ctx, id).await?;
+    let grid = match doc.get("grid") {
+        Some(g) if g.is_object() => g,
+        _ => return Err(ApiError::NotFound { what: "grid of job", id: id.to_string() }),
+    };
+    crate::export::export(grid, format).map_err(|e| ApiError::unprocessable(e.field, e.reason))
 }
 
 /// One process's description: its summary with inputs and outputs (OGC process description).

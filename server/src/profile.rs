@@ -207,3 +207,117 @@ pub fn grid_png(grid: &Value) -> Result<Vec<u8>, String> {
     }
     Ok(out)
 }
+
+/// Which soundings a grid is made of (`grid.soundings` of the execute request).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, serde::Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum SoundingSet {
+    /// The SDP-GD reconstruction of the depth beam at its footprint, and every other beam's
+    /// measured range at its footprint.
+    All,
+    /// The depth beam's SDP-GD reconstruction at its footprint only.
+    Estimated,
+    /// Every beam's measured range at its footprint (the raw soundings).
+    Measured,
+    /// The thesis' profile: the depth beam's reconstruction straight under the vehicle, the beam
+    /// taken as vertical ([`SeabedProfile::soundings`]). The default until the footprint sets
+    /// are measured against the truth (`sdpgd survey`).
+    #[default]
+    Vertical,
+}
+
+/// The body-frame direction of each `ranges` column of `run`: its `beam_directions`, else by
+/// column name (`beam0` … `beam3`: the default Janus DVL, `altimeter`: body z), in the run's
+/// body frame (FRD for NED, FLU for ENU: y and z negated); `None` for a column without one.
+pub fn beam_directions(run: &crate::runs::Run) -> Vec<Option<[f64; 3]>> {
+    let Some(r) = &run.ranges else { return vec![] };
+    if let Some(b) = &run.beam_directions {
+        return b.iter().map(|d| Some(*d)).collect();
+    }
+    let janus = estimator::footprint::default_janus();
+    let frd_to_run = |d: [f64; 3]| if run.frame == crate::runs::Frame::Ned { d } else { [d[0], -d[1], -d[2]] };
+    r.columns
+        .iter()
+        .map(|c| match c.as_str() {
+            "altimeter" => Some(frd_to_run(estimator::footprint::VERTICAL)),
+            c => c.strip_prefix("beam").and_then(|i| i.parse::<usize>().ok()).filter(|i| *i < 4).map(|i| frd_to_run(janus[i])),
+        })
+        .collect()
+}
+
+/// Column `c` of `ranges` at `times`: the sample at the same time (±1 µs), else linear between
+/// the two neighbouring valid samples when they are at most `MAX_GAP_S` apart; NaN otherwise
+/// and for invalid ranges (≤ 0 or above `max_range`).
+fn column_at(ranges: &crate::runs::Stream, c: usize, times: &[f64], max_range: f64) -> Vec<f64> {
+    const MAX_GAP_S: f64 = 1.0;
+    let mut v = ranges.column(c);
+    estimator::preprocess::flag_ranges(&mut v, max_range);
+    times
+        .iter()
+        .map(|&t| {
+            let i = ranges.t.partition_point(|s| *s < t - 1e-6);
+            if i < ranges.t.len() && (ranges.t[i] - t).abs() <= 1e-6 {
+                return v[i];
+            }
+            if i == 0 || i >= ranges.t.len() {
+                return f64::NAN;
+            }
+            let (t0, t1) = (ranges.t[i - 1], ranges.t[i]);
+            if t1 - t0 > MAX_GAP_S {
+                return f64::NAN;
+            }
+            v[i - 1] + (v[i] - v[i - 1]) * (t - t0) / (t1 - t0)
+        })
+        .collect()
+}
+
+impl SeabedProfile {
+    /// The soundings of `set`: each beam's range at its seabed footprint
+    /// ([`estimator::footprint::footprint`]: vehicle position (x, y from the profile, z the
+    /// vehicle depth), attitude at the sample time, the beam's body direction), σ of the
+    /// footprint's z = σ_range · |d_z| (d the beam's world direction). The depth beam
+    /// (`range_beam`) carries the reconstruction and its posterior std; the others the measured
+    /// range and the depth beam's measured noise std (`depth_noise_std`, 0 when unknown).
+    /// Samples without an attitude give no sounding; a run without any is an error (its
+    /// footprints cannot be placed: ask for `vertical`).
+    pub fn beam_soundings(&self, built: &BuiltProblem, run: &crate::runs::Run, set: SoundingSet) -> Result<Vec<Sounding>, String> {
+        if set == SoundingSet::Vertical {
+            return Ok(self.soundings());
+        }
+        if !built.attitude.iter().any(|a| a.iter().all(|v| v.is_finite())) {
+            return Err("grid.soundings: the beams' footprints need the run's attitude, and it has none in the window; use \"vertical\" (the beam taken as vertical under the vehicle)".into());
+        }
+        let Some(ranges) = &run.ranges else { return Ok(vec![]) };
+        let dirs = beam_directions(run);
+        let depth_beam = built.spec.range_beam;
+        let noise = built.depth_noise_std.filter(|s| s.is_finite() && *s >= 0.0).unwrap_or(0.0);
+        let n_t = self.t.len();
+        let mut out = Vec::new();
+        for (c, dir) in dirs.iter().enumerate() {
+            let Some(b) = dir else { continue };
+            let estimated = c == depth_beam && set != SoundingSet::Measured;
+            if !estimated && set == SoundingSet::Estimated {
+                continue;
+            }
+            let (range, sigma): (Vec<f64>, Vec<f64>) = if estimated {
+                let std = self.seabed_z_smoothed_std.as_ref().or(self.seabed_z_predicted_std.as_ref());
+                (0..n_t)
+                    .map(|k| {
+                        let r = if self.range_smoothed[k].is_finite() { self.range_smoothed[k] } else { self.range_predicted[k] };
+                        (r, std.map(|s| s[k]).filter(|s| s.is_finite() && *s >= 0.0).unwrap_or(0.0))
+                    })
+                    .unzip()
+            } else {
+                (column_at(ranges, c, &self.t, built.spec.max_range_m), vec![noise; n_t])
+            };
+            for k in 0..n_t {
+                let att = built.attitude.get(k).copied().unwrap_or([f64::NAN; 3]);
+                let p = [self.x[k], self.y[k], self.vehicle_z[k]];
+                let f = estimator::footprint::footprint(p, att, *b, range[k]);
+                let dz = estimator::footprint::world_direction(att, *b)[2].abs();
+                out.push(Sounding { x: f[0], y: f[1], z: f[2], sigma: sigma[k] * dz });
+            }
+        }
+        Ok(out)
+    }
+}

@@ -44,6 +44,9 @@ pub fn router(ctx: Arc<Ctx>) -> axum::Router {
         .route("/jobs/{job_id}/cancel", secured(post(cancel_job)))
         .route("/jobs/{job_id}/results", secured(get(get_results)))
         .route("/jobs/{job_id}/results/grid.png", secured(get(get_grid_png)))
+        .route("/jobs/{job_id}/results/grid.tif", secured(get(get_grid_tif)))
+        .route("/jobs/{job_id}/results/grid.asc", secured(get(get_grid_asc)))
+        .route("/jobs/{job_id}/results/grid.xyz", secured(get(get_grid_xyz)))
         .route("/jobs/{job_id}/results/{output_id}", secured(get(get_result_output)))
         .route("/jobs/{job_id}/events", secured(get(job_events)))
         .route("/runs", secured(get(list_runs).post(create_run)))
@@ -300,6 +303,40 @@ async fn get_grid_png(State(ctx): State<AppState>, Path(id): Path<String>) -> Ap
     Ok(([(header::CONTENT_TYPE, HeaderValue::from_static("image/png"))], png).into_response())
 }
 
+async fn grid_export(ctx: &Ctx, id: &str, format: crate::export::Format) -> ApiResult<Response> {
+    let bytes = ops::get_grid_export(ctx, id, format).await?;
+    let disposition = format!("attachment; filename=\"{id}-{}\"", format.file_name());
+    let mut r = ([(header::CONTENT_TYPE, HeaderValue::from_static(format.content_type()))], bytes).into_response();
+    if let Ok(v) = HeaderValue::from_str(&disposition) {
+        r.headers_mut().insert(header::CONTENT_DISPOSITION, v);
+    }
+    Ok(r)
+}
+
+#[utoipa::path(get, path = "/jobs/{jobId}/results/grid.tif", tag = "jobs", params(("jobId" = String, Path)),
+    responses((status = 200, description = "the seabed grid as a GeoTIFF: float32 bands elevation (m, positive up = −seabed_z), uncertainty (m), count; nodata −99999; UTM (EPSG 326zz/327zz) when the run has an `origin`, else a local engineering CRS in metres at the NED origin (server/README.md, \"Grid exports\")", content_type = "image/tiff"),
+              (status = 404, body = ProblemDetails, description = "unknown job, results not ready, or the job made no grid"),
+              (status = 422, body = ProblemDetails, description = "the grid cannot be placed (origin outside the UTM latitudes, a non-NED run)")))]
+async fn get_grid_tif(State(ctx): State<AppState>, Path(id): Path<String>) -> ApiResult<Response> {
+    grid_export(&ctx, &id, crate::export::Format::GeoTiff).await
+}
+
+#[utoipa::path(get, path = "/jobs/{jobId}/results/grid.asc", tag = "jobs", params(("jobId" = String, Path)),
+    responses((status = 200, description = "the elevation (m, positive up) as an ESRI ASCII grid in the local CRS (metres east/north of the NED origin), nodata −99999", content_type = "text/plain"),
+              (status = 404, body = ProblemDetails, description = "unknown job, results not ready, or the job made no grid"),
+              (status = 422, body = ProblemDetails, description = "the grid cannot be placed")))]
+async fn get_grid_asc(State(ctx): State<AppState>, Path(id): Path<String>) -> ApiResult<Response> {
+    grid_export(&ctx, &id, crate::export::Format::Asc).await
+}
+
+#[utoipa::path(get, path = "/jobs/{jobId}/results/grid.xyz", tag = "jobs", params(("jobId" = String, Path)),
+    responses((status = 200, description = "one filled cell per line: `easting northing elevation` (cell centres, the GeoTIFF's CRS, elevation positive up)", content_type = "text/plain"),
+              (status = 404, body = ProblemDetails, description = "unknown job, results not ready, or the job made no grid"),
+              (status = 422, body = ProblemDetails, description = "the grid cannot be placed")))]
+async fn get_grid_xyz(State(ctx): State<AppState>, Path(id): Path<String>) -> ApiResult<Response> {
+    grid_export(&ctx, &id, crate::export::Format::Xyz).await
+}
+
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct EventsQuery {
@@ -478,7 +515,7 @@ async fn import_run(State(ctx): State<AppState>, q: Result<Query<Vec<(String, St
 #[openapi(
     info(title = "sdpgd", description = "SDP-GD estimation of time-varying output maps as a service (OGC API – Processes style jobs, runs)."),
     paths(root, conformance, healthz, readyz, metrics_text, list_processes, get_process, execute, list_jobs, get_job, cancel_job, delete_job, get_results,
-          get_result_output, get_grid_png, job_events, create_run, append_batch, close_run, list_runs, get_run, get_run_data, delete_run, import_run,
+          get_result_output, get_grid_png, get_grid_tif, get_grid_asc, get_grid_xyz, job_events, create_run, append_batch, close_run, list_runs, get_run, get_run_data, delete_run, import_run,
           set_run_model, get_run_model, delete_run_model),
     components(schemas(ProblemDetails, JobView, JobStatus, JobErrorInfo, Link, JobEvent, RunSummary, RunState, JobList, RunList, ProcessList, ProcessSummary,
                        RunModelRequest, RunModelView, crate::ogc::LandingPage, crate::ogc::Conformance, crate::ogc::ProcessDescription))

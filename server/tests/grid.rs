@@ -204,6 +204,10 @@ async fn a_run_job_without_grid_has_a_profile_and_no_png() {
     assert!(res.get("grid").is_none());
     let r = reqwest::get(format!("{}/jobs/{id}/results/grid.png", s.http)).await.unwrap();
     assert_eq!(r.status(), 404);
+    for ext in ["tif", "asc", "xyz"] {
+        let r = reqwest::get(format!("{}/jobs/{id}/results/grid.{ext}", s.http)).await.unwrap();
+        assert_eq!(r.status(), 404, "grid.{ext} without a grid");
+    }
     let mut grpc = s.grpc_client().await;
     let e = grpc.get_grid_image(pb::GetResultsRequest { job_id: id.clone() }).await.expect_err("no grid");
     assert_eq!(e.code(), tonic::Code::NotFound, "{e}");
@@ -254,5 +258,78 @@ async fn windowed_jobs_profile_the_whole_horizon() {
         assert!((z - seabed(SPEED * t)).abs() < 0.3, "window-stitched seabed z {z} at t {t}");
     }
     assert!(res["grid"]["nx"].as_u64().unwrap() >= 15, "{}", res["grid"]);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn grid_exports_are_georeferenced_and_the_same_over_rest_and_grpc() {
+    let s = TestServer::start(|_| {}).await;
+    // A bad origin is refused naming the field.
+    let mut bad = straight_run();
+    bad.origin = Some(sdpgd_server::runs::GeodeticOrigin { latitude: 91.0, longitude: 0.0 });
+    let r = reqwest::Client::new().post(format!("{}/runs", s.http)).json(&bad).send().await.unwrap();
+    let (st, v) = (r.status().as_u16(), r.json::<Value>().await.unwrap());
+    assert_eq!((st, v["field"].as_str()), (400, Some("origin.latitude")), "{v}");
+
+    let mut run = straight_run();
+    run.origin = Some(sdpgd_server::runs::GeodeticOrigin { latitude: 50.0, longitude: 8.5 });
+    let run = create_run(&s.http, &run).await;
+    let body = json!({"inputs": {"run": run}, "settings": settings(), "grid": {"cell_size": 1.0, "extent": [-10.0, 40.0, -10.0, 10.0]}});
+    let (st, _, v) = submit(&s.http, "sdpgd", &body, None).await;
+    assert_eq!(st, 201, "{v}");
+    let id = v["jobID"].as_str().unwrap().to_string();
+    let done = wait_terminal(&s.http, &id, Duration::from_secs(240)).await;
+    assert_eq!(done["status"], "successful", "{done}");
+    let (_, res) = get_json(&format!("{}/jobs/{id}/results", s.http)).await;
+    let g = &res["grid"];
+    assert_eq!(g["origin"], json!({"latitude": 50.0, "longitude": 8.5}));
+    assert_eq!(g["frame"], "ned");
+    let (nx, ny) = (g["nx"].as_u64().unwrap() as usize, g["ny"].as_u64().unwrap() as usize);
+
+    let mut grpc = s.grpc_client().await;
+    for (ext, format, ctype) in [
+        ("tif", pb::GridFormat::Geotiff, "image/tiff; application=geotiff"),
+        ("asc", pb::GridFormat::EsriAscii, "text/plain; charset=utf-8"),
+        ("xyz", pb::GridFormat::Xyz, "text/plain; charset=utf-8"),
+    ] {
+        let r = reqwest::get(format!("{}/jobs/{id}/results/grid.{ext}", s.http)).await.unwrap();
+        assert_eq!(r.status(), 200, "grid.{ext}");
+        assert_eq!(r.headers()["content-type"], ctype);
+        let bytes = r.bytes().await.unwrap().to_vec();
+        let e = grpc.get_grid_export(pb::GridExportRequest { job_id: id.clone(), format: format as i32 }).await.expect("GetGridExport").into_inner();
+        assert_eq!((e.file_name.as_str(), e.content_type.as_str()), (format!("grid.{ext}").as_str(), ctype));
+        assert_eq!(e.data, bytes, "grid.{ext}: REST and gRPC bytes differ");
+        match ext {
+            "tif" => {
+                // Decoded: ny × nx pixels (east columns, north rows), three float32 bands;
+                // the north-west filled cell's elevation is −seabed_z.
+                let mut d = tiff::decoder::Decoder::new(std::io::Cursor::new(&bytes)).unwrap();
+                assert_eq!(d.dimensions().unwrap(), (ny as u32, nx as u32));
+                let tiff::decoder::DecodingResult::F32(px) = d.read_image().unwrap() else { panic!("float32") };
+                assert_eq!(px.len(), 3 * nx * ny);
+                let elev = g["elevation"].as_array().unwrap();
+                for (k, chunk) in px.chunks(3).enumerate() {
+                    let (r, c) = (k / ny, k % ny);
+                    let cell = c * nx + (nx - 1 - r);
+                    match elev[cell].as_f64() {
+                        Some(z) => assert!((chunk[0] as f64 + z).abs() < 1e-5, "pixel ({r}, {c}): {} vs z {z}", chunk[0]),
+                        None => assert_eq!(chunk, &[-99999.0; 3]),
+                    }
+                }
+                let keys = d.get_tag_u16_vec(tiff::tags::Tag::from_u16_exhaustive(34735)).unwrap();
+                assert!(keys.chunks(4).any(|k| k == [3072, 0, 1, 32632]), "EPSG 32632 in {keys:?}");
+            }
+            "asc" => assert!(String::from_utf8(bytes).unwrap().starts_with(&format!("ncols {ny}\nnrows {nx}\nxllcorner -10\nyllcorner -10\n"))),
+            _ => {
+                let filled = g["elevation"].as_array().unwrap().iter().filter(|v| !v.is_null()).count();
+                assert_eq!(String::from_utf8(bytes).unwrap().lines().count(), filled);
+            }
+        }
+    }
+    let e = grpc.get_grid_export(pb::GridExportRequest { job_id: id.clone(), format: 0 }).await.expect_err("no format");
+    assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e}");
+    assert!(e.message().contains("format"), "{e}");
+    let e = grpc.get_grid_export(pb::GridExportRequest { job_id: "nope".into(), format: pb::GridFormat::Geotiff as i32 }).await.expect_err("no job");
+    assert_eq!(e.code(), tonic::Code::NotFound, "{e}");
     s.stop().await;
 }

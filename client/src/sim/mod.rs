@@ -434,10 +434,14 @@ pub fn simulate(config: &SimConfig) -> Result<Simulation, SimError> {
         )),
         frame: Frame::Ned,
         seabed_id: Some(config.seabed.id()),
+        origin: None,
         input_kind: Some(config.input_kind),
         inputs: Some(inputs),
         dvl_velocity: Some(opt_stream(&["u", "v", "w"], t_dvl.clone(), v_dvl)),
         ranges: Some(opt_stream(&range_cols, t_dvl.clone(), r_meas)),
+        // The simulated mounting, one FRD direction per range column (the Janus beams, then the
+        // altimeter), so footprints follow the configured geometry.
+        beam_directions: Some(sp.beam_directions()),
         attitude: Some(opt_stream(&["roll", "pitch", "yaw"], t_imu, a_imu)),
         depth: Some(opt_stream(&["depth"], t_depth, z_depth)),
         positions,

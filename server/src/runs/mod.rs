@@ -5,4 +5,4 @@ pub mod import;
 pub mod model;
 pub mod problem;
 
-pub use model::{Frame, GroundTruth, InputKind, Run, RunBatch, RunError, Stream, VehicleModel};
+pub use model::{Frame, GeodeticOrigin, GroundTruth, InputKind, Run, RunBatch, RunError, Stream, VehicleModel};

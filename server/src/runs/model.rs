@@ -176,6 +176,29 @@ pub struct GroundTruth {
     pub current: Option<Stream>,
 }
 
+/// A geodetic position, degrees on WGS 84 (latitude north positive, longitude east positive).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GeodeticOrigin {
+    /// Latitude, degrees, −90 … 90.
+    pub latitude: f64,
+    /// Longitude, degrees, −180 … 180.
+    pub longitude: f64,
+}
+
+impl GeodeticOrigin {
+    /// Check the ranges; `field` is the origin's path (e.g. `origin`).
+    pub fn validate(&self, field: &str) -> Result<(), RunError> {
+        if !(self.latitude.is_finite() && (-90.0..=90.0).contains(&self.latitude)) {
+            return Err(RunError::new(format!("{field}.latitude"), "must be a latitude in degrees, -90 to 90"));
+        }
+        if !(self.longitude.is_finite() && (-180.0..=180.0).contains(&self.longitude)) {
+            return Err(RunError::new(format!("{field}.longitude"), "must be a longitude in degrees, -180 to 180"));
+        }
+        Ok(())
+    }
+}
+
 /// A vehicle run.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -189,6 +212,11 @@ pub struct Run {
     /// Identifier of the seabed the run crossed (runs over the same seabed can map for each other).
     #[serde(default)]
     pub seabed_id: Option<String>,
+    /// Where the world frame's origin (x = y = 0, NED) lies on the WGS 84 ellipsoid, when known:
+    /// the grid exports then place the grid in the origin's UTM zone (see `server/README.md`,
+    /// "Grid exports"); without it they use a local engineering CRS in metres at the origin.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub origin: Option<GeodeticOrigin>,
     /// What `inputs` holds.
     #[serde(default)]
     pub input_kind: Option<InputKind>,
@@ -201,6 +229,13 @@ pub struct Run {
     /// Beam / altimeter slant ranges, m (e.g. `["beam0", "beam1", "beam2", "beam3"]`).
     #[serde(default)]
     pub ranges: Option<Stream>,
+    /// The mounting direction of each `ranges` column: a unit vector in the body frame (FRD for
+    /// an NED run, FLU for an ENU run), in column order. Absent: by column name, `beam0` …
+    /// `beam3` the Janus DVL of the simulator and of the Desistek SAGA in UUV Simulator (30° from
+    /// body z at azimuths 45°, 135°, 225°, 315° from body x towards body y), `altimeter` body z;
+    /// other columns have no direction and give no soundings. See `server/README.md`, "Soundings".
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub beam_directions: Option<Vec<[f64; 3]>>,
     /// Attitude `[roll, pitch, yaw]`, rad.
     #[serde(default)]
     pub attitude: Option<Stream>,
@@ -303,10 +338,35 @@ impl Run {
                 }
             }
         }
+        if let Some(o) = &self.origin {
+            o.validate("origin")?;
+        }
+        if let Some(b) = &self.beam_directions {
+            self.validate_beam_directions(b)?;
+        }
         if self.inputs.is_some() && self.input_kind.is_none() {
             return Err(RunError::new("input_kind", "required when `inputs` is given (velocity_command or thruster_command)"));
         }
         self.validate_model()
+    }
+
+    /// One unit vector per `ranges` column, pointing below the horizontal.
+    fn validate_beam_directions(&self, b: &[[f64; 3]]) -> Result<(), RunError> {
+        let columns = self.ranges.as_ref().map(|r| r.columns.len()).ok_or_else(|| RunError::new("beam_directions", "given without `ranges`"))?;
+        if b.len() != columns {
+            return Err(RunError::new("beam_directions", format!("has {} directions for {columns} `ranges` columns (one per column, in order)", b.len())));
+        }
+        let down = if self.frame == Frame::Ned { 1.0 } else { -1.0 };
+        for (i, d) in b.iter().enumerate() {
+            let norm = d.iter().map(|v| v * v).sum::<f64>().sqrt();
+            if !(d.iter().all(|v| v.is_finite()) && (norm - 1.0).abs() <= 1e-6) {
+                return Err(RunError::new(format!("beam_directions[{i}]"), format!("must be a unit vector (its norm is {norm})")));
+            }
+            if !(d[2] * down > 0.0) {
+                return Err(RunError::new(format!("beam_directions[{i}]"), "must point below the body's horizontal plane (z > 0 in FRD, z < 0 in FLU)"));
+            }
+        }
+        Ok(())
     }
 
     /// Check the model's shapes (part of [`Run::validate`]).
