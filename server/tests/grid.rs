@@ -233,6 +233,9 @@ async fn bad_grid_requests_are_refused_naming_the_field() {
     let body = json!({"inputs": {"run": run}, "grid": {"cell_size": 1.0, "extent": [5.0, 0.0, 0.0, 1.0]}});
     let (st, _, v) = submit(&s.http, "sdpgd", &body, None).await;
     assert_eq!((st, v["field"].as_str()), (400, Some("grid.extent")), "{v}");
+    let body = json!({"inputs": {"run": run}, "grid": {"cell_size": 1.0, "soundings": "sideways"}});
+    let (st, _, v) = submit(&s.http, "sdpgd", &body, None).await;
+    assert_eq!((st, v["field"].as_str()), (400, Some("grid.soundings")), "{v}");
     let body = json!({"inputs": {"run": run, "problem": {"rows": ["x", "y"]}}, "grid": {"cell_size": 1.0}});
     let (st, _, v) = submit(&s.http, "sdpgd", &body, None).await;
     assert_eq!((st, v["field"].as_str()), (422, Some("grid")), "{v}");
@@ -270,6 +273,18 @@ async fn grid_exports_are_georeferenced_and_the_same_over_rest_and_grpc() {
     let r = reqwest::Client::new().post(format!("{}/runs", s.http)).json(&bad).send().await.unwrap();
     let (st, v) = (r.status().as_u16(), r.json::<Value>().await.unwrap());
     assert_eq!((st, v["field"].as_str()), (400, Some("origin.latitude")), "{v}");
+    // Beam directions: one unit vector per range column, pointing down.
+    for (dirs, field) in [
+        (vec![[0.0, 0.0, 1.0]], "beam_directions"),
+        (vec![[0.0, 0.0, 1.0], [0.0, 0.0, 2.0]], "beam_directions[1]"),
+        (vec![[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]], "beam_directions[1]"),
+    ] {
+        let mut bad = straight_run();
+        bad.beam_directions = Some(dirs);
+        let r = reqwest::Client::new().post(format!("{}/runs", s.http)).json(&bad).send().await.unwrap();
+        let (st, v) = (r.status().as_u16(), r.json::<Value>().await.unwrap());
+        assert_eq!((st, v["field"].as_str()), (400, Some(field)), "{v}");
+    }
 
     let mut run = straight_run();
     run.origin = Some(sdpgd_server::runs::GeodeticOrigin { latitude: 50.0, longitude: 8.5 });
@@ -303,9 +318,19 @@ async fn grid_exports_are_georeferenced_and_the_same_over_rest_and_grpc() {
             "tif" => {
                 // Decoded: ny × nx pixels (east columns, north rows), three float32 bands;
                 // the north-west filled cell's elevation is −seabed_z.
+                // (by hand: the `tiff` decoder has no 3-sample MinIsBlack colour type; every
+                // strip is a zlib stream of little-endian float32)
+                use std::io::Read;
+                use tiff::tags::Tag;
                 let mut d = tiff::decoder::Decoder::new(std::io::Cursor::new(&bytes)).unwrap();
                 assert_eq!(d.dimensions().unwrap(), (ny as u32, nx as u32));
-                let tiff::decoder::DecodingResult::F32(px) = d.read_image().unwrap() else { panic!("float32") };
+                let offsets = d.get_tag_u64_vec(Tag::StripOffsets).unwrap();
+                let counts = d.get_tag_u64_vec(Tag::StripByteCounts).unwrap();
+                let mut raw = Vec::new();
+                for (o, c) in offsets.iter().zip(&counts) {
+                    flate2::read::ZlibDecoder::new(&bytes[*o as usize..(*o + *c) as usize]).read_to_end(&mut raw).unwrap();
+                }
+                let px: Vec<f32> = raw.chunks(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
                 assert_eq!(px.len(), 3 * nx * ny);
                 let elev = g["elevation"].as_array().unwrap();
                 for (k, chunk) in px.chunks(3).enumerate() {
