@@ -192,7 +192,7 @@ pub fn without_timings(v: &Value) -> Value {
     match v {
         Value::Object(m) => Value::Object(
             m.iter()
-                .filter(|(k, _)| !matches!(k.as_str(), "timings" | "timings_s" | "solve_time_s" | "seconds" | "time_s"))
+                .filter(|(k, _)| !matches!(k.as_str(), "timings" | "timings_s" | "solve_time_s" | "seconds" | "time_s" | "gd_s" | "warm_start_s"))
                 .map(|(k, v)| (k.clone(), without_timings(v)))
                 .collect(),
         ),
