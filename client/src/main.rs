@@ -109,6 +109,17 @@ struct ServerArgs {
 }
 
 impl ServerArgs {
+    /// With `embedded`, an in-process server (kept alive by the returned handle) and its
+    /// address for the chosen protocol; otherwise `--server` as given.
+    async fn start_or_connect(&self, embedded: bool) -> anyhow::Result<(Option<sdpgd_client::demo::EmbeddedServer>, String)> {
+        if !embedded {
+            return Ok((None, self.server.clone()));
+        }
+        let e = sdpgd_client::demo::EmbeddedServer::start().await?;
+        let url = if self.grpc { e.grpc_url.clone() } else { e.http_url.clone() };
+        Ok((Some(e), url))
+    }
+
     fn protocol(&self) -> Protocol {
         if self.grpc { Protocol::Grpc } else { Protocol::Rest }
     }
@@ -473,11 +484,7 @@ struct SurveyArgs {
 
 async fn cmd_survey(a: &SurveyArgs) -> anyhow::Result<()> {
     use sdpgd_client::survey::{SurveyOptions, markdown, run_survey};
-    let embedded = if a.embedded { Some(sdpgd_client::demo::EmbeddedServer::start().await?) } else { None };
-    let server = match &embedded {
-        Some(e) => if a.server.grpc { e.grpc_url.clone() } else { e.http_url.clone() },
-        None => a.server.server.clone(),
-    };
+    let (embedded, server) = a.server.start_or_connect(a.embedded).await?;
     let o = SurveyOptions {
         server,
         protocol: a.server.protocol(),
@@ -598,11 +605,7 @@ async fn cmd_watch(a: &WatchArgs) -> anyhow::Result<()> {
 }
 
 async fn cmd_load(a: &LoadArgs) -> anyhow::Result<()> {
-    let embedded = if a.embedded { Some(sdpgd_client::demo::EmbeddedServer::start().await?) } else { None };
-    let server = match &embedded {
-        Some(e) => if a.server.grpc { e.grpc_url.clone() } else { e.http_url.clone() },
-        None => a.server.server.clone(),
-    };
+    let (embedded, server) = a.server.start_or_connect(a.embedded).await?;
     let o = sdpgd_client::load::LoadOptions {
         server,
         protocol: a.server.protocol(),
@@ -646,11 +649,7 @@ async fn cmd_load(a: &LoadArgs) -> anyhow::Result<()> {
 
 async fn cmd_accuracy(a: &AccuracyArgs) -> anyhow::Result<()> {
     use sdpgd_client::accuracy::{self, AccuracyOptions, ReportMeta, THESIS_DISTORTIONS, THESIS_NOISES, run_accuracy_timed, tables};
-    let embedded = if a.embedded { Some(sdpgd_client::demo::EmbeddedServer::start().await?) } else { None };
-    let server = match &embedded {
-        Some(e) => if a.server.grpc { e.grpc_url.clone() } else { e.http_url.clone() },
-        None => a.server.server.clone(),
-    };
+    let (embedded, server) = a.server.start_or_connect(a.embedded).await?;
     let o = AccuracyOptions {
         server: server.clone(),
         protocol: a.server.protocol(),
