@@ -36,15 +36,16 @@ pub struct DemoOptions {
     /// Range noise σ, m.
     pub noise: f64,
     pub seed: u64,
-    /// Problem sample rate, Hz.
-    pub rate_hz: f64,
+    /// Resample the problem to this rate, Hz (the thesis' mode); `None`: the samples as
+    /// recorded (the service's default).
+    pub rate_hz: Option<f64>,
     /// No progress bar.
     pub quiet: bool,
 }
 
 impl Default for DemoOptions {
     fn default() -> Self {
-        DemoOptions { server: None, protocol: Protocol::Rest, out: PathBuf::from("demo-out"), duration: 40.0, distortion: 4, noise: 0.1, seed: 1, rate_hz: 2.0, quiet: false }
+        DemoOptions { server: None, protocol: Protocol::Rest, out: PathBuf::from("demo-out"), duration: 40.0, distortion: 4, noise: 0.1, seed: 1, rate_hz: None, quiet: false }
     }
 }
 
@@ -166,7 +167,7 @@ pub async fn run_demo(o: &DemoOptions) -> anyhow::Result<DemoOutcome> {
         let mut api = Api::connect(&url, o.protocol).await?;
         let map_id = jobs::upload(&mut api, &map.run).await.context("uploading the map run")?;
         let test_id = jobs::upload(&mut api, &test.run).await.context("uploading the test run")?;
-        let spec = JobSpec { rate_hz: Some(o.rate_hz), compare: vec!["sonar-slam".into()], ..Default::default() };
+        let spec = JobSpec { rate_hz: o.rate_hz, compare: vec!["sonar-slam".into()], ..Default::default() };
         let mut body = jobs::execute_body(&test_id, Some(&map_id), &spec);
         // The service grids the SDP-GD reconstruction (results `grid`, and `grid.png`).
         body["grid"] = json!({"cell_size": 0.5});

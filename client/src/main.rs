@@ -242,9 +242,10 @@ struct DemoArgs {
     noise: f64,
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// Problem sample rate, Hz.
-    #[arg(long, default_value_t = 2.0)]
-    rate_hz: f64,
+    /// Resample the problem to this rate, Hz (the thesis' mode); default: the samples as
+    /// recorded, as the service does.
+    #[arg(long)]
+    rate_hz: Option<f64>,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
