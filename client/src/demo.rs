@@ -141,7 +141,6 @@ pub fn demo_runs(o: &DemoOptions) -> anyhow::Result<(crate::sim::Simulation, cra
 
 /// Run the demo.
 pub async fn run_demo(o: &DemoOptions) -> anyhow::Result<DemoOutcome> {
-    let mut notes = Vec::new();
     std::fs::create_dir_all(&o.out).with_context(|| format!("creating {}", o.out.display()))?;
     let embedded = match &o.server {
         Some(_) => None,
@@ -155,113 +154,7 @@ pub async fn run_demo(o: &DemoOptions) -> anyhow::Result<DemoOutcome> {
     if let Some(e) = &embedded {
         eprintln!("embedded server: REST {} gRPC {}", e.http_url, e.grpc_url);
     }
-    let result = async {
-        let (map, test) = demo_runs(o)?;
-        eprintln!(
-            "simulated two {:.0} s passes over seabed {} (range σ = {} m, SNR {} dB)",
-            o.duration,
-            test.run.seabed_id.as_deref().unwrap_or("?"),
-            o.noise,
-            test.report.snr_db.map(|s| format!("{s:.1}")).unwrap_or_else(|| "∞".into())
-        );
-        let mut api = Api::connect(&url, o.protocol).await?;
-        let map_id = jobs::upload(&mut api, &map.run).await.context("uploading the map run")?;
-        let test_id = jobs::upload(&mut api, &test.run).await.context("uploading the test run")?;
-        let spec = JobSpec { rate_hz: o.rate_hz, compare: vec!["sonar-slam".into()], ..Default::default() };
-        let mut body = jobs::execute_body(&test_id, Some(&map_id), &spec);
-        // The service grids the SDP-GD reconstruction (results `grid`, and `grid.png`).
-        body["grid"] = json!({"cell_size": 0.5});
-        let t0 = Instant::now();
-        let job = jobs::submit(&mut api, "sdpgd", &body).await.context("submitting the sdpgd job")?;
-        eprintln!("job {job} submitted; following it");
-        jobs::follow(&mut api, &job, o.quiet).await?;
-        let job_seconds = t0.elapsed().as_secs_f64();
-        let results = api.results(&job).await?;
-        let (scores, profiles) = score::score_results(&test.run, &results, 0)?;
-        let table = score::table(&scores);
-        let mut files = Vec::new();
-        let mut write = |name: &str, bytes: &[u8]| -> anyhow::Result<()> {
-            let p = o.out.join(name);
-            std::fs::File::create(&p)?.write_all(bytes)?;
-            files.push(p);
-            Ok(())
-        };
-        write("results.json", serde_json::to_string(&results)?.as_bytes())?;
-        write("scores.json", serde_json::to_string_pretty(&json!({"job": job, "scored_against": "simulator ground truth", "scores": scores, "job_seconds": job_seconds}))?.as_bytes())?;
-        write("table.txt", table.as_bytes())?;
-        let mut csv = String::from("t,true_x,true_y,true_range,measured_range");
-        for m in &profiles.methods {
-            csv.push_str(&format!(",{0}_x,{0}_y,{0}_range", m.0.replace([' ', ',', '(', ')'], "_")));
-        }
-        csv.push('\n');
-        let cell = |v: f64| if v.is_finite() { v.to_string() } else { String::new() };
-        for k in 0..profiles.times.len() {
-            csv.push_str(&format!("{},{},{},{},{}", profiles.times[k], cell(profiles.true_x[k]), cell(profiles.true_y[k]), cell(profiles.true_range[k]), cell(profiles.measured_range[k])));
-            for m in &profiles.methods {
-                csv.push_str(&format!(",{},{},{}", cell(m.1[k]), cell(m.2[k]), cell(m.3[k])));
-            }
-            csv.push('\n');
-        }
-        write("profiles.csv", csv.as_bytes())?;
-        if !plot::font_available() {
-            notes.push("no TTF font found (set SDPGD_FONT): plots are drawn without text".into());
-        }
-        let title = format!("seabed range, distortion {}, σ = {} m", o.distortion, o.noise);
-        let p = o.out.join("profile.png");
-        plot::profile_png(&p, &profiles, &title).map_err(|e| anyhow!("profile plot: {e}"))?;
-        files.push(p);
-        let p = o.out.join("track.png");
-        plot::track_png(&p, &profiles, "track: truth (black) and estimates").map_err(|e| anyhow!("track plot: {e}"))?;
-        files.push(p);
-        let mut tracks = vec![profiles.true_x.iter().zip(&profiles.true_y).filter(|(a, b)| a.is_finite() && b.is_finite()).map(|(a, b)| (*a, *b)).collect::<Vec<_>>()];
-        for m in &profiles.methods {
-            tracks.push(m.1.iter().zip(&m.2).filter(|(a, b)| a.is_finite() && b.is_finite()).map(|(a, b)| (*a, *b)).collect());
-        }
-        let p = o.out.join("seabed_truth.png");
-        plot::seabed_png(&p, &test.seabed, &tracks, 900).map_err(|e| anyhow!("seabed image: {e}"))?;
-        files.push(p);
-        // The service's grid of the SDP-GD reconstruction when the results have one; else a
-        // client-side grid (estimator::grid, Gaussian-weighted mean): seabed z = vehicle depth
-        // (depth sensor, interpolated) + reconstructed range.
-        if let Some(g) = server_grid(&results) {
-            let p = o.out.join("grid_sdpgd.png");
-            plot::grid_png(&p, &g, 8).map_err(|e| anyhow!("grid image: {e}"))?;
-            files.push(p);
-            let p = o.out.join("grid_sdpgd.json");
-            std::fs::write(&p, serde_json::to_vec(&g)?)?;
-            files.push(p);
-        } else if let (Some(depth), Some(m)) = (test.run.depth.as_ref(), profiles.methods.first()) {
-            notes.push(format!(
-                "the results have no seabed grid{}: grid_sdpgd.png is gridded client-side",
-                results.get("grid_error").and_then(|e| e.as_str()).map(|e| format!(" ({e})")).unwrap_or_default()
-            ));
-            let soundings: Vec<estimator::grid::Sounding> = (0..profiles.times.len())
-                .map(|k| estimator::grid::Sounding { x: m.1[k], y: m.2[k], z: score::interpolate(depth, 0, profiles.times[k]) + m.3[k], sigma: 0.0 })
-                .collect();
-            let spec = estimator::grid::GridSpec { cell_size: 0.5, extent: None, gaussian_width: Some(0.75), search_radius: Some(2.0) };
-            match estimator::grid::grid(&soundings, &spec) {
-                Ok(g) => {
-                    let p = o.out.join("grid_sdpgd.png");
-                    plot::grid_png(&p, &g, 8).map_err(|e| anyhow!("grid image: {e}"))?;
-                    files.push(p);
-                    let p = o.out.join("grid_sdpgd.json");
-                    std::fs::write(&p, serde_json::to_vec(&g)?)?;
-                    files.push(p);
-                }
-                Err(e) => notes.push(format!("could not grid the reconstruction: {e}")),
-            }
-        }
-        match api.grid_png(&job).await {
-            Ok(Some(png)) => {
-                let p = o.out.join("grid.png");
-                std::fs::write(&p, png)?;
-                files.push(p);
-            }
-            _ => notes.push("the server made no seabed grid image (grid.png): seabed_truth.png is the simulator's ground truth".into()),
-        }
-        Ok::<_, anyhow::Error>(DemoOutcome { job, scores, table, files, job_seconds, notes: std::mem::take(&mut notes) })
-    }
-    .await;
+    let result = demo_against(o, &url).await;
     if let Some(e) = embedded {
         let stopped = e.stop().await;
         match (&result, stopped) {
@@ -271,6 +164,142 @@ pub async fn run_demo(o: &DemoOptions) -> anyhow::Result<DemoOutcome> {
         }
     }
     result
+}
+
+/// The demo against the server at `url`: simulate → run the job → score → write the files.
+async fn demo_against(o: &DemoOptions, url: &str) -> anyhow::Result<DemoOutcome> {
+    let (map, test) = demo_runs(o)?;
+    eprintln!(
+        "simulated two {:.0} s passes over seabed {} (range σ = {} m, SNR {} dB)",
+        o.duration,
+        test.run.seabed_id.as_deref().unwrap_or("?"),
+        o.noise,
+        test.report.snr_db.map(|s| format!("{s:.1}")).unwrap_or_else(|| "∞".into())
+    );
+    let mut api = Api::connect(url, o.protocol).await?;
+    let (job, results, job_seconds) = run_job(&mut api, o, &map, &test).await?;
+    let (scores, profiles) = score::score_results(&test.run, &results, 0)?;
+    let table = score::table(&scores);
+    let mut out = Outputs { dir: o.out.clone(), files: Vec::new(), notes: Vec::new() };
+    out.write("results.json", serde_json::to_string(&results)?.as_bytes())?;
+    let summary = json!({"job": job, "scored_against": "simulator ground truth", "scores": scores, "job_seconds": job_seconds});
+    out.write("scores.json", serde_json::to_string_pretty(&summary)?.as_bytes())?;
+    out.write("table.txt", table.as_bytes())?;
+    out.write("profiles.csv", profiles_csv(&profiles).as_bytes())?;
+    write_plots(&mut out, o, &profiles, &test)?;
+    write_sdpgd_grid(&mut out, &results, &test, &profiles)?;
+    match api.grid_png(&job).await {
+        Ok(Some(png)) => out.write("grid.png", &png)?,
+        Ok(None) => out.notes.push("the server made no seabed grid image (grid.png): seabed_truth.png is the simulator's ground truth".into()),
+        Err(e) => out.notes.push(format!("could not fetch the seabed grid image (grid.png): {e:#}")),
+    }
+    Ok(DemoOutcome { job, scores, table, files: out.files, job_seconds, notes: out.notes })
+}
+
+/// Upload the two passes and run the `sdpgd` job on the test pass (the map pass for the
+/// sonar-SLAM baseline beside it, the service's grid of the reconstruction); follow it to the
+/// end. The job id, its results and its wall time.
+async fn run_job(api: &mut Api, o: &DemoOptions, map: &crate::sim::Simulation, test: &crate::sim::Simulation) -> anyhow::Result<(String, Value, f64)> {
+    let map_id = jobs::upload(api, &map.run).await.context("uploading the map run")?;
+    let test_id = jobs::upload(api, &test.run).await.context("uploading the test run")?;
+    let spec = JobSpec { rate_hz: o.rate_hz, compare: vec!["sonar-slam".into()], ..Default::default() };
+    let mut body = jobs::execute_body(&test_id, Some(&map_id), &spec);
+    // The service grids the SDP-GD reconstruction (results `grid`, and `grid.png`).
+    body["grid"] = json!({"cell_size": 0.5});
+    let t0 = Instant::now();
+    let job = jobs::submit(api, "sdpgd", &body).await.context("submitting the sdpgd job")?;
+    eprintln!("job {job} submitted; following it");
+    jobs::follow(api, &job, o.quiet).await?;
+    let job_seconds = t0.elapsed().as_secs_f64();
+    let results = api.results(&job).await?;
+    Ok((job, results, job_seconds))
+}
+
+/// The files the demo writes (in `dir`) and what it has to say about them.
+struct Outputs {
+    dir: PathBuf,
+    files: Vec<PathBuf>,
+    notes: Vec<String>,
+}
+
+impl Outputs {
+    fn path(&mut self, name: &str) -> PathBuf {
+        let p = self.dir.join(name);
+        self.files.push(p.clone());
+        p
+    }
+
+    fn write(&mut self, name: &str, bytes: &[u8]) -> anyhow::Result<()> {
+        let p = self.path(name);
+        std::fs::File::create(&p)?.write_all(bytes).with_context(|| format!("writing {}", p.display()))
+    }
+
+    /// A seabed grid as an image and as JSON.
+    fn grid(&mut self, g: &estimator::grid::SeabedGrid) -> anyhow::Result<()> {
+        let p = self.path("grid_sdpgd.png");
+        plot::grid_png(&p, g, 8).map_err(|e| anyhow!("grid image: {e}"))?;
+        self.write("grid_sdpgd.json", &serde_json::to_vec(g)?)
+    }
+}
+
+/// The profiles as CSV: time, truth, the measurement, and x, y, range of every method.
+fn profiles_csv(profiles: &score::Profiles) -> String {
+    let mut csv = String::from("t,true_x,true_y,true_range,measured_range");
+    for m in &profiles.methods {
+        csv.push_str(&format!(",{0}_x,{0}_y,{0}_range", m.0.replace([' ', ',', '(', ')'], "_")));
+    }
+    csv.push('\n');
+    let cell = |v: f64| if v.is_finite() { v.to_string() } else { String::new() };
+    for k in 0..profiles.times.len() {
+        csv.push_str(&format!("{},{},{},{},{}", profiles.times[k], cell(profiles.true_x[k]), cell(profiles.true_y[k]), cell(profiles.true_range[k]), cell(profiles.measured_range[k])));
+        for m in &profiles.methods {
+            csv.push_str(&format!(",{},{},{}", cell(m.1[k]), cell(m.2[k]), cell(m.3[k])));
+        }
+        csv.push('\n');
+    }
+    csv
+}
+
+/// The range profile, the track, and the true seabed with every method's track on it.
+fn write_plots(out: &mut Outputs, o: &DemoOptions, profiles: &score::Profiles, test: &crate::sim::Simulation) -> anyhow::Result<()> {
+    if !plot::font_available() {
+        out.notes.push("no TTF font found (set SDPGD_FONT): plots are drawn without text".into());
+    }
+    let title = format!("seabed range, distortion {}, σ = {} m", o.distortion, o.noise);
+    let p = out.path("profile.png");
+    plot::profile_png(&p, profiles, &title).map_err(|e| anyhow!("profile plot: {e}"))?;
+    let p = out.path("track.png");
+    plot::track_png(&p, profiles, "track: truth (black) and estimates").map_err(|e| anyhow!("track plot: {e}"))?;
+    let finite_track = |x: &[f64], y: &[f64]| -> Vec<(f64, f64)> { x.iter().zip(y).filter(|(a, b)| a.is_finite() && b.is_finite()).map(|(a, b)| (*a, *b)).collect() };
+    let mut tracks = vec![finite_track(&profiles.true_x, &profiles.true_y)];
+    tracks.extend(profiles.methods.iter().map(|m| finite_track(&m.1, &m.2)));
+    let p = out.path("seabed_truth.png");
+    plot::seabed_png(&p, &test.seabed, &tracks, 900).map_err(|e| anyhow!("seabed image: {e}"))
+}
+
+/// The service's grid of the SDP-GD reconstruction when the results have one; else a
+/// client-side grid (estimator::grid, Gaussian-weighted mean): seabed z = vehicle depth (depth
+/// sensor, interpolated) + reconstructed range.
+fn write_sdpgd_grid(out: &mut Outputs, results: &Value, test: &crate::sim::Simulation, profiles: &score::Profiles) -> anyhow::Result<()> {
+    if let Some(g) = server_grid(results) {
+        return out.grid(&g);
+    }
+    let (Some(depth), Some(m)) = (test.run.depth.as_ref(), profiles.methods.first()) else { return Ok(()) };
+    out.notes.push(format!(
+        "the results have no seabed grid{}: grid_sdpgd.png is gridded client-side",
+        results.get("grid_error").and_then(|e| e.as_str()).map(|e| format!(" ({e})")).unwrap_or_default()
+    ));
+    let soundings: Vec<estimator::grid::Sounding> = (0..profiles.times.len())
+        .map(|k| estimator::grid::Sounding { x: m.1[k], y: m.2[k], z: score::interpolate(depth, 0, profiles.times[k]) + m.3[k], sigma: 0.0 })
+        .collect();
+    let spec = estimator::grid::GridSpec { cell_size: 0.5, extent: None, gaussian_width: Some(0.75), search_radius: Some(2.0) };
+    match estimator::grid::grid(&soundings, &spec) {
+        Ok(g) => out.grid(&g),
+        Err(e) => {
+            out.notes.push(format!("could not grid the reconstruction: {e}"));
+            Ok(())
+        }
+    }
 }
 
 /// Convenience for callers that print: the outcome as JSON.

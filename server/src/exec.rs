@@ -905,6 +905,7 @@ pub fn smoothing_spline_json(problem: &Problem, times: &[f64], row_names: Option
     let mut predicted = Mat::<f64>::zeros(n_t, n_y);
     let mut std = Mat::<f64>::zeros(n_t, n_y);
     let mut rows = Vec::with_capacity(n_y);
+    let step = smoothing_spline::median_step(times);
     for i in 0..n_y {
         let name = row_names.and_then(|r| r.get(i).cloned()).unwrap_or_else(|| format!("row {i}"));
         let y: Vec<f64> = (0..n_t).map(|k| problem.measurements[(k, i)]).collect();
@@ -914,7 +915,6 @@ pub fn smoothing_spline_json(problem: &Problem, times: &[f64], row_names: Option
             predicted[(k, i)] = fit.smoothed[k];
             std[(k, i)] = fit.smoothed_std[k];
         }
-        let step = smoothing_spline::median_step(times);
         rows.push(json!({
             "row": name,
             "lambda": fit.lambda,

@@ -35,11 +35,6 @@ impl Readiness {
         Self { last: Mutex::new(None), max_age }
     }
 
-    /// How long an outcome stands.
-    pub fn max_age(&self) -> Duration {
-        self.max_age
-    }
-
     /// Whether the store takes writes now (to within `max_age`).
     pub async fn check(&self, store: &dyn JobStore) -> Result<(), StoreError> {
         let mut last = self.last.lock().await;
