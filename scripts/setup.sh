@@ -4,8 +4,15 @@
 set -euo pipefail
 
 have_openblas() {
-  # The linker needs the unversioned libopenblas.so from the -dev package.
-  ldconfig -p 2>/dev/null | grep -q 'libopenblas\.so ' || [ -e /usr/lib/x86_64-linux-gnu/libopenblas.so ] || [ -e /usr/lib/aarch64-linux-gnu/libopenblas.so ]
+  # The linker needs the unversioned libopenblas.so from the -dev package. The ld cache can
+  # still list it after the package was removed, so the file itself (through any alternatives
+  # link) must exist.
+  local p
+  for p in $(ldconfig -p 2>/dev/null | awk '/libopenblas\.so /{print $NF}') \
+           /usr/lib/x86_64-linux-gnu/libopenblas.so /usr/lib/aarch64-linux-gnu/libopenblas.so; do
+    [ -e "$p" ] && return 0
+  done
+  return 1
 }
 
 if have_openblas; then
