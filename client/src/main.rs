@@ -337,8 +337,13 @@ struct ImportArgs {
     /// Where to write the run (JSON).
     #[arg(short, long)]
     output: PathBuf,
+    /// The vehicle profile: a TOML or JSON file (docs/vehicle-profiles.md) or a built-in
+    /// profile's name (default `desistek_saga`): which topic plays which role and how each
+    /// sensor is mounted. Applied before `--set`.
+    #[arg(long, value_name = "FILE|NAME")]
+    profile: Option<String>,
     /// Import option overrides, as the service's `POST /runs/import` query takes them
-    /// (e.g. `--set dvl=/rov/dvl --set frame=enu --set name=pass1`).
+    /// (e.g. `--set dvl=/rov/dvl --set frame=enu --set name=pass1 --set optional=current`).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     overrides: Vec<String>,
     /// A TUM trajectory (`timestamp tx ty tz qx qy qz qw`, e.g. from visual SLAM) to store as
@@ -858,6 +863,29 @@ fn recording_file(path: &std::path::Path) -> anyhow::Result<PathBuf> {
     }
 }
 
+/// The import report's roles as a table for the terminal: role, status, messages, span, topics.
+fn role_table(r: &sdpgd_server::runs::import::ImportReport) -> String {
+    use sdpgd_server::runs::import::RoleStatus;
+    let mut out = format!("vehicle profile `{}`; roles:\n", r.profile);
+    for role in &r.roles {
+        let status = match role.status {
+            RoleStatus::Imported => "imported",
+            RoleStatus::AbsentOptional => "ABSENT (optional)",
+            RoleStatus::NotUsed => "not used",
+            RoleStatus::NotConfigured => "not configured",
+        };
+        let span = match (role.first_t, role.last_t) {
+            (Some(a), Some(b)) => format!("{a:8.2} … {b:8.2} s"),
+            _ => " ".repeat(21),
+        };
+        out.push_str(&format!("  {:<18} {:<18} {:>7} msgs  {span}  {}\n", role.role, status, role.messages, role.topics.join(", ")));
+    }
+    for n in &r.notes {
+        out.push_str(&format!("  note: {n}\n"));
+    }
+    out
+}
+
 fn cmd_import(a: &ImportArgs) -> anyhow::Result<()> {
     use sdpgd_server::runs::import::{ImportOptions, import};
     let file = recording_file(&a.file)?;
@@ -866,8 +894,19 @@ fn cmd_import(a: &ImportArgs) -> anyhow::Result<()> {
     if let Some(stem) = a.file.file_stem() {
         options.name = Some(stem.to_string_lossy().into_owned());
     }
+    if let Some(p) = &a.profile {
+        let text = if std::path::Path::new(p).is_file() {
+            std::fs::read_to_string(p).map_err(|e| anyhow::anyhow!("reading --profile {p}: {e}"))?
+        } else {
+            p.clone()
+        };
+        options.apply_override("profile", &text).map_err(|e| anyhow::anyhow!("--profile {p}: {e}"))?;
+    }
     for o in &a.overrides {
         let (key, value) = o.split_once('=').ok_or_else(|| anyhow::anyhow!("--set {o}: expected KEY=VALUE"))?;
+        if key == "profile" {
+            anyhow::bail!("--set profile=…: use --profile FILE|NAME");
+        }
         options.apply_override(key, value).map_err(|e| anyhow::anyhow!("--set {o}: {e}"))?;
     }
     let mut imported = import(&bytes, &options).map_err(|e| anyhow::anyhow!("{}: {e}", a.file.display()))?;
@@ -898,6 +937,7 @@ fn cmd_import(a: &ImportArgs) -> anyhow::Result<()> {
         imported.report.notes.push(format!("positions: {} poses from the TUM trajectory {}", tr.positions.len(), tum.display()));
     }
     std::fs::write(&a.output, serde_json::to_vec(&imported.run)?).map_err(|e| anyhow::anyhow!("writing {}: {e}", a.output.display()))?;
+    eprint!("{}", role_table(&imported.report));
     println!("{}", serde_json::to_string_pretty(&serde_json::json!({"run": imported.run.name, "file": a.output, "report": imported.report}))?);
     Ok(())
 }

@@ -409,6 +409,9 @@ impl Sdpgd for GrpcService {
                     if !o.format.is_empty() {
                         v.push(("format".into(), o.format));
                     }
+                    if !o.profile.is_empty() {
+                        v.push(("profile".into(), o.profile));
+                    }
                     let mut topics: Vec<(String, String)> = o.topics.into_iter().collect();
                     topics.sort();
                     v.extend(topics);

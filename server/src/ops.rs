@@ -774,9 +774,8 @@ pub async fn import_run(ctx: &Ctx, bytes: Vec<u8>, overrides: Vec<(String, Strin
         return Err(ApiError::invalid("body", "empty; send the recording's bytes"));
     }
     let mut opts = ImportOptions::default();
-    for (k, v) in &overrides {
-        opts.apply_override(k, v).map_err(|e| ApiError::invalid(e.field().unwrap_or_else(|| k.clone()), e.to_string()))?;
-    }
+    opts.apply_overrides(overrides.iter().map(|(k, v)| (k.as_str(), v.as_str())))
+        .map_err(|e| ApiError::invalid(e.field().unwrap_or_else(|| "options".into()), e.to_string()))?;
     let imported = tokio::task::spawn_blocking(move || {
         exec::guarded(|| import(&bytes, &opts)).map_err(|m| ApiError::Internal(format!("importer failed: {m}")))
     })

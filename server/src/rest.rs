@@ -500,7 +500,7 @@ async fn delete_run(State(ctx): State<AppState>, Path(id): Path<String>) -> ApiR
 #[utoipa::path(post, path = "/runs/import", tag = "runs",
     params(("name" = Option<String>, Query, description = "name of the new run"),
            ("format" = Option<String>, Query, description = "rosbag or mcap (default: detected)")),
-    request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "the recording; further query parameters are the importer's options (topic roles such as dvl=/rov/dvl, frame, time, …)"),
+    request_body(content = Vec<u8>, content_type = "application/octet-stream", description = "the recording; query parameters are the importer's options: `profile` (a built-in vehicle profile's name or a profile document, TOML or JSON, see docs/vehicle-profiles.md; applied first), topic roles such as dvl=/rov/dvl, optional=current, frame, time, …"),
     responses((status = 201, body = RunSummary), (status = 400, body = ProblemDetails), (status = 413, body = ProblemDetails), (status = 422, body = ProblemDetails)))]
 async fn import_run(State(ctx): State<AppState>, q: Result<Query<Vec<(String, String)>>, QueryRejection>, body: Result<Bytes, BytesRejection>) -> ApiResult<Response> {
     let q = query(q)?;

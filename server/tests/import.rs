@@ -827,33 +827,48 @@ fn missing_topics_and_optional_ground_truth() {
         Compression::None,
         1,
     );
-    let out = import::import(&no_gt, &ImportOptions::default()).unwrap();
+    // The built-in profile expects a ground truth (UUV Simulator records one): without it the
+    // import is refused, naming the role and how to import without it.
+    let e = import::import(&no_gt, &ImportOptions::default()).unwrap_err();
+    assert_eq!(e.code(), "import.missing_topic");
+    assert!(e.to_string().contains("/desistek_saga/pose_gt") && e.to_string().contains("optional=ground_truth"), "{e}");
+    let mut optional = ImportOptions::default();
+    optional.apply_override("optional", "ground_truth,current").unwrap();
+    let out = import::import(&no_gt, &optional).unwrap();
     assert!(out.run.ground_truth.is_none());
     assert!(
         out.report.notes.iter().any(|n| n.contains("no ground truth")),
         "{:?}",
         out.report.notes
     );
+    let role = out.report.roles.iter().find(|r| r.role == "ground_truth").unwrap();
+    assert_eq!((role.status, role.optional, role.messages), (import::RoleStatus::AbsentOptional, true, 0));
+    let dvl = out.report.roles.iter().find(|r| r.role == "dvl").unwrap();
+    assert_eq!(dvl.status, import::RoleStatus::Imported);
+    assert_eq!(dvl.topics, ["/desistek_saga/dvl"]);
+    assert!(dvl.messages > 0 && dvl.first_t.unwrap() < dvl.last_t.unwrap());
+    let thr = out.report.roles.iter().find(|r| r.role == "thruster_commands").unwrap();
+    assert_eq!(thr.status, import::RoleStatus::NotUsed);
     assert_eq!(out.report.source_frame, Frame::Enu);
     assert!(out.report.source_frame_evidence.contains("assumed ENU"));
 
-    let mut o = ImportOptions::default();
+    let mut o = optional.clone();
     o.topics.dvl = Some("dvl_missing".into());
     match import::import(&no_gt, &o).unwrap_err() {
-        ImportError::MissingTopic { topic, role, available } => {
+        ImportError::MissingTopic { topic, role, available, .. } => {
             assert_eq!(topic, "/desistek_saga/dvl_missing");
             assert_eq!(role, "DVL velocity");
             assert!(available.contains("/desistek_saga/dvl,"), "{available}");
         }
         e => panic!("{e}"),
     }
-    let mut o = ImportOptions::default();
+    let mut o = optional.clone();
     o.topics.namespace = "/other_rov".into();
     let e = import::import(&no_gt, &o).unwrap_err();
     assert_eq!(e.code(), "import.missing_topic");
     assert!(e.to_string().contains("/other_rov/cmd_vel"), "{e}");
     // A role pointed at a topic of the wrong type names the missing field.
-    let mut o = ImportOptions::default();
+    let mut o = optional.clone();
     o.topics.attitude = Some("cmd_vel".into());
     let e = import::import(&no_gt, &o).unwrap_err();
     assert_eq!(e.code(), "import.missing_field");
@@ -1509,7 +1524,11 @@ fn synthetic_mcap_with(corrupt_dvl: bool, compression: &str) -> Vec<u8> {
 fn mcap_ros2_imports_like_the_bag() {
     let bytes = synthetic_mcap(false);
     let mut o = ImportOptions::default();
-    o.topics.ranges = vec!["dvl_sonar0".into(), "dvl_sonar1".into()];
+    o.apply_override("ranges", "dvl_sonar0,dvl_sonar1").unwrap();
+    // The MCAP has no water current, which the built-in profile expects.
+    let e = import::import(&bytes, &o).unwrap_err();
+    assert!(e.to_string().contains("/hydrodynamics/current_velocity") && e.to_string().contains("optional=current"), "{e}");
+    o.apply_override("optional", "current").unwrap();
     let out = import::import(&bytes, &o).unwrap();
     let (run, rep) = (&out.run, &out.report);
     assert_eq!(rep.format, "mcap");
@@ -1580,7 +1599,8 @@ fn mcap_ros2_imports_like_the_bag() {
 fn damaged_mcap_files_are_errors_not_panics() {
     let b = synthetic_mcap(false);
     let mut o = ImportOptions::default();
-    o.topics.ranges = vec!["dvl_sonar0".into()];
+    o.apply_overrides([("ranges", "dvl_sonar0"), ("optional", "current")]).unwrap();
+    assert!(import::import(&b, &o).is_ok(), "the undamaged file imports");
     let step = (b.len() / 300).max(1);
     for cut in (0..b.len()).step_by(step) {
         assert!(import::import(&b[..cut], &o).is_err(), "cut at {cut} of {}", b.len());
@@ -1597,4 +1617,116 @@ fn damaged_mcap_files_are_errors_not_panics() {
             assert!(out.run.validate().is_ok());
         }
     }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Another vehicle, described by a profile file: a standard body-frame DVL.
+
+fn twist_with_covariance_stamped_def() -> String {
+    format!(
+        "Header header\nTwistWithCovariance twist\n\n{}{SEP}\nMSG: geometry_msgs/TwistWithCovariance\n\nTwist twist\n\nfloat64[36] covariance\n\n{SEP}\nMSG: geometry_msgs/Twist\nVector3  linear\nVector3  angular\n\n{}",
+        header_def(),
+        vector3_def()
+    )
+}
+
+/// A 5 s recording of the worked example's vehicle (`docs/profiles/standard-body-dvl.toml`):
+/// `/auv/cmd_vel`, `/auv/dvl/twist` = (0.9, 0.05, −0.1) m/s in FLU, `/auv/imu/data` level and
+/// heading along ENU x, `/auv/altimeter` 4 m; no ground truth, no current.
+fn standard_dvl_bag() -> Vec<u8> {
+    let mut w = BagWriter::new();
+    let cmd = w.conn("/auv/cmd_vel", "geometry_msgs/Twist", MD5_TWIST, twist_def());
+    let dvl = w.conn("/auv/dvl/twist", "geometry_msgs/TwistWithCovarianceStamped", "8927a1a12fb2607ceea095b2dc440a96", twist_with_covariance_stamped_def());
+    let imu = w.conn("/auv/imu/data", "sensor_msgs/Imu", MD5_IMU, imu_def());
+    let alt = w.conn("/auv/altimeter", "sensor_msgs/Range", MD5_RANGE, range_def());
+    for (k, t) in steps(5.0, 0.0).into_iter().enumerate() {
+        w.msg(cmd, t, Enc::default().f64s(&[0.9, 0.0, 0.0, 0.0, 0.0, 0.0]).0);
+        let twist = Enc::default().header(k as u32, t, "base_link").f64s(&[0.9, 0.05, -0.1, 0.0, 0.0, 0.0]).f64s(&[0.0; 36]);
+        w.msg(dvl, t + 0.01, twist.0);
+        let level = Enc::default().header(k as u32, t, "base_link").f64s(&[0.0, 0.0, 0.0, 1.0]).f64s(&[0.0; 9]).f64s(&[0.0; 3]).f64s(&[0.0; 9]).f64s(&[0.0; 3]).f64s(&[0.0; 9]);
+        w.msg(imu, t + 0.02, level.0);
+        let range = Enc::default().header(k as u32, t, "altimeter").u8(0).f32(0.1).f32(0.3).f32(50.0).f32(4.0);
+        w.msg(alt, t + 0.03, range.0);
+    }
+    w.write(Compression::None, 1)
+}
+
+#[test]
+fn a_standard_body_frame_dvl_imports_with_its_profile() {
+    let profile = include_str!("../../docs/profiles/standard-body-dvl.toml");
+    let bag = standard_dvl_bag();
+    let mut o = ImportOptions::default();
+    o.apply_override("profile", profile).unwrap();
+    let out = import::import(&bag, &o).unwrap();
+    // (0.9, 0.05, −0.1) in FLU is (0.9, −0.05, 0.1) in the NED run's FRD body.
+    let v = stream(&out.run.dvl_velocity, "dvl");
+    for row in &v.values {
+        let r: Vec<f64> = row.iter().map(|x| x.unwrap()).collect();
+        assert!((r[0] - 0.9).abs() < 1e-12 && (r[1] + 0.05).abs() < 1e-12 && (r[2] - 0.1).abs() < 1e-12, "{r:?}");
+    }
+    // The altimeter looks straight down: FRD +z.
+    assert_eq!(out.run.beam_directions.as_deref(), Some(&[[0.0, 0.0, 1.0]][..]));
+    assert_eq!(col(stream(&out.run.ranges, "ranges"), "beam0")[0], 4.0);
+    let yaw = col(stream(&out.run.attitude, "attitude"), "yaw");
+    assert!(yaw.iter().all(|y| (y - std::f64::consts::FRAC_PI_2).abs() < 1e-12), "heading along ENU x is NED yaw π/2");
+    let rep = &out.report;
+    assert_eq!(rep.profile, "standard_body_dvl");
+    let status = |role: &str| rep.roles.iter().find(|r| r.role == role).unwrap().status;
+    assert_eq!(status("dvl"), import::RoleStatus::Imported);
+    assert_eq!(status("ranges"), import::RoleStatus::Imported);
+    assert_eq!(status("ground_truth"), import::RoleStatus::NotConfigured);
+    assert_eq!(status("current"), import::RoleStatus::NotConfigured);
+    assert!(rep.notes.iter().all(|n| !n.contains("md5sum")), "{:?}", rep.notes);
+    assert!(out.run.description.as_deref().unwrap().contains("vehicle profile `standard_body_dvl`"));
+
+    // The same bag with the built-in profile is refused, naming the role and the topic looked for.
+    let e = import::import(&bag, &ImportOptions::default()).unwrap_err();
+    assert_eq!(e.code(), "import.missing_topic");
+    // With the rotation of the built-in DVL the same velocity would be silently wrong: the
+    // profile's rotation is what makes it right.
+    let mut saga_rotation = o.clone();
+    saga_rotation.apply_override("dvl_to_body", "[[0,0,1],[0,-1,0],[1,0,0]]").unwrap();
+    let wrong = import::import(&bag, &saga_rotation).unwrap();
+    assert!((col(stream(&wrong.run.dvl_velocity, "dvl"), "u")[0] - 0.9).abs() > 0.5);
+
+    // A JSON profile is the same profile.
+    let json = r#"{"name": "standard_body_dvl", "body": "flu",
+        "topics": {"namespace": "/auv", "input": "velocity_command", "velocity_command": "cmd_vel", "dvl": "dvl/twist", "ranges": ["altimeter"], "attitude": "imu/data"},
+        "dvl": {"rotation": [[1,0,0],[0,1,0],[0,0,1]]}, "beams": [{"direction": [0, 0, -1]}]}"#;
+    let mut oj = ImportOptions::default();
+    oj.apply_override("profile", json).unwrap();
+    assert_eq!(import::import(&bag, &oj).unwrap().run, out.run);
+}
+
+/// The committed fixtures written by rosbags (`server/tests/fixtures/make_fixtures.py`): the
+/// worked example's vehicle as a ROS 1 bag and as a ROS 2 MCAP bag, standard message definitions.
+#[test]
+fn fixtures_written_by_rosbags_import_with_the_standard_dvl_profile() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+    let mut o = ImportOptions::default();
+    o.apply_override("profile", include_str!("../../docs/profiles/standard-body-dvl.toml")).unwrap();
+    let ros1 = import::import(&std::fs::read(dir.join("standard_dvl.bag")).unwrap(), &o).unwrap();
+    let ros2 = import::import(&std::fs::read(dir.join("standard_dvl_ros2/standard_dvl_ros2.mcap")).unwrap(), &o).unwrap();
+    for (what, out) in [("ROS 1 bag", &ros1), ("ROS 2 MCAP", &ros2)] {
+        let v = stream(&out.run.dvl_velocity, "dvl");
+        assert_eq!(v.len(), 30, "{what}");
+        for row in &v.values {
+            let r: Vec<f64> = row.iter().map(|x| x.unwrap()).collect();
+            assert!((r[0] - 0.9).abs() < 1e-12 && (r[1] + 0.05).abs() < 1e-12 && (r[2] - 0.1).abs() < 1e-12, "{what}: {r:?}");
+        }
+        let ranges = col(stream(&out.run.ranges, "ranges"), "beam0");
+        for (k, r) in ranges.iter().enumerate() {
+            assert!((r - (4.0 - 0.01 * k as f64)).abs() < 1e-6, "{what}: range {k} = {r}");
+        }
+        assert_eq!(out.run.beam_directions.as_deref(), Some(&[[0.0, 0.0, 1.0]][..]), "{what}");
+        assert_eq!(col(stream(&out.run.inputs, "inputs"), "surge"), vec![0.9; 30], "{what}");
+        let yaw = col(stream(&out.run.attitude, "attitude"), "yaw");
+        assert!(yaw.iter().all(|y| (y - std::f64::consts::FRAC_PI_2).abs() < 1e-12), "{what}");
+        let imported: Vec<&str> = out.report.roles.iter().filter(|r| r.status == import::RoleStatus::Imported).map(|r| r.role.as_str()).collect();
+        assert_eq!(imported, ["velocity_command", "dvl", "ranges", "attitude"], "{what}");
+        assert!(out.report.topics.iter().all(|t| t.md5 != Md5Check::Mismatch), "{what}: {:?}", out.report.topics);
+    }
+    // The two containers hold the same recording: the same run but for the description.
+    let strip = |r: &Run| Run { description: None, ..r.clone() };
+    assert_eq!(strip(&ros1.run), strip(&ros2.run));
 }

@@ -563,7 +563,7 @@ async fn import_refuses_bad_options_and_unusable_recordings_precisely() {
     assert_eq!(r.status(), 400);
     let mut g = s.grpc_client().await;
     let msgs = vec![
-        pb::ImportRunChunk { item: Some(pb::import_run_chunk::Item::Options(pb::ImportOptions { name: "g".into(), format: String::new(), topics: Default::default() })) },
+        pb::ImportRunChunk { item: Some(pb::import_run_chunk::Item::Options(pb::ImportOptions { name: "g".into(), format: String::new(), topics: Default::default(), profile: String::new() })) },
         pb::ImportRunChunk { item: Some(pb::import_run_chunk::Item::Data(b"#ROSBAG V2.0\ntruncated".to_vec())) },
     ];
     let e = g.import_run(futures::stream::iter(msgs)).await.unwrap_err();

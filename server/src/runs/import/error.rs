@@ -52,9 +52,11 @@ pub enum ImportError {
         detail: String,
     },
     /// A topic the mapping requires is not in the recording.
-    #[error("topic `{topic}` for {role} is not in the recording (topics present: {available})")]
+    #[error("topic `{topic}` for {role} is not in the recording (topics present: {available}); give the role's topic (`{key}=TOPIC`) or, to import without it, mark it optional (`optional={key}`)")]
     MissingTopic {
         role: String,
+        /// The role's option key (`dvl`, `current`, ...).
+        key: String,
         topic: String,
         available: String,
     },

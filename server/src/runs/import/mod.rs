@@ -6,7 +6,11 @@
 //! hard-coded), converts frames ([`frames`]) and assembles a [`Run`] plus an [`ImportReport`].
 //! It is all or nothing: any error returns an [`ImportError`] and no run.
 //!
-//! ## Topic roles (defaults: UUV Simulator / Desistek SAGA, namespace `/desistek_saga`)
+//! ## Topic roles and the vehicle profile
+//!
+//! Which topic plays which role and how the sensors are mounted come from a vehicle profile
+//! ([`vehicle`], `docs/vehicle-profiles.md`): the built-in default is UUV Simulator's Desistek SAGA
+//! (`server/profiles/desistek_saga.toml`, namespace `/desistek_saga`), whose topics are:
 //!
 //! | role | default topic | fields used |
 //! |---|---|---|
@@ -19,6 +23,8 @@
 //! | water current | `/hydrodynamics/current_velocity` | `twist.linear` (or `linear`, `vector`) |
 //!
 //! Relative topic names are resolved under `topics.namespace`; absolute names are used as is.
+//! A role whose topic is not in the recording is an error naming it unless the role is listed in
+//! `topics.optional`; the report's `roles` says what became of each.
 //!
 //! ## Frames
 //!
@@ -26,8 +32,9 @@
 //! `header.frame_id` (`world` → ENU, Gazebo; `world_ned` / `*_ned` → NED), else the current's.
 //! The run is written in `frame` (NED by default, with an FRD body, as [`crate::runs::model`]
 //! documents; `enu` keeps REP-103 ENU with an FLU body). See [`frames`] for the matrices. The
-//! DVL's own frame is mapped to the FRD body by `topics.dvl_to_body`
-//! ([`frames::SAGA_DVL_TO_FRD`] by default).
+//! DVL's own frame is mapped to the FRD body by the profile's DVL rotation (`sensors.dvl_to_body`,
+//! [`frames::SAGA_DVL_TO_FRD`] for the built-in profile), and the profile's beam directions become
+//! the run's `beam_directions` (in the run's body frame).
 //!
 //! ## Times
 //!
@@ -57,6 +64,7 @@ pub mod frames;
 pub mod mcap;
 pub mod msgdef;
 pub mod tum;
+pub mod vehicle;
 pub mod wire;
 
 use std::collections::BTreeMap;
@@ -69,6 +77,7 @@ use crate::runs::model::{Frame, GroundTruth, InputKind, Run, Stream};
 use bag::{BagConnection, MessageEncoding, RawBag};
 use frames::Mat3;
 use msgdef::{Dialect, Schema};
+use vehicle::{LoadedProfile, Role, SensorGeometry};
 use wire::Value;
 
 /// The MCAP magic bytes.
@@ -128,39 +137,46 @@ pub enum InputColumns {
 /// Velocity-command column names (body frame of the run).
 pub const VELOCITY_COMMAND_COLUMNS: [&str; 6] = ["surge", "sway", "heave", "roll_rate", "pitch_rate", "yaw_rate"];
 
+fn builtin_topics() -> &'static TopicMapping {
+    &vehicle::default_profile().topics
+}
 fn default_namespace() -> String {
-    "/desistek_saga".into()
+    builtin_topics().namespace.clone()
 }
 fn default_cmd_vel() -> Option<String> {
-    Some("cmd_vel".into())
+    builtin_topics().velocity_command.clone()
 }
 fn default_thrusters() -> Vec<String> {
-    (0..3).map(|i| format!("thrusters/{i}/input")).collect()
+    builtin_topics().thruster_commands.clone()
 }
 fn default_dvl() -> Option<String> {
-    Some("dvl".into())
-}
-fn default_dvl_to_body() -> Mat3 {
-    frames::SAGA_DVL_TO_FRD
+    builtin_topics().dvl.clone()
 }
 fn default_ranges() -> Vec<String> {
-    (0..4).map(|i| format!("dvl_sonar{i}")).collect()
+    builtin_topics().ranges.clone()
 }
 fn default_imu() -> Option<String> {
-    Some("imu".into())
+    builtin_topics().attitude.clone()
 }
 fn default_pose_gt() -> Option<String> {
-    Some("pose_gt".into())
+    builtin_topics().ground_truth.clone()
 }
 fn default_current() -> Option<String> {
-    Some("/hydrodynamics/current_velocity".into())
+    builtin_topics().current.clone()
 }
 fn default_input() -> InputKind {
-    InputKind::VelocityCommand
+    builtin_topics().input
+}
+fn default_optional() -> Vec<Role> {
+    builtin_topics().optional.clone()
+}
+fn default_profile_name() -> String {
+    vehicle::DEFAULT_PROFILE.to_string()
 }
 
 /// Which topic plays which role. `null` (or an empty list) leaves a role out; a role that is
-/// set must be in the recording, except the ground truth and the current, which are optional.
+/// set must be in the recording unless it is listed in `optional`. The defaults are the built-in
+/// profile's ([`vehicle`], `server/profiles/desistek_saga.toml`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct TopicMapping {
@@ -182,9 +198,6 @@ pub struct TopicMapping {
     /// DVL topic (a `velocity` vector in the DVL's frame).
     #[serde(default = "default_dvl")]
     pub dvl: Option<String>,
-    /// Rotation DVL frame → FRD body (rows); must be a proper rotation.
-    #[serde(default = "default_dvl_to_body")]
-    pub dvl_to_body: Mat3,
     /// Beam range topics (`sensor_msgs/Range`), one column each (`beam0`, `beam1`, ...).
     #[serde(default = "default_ranges")]
     pub ranges: Vec<String>,
@@ -194,26 +207,18 @@ pub struct TopicMapping {
     /// Ground-truth pose (`nav_msgs/Odometry` or `geometry_msgs/PoseStamped`), optional.
     #[serde(default = "default_pose_gt")]
     pub ground_truth: Option<String>,
-    /// Water current (`geometry_msgs/TwistStamped`, world frame), optional.
+    /// Water current (`geometry_msgs/TwistStamped`, world frame).
     #[serde(default = "default_current")]
     pub current: Option<String>,
+    /// Roles that may be absent from the recording (an absent role that is not listed here is an
+    /// error naming it).
+    #[serde(default = "default_optional")]
+    pub optional: Vec<Role>,
 }
 
 impl Default for TopicMapping {
     fn default() -> Self {
-        TopicMapping {
-            namespace: default_namespace(),
-            input: default_input(),
-            velocity_command: default_cmd_vel(),
-            input_columns: InputColumns::All,
-            thruster_commands: default_thrusters(),
-            dvl: default_dvl(),
-            dvl_to_body: default_dvl_to_body(),
-            ranges: default_ranges(),
-            attitude: default_imu(),
-            ground_truth: default_pose_gt(),
-            current: default_current(),
-        }
+        builtin_topics().clone()
     }
 }
 
@@ -246,7 +251,7 @@ impl Default for Limits {
 }
 
 /// How to import a recording.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ImportOptions {
     /// The run's name (default: `imported bag`).
@@ -254,8 +259,14 @@ pub struct ImportOptions {
     pub name: Option<String>,
     #[serde(default)]
     pub format: Format,
+    /// The vehicle profile the topics and sensors came from (its name; reported).
+    #[serde(default = "default_profile_name")]
+    pub profile: String,
     #[serde(default)]
     pub topics: TopicMapping,
+    /// How the sensors are mounted (FRD body frame).
+    #[serde(default)]
+    pub sensors: SensorGeometry,
     /// The run's world frame.
     #[serde(default)]
     pub frame: Frame,
@@ -277,12 +288,56 @@ pub struct ImportOptions {
     pub ranges_noise_free: bool,
 }
 
+impl Default for ImportOptions {
+    fn default() -> Self {
+        let p = vehicle::default_profile();
+        ImportOptions {
+            name: None,
+            format: Format::default(),
+            profile: p.name.clone(),
+            topics: p.topics.clone(),
+            sensors: p.sensors.clone(),
+            frame: Frame::default(),
+            source_frame: SourceFrame::default(),
+            time: TimeSource::default(),
+            limits: Limits::default(),
+            seabed_id: None,
+            ranges_noise_free: false,
+        }
+    }
+}
+
 impl ImportOptions {
+    /// Use vehicle profile `p` (its topics and sensor geometry), replacing the present ones.
+    pub fn apply_profile(&mut self, p: &LoadedProfile) {
+        self.profile = p.name.clone();
+        self.topics = p.topics.clone();
+        self.sensors = p.sensors.clone();
+    }
+
+    /// Apply the `key=value` overrides in `pairs`: `profile` first (it replaces the topics and
+    /// sensors), then the others in order.
+    pub fn apply_overrides<'a>(&mut self, pairs: impl IntoIterator<Item = (&'a str, &'a str)>) -> Result<(), ImportError> {
+        let (profile, rest): (Vec<_>, Vec<_>) = pairs.into_iter().partition(|(k, _)| *k == "profile");
+        if profile.len() > 1 {
+            return Err(opt_err("profile", "given more than once"));
+        }
+        for (k, v) in profile.into_iter().chain(rest) {
+            self.apply_override(k, v)?;
+        }
+        Ok(())
+    }
+
     /// Apply one `key=value` override, as query parameters (`POST /runs/import?dvl=/rov/dvl`) or
-    /// client flags give them. Keys: `name`, `format`, `frame`, `source_frame`, `time`,
-    /// `seabed_id`, `ranges_noise_free` (`true` / `false`), `namespace`, `input`, `input_columns` (`all`, `nonzero` or a comma list),
-    /// `velocity_command`, `thruster_commands` and `ranges` (comma lists), `dvl`, `attitude`,
-    /// `ground_truth`, `current`. An empty value or `none` leaves a role out.
+    /// client flags give them. Keys: `profile` (a built-in profile's name or a profile document,
+    /// TOML or JSON: replaces the topics and sensors), `name`, `format`, `frame`, `source_frame`,
+    /// `time`, `seabed_id`, `ranges_noise_free` (`true` / `false`), `namespace`, `input`,
+    /// `input_columns` (`all`, `nonzero` or a comma list), `velocity_command`,
+    /// `thruster_commands` and `ranges` (comma lists), `dvl`, `attitude`, `ground_truth`,
+    /// `current`, `optional` (a comma list of roles that may be absent), `dvl_to_body` (a 3×3
+    /// rotation DVL → FRD body as JSON rows). An empty value or `none` leaves a role out.
+    /// Changing the number of `ranges` topics drops the profile's beam directions (they belong
+    /// to its topics); give a profile with `[[beams]]` for the new ones.
     pub fn apply_override(&mut self, key: &str, value: &str) -> Result<(), ImportError> {
         let v = value.trim();
         let off = v.is_empty() || v == "none" || v == "null";
@@ -316,6 +371,19 @@ impl ImportOptions {
                     _ => return Err(opt_err("ranges_noise_free", format!("`{v}` is not true or false"))),
                 }
             }
+            "profile" => {
+                let p = vehicle::resolve_profile(value)?;
+                next.apply_profile(&p);
+            }
+            "optional" => {
+                next.topics.optional = list()
+                    .iter()
+                    .map(|r| Role::parse(r).ok_or_else(|| opt_err("topics.optional", format!("`{r}` is not a role (one of {})", Role::ALL.map(Role::name).join(", ")))))
+                    .collect::<Result<_, _>>()?
+            }
+            "dvl_to_body" => {
+                next.sensors.dvl_to_body = serde_json::from_str(v).map_err(|e| opt_err("sensors.dvl_to_body", format!("expected a 3×3 rotation as JSON rows, e.g. [[1,0,0],[0,1,0],[0,0,1]]: {e}")))?
+            }
             "namespace" => t.namespace = v.to_string(),
             "input" => t.input = parse("topics.input", v)?,
             "input_columns" => {
@@ -328,7 +396,12 @@ impl ImportOptions {
             "velocity_command" | "cmd_vel" => t.velocity_command = topic(),
             "thruster_commands" | "thrusters" => t.thruster_commands = list(),
             "dvl" => t.dvl = topic(),
-            "ranges" => t.ranges = list(),
+            "ranges" => {
+                t.ranges = list();
+                if t.ranges.len() != next.sensors.beams.len() {
+                    next.sensors.beams.clear();
+                }
+            }
             "attitude" | "imu" => t.attitude = topic(),
             "ground_truth" | "pose_gt" => t.ground_truth = topic(),
             "current" => t.current = topic(),
@@ -414,9 +487,44 @@ pub struct ImportReport {
     pub source_frame_evidence: String,
     pub frame: Frame,
     pub time: TimeSource,
+    /// The vehicle profile's name.
+    pub profile: String,
+    /// Every role: its topics and what became of it.
+    pub roles: Vec<RoleReport>,
     pub topics: Vec<TopicReport>,
     pub streams: Vec<StreamReport>,
     pub notes: Vec<String>,
+}
+
+/// What became of a role.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RoleStatus {
+    /// Its topics were decoded into the run.
+    Imported,
+    /// Optional, and its topic is not in the recording.
+    AbsentOptional,
+    /// An input role other than the one `topics.input` selects.
+    NotUsed,
+    /// No topic given for it.
+    NotConfigured,
+}
+
+/// One role of the import.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RoleReport {
+    /// `velocity_command`, `thruster_commands`, `dvl`, `ranges`, `attitude`, `ground_truth`, `current`.
+    pub role: String,
+    /// Its topics, resolved under the namespace.
+    pub topics: Vec<String>,
+    pub status: RoleStatus,
+    /// Listed in `topics.optional`.
+    pub optional: bool,
+    /// Messages decoded (all its topics).
+    pub messages: usize,
+    /// First and last record time of its topics, s (run clock).
+    pub first_t: Option<f64>,
+    pub last_t: Option<f64>,
 }
 
 /// A run and its import report.
@@ -541,11 +649,23 @@ fn validate_options(o: &ImportOptions) -> Result<(), ImportError> {
         }
     }
     let t = &o.topics;
-    if !frames::is_rotation(&t.dvl_to_body, 1e-6) {
+    if !frames::is_rotation(&o.sensors.dvl_to_body, 1e-6) {
         return Err(opt_err(
-            "topics.dvl_to_body",
+            "sensors.dvl_to_body",
             "must be a proper rotation matrix (orthonormal rows, determinant +1)",
         ));
+    }
+    if !o.sensors.beams.is_empty() && o.sensors.beams.len() != t.ranges.len() {
+        return Err(opt_err(
+            "sensors.beams",
+            format!("has {} directions for {} `topics.ranges` topics (one per topic, in order, or none)", o.sensors.beams.len(), t.ranges.len()),
+        ));
+    }
+    for (i, d) in o.sensors.beams.iter().enumerate() {
+        let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        if !n.is_finite() || (n - 1.0).abs() > 1e-6 || d[2] <= 0.0 {
+            return Err(opt_err(&format!("sensors.beams[{i}]"), "must be a unit vector pointing below the body's horizontal plane (z > 0 in FRD)"));
+        }
     }
     let check_topic = |field: &str, s: &str| -> Result<(), ImportError> {
         if s.trim().is_empty() || s.chars().any(|c| c.is_whitespace()) {
@@ -652,6 +772,8 @@ struct Ctx<'a> {
     options: &'a ImportOptions,
     roles: BTreeMap<String, String>,
     lags: BTreeMap<String, f64>,
+    /// Optional roles whose topic is not in the recording, with the topic looked for.
+    absent: Vec<(Role, String)>,
 }
 
 impl<'a> Ctx<'a> {
@@ -667,19 +789,24 @@ impl<'a> Ctx<'a> {
             .join(", ")
     }
 
-    /// Decode every message of a topic for `role`; `Ok(None)` when optional and absent.
-    fn decode(&mut self, role: &str, name: &str, required: bool) -> Result<Option<Vec<Decoded>>, ImportError> {
+    /// Decode every message of topic `name` for `role` (`label` in messages); `Ok(None)` when
+    /// the topic is absent and the role is optional (`topics.optional`), an error naming the
+    /// role when it is absent and not optional.
+    fn decode(&mut self, role: Role, label: &str, name: &str) -> Result<Option<Vec<Decoded>>, ImportError> {
         let topic_name = resolve_topic(&self.options.topics.namespace, name);
         let Some(found) = self.find(&topic_name) else {
-            if required {
+            if !self.options.topics.optional.contains(&role) {
                 return Err(ImportError::MissingTopic {
-                    role: role.into(),
+                    role: label.into(),
+                    key: role.name().into(),
                     topic: topic_name,
                     available: self.available(),
                 });
             }
+            self.absent.push((role, topic_name));
             return Ok(None);
         };
+        let role = label;
         let (tname, ttype, indices) = (found.name.clone(), found.type_name.clone(), found.messages.clone());
         let conn_types: Vec<(u32, String, bool)> = found
             .conns
@@ -970,15 +1097,9 @@ fn align(b: &mut Builder, series: Vec<Series>) {
     }
 }
 
-fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<ImportedRun, ImportError> {
-    if raw.messages.is_empty() {
-        return Err(ImportError::Corrupt {
-            what: "bag".into(),
-            offset: 0,
-            detail: "the bag holds no messages".into(),
-        });
-    }
-    // Topics and schemas.
+/// Index the recording's topics: each topic's connections and messages (file order), and each
+/// connection's parsed schema.
+fn index_topics(raw: &RawBag) -> Result<(BTreeMap<String, Topic<'_>>, BTreeMap<u32, Result<Schema, msgdef::DefinitionError>>), ImportError> {
     let mut topics: BTreeMap<String, Topic<'_>> = BTreeMap::new();
     let mut schemas = BTreeMap::new();
     for c in &raw.connections {
@@ -1003,49 +1124,23 @@ fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<Import
             return Err(ImportError::Corrupt {
                 what: "connection records".into(),
                 offset: 0,
-                detail: format!(
-                    "topic `{}` is recorded with two types, `{}` and `{}`",
-                    c.topic, e.type_name, c.type_name
-                ),
+                detail: format!("topic `{}` is recorded with two types, `{}` and `{}`", c.topic, e.type_name, c.type_name),
             });
         }
         e.conns.push(c);
     }
-    let conn_topic: BTreeMap<u32, String> = raw
-        .connections
-        .iter()
-        .map(|c| (c.id, norm_topic(&c.topic).to_string()))
-        .collect();
+    let conn_topic: BTreeMap<u32, String> = raw.connections.iter().map(|c| (c.id, norm_topic(&c.topic).to_string())).collect();
     for (i, m) in raw.messages.iter().enumerate() {
         if let Some(t) = conn_topic.get(&m.conn).and_then(|k| topics.get_mut(k)) {
             t.messages.push(i);
         }
     }
-    let t0_ns = raw.messages.iter().map(|m| m.time_ns).min().unwrap_or(0);
-    let t_end_ns = raw.messages.iter().map(|m| m.time_ns).max().unwrap_or(0);
-    let mut ctx = Ctx {
-        raw: &raw,
-        topics,
-        schemas,
-        t0_ns,
-        options,
-        roles: BTreeMap::new(),
-        lags: BTreeMap::new(),
-    };
-    let o = options;
-    let tm = &o.topics;
-    let mut notes = Vec::new();
-    let mut reports = Vec::new();
+    Ok((topics, schemas))
+}
 
-    // Source frame.
-    let gt = match &tm.ground_truth {
-        Some(n) => ctx.decode("ground truth", n, false)?,
-        None => None,
-    };
-    let current = match &tm.current {
-        Some(n) => ctx.decode("current", n, false)?,
-        None => None,
-    };
+/// The source's world frame and why: as requested, else from the ground truth's (or the
+/// current's) `header.frame_id`, else ENU (REP-103).
+fn source_frame(requested: SourceFrame, gt: &Option<Vec<Decoded>>, current: &Option<Vec<Decoded>>) -> (Frame, String) {
     let frame_of = |d: &Option<Vec<Decoded>>| -> Option<String> {
         d.as_ref()
             .and_then(|v| v.first())
@@ -1053,378 +1148,297 @@ fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<Import
             .and_then(Value::as_str)
             .map(str::to_string)
     };
-    let (source, evidence) = match o.source_frame {
+    match requested {
         SourceFrame::Enu => (Frame::Enu, "set by the request (`source_frame: enu`)".to_string()),
         SourceFrame::Ned => (Frame::Ned, "set by the request (`source_frame: ned`)".to_string()),
-        SourceFrame::Auto => {
-            let from = frame_of(&gt)
-                .map(|f| ("ground truth", f))
-                .or_else(|| frame_of(&current).map(|f| ("current", f)));
-            match from {
-                Some((what, f)) => {
-                    let ned = f.trim_start_matches('/').ends_with("ned");
-                    (
-                        if ned { Frame::Ned } else { Frame::Enu },
-                        format!(
-                            "the {what}'s header.frame_id is `{f}`: {}",
-                            if ned {
-                                "NED (REP-105 `*_ned`)"
-                            } else {
-                                "ENU (REP-103, Gazebo world)"
-                            }
-                        ),
-                    )
-                }
-                None => (
-                    Frame::Enu,
-                    "no ground truth or current with a frame_id: assumed ENU (REP-103 default)".to_string(),
-                ),
+        SourceFrame::Auto => match frame_of(gt).map(|f| ("ground truth", f)).or_else(|| frame_of(current).map(|f| ("current", f))) {
+            Some((what, f)) => {
+                let ned = f.trim_start_matches('/').ends_with("ned");
+                let why = if ned { "NED (REP-105 `*_ned`)" } else { "ENU (REP-103, Gazebo world)" };
+                (if ned { Frame::Ned } else { Frame::Enu }, format!("the {what}'s header.frame_id is `{f}`: {why}"))
             }
+            None => (Frame::Enu, "no ground truth or current with a frame_id: assumed ENU (REP-103 default)".to_string()),
+        },
+    }
+}
+
+/// The frame conversions from the source's conventions to the run's.
+struct Conversions {
+    /// Source world → run world.
+    world: Mat3,
+    /// Run body → source body (an involution, so also source → run).
+    body: Mat3,
+    /// DVL frame → run body.
+    dvl_to_run: Mat3,
+    /// FRD body → run body.
+    frd_to_run: Mat3,
+    quaternion_norm_tolerance: f64,
+}
+
+impl Conversions {
+    fn new(source: Frame, o: &ImportOptions) -> Conversions {
+        let same = source == o.frame;
+        let frd_to_run = if o.frame == Frame::Ned { frames::IDENTITY } else { frames::FLU_FRD };
+        Conversions {
+            world: if same { frames::IDENTITY } else { frames::ENU_NED },
+            body: if same { frames::IDENTITY } else { frames::FLU_FRD },
+            dvl_to_run: frames::mul(&frd_to_run, &o.sensors.dvl_to_body),
+            frd_to_run,
+            quaternion_norm_tolerance: o.limits.quaternion_norm_tolerance,
         }
-    };
-    let world: Mat3 = if source == o.frame {
-        frames::IDENTITY
-    } else {
-        frames::ENU_NED
-    };
-    // body_dst → body_src (and back: it is an involution).
-    let body: Mat3 = if source == o.frame {
-        frames::IDENTITY
-    } else {
-        frames::FLU_FRD
-    };
-    // DVL → run body: the option maps to FRD; an ENU run's body is FLU.
-    let dvl_to_run: Mat3 = if o.frame == Frame::Ned {
-        tm.dvl_to_body
-    } else {
-        frames::mul(&frames::FLU_FRD, &tm.dvl_to_body)
-    };
-    let attitude_rpy = |q: [f64; 4]| -> [f64; 3] {
+    }
+
+    /// The run's `[roll, pitch, yaw]` of a source body → source world quaternion.
+    fn attitude_rpy(&self, q: [f64; 4]) -> [f64; 3] {
         let r = frames::quat_to_matrix(q);
-        frames::euler_zyx(&frames::mul(&world, &frames::mul(&r, &body)))
-    };
-    let qtol = o.limits.quaternion_norm_tolerance;
-    let quat_flags = |q: &[f64], flags: &mut [ColumnFlags]| -> Option<[f64; 4]> {
+        frames::euler_zyx(&frames::mul(&self.world, &frames::mul(&r, &self.body)))
+    }
+
+    /// `q` as a quaternion, or `None` with its columns flagged (non-finite, or a norm off by more
+    /// than the tolerance).
+    fn checked_quaternion(&self, q: &[f64], flags: &mut [ColumnFlags]) -> Option<[f64; 4]> {
         if q.iter().any(|x| !x.is_finite()) {
             flags.iter_mut().for_each(|f| f.non_finite += 1);
             return None;
         }
         let n = q.iter().map(|x| x * x).sum::<f64>().sqrt();
-        if (n - 1.0).abs() > qtol {
+        if (n - 1.0).abs() > self.quaternion_norm_tolerance {
             flags.iter_mut().for_each(|f| f.out_of_range += 1);
             return None;
         }
         Some([q[0], q[1], q[2], q[3]])
-    };
+    }
 
-    // Inputs.
-    let mut run = Run {
-        name: o.name.clone().unwrap_or_else(|| "imported bag".into()),
-        frame: o.frame,
-        seabed_id: o.seabed_id.clone(),
-        input_kind: Some(tm.input),
-        ..Default::default()
-    };
-    match tm.input {
-        InputKind::VelocityCommand => {
-            let name = tm.velocity_command.as_deref().unwrap_or_default();
-            let msgs = ctx.decode("inputs (velocity command)", name, true)?.unwrap_or_default();
-            let topic = ctx.topic_name(name);
-            let mut b = Builder::new("inputs", vec![topic.clone()], &VELOCITY_COMMAND_COLUMNS);
-            if let Some(first) = msgs.first() {
-                let lin = pick_vector(&first.value, &["linear", "twist.linear"], false)
-                    .ok_or_else(|| missing_field("inputs (velocity command)", &topic, &first.value, "linear"))?;
-                let ang = lin.replace("linear", "angular");
-                for m in &msgs {
-                    let l = vec_at(&m.value, &lin, &["x", "y", "z"]);
-                    let a = vec_at(&m.value, &ang, &["x", "y", "z"]);
-                    let l = frames::apply(&body, [l[0], l[1], l[2]]);
-                    let a = frames::apply(&body, [a[0], a[1], a[2]]);
-                    let vals = [l[0], l[1], l[2], a[0], a[1], a[2]];
-                    let row = vals
-                        .iter()
-                        .zip(b.flags.iter_mut())
-                        .map(|(&x, f)| finite(x, f))
-                        .collect();
-                    b.t.push(ctx.time_of(m));
-                    b.rows.push(row);
-                }
-            }
-            let (mut s, r) = b.finish();
-            let keep: Vec<usize> = match &tm.input_columns {
-                InputColumns::All => (0..6).collect(),
-                InputColumns::Nonzero => (0..6)
-                    .filter(|&j| s.values.iter().any(|row| row[j].is_some_and(|x| x != 0.0)))
-                    .collect(),
-                InputColumns::Named(names) => names
-                    .iter()
-                    .filter_map(|n| VELOCITY_COMMAND_COLUMNS.iter().position(|c| c == n))
-                    .collect(),
+    /// Attitude rows of `msgs` at vector path `qp`.
+    fn attitude_rows(&self, ctx: &Ctx<'_>, msgs: &[Decoded], qp: &str, b: &mut Builder) {
+        for m in msgs {
+            let q = vec_at(&m.value, qp, &["x", "y", "z", "w"]);
+            let row = match self.checked_quaternion(&q, &mut b.flags) {
+                Some(q) => self.attitude_rpy(q).iter().map(|&x| Some(x)).collect(),
+                None => vec![None; 3],
             };
-            if keep.is_empty() {
-                return Err(ImportError::MissingField {
-                    role: "inputs (velocity command)".into(),
-                    topic,
-                    type_name: "velocity command".into(),
-                    field: "linear/angular".into(),
-                    detail: "is zero in every column at every sample, so `input_columns: nonzero` keeps nothing".into(),
-                });
-            }
-            s.columns = keep.iter().map(|&j| s.columns[j].clone()).collect();
-            s.values = s
-                .values
-                .into_iter()
-                .map(|row| keep.iter().map(|&j| row[j]).collect())
-                .collect();
-            let mut r = r;
-            r.flagged = keep.iter().map(|&j| r.flagged[j].clone()).collect();
-            run.inputs = Some(s);
-            reports.push(r);
-        }
-        InputKind::ThrusterCommand => {
-            let mut series = Vec::new();
-            let mut names = Vec::new();
-            for name in &tm.thruster_commands {
-                let msgs = ctx.decode("inputs (thruster command)", name, true)?.unwrap_or_default();
-                let topic = ctx.topic_name(name);
-                if let Some(first) = msgs.first() {
-                    if first.value.f64_at("data").is_none() {
-                        return Err(missing_field("inputs (thruster command)", &topic, &first.value, "data"));
-                    }
-                }
-                series.push(
-                    msgs.iter()
-                        .map(|m| {
-                            let x = m.value.f64_at("data").unwrap_or(f64::NAN);
-                            if x.is_finite() {
-                                (ctx.time_of(m), Some(x), Reason::Ok)
-                            } else {
-                                (ctx.time_of(m), None, Reason::NonFinite)
-                            }
-                        })
-                        .collect(),
-                );
-                names.push(topic);
-            }
-            let cols: Vec<String> = (0..names.len()).map(|i| format!("thruster{i}")).collect();
-            let cols_ref: Vec<&str> = cols.iter().map(String::as_str).collect();
-            let mut b = Builder::new("inputs", names, &cols_ref);
-            align(&mut b, series);
-            let (s, r) = b.finish();
-            run.inputs = Some(s);
-            reports.push(r);
+            b.t.push(ctx.time_of(m));
+            b.rows.push(row);
         }
     }
 
-    // DVL velocity.
-    if let Some(name) = &tm.dvl {
-        let msgs = ctx.decode("DVL velocity", name, true)?.unwrap_or_default();
-        let topic = ctx.topic_name(name);
-        let mut b = Builder::new("dvl_velocity", vec![topic.clone()], &["u", "v", "w"]);
+    /// World-frame vector rows of `msgs` at path `vp` (positions, currents).
+    fn world_rows(&self, ctx: &Ctx<'_>, msgs: &[Decoded], vp: &str, b: &mut Builder) {
+        for m in msgs {
+            let p = vec_at(&m.value, vp, &["x", "y", "z"]);
+            let row = if p.iter().any(|x| !x.is_finite()) {
+                b.flags.iter_mut().for_each(|f| f.non_finite += 1);
+                vec![None; 3]
+            } else {
+                frames::apply(&self.world, [p[0], p[1], p[2]]).iter().map(|&x| Some(x)).collect()
+            };
+            b.t.push(ctx.time_of(m));
+            b.rows.push(row);
+        }
+    }
+}
+
+/// The `inputs` stream from the velocity-command topic: the six body-frame columns, then the
+/// ones `topics.input_columns` keeps.
+fn velocity_command_inputs(ctx: &mut Ctx<'_>, conv: &Conversions) -> Result<Option<(Stream, StreamReport)>, ImportError> {
+    let tm = &ctx.options.topics;
+    let name = tm.velocity_command.clone().unwrap_or_default();
+    let columns = tm.input_columns.clone();
+    let label = "inputs (velocity command)";
+    let Some(msgs) = ctx.decode(Role::VelocityCommand, label, &name)? else { return Ok(None) };
+    let topic = ctx.topic_name(&name);
+    let mut b = Builder::new("inputs", vec![topic.clone()], &VELOCITY_COMMAND_COLUMNS);
+    if let Some(first) = msgs.first() {
+        let lin = pick_vector(&first.value, &["linear", "twist.linear"], false).ok_or_else(|| missing_field(label, &topic, &first.value, "linear"))?;
+        let ang = lin.replace("linear", "angular");
+        for m in &msgs {
+            let l = vec_at(&m.value, &lin, &["x", "y", "z"]);
+            let a = vec_at(&m.value, &ang, &["x", "y", "z"]);
+            let l = frames::apply(&conv.body, [l[0], l[1], l[2]]);
+            let a = frames::apply(&conv.body, [a[0], a[1], a[2]]);
+            let vals = [l[0], l[1], l[2], a[0], a[1], a[2]];
+            let row = vals.iter().zip(b.flags.iter_mut()).map(|(&x, f)| finite(x, f)).collect();
+            b.t.push(ctx.time_of(m));
+            b.rows.push(row);
+        }
+    }
+    let (mut s, mut r) = b.finish();
+    let keep: Vec<usize> = match &columns {
+        InputColumns::All => (0..6).collect(),
+        InputColumns::Nonzero => (0..6).filter(|&j| s.values.iter().any(|row| row[j].is_some_and(|x| x != 0.0))).collect(),
+        InputColumns::Named(names) => names.iter().filter_map(|n| VELOCITY_COMMAND_COLUMNS.iter().position(|c| c == n)).collect(),
+    };
+    if keep.is_empty() {
+        return Err(ImportError::MissingField {
+            role: label.into(),
+            topic,
+            type_name: "velocity command".into(),
+            field: "linear/angular".into(),
+            detail: "is zero in every column at every sample, so `input_columns: nonzero` keeps nothing".into(),
+        });
+    }
+    s.columns = keep.iter().map(|&j| s.columns[j].clone()).collect();
+    s.values = s.values.into_iter().map(|row| keep.iter().map(|&j| row[j]).collect()).collect();
+    r.flagged = keep.iter().map(|&j| r.flagged[j].clone()).collect();
+    Ok(Some((s, r)))
+}
+
+/// The `inputs` stream from the thruster-command topics, one column each, aligned in time.
+fn thruster_inputs(ctx: &mut Ctx<'_>) -> Result<Option<(Stream, StreamReport)>, ImportError> {
+    let label = "inputs (thruster command)";
+    let mut series = Vec::new();
+    let mut names = Vec::new();
+    for name in ctx.options.topics.thruster_commands.clone() {
+        let Some(msgs) = ctx.decode(Role::ThrusterCommands, label, &name)? else { return Ok(None) };
+        let topic = ctx.topic_name(&name);
         if let Some(first) = msgs.first() {
-            let vp = pick_vector(&first.value, &["velocity", "twist.twist.linear", "twist.linear"], false)
-                .ok_or_else(|| missing_field("DVL velocity", &topic, &first.value, "velocity"))?;
-            let cov = format!("{vp}_covariance[0]");
-            for m in &msgs {
-                let v = vec_at(&m.value, &vp, &["x", "y", "z"]);
-                let mut row: Vec<Option<f64>> = vec![None; 3];
-                if v.iter().any(|x| !x.is_finite()) {
-                    b.flags.iter_mut().for_each(|f| f.non_finite += 1);
-                } else if m.value.f64_at(&cov).is_some_and(|c| c < 0.0) {
-                    b.flags.iter_mut().for_each(|f| f.invalid += 1);
-                } else if (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt() > o.limits.max_speed {
-                    b.flags.iter_mut().for_each(|f| f.out_of_range += 1);
-                } else {
-                    let w = frames::apply(&dvl_to_run, [v[0], v[1], v[2]]);
-                    row = w.iter().map(|&x| Some(x)).collect();
-                }
-                b.t.push(ctx.time_of(m));
-                b.rows.push(row);
+            if first.value.f64_at("data").is_none() {
+                return Err(missing_field(label, &topic, &first.value, "data"));
             }
         }
-        let (s, r) = b.finish();
-        run.dvl_velocity = Some(s);
-        reports.push(r);
+        series.push(
+            msgs.iter()
+                .map(|m| {
+                    let x = m.value.f64_at("data").unwrap_or(f64::NAN);
+                    if x.is_finite() { (ctx.time_of(m), Some(x), Reason::Ok) } else { (ctx.time_of(m), None, Reason::NonFinite) }
+                })
+                .collect(),
+        );
+        names.push(topic);
     }
+    let cols: Vec<String> = (0..names.len()).map(|i| format!("thruster{i}")).collect();
+    let cols_ref: Vec<&str> = cols.iter().map(String::as_str).collect();
+    let mut b = Builder::new("inputs", names, &cols_ref);
+    align(&mut b, series);
+    Ok(Some(b.finish()))
+}
 
-    // Beam ranges.
-    if !tm.ranges.is_empty() {
-        let mut series = Vec::new();
-        let mut names = Vec::new();
-        for name in &tm.ranges {
-            let msgs = ctx.decode("beam ranges", name, true)?.unwrap_or_default();
-            let topic = ctx.topic_name(name);
-            if let Some(first) = msgs.first() {
-                if first.value.f64_at("range").is_none() {
-                    return Err(missing_field("beam ranges", &topic, &first.value, "range"));
-                }
+/// The `dvl_velocity` stream: the DVL's velocity rotated into the run's body frame; invalid
+/// (covariance −1), non-finite and implausibly fast samples flagged.
+fn dvl_velocity(ctx: &mut Ctx<'_>, conv: &Conversions) -> Result<Option<(Stream, StreamReport)>, ImportError> {
+    let Some(name) = ctx.options.topics.dvl.clone() else { return Ok(None) };
+    let max_speed = ctx.options.limits.max_speed;
+    let Some(msgs) = ctx.decode(Role::Dvl, "DVL velocity", &name)? else { return Ok(None) };
+    let topic = ctx.topic_name(&name);
+    let mut b = Builder::new("dvl_velocity", vec![topic.clone()], &["u", "v", "w"]);
+    if let Some(first) = msgs.first() {
+        let vp = pick_vector(&first.value, &["velocity", "twist.twist.linear", "twist.linear"], false)
+            .ok_or_else(|| missing_field("DVL velocity", &topic, &first.value, "velocity"))?;
+        let cov = format!("{vp}_covariance[0]");
+        for m in &msgs {
+            let v = vec_at(&m.value, &vp, &["x", "y", "z"]);
+            let mut row: Vec<Option<f64>> = vec![None; 3];
+            if v.iter().any(|x| !x.is_finite()) {
+                b.flags.iter_mut().for_each(|f| f.non_finite += 1);
+            } else if m.value.f64_at(&cov).is_some_and(|c| c < 0.0) {
+                b.flags.iter_mut().for_each(|f| f.invalid += 1);
+            } else if (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt() > max_speed {
+                b.flags.iter_mut().for_each(|f| f.out_of_range += 1);
+            } else {
+                row = frames::apply(&conv.dvl_to_run, [v[0], v[1], v[2]]).iter().map(|&x| Some(x)).collect();
             }
-            series.push(
-                msgs.iter()
-                    .map(|m| {
-                        let x = m.value.f64_at("range").unwrap_or(f64::NAN);
-                        let lo = m.value.f64_at("min_range").filter(|v| v.is_finite()).unwrap_or(0.0);
-                        let hi = m
-                            .value
-                            .f64_at("max_range")
-                            .filter(|v| v.is_finite() && *v > 0.0)
-                            .unwrap_or(f64::INFINITY);
-                        let (v, why) = if !x.is_finite() {
-                            (None, Reason::NonFinite)
-                        } else if x <= 0.0 || x < lo || x > hi {
-                            (None, Reason::OutOfRange)
-                        } else {
-                            (Some(x), Reason::Ok)
-                        };
-                        (ctx.time_of(m), v, why)
-                    })
-                    .collect(),
-            );
-            names.push(topic);
+            b.t.push(ctx.time_of(m));
+            b.rows.push(row);
         }
-        let cols: Vec<String> = (0..names.len()).map(|i| format!("beam{i}")).collect();
-        let cols_ref: Vec<&str> = cols.iter().map(String::as_str).collect();
-        let mut b = Builder::new("ranges", names, &cols_ref);
-        align(&mut b, series);
-        let (s, r) = b.finish();
-        run.ranges = Some(s);
-        reports.push(r);
     }
+    Ok(Some(b.finish()))
+}
 
-    // Attitude.
-    if let Some(name) = &tm.attitude {
-        let msgs = ctx.decode("attitude", name, true)?.unwrap_or_default();
+/// The `ranges` stream: one column per beam topic (`beam0`, ...), aligned in time; ranges
+/// outside `(0, max_range]` or below `min_range` flagged.
+fn beam_ranges(ctx: &mut Ctx<'_>) -> Result<Option<(Stream, StreamReport)>, ImportError> {
+    let topics = ctx.options.topics.ranges.clone();
+    if topics.is_empty() {
+        return Ok(None);
+    }
+    let mut series = Vec::new();
+    let mut names = Vec::new();
+    for name in &topics {
+        let Some(msgs) = ctx.decode(Role::Ranges, "beam ranges", name)? else { return Ok(None) };
         let topic = ctx.topic_name(name);
-        let mut b = Builder::new("attitude", vec![topic.clone()], &["roll", "pitch", "yaw"]);
         if let Some(first) = msgs.first() {
-            let qp = pick_vector(
-                &first.value,
-                &["orientation", "pose.pose.orientation", "pose.orientation"],
-                true,
-            )
-            .ok_or_else(|| missing_field("attitude", &topic, &first.value, "orientation"))?;
-            for m in &msgs {
-                let q = vec_at(&m.value, &qp, &["x", "y", "z", "w"]);
-                let row = match quat_flags(&q, &mut b.flags) {
-                    Some(q) => attitude_rpy(q).iter().map(|&x| Some(x)).collect(),
-                    None => vec![None; 3],
-                };
-                b.t.push(ctx.time_of(m));
-                b.rows.push(row);
+            if first.value.f64_at("range").is_none() {
+                return Err(missing_field("beam ranges", &topic, &first.value, "range"));
             }
         }
-        let (s, r) = b.finish();
-        run.attitude = Some(s);
-        reports.push(r);
-    }
-
-    // Ground truth and current.
-    let mut truth = GroundTruth::default();
-    if let (Some(name), Some(msgs)) = (&tm.ground_truth, &gt) {
-        let topic = ctx.topic_name(name);
-        let mut bp = Builder::new("ground_truth.position", vec![topic.clone()], &["x", "y", "z"]);
-        let mut ba = Builder::new("ground_truth.attitude", vec![topic.clone()], &["roll", "pitch", "yaw"]);
-        if let Some(first) = msgs.first() {
-            let pp = pick_vector(
-                &first.value,
-                &["pose.pose.position", "pose.position", "position"],
-                false,
-            )
-            .ok_or_else(|| missing_field("ground truth", &topic, &first.value, "pose.pose.position"))?;
-            let qp = pick_vector(
-                &first.value,
-                &["pose.pose.orientation", "pose.orientation", "orientation"],
-                true,
-            );
-            for m in msgs {
-                let p = vec_at(&m.value, &pp, &["x", "y", "z"]);
-                let row = if p.iter().any(|x| !x.is_finite()) {
-                    bp.flags.iter_mut().for_each(|f| f.non_finite += 1);
-                    vec![None; 3]
-                } else {
-                    frames::apply(&world, [p[0], p[1], p[2]])
-                        .iter()
-                        .map(|&x| Some(x))
-                        .collect()
-                };
-                bp.t.push(ctx.time_of(m));
-                bp.rows.push(row);
-                if let Some(qp) = &qp {
-                    let q = vec_at(&m.value, qp, &["x", "y", "z", "w"]);
-                    let row = match quat_flags(&q, &mut ba.flags) {
-                        Some(q) => attitude_rpy(q).iter().map(|&x| Some(x)).collect(),
-                        None => vec![None; 3],
+        series.push(
+            msgs.iter()
+                .map(|m| {
+                    let x = m.value.f64_at("range").unwrap_or(f64::NAN);
+                    let lo = m.value.f64_at("min_range").filter(|v| v.is_finite()).unwrap_or(0.0);
+                    let hi = m.value.f64_at("max_range").filter(|v| v.is_finite() && *v > 0.0).unwrap_or(f64::INFINITY);
+                    let (v, why) = if !x.is_finite() {
+                        (None, Reason::NonFinite)
+                    } else if x <= 0.0 || x < lo || x > hi {
+                        (None, Reason::OutOfRange)
+                    } else {
+                        (Some(x), Reason::Ok)
                     };
-                    ba.t.push(ctx.time_of(m));
-                    ba.rows.push(row);
-                }
-            }
-            let (s, r) = bp.finish();
-            truth.position = Some(s);
-            reports.push(r);
-            if qp.is_some() {
-                let (s, r) = ba.finish();
-                truth.attitude = Some(s);
-                reports.push(r);
-            }
-        }
-    } else if let Some(name) = &tm.ground_truth {
-        notes.push(format!(
-            "no ground truth: topic `{}` is not in the recording",
-            resolve_topic(&tm.namespace, name)
-        ));
+                    (ctx.time_of(m), v, why)
+                })
+                .collect(),
+        );
+        names.push(topic);
     }
-    if let (Some(name), Some(msgs)) = (&tm.current, &current) {
-        let topic = ctx.topic_name(name);
-        let mut b = Builder::new("ground_truth.current", vec![topic.clone()], &["cx", "cy", "cz"]);
-        if let Some(first) = msgs.first() {
-            let cp = pick_vector(&first.value, &["twist.linear", "linear", "vector"], false)
-                .ok_or_else(|| missing_field("current", &topic, &first.value, "twist.linear"))?;
-            for m in msgs {
-                let c = vec_at(&m.value, &cp, &["x", "y", "z"]);
-                let row = if c.iter().any(|x| !x.is_finite()) {
-                    b.flags.iter_mut().for_each(|f| f.non_finite += 1);
-                    vec![None; 3]
-                } else {
-                    frames::apply(&world, [c[0], c[1], c[2]])
-                        .iter()
-                        .map(|&x| Some(x))
-                        .collect()
-                };
-                b.t.push(ctx.time_of(m));
-                b.rows.push(row);
-            }
-            let (s, r) = b.finish();
-            truth.current = Some(s);
-            reports.push(r);
-        }
-    } else if let Some(name) = &tm.current {
-        notes.push(format!(
-            "no water current: topic `{}` is not in the recording",
-            resolve_topic(&tm.namespace, name)
-        ));
-    }
-    if o.ranges_noise_free {
-        match &run.ranges {
-            Some(r) => {
-                truth.ranges = Some(r.clone());
-                notes.push("ground_truth.ranges: the recorded ranges, declared noise-free (ranges_noise_free)".to_string());
-            }
-            None => notes.push("ranges_noise_free: the run has no ranges, so no ground-truth ranges".to_string()),
-        }
-    }
-    if truth != GroundTruth::default() {
-        run.ground_truth = Some(truth);
-    }
+    let cols: Vec<String> = (0..names.len()).map(|i| format!("beam{i}")).collect();
+    let cols_ref: Vec<&str> = cols.iter().map(String::as_str).collect();
+    let mut b = Builder::new("ranges", names, &cols_ref);
+    align(&mut b, series);
+    Ok(Some(b.finish()))
+}
 
-    // Report on every topic.
-    let mut topic_reports = Vec::new();
+/// The `attitude` stream (`[roll, pitch, yaw]` in the run's frames) from the attitude topic's
+/// orientation quaternion.
+fn attitude(ctx: &mut Ctx<'_>, conv: &Conversions) -> Result<Option<(Stream, StreamReport)>, ImportError> {
+    let Some(name) = ctx.options.topics.attitude.clone() else { return Ok(None) };
+    let Some(msgs) = ctx.decode(Role::Attitude, "attitude", &name)? else { return Ok(None) };
+    let topic = ctx.topic_name(&name);
+    let mut b = Builder::new("attitude", vec![topic.clone()], &["roll", "pitch", "yaw"]);
+    if let Some(first) = msgs.first() {
+        let qp = pick_vector(&first.value, &["orientation", "pose.pose.orientation", "pose.orientation"], true)
+            .ok_or_else(|| missing_field("attitude", &topic, &first.value, "orientation"))?;
+        conv.attitude_rows(ctx, &msgs, &qp, &mut b);
+    }
+    Ok(Some(b.finish()))
+}
+
+/// The ground-truth position and (when the messages carry one) attitude streams.
+fn ground_truth_pose(ctx: &Ctx<'_>, name: &str, msgs: &[Decoded], conv: &Conversions, truth: &mut GroundTruth, reports: &mut Vec<StreamReport>) -> Result<(), ImportError> {
+    let topic = ctx.topic_name(name);
+    let Some(first) = msgs.first() else { return Ok(()) };
+    let pp = pick_vector(&first.value, &["pose.pose.position", "pose.position", "position"], false)
+        .ok_or_else(|| missing_field("ground truth", &topic, &first.value, "pose.pose.position"))?;
+    let mut bp = Builder::new("ground_truth.position", vec![topic.clone()], &["x", "y", "z"]);
+    conv.world_rows(ctx, msgs, &pp, &mut bp);
+    let (s, r) = bp.finish();
+    truth.position = Some(s);
+    reports.push(r);
+    if let Some(qp) = pick_vector(&first.value, &["pose.pose.orientation", "pose.orientation", "orientation"], true) {
+        let mut ba = Builder::new("ground_truth.attitude", vec![topic], &["roll", "pitch", "yaw"]);
+        conv.attitude_rows(ctx, msgs, &qp, &mut ba);
+        let (s, r) = ba.finish();
+        truth.attitude = Some(s);
+        reports.push(r);
+    }
+    Ok(())
+}
+
+/// The water-current stream (world frame).
+fn water_current(ctx: &Ctx<'_>, name: &str, msgs: &[Decoded], conv: &Conversions) -> Result<Option<(Stream, StreamReport)>, ImportError> {
+    let topic = ctx.topic_name(name);
+    let Some(first) = msgs.first() else { return Ok(None) };
+    let cp = pick_vector(&first.value, &["twist.linear", "linear", "vector"], false).ok_or_else(|| missing_field("current", &topic, &first.value, "twist.linear"))?;
+    let mut b = Builder::new("ground_truth.current", vec![topic], &["cx", "cy", "cz"]);
+    conv.world_rows(ctx, msgs, &cp, &mut b);
+    Ok(Some(b.finish()))
+}
+
+/// One report per topic of the recording (messages, rate, span, md5 check, role, header lag);
+/// md5 mismatches are also noted.
+fn topic_reports(ctx: &Ctx<'_>, notes: &mut Vec<String>) -> Vec<TopicReport> {
+    let mut out = Vec::new();
     for t in ctx.topics.values() {
-        let times: Vec<f64> = t
-            .messages
-            .iter()
-            .map(|&i| (raw.messages[i].time_ns - t0_ns) as f64 * 1e-9)
-            .collect();
+        let times: Vec<f64> = t.messages.iter().map(|&i| (ctx.raw.messages[i].time_ns - ctx.t0_ns) as f64 * 1e-9).collect();
         let mut md5 = Md5Check::Ok;
         for c in &t.conns {
             match ctx.schemas.get(&c.id) {
@@ -1439,7 +1453,7 @@ fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<Import
                 _ => md5 = Md5Check::Unparsed,
             }
         }
-        topic_reports.push(TopicReport {
+        out.push(TopicReport {
             topic: t.name.clone(),
             type_name: t.type_name.clone(),
             messages: t.messages.len(),
@@ -1451,10 +1465,158 @@ fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<Import
             header_lag_s: ctx.lags.get(&t.name).copied(),
         });
     }
+    out
+}
 
+/// Every role with its topics and what became of it.
+fn role_reports(ctx: &Ctx<'_>, topics: &[TopicReport]) -> Vec<RoleReport> {
+    let tm = &ctx.options.topics;
+    Role::ALL
+        .iter()
+        .map(|&role| {
+            let configured: Vec<String> = match role {
+                Role::VelocityCommand => tm.velocity_command.iter().cloned().collect(),
+                Role::ThrusterCommands => tm.thruster_commands.clone(),
+                Role::Dvl => tm.dvl.iter().cloned().collect(),
+                Role::Ranges => tm.ranges.clone(),
+                Role::Attitude => tm.attitude.iter().cloned().collect(),
+                Role::GroundTruth => tm.ground_truth.iter().cloned().collect(),
+                Role::Current => tm.current.iter().cloned().collect(),
+            };
+            let unused_input = matches!((role, tm.input), (Role::VelocityCommand, InputKind::ThrusterCommand) | (Role::ThrusterCommands, InputKind::VelocityCommand));
+            let resolved: Vec<String> = configured.iter().map(|n| ctx.topic_name(n)).collect();
+            let found: Vec<&TopicReport> = topics.iter().filter(|t| resolved.contains(&t.topic) && t.role.is_some()).collect();
+            let status = if configured.is_empty() {
+                RoleStatus::NotConfigured
+            } else if unused_input {
+                RoleStatus::NotUsed
+            } else if ctx.absent.iter().any(|(r, _)| *r == role) {
+                RoleStatus::AbsentOptional
+            } else {
+                RoleStatus::Imported
+            };
+            let imported = status == RoleStatus::Imported;
+            RoleReport {
+                role: role.name().into(),
+                topics: resolved,
+                status,
+                optional: tm.optional.contains(&role),
+                messages: if imported { found.iter().map(|t| t.messages).sum() } else { 0 },
+                first_t: imported.then(|| found.iter().map(|t| t.first_t).fold(f64::INFINITY, f64::min)).filter(|t| t.is_finite()),
+                last_t: imported.then(|| found.iter().map(|t| t.last_t).fold(f64::NEG_INFINITY, f64::max)).filter(|t| t.is_finite()),
+            }
+        })
+        .collect()
+}
+
+fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<ImportedRun, ImportError> {
+    if raw.messages.is_empty() {
+        return Err(ImportError::Corrupt {
+            what: "bag".into(),
+            offset: 0,
+            detail: "the bag holds no messages".into(),
+        });
+    }
+    let (topics, schemas) = index_topics(&raw)?;
+    let t0_ns = raw.messages.iter().map(|m| m.time_ns).min().unwrap_or(0);
+    let t_end_ns = raw.messages.iter().map(|m| m.time_ns).max().unwrap_or(0);
+    let mut ctx = Ctx {
+        raw: &raw,
+        topics,
+        schemas,
+        t0_ns,
+        options,
+        roles: BTreeMap::new(),
+        lags: BTreeMap::new(),
+        absent: Vec::new(),
+    };
+    let o = options;
+    let tm = &o.topics;
+    let mut notes = Vec::new();
+    let mut reports = Vec::new();
+
+    let gt = match &tm.ground_truth {
+        Some(n) => ctx.decode(Role::GroundTruth, "ground truth", n)?,
+        None => None,
+    };
+    let current = match &tm.current {
+        Some(n) => ctx.decode(Role::Current, "current", n)?,
+        None => None,
+    };
+    let (source, evidence) = source_frame(o.source_frame, &gt, &current);
+    let conv = Conversions::new(source, o);
+
+    let mut run = Run {
+        name: o.name.clone().unwrap_or_else(|| "imported bag".into()),
+        frame: o.frame,
+        seabed_id: o.seabed_id.clone(),
+        input_kind: Some(tm.input),
+        ..Default::default()
+    };
+    let inputs = match tm.input {
+        InputKind::VelocityCommand => velocity_command_inputs(&mut ctx, &conv)?,
+        InputKind::ThrusterCommand => thruster_inputs(&mut ctx)?,
+    };
+    if let Some((s, r)) = inputs {
+        run.inputs = Some(s);
+        reports.push(r);
+    }
+    if let Some((s, r)) = dvl_velocity(&mut ctx, &conv)? {
+        run.dvl_velocity = Some(s);
+        reports.push(r);
+    }
+    if let Some((s, r)) = beam_ranges(&mut ctx)? {
+        run.ranges = Some(s);
+        reports.push(r);
+        if !o.sensors.beams.is_empty() {
+            run.beam_directions = Some(o.sensors.beams.iter().map(|d| frames::apply(&conv.frd_to_run, *d)).collect());
+        }
+    }
+    if let Some((s, r)) = attitude(&mut ctx, &conv)? {
+        run.attitude = Some(s);
+        reports.push(r);
+    }
+
+    let mut truth = GroundTruth::default();
+    if let (Some(name), Some(msgs)) = (&tm.ground_truth, &gt) {
+        ground_truth_pose(&ctx, name, msgs, &conv, &mut truth, &mut reports)?;
+    }
+    if let (Some(name), Some(msgs)) = (&tm.current, &current) {
+        if let Some((s, r)) = water_current(&ctx, name, msgs, &conv)? {
+            truth.current = Some(s);
+            reports.push(r);
+        }
+    }
+    for (role, topic) in &ctx.absent {
+        let what = match role {
+            Role::GroundTruth => "no ground truth",
+            Role::Current => "no water current",
+            Role::Dvl => "no DVL velocity",
+            Role::Ranges => "no beam ranges",
+            Role::Attitude => "no attitude",
+            Role::VelocityCommand | Role::ThrusterCommands => "no inputs",
+        };
+        notes.push(format!("{what}: topic `{topic}` is not in the recording (role `{}` is optional)", role.name()));
+    }
+    if o.ranges_noise_free {
+        match &run.ranges {
+            Some(r) => {
+                truth.ranges = Some(r.clone());
+                notes.push("ground_truth.ranges: the recorded ranges, declared noise-free (ranges_noise_free)".to_string());
+            }
+            None => notes.push("ranges_noise_free: the run has no ranges, so no ground-truth ranges".to_string()),
+        }
+    }
+    if truth != GroundTruth::default() {
+        run.ground_truth = Some(truth);
+    }
+
+    let topic_reports = topic_reports(&ctx, &mut notes);
+    let roles = role_reports(&ctx, &topic_reports);
     run.description = Some(format!(
-        "imported from {}: {} messages on {} topics, {:.1} s; source frame {:?} ({evidence}); run frame {:?}",
+        "imported from {} with vehicle profile `{}`: {} messages on {} topics, {:.1} s; source frame {:?} ({evidence}); run frame {:?}",
         if format == "mcap" { "an MCAP file" } else { "a ROS1 bag" },
+        o.profile,
         raw.messages.len(),
         topic_reports.len(),
         (t_end_ns - t0_ns) as f64 * 1e-9,
@@ -1472,6 +1634,8 @@ fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<Import
         source_frame_evidence: evidence,
         frame: o.frame,
         time: o.time,
+        profile: o.profile.clone(),
+        roles,
         topics: topic_reports,
         streams: reports,
         notes,
@@ -1501,9 +1665,9 @@ mod tests {
     #[test]
     fn invalid_options_name_the_field() {
         let mut o = ImportOptions::default();
-        o.topics.dvl_to_body = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]];
+        o.sensors.dvl_to_body = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]];
         let e = validate_options(&o).unwrap_err();
-        assert_eq!(e.field().as_deref(), Some("topics.dvl_to_body"));
+        assert_eq!(e.field().as_deref(), Some("sensors.dvl_to_body"));
         let mut o = ImportOptions::default();
         o.topics.input_columns = InputColumns::Named(vec!["surge".into(), "speed".into()]);
         assert_eq!(
@@ -1560,6 +1724,32 @@ mod tests {
             InputColumns::Named(vec!["surge".into(), "yaw_rate".into()]),
             "a rejected override changes nothing"
         );
+    }
+
+    #[test]
+    fn a_profile_replaces_topics_and_sensors_and_overrides_follow_it() {
+        let flu = "name = \"std\"\nbody = \"flu\"\n[topics]\ninput = \"velocity_command\"\nvelocity_command = \"/cmd_vel\"\ndvl = \"/dvl\"\n[dvl]\nrotation = [[1,0,0],[0,1,0],[0,0,1]]\n";
+        let mut o = ImportOptions::default();
+        o.apply_overrides([("dvl", "/other"), ("profile", flu)]).unwrap();
+        assert_eq!(o.profile, "std");
+        assert_eq!(o.topics.dvl.as_deref(), Some("/other"), "the profile first, then the overrides");
+        assert_eq!(o.topics.attitude, None, "nothing of the default profile is left");
+        assert_eq!(o.sensors.dvl_to_body, frames::FLU_FRD);
+        o.apply_override("optional", "current, ground_truth").unwrap();
+        assert_eq!(o.topics.optional, [Role::Current, Role::GroundTruth]);
+        assert_eq!(o.apply_override("optional", "sonar").unwrap_err().field().as_deref(), Some("topics.optional"));
+        o.apply_override("dvl_to_body", "[[0,0,1],[0,-1,0],[1,0,0]]").unwrap();
+        assert_eq!(o.sensors.dvl_to_body, frames::SAGA_DVL_TO_FRD);
+        let e = o.apply_override("dvl_to_body", "[[1,0,0],[0,1,0],[0,0,-1]]").unwrap_err();
+        assert_eq!(e.field().as_deref(), Some("sensors.dvl_to_body"));
+        assert_eq!(o.apply_override("dvl_to_body", "identity").unwrap_err().field().as_deref(), Some("sensors.dvl_to_body"));
+        o.apply_override("profile", "desistek_saga").unwrap();
+        assert_eq!(o, ImportOptions::default());
+        assert_eq!(o.apply_overrides([("profile", "desistek_saga"), ("profile", "x")]).unwrap_err().field().as_deref(), Some("profile"));
+        // Another number of beam topics drops the profile's beam directions.
+        o.apply_override("ranges", "a").unwrap();
+        assert!(o.sensors.beams.is_empty());
+        assert_eq!(o.apply_override("profile", "name = 1").unwrap_err().field().as_deref(), Some("profile"));
     }
 
     #[test]

@@ -1,0 +1,364 @@
+//! Vehicle profiles: which topic plays which role, and how each sensor is mounted, as data.
+//!
+//! A profile is a TOML (or JSON) document ([`VehicleProfile`]); the format and a worked example
+//! for a vehicle with a standard body-frame DVL are in `docs/vehicle-profiles.md`. The Desistek
+//! SAGA of UUV Simulator (the thesis' runs) is the built-in default, `server/profiles/desistek_saga.toml`,
+//! read from that file at build time ([`builtin`]); nothing about the vehicle is written in code.
+//!
+//! Mountings are written in the profile's `body` convention, FRD (x forward, y right, z down) or
+//! FLU (REP-103 `base_link`: x forward, y left, z up), and held in FRD once loaded
+//! ([`SensorGeometry`]); the importer turns them into the run's body frame.
+
+use std::sync::LazyLock;
+
+use serde::{Deserialize, Serialize};
+
+use super::frames::{self, Mat3};
+use super::{ImportError, InputColumns, TopicMapping, opt_err};
+use crate::runs::model::InputKind;
+
+/// The built-in profiles, by name: (name, TOML text).
+const BUILTIN: &[(&str, &str)] = &[("desistek_saga", include_str!("../../../profiles/desistek_saga.toml"))];
+
+/// The name of the default profile.
+pub const DEFAULT_PROFILE: &str = "desistek_saga";
+
+static DEFAULT: LazyLock<LoadedProfile> = LazyLock::new(|| {
+    builtin(DEFAULT_PROFILE)
+        .and_then(|text| parse_profile(text))
+        .expect("the built-in default profile parses (a unit test checks it)")
+});
+
+/// The default profile, loaded.
+pub fn default_profile() -> &'static LoadedProfile {
+    &DEFAULT
+}
+
+/// The TOML text of built-in profile `name`.
+pub fn builtin(name: &str) -> Result<&'static str, ImportError> {
+    BUILTIN.iter().find(|(n, _)| *n == name).map(|(_, t)| *t).ok_or_else(|| {
+        let names: Vec<&str> = BUILTIN.iter().map(|(n, _)| *n).collect();
+        opt_err("profile", format!("`{name}` is neither a built-in profile ({}) nor a profile document (TOML or JSON)", names.join(", ")))
+    })
+}
+
+/// Body-frame convention of a profile's mountings.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BodyConvention {
+    /// x forward, y right (starboard), z down.
+    Frd,
+    /// x forward, y left (port), z up (REP-103 `base_link`).
+    Flu,
+}
+
+/// A role of the run the importer fills from a topic.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Role {
+    VelocityCommand,
+    ThrusterCommands,
+    Dvl,
+    Ranges,
+    Attitude,
+    GroundTruth,
+    Current,
+}
+
+impl Role {
+    pub const ALL: [Role; 7] = [Role::VelocityCommand, Role::ThrusterCommands, Role::Dvl, Role::Ranges, Role::Attitude, Role::GroundTruth, Role::Current];
+
+    /// The role's name, as profiles and options spell it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Role::VelocityCommand => "velocity_command",
+            Role::ThrusterCommands => "thruster_commands",
+            Role::Dvl => "dvl",
+            Role::Ranges => "ranges",
+            Role::Attitude => "attitude",
+            Role::GroundTruth => "ground_truth",
+            Role::Current => "current",
+        }
+    }
+
+    /// Parse a role name (also the options' aliases `cmd_vel`, `thrusters`, `imu`, `pose_gt`).
+    pub fn parse(s: &str) -> Option<Role> {
+        match s.trim() {
+            "velocity_command" | "cmd_vel" => Some(Role::VelocityCommand),
+            "thruster_commands" | "thrusters" => Some(Role::ThrusterCommands),
+            "dvl" => Some(Role::Dvl),
+            "ranges" => Some(Role::Ranges),
+            "attitude" | "imu" => Some(Role::Attitude),
+            "ground_truth" | "pose_gt" => Some(Role::GroundTruth),
+            "current" => Some(Role::Current),
+            _ => None,
+        }
+    }
+}
+
+/// Where each sensor sits, in the FRD body frame.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensorGeometry {
+    /// Rotation DVL frame → FRD body (rows); a proper rotation.
+    pub dvl_to_body: Mat3,
+    /// Direction of each `topics.ranges` beam (unit vectors, FRD body), in order; empty when the
+    /// profile gives none.
+    #[serde(default)]
+    pub beams: Vec<[f64; 3]>,
+}
+
+impl Default for SensorGeometry {
+    fn default() -> Self {
+        default_profile().sensors.clone()
+    }
+}
+
+/// A profile document as written (TOML or JSON).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VehicleProfile {
+    /// Short name, reported with every run imported with it.
+    pub name: String,
+    #[serde(default)]
+    pub description: String,
+    /// Convention of `dvl.rotation` and `beams`.
+    pub body: BodyConvention,
+    pub topics: ProfileTopics,
+    /// The DVL's mounting; required when `topics.dvl` is set.
+    #[serde(default)]
+    pub dvl: Option<DvlMounting>,
+    /// One per `topics.ranges` entry, in order, or none.
+    #[serde(default)]
+    pub beams: Vec<BeamMounting>,
+}
+
+/// A profile's topics: a role left out is not in the vehicle's recordings (no defaults here).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProfileTopics {
+    #[serde(default)]
+    pub namespace: String,
+    pub input: InputKind,
+    #[serde(default)]
+    pub velocity_command: Option<String>,
+    #[serde(default)]
+    pub input_columns: InputColumns,
+    #[serde(default)]
+    pub thruster_commands: Vec<String>,
+    #[serde(default)]
+    pub dvl: Option<String>,
+    #[serde(default)]
+    pub ranges: Vec<String>,
+    #[serde(default)]
+    pub attitude: Option<String>,
+    #[serde(default)]
+    pub ground_truth: Option<String>,
+    #[serde(default)]
+    pub current: Option<String>,
+    /// Roles that may be absent from a recording.
+    #[serde(default)]
+    pub optional: Vec<Role>,
+}
+
+/// How the DVL is mounted.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DvlMounting {
+    /// Rotation DVL frame → body (rows), in the profile's `body` convention. A DVL that reports
+    /// in the body frame has the identity.
+    pub rotation: Mat3,
+}
+
+/// How one range beam points: a unit vector, or tilt and azimuth.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BeamMounting {
+    /// Unit vector in the body frame (profile convention).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub direction: Option<[f64; 3]>,
+    /// Angle from straight down (FRD +z, FLU −z), degrees.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub tilt_deg: Option<f64>,
+    /// Angle from body x towards body y, degrees.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub azimuth_deg: Option<f64>,
+}
+
+/// A profile checked and converted: the importer's topic mapping and the FRD sensor geometry.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LoadedProfile {
+    pub name: String,
+    pub description: String,
+    pub topics: TopicMapping,
+    pub sensors: SensorGeometry,
+}
+
+/// Parse a profile document, TOML or JSON (a document starting with `{` is JSON), and check it.
+pub fn parse_profile(text: &str) -> Result<LoadedProfile, ImportError> {
+    let doc: VehicleProfile = if text.trim_start().starts_with('{') {
+        serde_json::from_str(text).map_err(|e| opt_err("profile", format!("not a valid profile (JSON): {e}")))?
+    } else {
+        toml::from_str(text).map_err(|e| opt_err("profile", format!("not a valid profile (TOML): {}", e.to_string().trim_end())))?
+    };
+    load(doc)
+}
+
+/// A profile by built-in name or as a document.
+pub fn resolve_profile(value: &str) -> Result<LoadedProfile, ImportError> {
+    let v = value.trim();
+    if BUILTIN.iter().any(|(n, _)| *n == v) {
+        return parse_profile(builtin(v)?);
+    }
+    if v.contains('=') || v.starts_with('{') || v.contains('\n') {
+        return parse_profile(v);
+    }
+    builtin(v).and_then(parse_profile)
+}
+
+/// Convert a vector or rotation target from the profile's convention to FRD.
+fn to_frd(body: BodyConvention) -> Mat3 {
+    match body {
+        BodyConvention::Frd => frames::IDENTITY,
+        BodyConvention::Flu => frames::FLU_FRD,
+    }
+}
+
+fn load(p: VehicleProfile) -> Result<LoadedProfile, ImportError> {
+    if p.name.trim().is_empty() {
+        return Err(opt_err("profile.name", "must not be empty"));
+    }
+    let b = to_frd(p.body);
+    let dvl_to_body = match (&p.topics.dvl, &p.dvl) {
+        (_, Some(m)) => {
+            if !frames::is_rotation(&m.rotation, 1e-6) {
+                return Err(opt_err("profile.dvl.rotation", "must be a proper rotation matrix (orthonormal rows, determinant +1)"));
+            }
+            frames::mul(&b, &m.rotation)
+        }
+        (Some(_), None) => {
+            return Err(opt_err(
+                "profile.dvl",
+                "missing: `topics.dvl` is set, so the profile must say how the DVL is mounted (`[dvl] rotation = ...`; a DVL that reports in the body frame has the identity)",
+            ))
+        }
+        (None, None) => frames::IDENTITY,
+    };
+    if !p.beams.is_empty() && p.beams.len() != p.topics.ranges.len() {
+        return Err(opt_err(
+            "profile.beams",
+            format!("has {} beams for {} `topics.ranges` topics (one per topic, in order, or none)", p.beams.len(), p.topics.ranges.len()),
+        ));
+    }
+    let beams = p
+        .beams
+        .iter()
+        .enumerate()
+        .map(|(i, m)| beam_direction(m, p.body).map(|d| frames::apply(&b, d)).map_err(|r| opt_err(&format!("profile.beams[{i}]"), r)))
+        .collect::<Result<Vec<_>, _>>()?;
+    let t = p.topics;
+    let topics = TopicMapping {
+        namespace: t.namespace,
+        input: t.input,
+        velocity_command: t.velocity_command,
+        input_columns: t.input_columns,
+        thruster_commands: t.thruster_commands,
+        dvl: t.dvl,
+        ranges: t.ranges,
+        attitude: t.attitude,
+        ground_truth: t.ground_truth,
+        current: t.current,
+        optional: t.optional,
+    };
+    Ok(LoadedProfile { name: p.name, description: p.description, topics, sensors: SensorGeometry { dvl_to_body, beams } })
+}
+
+/// A beam's unit vector in the profile's convention.
+fn beam_direction(m: &BeamMounting, body: BodyConvention) -> Result<[f64; 3], String> {
+    let down = match body {
+        BodyConvention::Frd => 1.0,
+        BodyConvention::Flu => -1.0,
+    };
+    let d = match (m.direction, m.tilt_deg, m.azimuth_deg) {
+        (Some(d), None, None) => {
+            let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+            if !n.is_finite() || (n - 1.0).abs() > 1e-3 {
+                return Err(format!("direction must be a unit vector (its norm is {n})"));
+            }
+            d.map(|x| x / n)
+        }
+        (None, Some(tilt), Some(az)) => {
+            if !(tilt.is_finite() && (0.0..90.0).contains(&tilt)) {
+                return Err(format!("tilt_deg must be in [0, 90) degrees from straight down (is {tilt})"));
+            }
+            if !az.is_finite() {
+                return Err("azimuth_deg must be a number of degrees".into());
+            }
+            let (st, ct) = tilt.to_radians().sin_cos();
+            let (sa, ca) = az.to_radians().sin_cos();
+            [st * ca, st * sa, down * ct]
+        }
+        _ => return Err("give either `direction` or both `tilt_deg` and `azimuth_deg`".into()),
+    };
+    if d[2] * down <= 0.0 {
+        return Err("must point below the body's horizontal plane".into());
+    }
+    Ok(d)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_builtin_profile_is_the_thesis_vehicle() {
+        let p = default_profile();
+        assert_eq!(p.name, "desistek_saga");
+        assert_eq!(p.topics.namespace, "/desistek_saga");
+        assert_eq!(p.topics.ranges.len(), 4);
+        assert_eq!(p.sensors.dvl_to_body, frames::SAGA_DVL_TO_FRD);
+        let janus = estimator::footprint::default_janus();
+        for (a, b) in p.sensors.beams.iter().zip(janus) {
+            assert!(a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-12), "{a:?} vs {b:?}");
+        }
+        assert!(p.topics.optional.is_empty());
+    }
+
+    #[test]
+    fn an_flu_profile_is_held_in_frd() {
+        let text = r#"
+            name = "flu-vehicle"
+            body = "flu"
+            [topics]
+            input = "velocity_command"
+            velocity_command = "/cmd_vel"
+            dvl = "/dvl/twist"
+            ranges = ["/alt"]
+            [dvl]
+            rotation = [[1, 0, 0], [0, 1, 0], [0, 0, 1]]
+            [[beams]]
+            direction = [0, 0, -1]
+        "#;
+        let p = parse_profile(text).unwrap();
+        assert_eq!(p.sensors.dvl_to_body, frames::FLU_FRD);
+        assert_eq!(p.sensors.beams, vec![[0.0, 0.0, 1.0]]);
+        assert!(p.topics.attitude.is_none() && p.topics.ground_truth.is_none(), "no defaults leak in");
+        // The same as JSON.
+        let json = r#"{"name": "j", "body": "flu", "topics": {"input": "velocity_command", "velocity_command": "/cmd_vel"}}"#;
+        assert_eq!(parse_profile(json).unwrap().name, "j");
+    }
+
+    #[test]
+    fn bad_profiles_name_the_field() {
+        let field = |text: &str| parse_profile(text).unwrap_err().field().unwrap();
+        let base = "name = \"v\"\nbody = \"frd\"\n[topics]\ninput = \"velocity_command\"\nvelocity_command = \"c\"\n";
+        assert_eq!(field(&format!("{base}dvl = \"d\"\n")), "profile.dvl");
+        assert_eq!(field(&format!("{base}dvl = \"d\"\n[dvl]\nrotation = [[1,0,0],[0,1,0],[0,0,-1]]\n")), "profile.dvl.rotation");
+        assert_eq!(field(&format!("{base}ranges = [\"a\", \"b\"]\n[[beams]]\ntilt_deg = 10.0\nazimuth_deg = 0.0\n")), "profile.beams");
+        assert_eq!(field(&format!("{base}ranges = [\"a\"]\n[[beams]]\ndirection = [0, 0, -1]\n")), "profile.beams[0]");
+        assert_eq!(field(&format!("{base}ranges = [\"a\"]\n[[beams]]\ntilt_deg = 10.0\n")), "profile.beams[0]");
+        assert_eq!(field("name = \"v\"\nbody = \"sideways\"\n"), "profile");
+        let e = resolve_profile("bluerov").unwrap_err();
+        assert!(e.to_string().contains("desistek_saga"), "{e}");
+    }
+}
