@@ -161,20 +161,52 @@ fn spawn_event_pump(ctx: &Arc<Ctx>, id: &str, owner: &str) -> (mpsc::UnboundedSe
     let pump = tokio::spawn(async move {
         while let Some(m) = rx.recv().await {
             match m {
-                Msg::Event(kind, data) => match ctx.store.append_event(&id, &kind, &data).await {
-                    Ok(Some(ev)) => ctx.hub.publish(&id, ev),
-                    Ok(None) => {}
-                    Err(e) => tracing::warn!(error = %e, "could not store an event"),
-                },
+                Msg::Event(kind, data) => store_event(&ctx, &id, &kind, &data).await,
                 Msg::Progress(p, msg) => {
+                    // A later progress report supersedes this one: one try, counted if lost.
                     if let Err(e) = ctx.store.set_progress(&id, &owner, p, &msg).await {
-                        tracing::warn!(error = %e, "could not store progress");
+                        metrics::counter!("sdpgd_progress_updates_lost_total").increment(1);
+                        tracing::warn!(error = %e, "could not store progress (a later report supersedes it)");
                     }
                 }
             }
         }
     });
     (tx, pump)
+}
+
+/// First pause between attempts to store an event, doubled up to [`EVENT_RETRY_MAX`].
+const EVENT_RETRY_FIRST: Duration = Duration::from_millis(100);
+const EVENT_RETRY_MAX: Duration = Duration::from_secs(2);
+/// How long one event is retried before it is given up (and counted in
+/// `sdpgd_events_lost_total`): longer than the outages the watch rides out
+/// ([`crate::ops::WATCH_STORE_OUTAGE`]), so an event is not lost to a database restart.
+pub const EVENT_RETRY_BUDGET: Duration = Duration::from_secs(60);
+
+/// Store one event of the job and publish it to the watchers, retried while the store is
+/// unavailable (the pump is the job's only event writer, so later events wait and the order is
+/// kept). Given up after [`EVENT_RETRY_BUDGET`], or after one more try once the server is
+/// shutting down; a lost event is logged as an error and counted, never silent.
+async fn store_event(ctx: &Ctx, id: &str, kind: &str, data: &Value) {
+    let started = Instant::now();
+    let mut pause = EVENT_RETRY_FIRST;
+    loop {
+        match ctx.store.append_event(id, kind, data).await {
+            Ok(Some(ev)) => return ctx.hub.publish(id, ev),
+            Ok(None) => return,
+            Err(e) => {
+                let shutting_down = ctx.shutting_down.load(Ordering::SeqCst);
+                if shutting_down || started.elapsed() + pause > EVENT_RETRY_BUDGET {
+                    metrics::counter!("sdpgd_events_lost_total", "kind" => kind.to_string()).increment(1);
+                    tracing::error!(error = %e, kind, waited_s = started.elapsed().as_secs_f64(), "giving up storing a job event");
+                    return;
+                }
+                tracing::warn!(error = %e, kind, retry_in_ms = pause.as_millis() as u64, "could not store a job event; retrying");
+            }
+        }
+        tokio::time::sleep(pause).await;
+        pause = (pause * 2).min(EVENT_RETRY_MAX);
+    }
 }
 
 /// The heartbeat: extends the lease every third of it and picks up cancellation from the store

@@ -385,6 +385,19 @@ async fn a_watch_through_a_database_outage_is_interrupted_then_resumes() {
     assert_eq!(rest_ids, (last_id + 1..last_id + 1 + rest.len() as u64).collect::<Vec<_>>(), "the rest, every event once");
     let end = rest.last().expect("the terminal event");
     assert_eq!((end.event.as_str(), end.data["status"].as_str()), ("status", Some("successful")), "{end:?}");
+    // Events the solve made during the outage were stored after it, not dropped: the whole log
+    // has one row_result per output row and one completed.
+    let all = read_sse(&url, None, Duration::from_secs(60)).await;
+    let count = |kind: &str| all.iter().filter(|e| e.event == kind).count();
+    let mut rows: Vec<u64> = all
+        .iter()
+        .filter(|e| e.event == "row_result")
+        .flat_map(|e| e.data["rows"].as_array().cloned().unwrap_or_default())
+        .filter_map(|r| r.as_u64())
+        .collect();
+    rows.sort();
+    assert_eq!(rows, [0, 1], "{:?}", all.iter().map(|e| e.event.as_str()).collect::<Vec<_>>());
+    assert_eq!(count("completed"), 1);
 }
 
 /// Every SSE block of a stream (comments and keep-alives left out) until the server ends it.
