@@ -757,10 +757,21 @@ fn whole_file_compression_is_read_and_the_unreadable_is_named() {
     assert!(e.contains("zstd-compressed file") && e.contains("cannot decompress"), "{e}");
     let e = import::import(&[0x1F, 0x8B, 8, 0, 0, 0], &ImportOptions::default()).unwrap_err().to_string();
     assert!(e.contains("gzip") && e.contains("gunzip"), "{e}");
+    // A ROS 2 sqlite3 file without message definitions (recorded before Iron) is refused with
+    // what to do; a damaged one says so.
+    let fixtures = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+    let legacy = std::fs::read(fixtures.join("humble_no_definitions.db3")).unwrap();
+    let e = import::import(&legacy, &ImportOptions::default()).unwrap_err();
+    assert_eq!(e.code(), "import.unsupported_format");
+    let e = e.to_string();
+    assert!(e.contains("sqlite3") && e.contains(".db3") && e.contains("message definitions") && e.contains("mcap"), "{e}");
     let mut db3 = b"SQLite format 3\0".to_vec();
     db3.resize(4096, 0);
-    let e = import::import(&db3, &ImportOptions::default()).unwrap_err().to_string();
-    assert!(e.contains("sqlite3") && e.contains(".db3") && e.contains("MCAP"), "{e}");
+    let e = import::import(&db3, &ImportOptions::default()).unwrap_err();
+    assert_eq!(e.code(), "import.corrupt", "{e}");
+    assert!(e.to_string().contains(".db3"), "{e}");
+    let o = ImportOptions { format: import::Format::Mcap, ..Default::default() };
+    assert_eq!(import::import(&legacy, &o).unwrap_err().code(), "import.unknown_format");
 }
 
 #[test]
@@ -1699,7 +1710,8 @@ fn a_standard_body_frame_dvl_imports_with_its_profile() {
 }
 
 /// The committed fixtures written by rosbags (`server/tests/fixtures/make_fixtures.py`): the
-/// worked example's vehicle as a ROS 1 bag and as a ROS 2 MCAP bag, standard message definitions.
+/// worked example's vehicle as a ROS 1 bag, a ROS 2 MCAP bag and a ROS 2 sqlite3 bag (with its
+/// message definitions), standard message definitions.
 #[test]
 fn fixtures_written_by_rosbags_import_with_the_standard_dvl_profile() {
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
@@ -1707,7 +1719,9 @@ fn fixtures_written_by_rosbags_import_with_the_standard_dvl_profile() {
     o.apply_override("profile", include_str!("../../docs/profiles/standard-body-dvl.toml")).unwrap();
     let ros1 = import::import(&std::fs::read(dir.join("standard_dvl.bag")).unwrap(), &o).unwrap();
     let ros2 = import::import(&std::fs::read(dir.join("standard_dvl_ros2/standard_dvl_ros2.mcap")).unwrap(), &o).unwrap();
-    for (what, out) in [("ROS 1 bag", &ros1), ("ROS 2 MCAP", &ros2)] {
+    let db3 = import::import(&std::fs::read(dir.join("standard_dvl_db3/standard_dvl_db3.db3")).unwrap(), &o).unwrap();
+    assert_eq!(db3.report.format, "ros2-sqlite3");
+    for (what, out) in [("ROS 1 bag", &ros1), ("ROS 2 MCAP", &ros2), ("ROS 2 sqlite3", &db3)] {
         let v = stream(&out.run.dvl_velocity, "dvl");
         assert_eq!(v.len(), 30, "{what}");
         for row in &v.values {
@@ -1726,7 +1740,8 @@ fn fixtures_written_by_rosbags_import_with_the_standard_dvl_profile() {
         assert_eq!(imported, ["velocity_command", "dvl", "ranges", "attitude"], "{what}");
         assert!(out.report.topics.iter().all(|t| t.md5 != Md5Check::Mismatch), "{what}: {:?}", out.report.topics);
     }
-    // The two containers hold the same recording: the same run but for the description.
+    // The three containers hold the same recording: the same run but for the description.
     let strip = |r: &Run| Run { description: None, ..r.clone() };
     assert_eq!(strip(&ros1.run), strip(&ros2.run));
+    assert_eq!(strip(&db3.run), strip(&ros2.run));
 }

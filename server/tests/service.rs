@@ -571,6 +571,50 @@ async fn import_refuses_bad_options_and_unusable_recordings_precisely() {
     s.stop().await;
 }
 
+/// A ROS 2 sqlite3 bag (written by rosbags, `server/tests/fixtures/`) of another vehicle, with its
+/// vehicle profile as a document: REST (`?profile=` TOML) and gRPC (`ImportOptions.profile`)
+/// import it to the same run; a bad profile is 400 / INVALID_ARGUMENT naming the field.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_ros2_sqlite3_bag_imports_with_a_profile_over_rest_and_grpc() {
+    let s = TestServer::start(|_| {}).await;
+    let c = reqwest::Client::new();
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let bytes = std::fs::read(root.join("tests/fixtures/standard_dvl_db3/standard_dvl_db3.db3")).unwrap();
+    let profile = std::fs::read_to_string(root.join("../docs/profiles/standard-body-dvl.toml")).unwrap();
+    let r = c.post(format!("{}/runs/import", s.http)).query(&[("profile", profile.as_str()), ("name", "db3 over rest")]).body(bytes.clone()).send().await.unwrap();
+    assert_eq!(r.status(), 201);
+    let id = r.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_string();
+    let (st, rest_run) = get_json(&format!("{}/runs/{id}/data", s.http)).await;
+    assert_eq!(st, 200, "{rest_run}");
+    let v = &rest_run["dvl_velocity"]["values"][0];
+    assert_eq!((v[0].as_f64(), v[1].as_f64(), v[2].as_f64()), (Some(0.9), Some(-0.05), Some(0.1)), "{v}");
+    assert_eq!(rest_run["beam_directions"], json!([[0.0, 0.0, 1.0]]));
+
+    let mut g = s.grpc_client().await;
+    let options = pb::ImportOptions { name: "db3 over grpc".into(), format: "sqlite3".into(), topics: Default::default(), profile: profile.clone() };
+    let msgs = vec![
+        pb::ImportRunChunk { item: Some(pb::import_run_chunk::Item::Options(options)) },
+        pb::ImportRunChunk { item: Some(pb::import_run_chunk::Item::Data(bytes[..bytes.len() / 2].to_vec())) },
+        pb::ImportRunChunk { item: Some(pb::import_run_chunk::Item::Data(bytes[bytes.len() / 2..].to_vec())) },
+    ];
+    let summary = g.import_run(futures::stream::iter(msgs)).await.unwrap().into_inner();
+    let (_, grpc_run) = get_json(&format!("{}/runs/{}/data", s.http, summary.id)).await;
+    for k in ["dvl_velocity", "ranges", "attitude", "inputs", "beam_directions"] {
+        assert_eq!(grpc_run[k], rest_run[k], "{k}");
+    }
+
+    let bad = profile.replace("rotation = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]", "rotation = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]]");
+    let r = c.post(format!("{}/runs/import", s.http)).query(&[("profile", bad.as_str())]).body(bytes.clone()).send().await.unwrap();
+    assert_eq!(r.status(), 400);
+    assert_eq!(r.json::<Value>().await.unwrap()["field"], "profile.dvl.rotation");
+    let options = pb::ImportOptions { name: "bad".into(), format: String::new(), topics: Default::default(), profile: bad };
+    let msgs = vec![pb::ImportRunChunk { item: Some(pb::import_run_chunk::Item::Options(options)) }, pb::ImportRunChunk { item: Some(pb::import_run_chunk::Item::Data(bytes)) }];
+    let e = g.import_run(futures::stream::iter(msgs)).await.unwrap_err();
+    assert_eq!(e.code(), tonic::Code::InvalidArgument, "{e:?}");
+    assert!(e.message().contains("profile.dvl.rotation") || e.metadata().get("x-field").is_some_and(|f| f == "profile.dvl.rotation"), "{e:?}");
+    s.stop().await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn a_job_over_a_run_reaches_the_problem_builder() {
     let s = TestServer::start(|_| {}).await;

@@ -37,7 +37,7 @@ base = run_of(original)
 streams = sorted(k for k, v in base.items() if isinstance(v, dict) and "t" in v)
 check({"depth", "dvl", "attitude"} <= set(streams) or len(streams) >= 3, f"the original has its streams: {streams}")
 
-for name in ["ros1.mcap", "ros1.mcap.zstd", "original.bag.bz2", "ros2dir"]:
+for name in ["ros1.mcap", "ros1.mcap.zstd", "original.bag.bz2", "ros2dir", "ros2db3"]:
     p, doc = sdpgd_import(d / name)
     check(p.returncode == 0, f"{name} imports ({p.stderr.strip()[:300]})")
     run = run_of(doc)
@@ -49,7 +49,7 @@ for name in ["ros1.mcap", "ros1.mcap.zstd", "original.bag.bz2", "ros2dir"]:
     check(not differ, f"{name}: the run's other fields identical ({sorted(others)}); differ: "
           + "; ".join(f"{k}: {str(run.get(k))[:150]} vs {str(others[k])[:150]}" for k in differ))
 
-for name, words in [("original.bag.gz", ["gzip", "gunzip"]), ("legacy.db3", ["sqlite3", ".db3", "mcap"]),
+for name, words in [("original.bag.gz", ["gzip", "gunzip"]), ("legacy.db3", ["sqlite3", ".db3", "message definitions", "mcap"]),
                     ("notabag", ["metadata.yaml"])]:
     p, _ = sdpgd_import(d / name)
     msg = p.stderr.strip()

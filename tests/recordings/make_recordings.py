@@ -4,15 +4,18 @@
 
 OUT_DIR gets: original.bag (a copy), ros1.mcap (ROS 1 in MCAP, written by the mcap writer from the
 raw messages rosbags reads), ros1.mcap.zstd (whole-file zstd), original.bag.bz2 (whole-file bzip2),
-original.bag.gz (gzip, must be refused), ros2dir/ (metadata.yaml + ros2dir_0.mcap), legacy.db3 (an
-SQLite database laid out like rosbag2's sqlite3 storage, must be refused), notabag/ (a directory
-without metadata.yaml, must be refused).
+original.bag.gz (gzip, must be refused), ros2dir/ (metadata.yaml + ros2dir_0.mcap), ros2db3/ (the
+bag converted by `rosbags-convert` into a ROS 2 bag with sqlite3 storage, rosbag2 version 9, with
+its message definitions), legacy.db3 (an SQLite database laid out like rosbag2's sqlite3 storage
+before Iron, without message definitions, must be refused), notabag/ (a directory without
+metadata.yaml, must be refused).
 """
 
 import bz2
 import gzip
 import shutil
 import sqlite3
+import subprocess
 import sys
 from pathlib import Path
 
@@ -59,6 +62,11 @@ shutil.copy(out / "ros1.mcap", d / "ros2dir_0.mcap")
 (d / "metadata.yaml").write_text(
     "rosbag2_bagfile_information:\n  version: 5\n  storage_identifier: mcap\n"
     "  relative_file_paths:\n    - ros2dir_0.mcap\n")
+
+shutil.rmtree(out / "ros2db3", ignore_errors=True)
+subprocess.run([str(Path(sys.executable).with_name("rosbags-convert")), "--src", str(bag), "--dst", str(out / "ros2db3"),
+                "--dst-storage", "sqlite3", "--dst-version", "9"], check=True)
+print("ros2db3/:", ", ".join(sorted(p.name for p in (out / "ros2db3").iterdir())))
 
 db = sqlite3.connect(out / "legacy.db3")
 db.executescript(

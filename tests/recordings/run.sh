@@ -4,8 +4,10 @@
 # and the mcap writer (PyPI, pinned) as ROS 1 inside MCAP (profile `ros1`, `ros1msg` schemas, as
 # `mcap convert` writes it), that MCAP zstd-compressed as a whole file (`.mcap.zstd`, zstandard),
 # the bag bzip2-compressed as a whole, the MCAP inside a ROS 2 bag directory (metadata.yaml +
-# storage file); and the refusals that must name the format and what to do (gzip, a ROS 2
-# sqlite3 `.db3`, a directory that is no bag). The recordings are made at test time in a
+# storage file), the bag converted by `rosbags-convert` into a ROS 2 bag with sqlite3 storage
+# (with its message definitions); and the refusals that must name the format and what to do
+# (gzip, a ROS 2 sqlite3 `.db3` recorded before Iron, without definitions, a directory that is no
+# bag). The recordings are made at test time in a
 # temporary folder: nothing from ../shared is copied into the repository.
 # Prints `SKIP: …` and exits 0 without Python / PyPI or without ../shared.
 set -euo pipefail

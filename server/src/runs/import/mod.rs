@@ -1,5 +1,6 @@
-//! Import of recordings into runs: ROS1 bags (chunked; uncompressed, bz2 or lz4 chunks) and
-//! MCAP files (ROS2: `cdr` messages with `ros2msg` schemas; chunks none, lz4 or zstd).
+//! Import of recordings into runs: ROS1 bags (chunked; uncompressed, bz2 or lz4 chunks), MCAP
+//! files (ROS2: `cdr` messages with `ros2msg` schemas, or ROS 1 inside MCAP; chunks none, lz4 or
+//! zstd) and ROS 2 sqlite3 storage files (`.db3` with their message definitions, [`db3`]).
 //!
 //! [`import`] reads a bag ([`bag`]), decodes every message the topic mapping needs from the
 //! definitions stored in the bag's connection records ([`msgdef`], [`wire`]: no message layout is
@@ -59,6 +60,7 @@
 //! in the report and fail only when a role needs them. ROS2 has no md5sums.
 
 pub mod bag;
+pub mod db3;
 pub mod error;
 pub mod frames;
 pub mod mcap;
@@ -95,6 +97,21 @@ pub enum Format {
     RosBag,
     /// MCAP (ROS2, CDR messages with `ros2msg` schemas).
     Mcap,
+    /// ROS 2 sqlite3 storage (`.db3`) with its message definitions.
+    #[serde(alias = "db3")]
+    Sqlite3,
+}
+
+impl Format {
+    /// The name options use.
+    pub fn name(self) -> &'static str {
+        match self {
+            Format::Auto => "auto",
+            Format::RosBag => "rosbag",
+            Format::Mcap => "mcap",
+            Format::Sqlite3 => "sqlite3",
+        }
+    }
 }
 
 /// Which clock the run's times come from.
@@ -473,7 +490,7 @@ pub struct StreamReport {
 /// What the import found and did.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ImportReport {
-    /// `ros1` or `mcap`.
+    /// `ros1`, `mcap` or `ros2-sqlite3`.
     pub format: String,
     /// Chunk compressions seen.
     pub compression: Vec<String>,
@@ -594,12 +611,10 @@ const SQLITE_MAGIC: &[u8] = b"SQLite format 3\0";
 fn import_container(bytes: &[u8], options: &ImportOptions) -> Result<ImportedRun, ImportError> {
     validate_options(options)?;
     if bytes.starts_with(SQLITE_MAGIC) {
-        return Err(ImportError::UnsupportedFormat {
-            format: "ROS 2 sqlite3 storage (.db3)".into(),
-            detail: "this is an SQLite database, the storage of ROS 2 bags before Iron; convert it to MCAP \
-                     (`ros2 bag convert -i BAG_DIR -o out.yaml` with `storage_id: mcap`, or `rosbags-convert`) and import the .mcap"
-                .into(),
-        });
+        return match options.format {
+            Format::Auto | Format::Sqlite3 => assemble(db3::read_db3(bytes)?, "ros2-sqlite3", options),
+            _ => Err(ImportError::UnknownFormat { detail: format!("format `{}` was requested but the file is an SQLite database (a ROS 2 `.db3`)", options.format.name()) }),
+        };
     }
     let detected = if bytes.starts_with(bag::ROSBAG_MAGIC) {
         Format::RosBag
@@ -621,6 +636,11 @@ fn import_container(bytes: &[u8], options: &ImportOptions) -> Result<ImportedRun
                 detail: "format `rosbag` was requested but the file does not start with `#ROSBAG V2.0`".into(),
             })
         }
+        (Format::Sqlite3, _) => {
+            return Err(ImportError::UnknownFormat {
+                detail: "format `sqlite3` was requested but the file is not an SQLite database".into(),
+            })
+        }
         _ => {
             let head: String = bytes
                 .iter()
@@ -628,7 +648,7 @@ fn import_container(bytes: &[u8], options: &ImportOptions) -> Result<ImportedRun
                 .map(|b| if b.is_ascii_graphic() { *b as char } else { '.' })
                 .collect();
             return Err(ImportError::UnknownFormat {
-                detail: format!("the file starts with `{head}`, neither `#ROSBAG V2.0` nor the MCAP magic"),
+                detail: format!("the file starts with `{head}`, neither `#ROSBAG V2.0`, the MCAP magic nor an SQLite database (a ROS 2 .db3)"),
             });
         }
     };
@@ -1615,7 +1635,11 @@ fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<Import
     let roles = role_reports(&ctx, &topic_reports);
     run.description = Some(format!(
         "imported from {} with vehicle profile `{}`: {} messages on {} topics, {:.1} s; source frame {:?} ({evidence}); run frame {:?}",
-        if format == "mcap" { "an MCAP file" } else { "a ROS1 bag" },
+        match format {
+            "mcap" => "an MCAP file",
+            "ros2-sqlite3" => "a ROS 2 sqlite3 storage file",
+            _ => "a ROS1 bag",
+        },
         o.profile,
         raw.messages.len(),
         topic_reports.len(),
