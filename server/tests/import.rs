@@ -1745,3 +1745,36 @@ fn fixtures_written_by_rosbags_import_with_the_standard_dvl_profile() {
     assert_eq!(strip(&ros1.run), strip(&ros2.run));
     assert_eq!(strip(&db3.run), strip(&ros2.run));
 }
+
+/// The readers keep the bytes only of the topics a role uses (issue #15: memory bounded by the
+/// streams kept); the other topics' messages stay, with their times, for the report.
+#[test]
+fn readers_keep_only_the_bytes_of_the_topics_in_use() {
+    let keep: std::collections::BTreeSet<String> = ["desistek_saga/dvl".to_string()].into();
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+    let ros1 = bag(&Synthetic::default(), Compression::Lz4, 3);
+    let all = import::bag::read_ros1(&ros1, None).unwrap();
+    let some = import::bag::read_ros1(&ros1, Some(&keep)).unwrap();
+    let mcap = synthetic_mcap(false);
+    let all_m = import::mcap::read_mcap(&mcap, None).unwrap();
+    let some_m = import::mcap::read_mcap(&mcap, Some(&keep)).unwrap();
+    let db3 = std::fs::read(dir.join("standard_dvl_db3/standard_dvl_db3.db3")).unwrap();
+    let keep_db3: std::collections::BTreeSet<String> = ["auv/altimeter".to_string()].into();
+    let all_d = import::db3::read_db3(&db3, None).unwrap();
+    let some_d = import::db3::read_db3(&db3, Some(&keep_db3)).unwrap();
+    for (what, all, some, kept) in [("ros1", &all, &some, "/desistek_saga/dvl"), ("mcap", &all_m, &some_m, "/desistek_saga/dvl"), ("db3", &all_d, &some_d, "/auv/altimeter")] {
+        assert_eq!(all.messages.len(), some.messages.len(), "{what}: every message is still counted");
+        let topic = |raw: &import::bag::RawBag, conn: u32| raw.connections.iter().find(|c| c.id == conn).unwrap().topic.clone();
+        let mut kept_n = 0;
+        for (a, s) in all.messages.iter().zip(&some.messages) {
+            assert_eq!((a.conn, a.time_ns), (s.conn, s.time_ns), "{what}");
+            if topic(some, s.conn) == kept {
+                assert_eq!(a.data, s.data, "{what}");
+                kept_n += 1;
+            } else {
+                assert!(s.data.is_empty() && !a.data.is_empty(), "{what}: {} dropped", topic(some, s.conn));
+            }
+        }
+        assert!(kept_n > 0, "{what}");
+    }
+}

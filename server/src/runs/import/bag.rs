@@ -385,8 +385,19 @@ fn hex(b: &[u8]) -> String {
     b.iter().map(|x| format!("{x:02x}")).collect()
 }
 
-/// Read a ROS1 bag's connections and messages.
-pub fn read_ros1(bytes: &[u8]) -> Result<RawBag, ImportError> {
+/// Which topics' message bytes a reader keeps: topic names without the leading `/`; `None`
+/// keeps every topic's. Messages of the other topics keep their connection and record time (the
+/// report counts them) but not their bytes, so an import's memory grows with the streams it
+/// uses, not with the camera frames beside them.
+pub type TopicFilter<'a> = Option<&'a std::collections::BTreeSet<String>>;
+
+/// Whether `filter` keeps the bytes of `topic`'s messages.
+pub fn keeps(filter: TopicFilter<'_>, topic: &str) -> bool {
+    filter.is_none_or(|f| f.contains(topic.trim_start_matches('/')))
+}
+
+/// Read a ROS1 bag's connections and messages (the bytes of the topics `filter` keeps).
+pub fn read_ros1(bytes: &[u8], filter: TopicFilter<'_>) -> Result<RawBag, ImportError> {
     let chunk_offsets = check_structure(bytes)?;
     let mut file =
         tempfile::NamedTempFile::new().map_err(|e| ImportError::Io(format!("creating a temporary file: {e}")))?;
@@ -396,6 +407,7 @@ pub fn read_ros1(bytes: &[u8]) -> Result<RawBag, ImportError> {
     let bag = RosBag::new(file.path()).map_err(|e| corrupt("bag header", 0, e.to_string()))?;
 
     let mut out = RawBag::default();
+    let mut kept: std::collections::HashMap<u32, bool> = std::collections::HashMap::new();
     let mut chunk_index = 0usize;
     for record in bag.chunk_records() {
         let offset = chunk_offsets.get(chunk_index).copied().unwrap_or(0);
@@ -435,15 +447,19 @@ pub fn read_ros1(bytes: &[u8]) -> Result<RawBag, ImportError> {
                             ))
                         }
                         Some(_) => {}
-                        None => out.connections.push(conn),
+                        None => {
+                            kept.insert(conn.id, keeps(filter, &conn.topic));
+                            out.connections.push(conn)
+                        }
                     }
                 }
                 MessageRecord::MessageData(m) => {
+                    let keep = kept.get(&m.conn_id).copied().unwrap_or(true);
                     out.messages.push(BagMessage {
                         conn: m.conn_id,
                         time_ns: m.time,
                         chunk_offset: Some(offset),
-                        data: m.data.to_vec(),
+                        data: if keep { m.data.to_vec() } else { Vec::new() },
                     });
                 }
             }

@@ -29,14 +29,15 @@ fn damaged(detail: String) -> ImportError {
     ImportError::Corrupt { what: "ROS 2 sqlite3 storage (.db3)".into(), offset: 0, detail }
 }
 
-/// Read a rosbag2 sqlite3 storage file: its topics as connections, its messages by timestamp.
-pub fn read_db3(bytes: &[u8]) -> Result<RawBag, ImportError> {
+/// Read a rosbag2 sqlite3 storage file: its topics as connections, its messages by timestamp
+/// (the bytes of the topics `filter` keeps).
+pub fn read_db3(bytes: &[u8], filter: super::bag::TopicFilter<'_>) -> Result<RawBag, ImportError> {
     let mut file = tempfile::Builder::new().prefix("sdpgd-import-").suffix(".db3").tempfile().map_err(|e| ImportError::Io(format!("a temporary file for the .db3: {e}")))?;
     file.write_all(bytes).and_then(|_| file.flush()).map_err(|e| ImportError::Io(format!("writing the .db3 to a temporary file: {e}")))?;
     let path = file.path().to_path_buf();
     let read = async move {
         let mut conn = SqliteConnectOptions::new().filename(&path).read_only(true).immutable(true).connect().await.map_err(|e| damaged(format!("SQLite cannot open it: {e}")))?;
-        let out = read_tables(&mut conn).await;
+        let out = read_tables(&mut conn, filter).await;
         let _ = conn.close().await;
         out
     };
@@ -47,7 +48,7 @@ pub fn read_db3(bytes: &[u8]) -> Result<RawBag, ImportError> {
     }
 }
 
-async fn read_tables(conn: &mut SqliteConnection) -> Result<RawBag, ImportError> {
+async fn read_tables(conn: &mut SqliteConnection, filter: super::bag::TopicFilter<'_>) -> Result<RawBag, ImportError> {
     let tables: Vec<String> = sqlx::query_scalar("SELECT name FROM sqlite_master WHERE type = 'table'")
         .fetch_all(&mut *conn)
         .await
@@ -92,7 +93,10 @@ async fn read_tables(conn: &mut SqliteConnection) -> Result<RawBag, ImportError>
         };
         connections.push(BagConnection { id, topic, type_name, md5sum: String::new(), definition, caller_id: String::new(), encoding });
     }
-    let rows = sqlx::query("SELECT topic_id, timestamp, data FROM messages ORDER BY timestamp, id")
+    // Only the kept topics' bytes leave SQLite (ids are integers from the file, not input text).
+    let kept: Vec<String> = connections.iter().filter(|c| super::bag::keeps(filter, &c.topic)).map(|c| c.id.to_string()).collect();
+    let select = format!("SELECT topic_id, timestamp, CASE WHEN topic_id IN ({}) THEN data ELSE X'' END FROM messages ORDER BY timestamp, id", kept.join(","));
+    let rows = sqlx::query(sqlx::AssertSqlSafe(select))
         .fetch_all(&mut *conn)
         .await
         .map_err(|e| damaged(format!("table `messages`: {e}")))?;

@@ -85,10 +85,12 @@ struct SchemaRec {
     data: String,
 }
 
-#[derive(Default)]
-struct State {
+struct State<'f> {
     schemas: BTreeMap<u16, SchemaRec>,
     out: RawBag,
+    filter: super::bag::TopicFilter<'f>,
+    /// Whether each channel's message bytes are kept.
+    kept: BTreeMap<u32, bool>,
 }
 
 /// How a channel's messages are decoded: ROS 2 (`cdr` messages, `ros2msg` schemas) or ROS 1
@@ -108,7 +110,7 @@ fn channel_encoding(message_encoding: &str, schema_encoding: &str) -> MessageEnc
 
 /// Walk records in `buf` (file offset `base` of `buf[0]`); `in_chunk` forbids nested chunks.
 /// Returns the position after a footer record, if one was met.
-fn walk(buf: &[u8], base: u64, in_chunk: bool, st: &mut State) -> Result<Option<usize>, ImportError> {
+fn walk(buf: &[u8], base: u64, in_chunk: bool, st: &mut State<'_>) -> Result<Option<usize>, ImportError> {
     let mut pos = 0usize;
     while pos < buf.len() {
         // Inside a chunk, errors give the chunk record's offset (`base`).
@@ -194,6 +196,7 @@ fn walk(buf: &[u8], base: u64, in_chunk: bool, st: &mut State) -> Result<Option<
                             (s.name.clone(), s.data.clone(), enc)
                         }
                     };
+                    st.kept.insert(id, super::bag::keeps(st.filter, &topic));
                     st.out.connections.push(BagConnection {
                         id,
                         topic,
@@ -217,7 +220,8 @@ fn walk(buf: &[u8], base: u64, in_chunk: bool, st: &mut State) -> Result<Option<
                 let _sequence = f.u32()?;
                 let log_time = f.u64()?;
                 let _publish_time = f.u64()?;
-                let data = f.rest().to_vec();
+                let keep = st.kept.get(&conn).copied().unwrap_or(true);
+                let data = if keep { f.rest().to_vec() } else { Vec::new() };
                 st.out.messages.push(BagMessage {
                     conn,
                     time_ns: log_time,
@@ -317,15 +321,15 @@ fn decompress(compression: &str, stored: &[u8], size: u64, at: u64) -> Result<Ve
     Ok(out)
 }
 
-/// Read an MCAP file's channels and messages.
-pub fn read_mcap(bytes: &[u8]) -> Result<RawBag, ImportError> {
+/// Read an MCAP file's channels and messages (the bytes of the topics `filter` keeps).
+pub fn read_mcap(bytes: &[u8], filter: super::bag::TopicFilter<'_>) -> Result<RawBag, ImportError> {
     let magic = super::MCAP_MAGIC;
     if !bytes.starts_with(magic) {
         return Err(ImportError::UnknownFormat {
             detail: "the file does not start with the MCAP magic".into(),
         });
     }
-    let mut st = State::default();
+    let mut st = State { schemas: BTreeMap::new(), out: RawBag::default(), filter, kept: BTreeMap::new() };
     let body = &bytes[magic.len()..];
     let end = walk(body, magic.len() as u64, false, &mut st)?;
     let Some(end) = end else {

@@ -612,7 +612,7 @@ fn import_container(bytes: &[u8], options: &ImportOptions) -> Result<ImportedRun
     validate_options(options)?;
     if bytes.starts_with(SQLITE_MAGIC) {
         return match options.format {
-            Format::Auto | Format::Sqlite3 => assemble(db3::read_db3(bytes)?, "ros2-sqlite3", options),
+            Format::Auto | Format::Sqlite3 => assemble(db3::read_db3(bytes, Some(&role_topics(options)))?, "ros2-sqlite3", options),
             _ => Err(ImportError::UnknownFormat { detail: format!("format `{}` was requested but the file is an SQLite database (a ROS 2 `.db3`)", options.format.name()) }),
         };
     }
@@ -624,8 +624,8 @@ fn import_container(bytes: &[u8], options: &ImportOptions) -> Result<ImportedRun
         Format::Auto
     };
     let (raw, format) = match (options.format, detected) {
-        (Format::Mcap, Format::Mcap) | (Format::Auto, Format::Mcap) => (mcap::read_mcap(bytes)?, "mcap"),
-        (Format::RosBag, Format::RosBag) | (Format::Auto, Format::RosBag) => (bag::read_ros1(bytes)?, "ros1"),
+        (Format::Mcap, Format::Mcap) | (Format::Auto, Format::Mcap) => (mcap::read_mcap(bytes, Some(&role_topics(options)))?, "mcap"),
+        (Format::RosBag, Format::RosBag) | (Format::Auto, Format::RosBag) => (bag::read_ros1(bytes, Some(&role_topics(options)))?, "ros1"),
         (Format::Mcap, _) => {
             return Err(ImportError::UnknownFormat {
                 detail: "format `mcap` was requested but the file does not start with the MCAP magic".into(),
@@ -653,6 +653,20 @@ fn import_container(bytes: &[u8], options: &ImportOptions) -> Result<ImportedRun
         }
     };
     assemble(raw, format, options)
+}
+
+/// The topics of every configured role, resolved under the namespace, without the leading `/`:
+/// the only ones whose message bytes the readers keep.
+fn role_topics(o: &ImportOptions) -> std::collections::BTreeSet<String> {
+    let t = &o.topics;
+    let singles = [&t.velocity_command, &t.dvl, &t.attitude, &t.ground_truth, &t.current];
+    singles
+        .into_iter()
+        .flatten()
+        .chain(&t.thruster_commands)
+        .chain(&t.ranges)
+        .map(|n| norm_topic(&resolve_topic(&t.namespace, n)).to_string())
+        .collect()
 }
 
 fn opt_err(field: &str, reason: impl Into<String>) -> ImportError {
