@@ -1,18 +1,50 @@
 //! Gridding of reconstructed seabed soundings into a regular elevation grid.
 //!
-//! Each sounding (x, y, elevation z, standard deviation σ) contributes to every cell whose
+//! Each sounding i (x, y, elevation z, standard deviation σ) contributes to every cell whose
 //! centre lies within `search_radius` of it, with the Gaussian weight
 //! w = exp(−r² / (2 s²)), s = `gaussian_width` — the Gaussian-weighted mean that MB-System's
-//! `mbgrid` uses by default (`-F1`). For cell c:
+//! `mbgrid` uses by default (`-F1`). For cell c, sums over the soundings that reach it:
 //!
 //! ```text
-//! ẑ_c   = Σ w_i z_i / Σ w_i
-//! σ̂_c²  = Σ w_i² σ_i² / (Σ w_i)²          (propagated posterior uncertainty of the weighted mean)
-//! hits_c = #{ i : r_i ≤ footprint }       (soundings within half a cell diagonal of the centre)
+//! ẑ_c     = Σ w_i z_i / Σ w_i                                elevation
+//! σ_m,c²  = Σ w_i² σ_i² / (Σ w_i)²                           std² of the weighted mean (noise propagated)
+//! n_eff   = (Σ w_i)² / Σ w_i²                                effective number of soundings
+//! s_c²    = n_eff / (n_eff − 1) · Σ w_i (z_i − ẑ_c)² / Σ w_i   `spread`: the soundings' weighted std (mbgrid's)
+//! σ̄_c²    = Σ w_i σ_i² / Σ w_i                               the noise's share of s_c²
+//! τ_c²    = max(0, s_c² − σ̄_c² (1 + 2 √(2 / (n_eff − 1))))   the seabed's own variance under the kernel
+//! u_c     = √(σ_m,c² + τ_c²)                                 `uncertainty`
+//! hits_c  = #{ i : sounding i lies inside cell c }           `hits`
 //! ```
 //!
-//! Cells that no sounding reaches are empty (NaN elevation and uncertainty, zero hits); nothing
-//! is interpolated into them.
+//! **What `uncertainty` is.** The standard deviation of ẑ_c as the seabed elevation at the cell
+//! centre: the noise left in the weighted mean (σ_m, which shrinks like 1/√n_eff with more
+//! soundings) plus the seabed's variation under the kernel (τ), which the mean of soundings
+//! around the centre, not on it, cannot remove whatever their number. It is *not* the
+//! standard-deviation layer of MB-System or GMT (`mbgrid -M`, `blockmean -E`): that layer is the
+//! spread of the soundings, here `spread` (s_c, weighted like mbgrid's), which contains the noise
+//! σ itself and does not shrink with more soundings; nor is it σ_m alone, right only for a
+//! seabed flat across the kernel and otherwise far too small (the tests, and `sdpgd survey`
+//! against a simulated survey's true seabed, measure how often |ẑ_c − z_true| ≤ u_c and 2 u_c).
+//!
+//! τ counts only the spread that noise alone does not explain: beyond σ̄_c² *plus two standard
+//! errors* of s_c² under Gaussian noise alone (σ̄_c² √(2/(n_eff − 1))). With σ̄_c² only, a flat
+//! seabed's chance spread is positive in half the cells, and with n_eff ≈ 100 that chance alone
+//! is several times σ_m,c² (84 % of cells within 1 u instead of 68 % in the flat-seabed test).
+//! With fewer than two effective soundings (n_eff ≤ 1) the spread is unknown: `spread` NaN, τ 0.
+//!
+//! Measured alternatives (`sdpgd survey`, docs/survey.md): the spread of the soundings inside
+//! the cell only (GMT `blockmean -E`), plus the kernel mean's departure from the cell's own mean,
+//! covered 54 % / 82 % of cells within 1 u / 2 u (too small: it misses the relief the kernel's
+//! three-cell reach averages in); the kernel spread here covers about 80 % / 98 %, a little
+//! conservative, since a mean of soundings spread around the centre averages part of the relief
+//! out. Not included: horizontal position error × seabed slope (a full TPU).
+//!
+//! **Which cells are filled.** A cell has an elevation only when at least one sounding lies
+//! inside it (`hits_c ≥ 1`): the search radius spreads a sounding's *weight* over the
+//! neighbouring cells' means, never a value into a cell no sounding reached (MB-System's
+//! default without `-C` interpolation). `reached` counts the cells within the search radius of
+//! some sounding, the coverage the radius alone would claim. Empty cells have NaN elevation,
+//! uncertainty and spread and zero hits; nothing is interpolated into them.
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -58,6 +90,8 @@ pub struct GridError {
 
 /// A regular grid, row-major from (x_min, y_min): cell (i, j) has centre
 /// (x_min + (i + ½)·cell, y_min + (j + ½)·cell) and index j·nx + i.
+///
+/// As JSON (a job's `results.grid`) every NaN is `null`; [`SeabedGrid::from_json`] reads it back.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SeabedGrid {
     pub nx: usize,
@@ -66,11 +100,26 @@ pub struct SeabedGrid {
     pub y_min: f64,
     pub cell_size: f64,
     /// ẑ per cell (NaN: empty).
+    #[serde(deserialize_with = "nullable_floats")]
     pub elevation: Vec<f64>,
-    /// σ̂ per cell (NaN: empty).
+    /// u_c per cell, the std of ẑ_c as the seabed at the cell centre (NaN: empty); see the module doc.
+    #[serde(deserialize_with = "nullable_floats")]
     pub uncertainty: Vec<f64>,
-    /// Soundings within the cell's footprint.
+    /// s_c per cell, the std of the soundings inside the cell (GMT `blockmean -E`'s std layer;
+    /// NaN: fewer than two inside). Absent from grids made before it existed.
+    #[serde(default, deserialize_with = "nullable_floats")]
+    pub spread: Vec<f64>,
+    /// Soundings inside the cell.
     pub hits: Vec<u32>,
+    /// Cells within the search radius of some sounding (filled or not).
+    #[serde(default)]
+    pub reached: usize,
+}
+
+/// A JSON array of numbers and nulls (NaN) as floats.
+fn nullable_floats<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
+    let v: Vec<Option<f64>> = Deserialize::deserialize(d)?;
+    Ok(v.into_iter().map(|x| x.unwrap_or(f64::NAN)).collect())
 }
 
 impl SeabedGrid {
@@ -78,10 +127,159 @@ impl SeabedGrid {
     pub fn filled(&self) -> usize {
         self.elevation.iter().filter(|v| v.is_finite()).count()
     }
+
+    /// The centre of cell (i, j).
+    pub fn centre(&self, i: usize, j: usize) -> (f64, f64) {
+        (self.x_min + (i as f64 + 0.5) * self.cell_size, self.y_min + (j as f64 + 0.5) * self.cell_size)
+    }
+
+    /// A grid from its JSON (a job's `results.grid`, nulls for empty cells; other members such
+    /// as `frame` and `origin` ignored): the one reader of the service's grids. Errors name the
+    /// member; every layer must have nx · ny cells (`spread` may be absent).
+    pub fn from_json(v: &serde_json::Value) -> Result<SeabedGrid, GridError> {
+        let g: SeabedGrid = serde_path_to_error::deserialize(v).map_err(|e| {
+            let path = e.path().to_string();
+            GridError { field: "grid", reason: format!("{}{}", if path == "." { String::new() } else { format!("`{path}`: ") }, e.into_inner()) }
+        })?;
+        let n = g.nx.checked_mul(g.ny).filter(|n| *n > 0).ok_or_else(|| GridError { field: "grid", reason: format!("{} × {} cells", g.nx, g.ny) })?;
+        let lens = [g.elevation.len(), g.uncertainty.len(), g.hits.len()];
+        if lens.iter().any(|l| *l != n) || !(g.spread.is_empty() || g.spread.len() == n) {
+            return Err(GridError {
+                field: "grid",
+                reason: format!("{} × {} cells with {} elevations, {} uncertainties, {} hits, {} spreads", g.nx, g.ny, lens[0], lens[1], lens[2], g.spread.len()),
+            });
+        }
+        if !(g.cell_size.is_finite() && g.cell_size > 0.0 && g.x_min.is_finite() && g.y_min.is_finite()) {
+            return Err(GridError { field: "grid", reason: "cell_size, x_min and y_min must be finite and cell_size positive".into() });
+        }
+        Ok(g)
+    }
+}
+
+/// Per-cell sums over the soundings that reach the cell (weights w).
+#[derive(Clone, Copy, Default)]
+struct CellSums {
+    /// Σ w, Σ w², Σ w z, Σ w² σ², Σ w σ².
+    w: f64,
+    w2: f64,
+    wz: f64,
+    w2v: f64,
+    wv: f64,
+    /// Σ w (z − ẑ)², in the second pass.
+    wdev2: f64,
+}
+
+/// The grid's geometry and kernel, from a checked spec.
+struct Layout {
+    nx: usize,
+    ny: usize,
+    x_min: f64,
+    y_min: f64,
+    cell: f64,
+    s: f64,
+    radius: f64,
+}
+
+impl Layout {
+    /// The cell a point lies in, if inside the grid.
+    fn cell_of(&self, x: f64, y: f64) -> Option<usize> {
+        let (i, j) = (((x - self.x_min) / self.cell).floor(), ((y - self.y_min) / self.cell).floor());
+        (i >= 0.0 && j >= 0.0 && (i as usize) < self.nx && (j as usize) < self.ny).then(|| j as usize * self.nx + i as usize)
+    }
+
+    /// Every cell whose centre lies within the search radius of `p`, with its weight.
+    fn reach(&self, p: &Sounding, mut f: impl FnMut(usize, f64)) {
+        let reach = (self.radius / self.cell).ceil() as isize;
+        let ci = ((p.x - self.x_min) / self.cell).floor() as isize;
+        let cj = ((p.y - self.y_min) / self.cell).floor() as isize;
+        for j in (cj - reach).max(0)..=(cj + reach).min(self.ny as isize - 1) {
+            for i in (ci - reach).max(0)..=(ci + reach).min(self.nx as isize - 1) {
+                let xc = self.x_min + (i as f64 + 0.5) * self.cell;
+                let yc = self.y_min + (j as f64 + 0.5) * self.cell;
+                let r2 = (p.x - xc).powi(2) + (p.y - yc).powi(2);
+                if r2 <= self.radius * self.radius {
+                    f(j as usize * self.nx + i as usize, (-r2 / (2.0 * self.s * self.s)).exp());
+                }
+            }
+        }
+    }
 }
 
 /// Grid `soundings` (non-finite ones are skipped) as the module doc says.
 pub fn grid(soundings: &[Sounding], spec: &GridSpec) -> Result<SeabedGrid, GridError> {
+    let valid: Vec<&Sounding> = soundings
+        .iter()
+        .filter(|p| p.x.is_finite() && p.y.is_finite() && p.z.is_finite() && p.sigma.is_finite() && p.sigma >= 0.0)
+        .collect();
+    let l = layout(&valid, spec)?;
+    let n = l.nx * l.ny;
+    let mut sums = vec![CellSums::default(); n];
+    let mut hits = vec![0u32; n];
+    for p in &valid {
+        if let Some(c) = l.cell_of(p.x, p.y) {
+            hits[c] += 1;
+        }
+        let v = p.sigma * p.sigma;
+        l.reach(p, |c, w| {
+            let a = &mut sums[c];
+            a.w += w;
+            a.w2 += w * w;
+            a.wz += w * p.z;
+            a.w2v += w * w * v;
+            a.wv += w * v;
+        });
+    }
+    // Second pass: the spread about each cell's mean (two passes: no cancellation in Σwz² − ẑΣwz).
+    for p in &valid {
+        l.reach(p, |c, w| {
+            let a = &mut sums[c];
+            a.wdev2 += w * (p.z - a.wz / a.w).powi(2);
+        });
+    }
+    let reached = sums.iter().filter(|a| a.w > 0.0).count();
+    let mut g = SeabedGrid {
+        nx: l.nx,
+        ny: l.ny,
+        x_min: l.x_min,
+        y_min: l.y_min,
+        cell_size: l.cell,
+        elevation: vec![f64::NAN; n],
+        uncertainty: vec![f64::NAN; n],
+        spread: vec![f64::NAN; n],
+        hits,
+        reached,
+    };
+    for c in 0..n {
+        let a = sums[c];
+        if g.hits[c] == 0 || !(a.w > 0.0) {
+            continue;
+        }
+        let (z, u, s) = cell_estimate(&a);
+        g.elevation[c] = z;
+        g.uncertainty[c] = u;
+        g.spread[c] = s;
+    }
+    Ok(g)
+}
+
+/// (ẑ, u, s) of one cell's sums (the module doc's formulas).
+fn cell_estimate(a: &CellSums) -> (f64, f64, f64) {
+    let z = a.wz / a.w;
+    let mean_var = a.w2v / (a.w * a.w);
+    let n_eff = a.w * a.w / a.w2;
+    let spread2 = if n_eff > 1.0 + 1e-9 { n_eff / (n_eff - 1.0) * a.wdev2 / a.w } else { f64::NAN };
+    let relief2 = if spread2.is_finite() { beyond_noise(spread2, a.wv / a.w, (2.0 / (n_eff - 1.0)).sqrt()) } else { 0.0 };
+    (z, (mean_var + relief2).sqrt(), spread2.sqrt())
+}
+
+/// The part of a variance estimate `v` that noise alone does not explain: beyond its noise
+/// expectation `e` plus two standard errors (`rel_se` · e) of `v` under noise alone, else 0.
+fn beyond_noise(v: f64, e: f64, rel_se: f64) -> f64 {
+    (v - e * (1.0 + 2.0 * rel_se)).max(0.0)
+}
+
+/// The checked spec and the grid's extent (the soundings' box padded by a cell when absent).
+fn layout(valid: &[&Sounding], spec: &GridSpec) -> Result<Layout, GridError> {
     let cell = spec.cell_size;
     if !(cell.is_finite() && cell > 0.0) {
         return Err(GridError { field: "cell_size", reason: "must be a positive number of metres".into() });
@@ -94,10 +292,6 @@ pub fn grid(soundings: &[Sounding], spec: &GridSpec) -> Result<SeabedGrid, GridE
     if !(radius.is_finite() && radius > 0.0) {
         return Err(GridError { field: "search_radius", reason: "must be a positive number of metres".into() });
     }
-    let valid: Vec<&Sounding> = soundings
-        .iter()
-        .filter(|p| p.x.is_finite() && p.y.is_finite() && p.z.is_finite() && p.sigma.is_finite() && p.sigma >= 0.0)
-        .collect();
     let [x_min, x_max, y_min, y_max] = match spec.extent {
         Some(e) => {
             if e.iter().any(|v| !v.is_finite()) || !(e[1] > e[0]) || !(e[3] > e[2]) {
@@ -110,7 +304,7 @@ pub fn grid(soundings: &[Sounding], spec: &GridSpec) -> Result<SeabedGrid, GridE
                 return Err(GridError { field: "extent", reason: "no finite soundings to take the extent from".into() });
             }
             let (mut a, mut b, mut c, mut d) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
-            for p in &valid {
+            for p in valid {
                 a = a.min(p.x);
                 b = b.max(p.x);
                 c = c.min(p.y);
@@ -127,38 +321,7 @@ pub fn grid(soundings: &[Sounding], spec: &GridSpec) -> Result<SeabedGrid, GridE
             reason: format!("{nx}x{ny} cells exceed the limit of {MAX_CELLS}; use a larger cell size or a smaller extent"),
         });
     }
-    let n = nx * ny;
-    let mut sw = vec![0.0; n];
-    let mut swz = vec![0.0; n];
-    let mut sw2v = vec![0.0; n];
-    let mut hits = vec![0u32; n];
-    let footprint = 0.5 * cell * std::f64::consts::SQRT_2;
-    let reach = (radius / cell).ceil() as isize;
-    for p in &valid {
-        let ci = ((p.x - x_min) / cell).floor() as isize;
-        let cj = ((p.y - y_min) / cell).floor() as isize;
-        for j in (cj - reach).max(0)..=(cj + reach).min(ny as isize - 1) {
-            for i in (ci - reach).max(0)..=(ci + reach).min(nx as isize - 1) {
-                let xc = x_min + (i as f64 + 0.5) * cell;
-                let yc = y_min + (j as f64 + 0.5) * cell;
-                let r2 = (p.x - xc).powi(2) + (p.y - yc).powi(2);
-                if r2 > radius * radius {
-                    continue;
-                }
-                let w = (-r2 / (2.0 * s * s)).exp();
-                let c = j as usize * nx + i as usize;
-                sw[c] += w;
-                swz[c] += w * p.z;
-                sw2v[c] += w * w * p.sigma * p.sigma;
-                if r2.sqrt() <= footprint {
-                    hits[c] += 1;
-                }
-            }
-        }
-    }
-    let elevation = (0..n).map(|c| if sw[c] > 0.0 { swz[c] / sw[c] } else { f64::NAN }).collect();
-    let uncertainty = (0..n).map(|c| if sw[c] > 0.0 { sw2v[c].sqrt() / sw[c] } else { f64::NAN }).collect();
-    Ok(SeabedGrid { nx, ny, x_min, y_min, cell_size: cell, elevation, uncertainty, hits })
+    Ok(Layout { nx, ny, x_min, y_min, cell, s, radius })
 }
 
 #[cfg(test)]
@@ -203,11 +366,184 @@ mod tests {
         // interior cells (away from the sampled area's edge)
         for j in 1..3 {
             for i in 1..9 {
-                let z = g.elevation[j * g.nx + i];
+                let c = j * g.nx + i;
+                let z = g.elevation[c];
                 assert!((z - 2.0 * (i as f64 + 0.5)).abs() < 1e-9, "cell ({i},{j}) = {z}");
-                assert_eq!(g.uncertainty[j * g.nx + i], 0.0);
+                // No noise: the uncertainty is the slope's spread under the kernel alone, the
+                // same in every interior cell, 2 × the weighted std of x (≈ 2 × 0.3 m less the
+                // truncation at 3 s).
+                assert!((g.uncertainty[c] - g.spread[c]).abs() < 1e-12);
+                assert!((g.uncertainty[c] - g.uncertainty[g.nx + 1]).abs() < 1e-9);
+                assert!(g.uncertainty[c] > 2.0 * 0.3 * 0.9 && g.uncertainty[c] < 2.0 * 0.3, "{}", g.uncertainty[c]);
             }
         }
+    }
+
+    /// The module doc's formulas computed directly for one cell from every sounding (the
+    /// reference the two-pass accumulation must match).
+    fn direct(pts: &[Sounding], g: &SeabedGrid, sp: &GridSpec, i: usize, j: usize) -> (f64, f64, f64) {
+        let (xc, yc) = g.centre(i, j);
+        let s = sp.gaussian_width.unwrap_or(sp.cell_size);
+        let radius = sp.search_radius.unwrap_or(3.0 * s);
+        let near: Vec<(f64, &Sounding)> = pts
+            .iter()
+            .filter_map(|p| {
+                let r2 = (p.x - xc).powi(2) + (p.y - yc).powi(2);
+                (r2 <= radius * radius).then(|| ((-r2 / (2.0 * s * s)).exp(), p))
+            })
+            .collect();
+        let sw: f64 = near.iter().map(|(w, _)| w).sum();
+        let z = near.iter().map(|(w, p)| w * p.z).sum::<f64>() / sw;
+        let sm2 = near.iter().map(|(w, p)| (w * p.sigma).powi(2)).sum::<f64>() / (sw * sw);
+        let n_eff = sw * sw / near.iter().map(|(w, _)| w * w).sum::<f64>();
+        let s2 = n_eff / (n_eff - 1.0) * near.iter().map(|(w, p)| w * (p.z - z).powi(2)).sum::<f64>() / sw;
+        let noise2 = near.iter().map(|(w, p)| w * p.sigma * p.sigma).sum::<f64>() / sw;
+        (z, (sm2 + (s2 - noise2 * (1.0 + 2.0 * (2.0 / (n_eff - 1.0)).sqrt())).max(0.0)).sqrt(), s2.sqrt())
+    }
+
+    /// Soundings of z = f(x, y) + N(0, σ²) at uniform random positions in [0, 10] × [0, 4].
+    fn noisy(n: usize, sigma: f64, seed: u64, f: impl Fn(f64, f64) -> f64) -> Vec<Sounding> {
+        use rand::{Rng, SeedableRng};
+        use rand_distr::{Distribution, Normal};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let noise = Normal::new(0.0, sigma).unwrap();
+        (0..n)
+            .map(|_| {
+                let (x, y) = (rng.random_range(0.0..10.0), rng.random_range(0.0..4.0));
+                Sounding { x, y, z: f(x, y) + noise.sample(&mut rng), sigma }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn every_layer_matches_the_direct_formulas() {
+        let pts = noisy(600, 0.15, 7, |x, y| 20.0 + 0.3 * (1.3 * x).sin() + 0.1 * y);
+        let sp = GridSpec { cell_size: 1.0, extent: Some([0.0, 10.0, 0.0, 4.0]), gaussian_width: Some(0.8), search_radius: Some(2.0) };
+        let g = grid(&pts, &sp).unwrap();
+        assert_eq!(g.filled(), 40);
+        assert_eq!(g.hits.iter().map(|h| *h as usize).sum::<usize>(), 600, "every sounding in exactly one cell");
+        for j in 0..g.ny {
+            for i in 0..g.nx {
+                let c = j * g.nx + i;
+                let (z, u, s) = direct(&pts, &g, &sp, i, j);
+                assert!((g.elevation[c] - z).abs() < 1e-9 && (g.uncertainty[c] - u).abs() < 1e-9 && (g.spread[c] - s).abs() < 1e-9, "cell ({i}, {j})");
+                let inside = pts.iter().filter(|p| (p.x.floor() as usize, p.y.floor() as usize) == (i, j)).count();
+                assert_eq!(g.hits[c] as usize, inside);
+            }
+        }
+    }
+
+    #[test]
+    fn on_a_flat_seabed_the_uncertainty_is_the_std_of_the_mean_and_the_spread_the_noise() {
+        // σ = 0.2 m noise, about 100 soundings per cell reaching it: the spread stays near σ,
+        // the uncertainty is near σ / √n_eff (the std of the weighted mean), far below σ.
+        let pts = noisy(4000, 0.2, 3, |_, _| 12.0);
+        let g = grid(&pts, &spec(1.0)).unwrap();
+        let filled: Vec<usize> = (0..g.nx * g.ny).filter(|c| g.elevation[*c].is_finite()).collect();
+        let mean = |v: &[f64]| filled.iter().map(|c| v[*c]).sum::<f64>() / filled.len() as f64;
+        let (u, s) = (mean(&g.uncertainty), mean(&g.spread));
+        assert!((s - 0.2).abs() < 0.02, "spread {s}");
+        assert!(u < 0.2 / 5.0 && u > 0.2 / 80.0, "uncertainty {u}");
+    }
+
+    /// Share of filled cells with |ẑ − truth(centre)| ≤ k·u, k = 1, 2, pooled over seeds.
+    fn calibration(seeds: std::ops::Range<u64>, n: usize, sigma: f64, f: impl Fn(f64, f64) -> f64 + Copy, sp: &GridSpec) -> (f64, f64) {
+        let (mut c1, mut c2, mut all) = (0usize, 0usize, 0usize);
+        for seed in seeds {
+            let g = grid(&noisy(n, sigma, seed, f), sp).unwrap();
+            for j in 0..g.ny {
+                for i in 0..g.nx {
+                    let c = j * g.nx + i;
+                    if !g.elevation[c].is_finite() {
+                        continue;
+                    }
+                    let (x, y) = g.centre(i, j);
+                    let e = (g.elevation[c] - f(x, y)).abs();
+                    all += 1;
+                    c1 += usize::from(e <= g.uncertainty[c]);
+                    c2 += usize::from(e <= 2.0 * g.uncertainty[c]);
+                }
+            }
+        }
+        let (w1, w2) = (c1 as f64 / all as f64, c2 as f64 / all as f64);
+        eprintln!("calibration over {all} cells: within 1u {w1:.3}, 2u {w2:.3}");
+        (w1, w2)
+    }
+
+    #[test]
+    fn a_flat_seabed_with_known_noise_is_calibrated_over_seeds() {
+        // Gaussian errors of std u: 68 % within 1u, 95 % within 2u (the targets' 60–80 / 90–98 %).
+        for (n, sigma) in [(400, 0.1), (2000, 0.5)] {
+            let (w1, w2) = calibration(0..20, n, sigma, |_, _| 8.0, &spec(1.0));
+            assert!((0.6..=0.8).contains(&w1) && (0.9..=0.98).contains(&w2), "n {n} σ {sigma}: within 1u {w1}, 2u {w2}");
+        }
+    }
+
+    #[test]
+    fn on_relief_the_seabed_spread_keeps_the_uncertainty_calibrated_where_the_mean_std_is_not() {
+        // Relief of wavelength ≈ 4.8 m, 0.4 m amplitude, and little noise: the std of the mean
+        // alone (σ / √n_eff ≈ 0.01 m) covers few cells; u adds the relief under the kernel.
+        let relief = |x: f64, y: f64| 15.0 + 0.4 * (1.3 * x).sin() * (0.9 * y).cos();
+        let (w1, w2) = calibration(0..10, 600, 0.05, relief, &spec(1.0));
+        assert!(w1 >= 0.6 && w2 >= 0.9, "within 1u {w1}, 2u {w2}");
+        // The same grids scored against σ_m alone (spread term off): far from calibrated.
+        let mut inside = 0;
+        let mut all = 0;
+        for seed in 0..10 {
+            let pts = noisy(600, 0.05, seed, relief);
+            let g = grid(&pts, &spec(1.0)).unwrap();
+            for j in 0..g.ny {
+                for i in 0..g.nx {
+                    let c = j * g.nx + i;
+                    let (x, y) = g.centre(i, j);
+                    let sm = direct_mean_std(&pts, &g, i, j);
+                    all += 1;
+                    inside += usize::from((g.elevation[c] - relief(x, y)).abs() <= sm);
+                }
+            }
+        }
+        assert!((inside as f64) < 0.4 * all as f64, "σ_m alone covers {inside} / {all}");
+    }
+
+    fn direct_mean_std(pts: &[Sounding], g: &SeabedGrid, i: usize, j: usize) -> f64 {
+        let (xc, yc) = g.centre(i, j);
+        let w: Vec<(f64, f64)> = pts
+            .iter()
+            .filter_map(|p| {
+                let r2 = (p.x - xc).powi(2) + (p.y - yc).powi(2);
+                (r2 <= 9.0).then(|| ((-r2 / 2.0).exp(), p.sigma))
+            })
+            .collect();
+        let sw: f64 = w.iter().map(|(w, _)| w).sum();
+        (w.iter().map(|(w, s)| (w * s).powi(2)).sum::<f64>()).sqrt() / sw
+    }
+
+    #[test]
+    fn the_json_reader_reads_back_what_the_gridder_wrote() {
+        let pts = noisy(50, 0.1, 1, |x, _| 3.0 + 0.1 * x);
+        let g = grid(&pts, &spec(1.0)).unwrap();
+        assert!(g.filled() < g.nx * g.ny, "some empty cells (nulls in the JSON)");
+        let v = serde_json::to_value(&g).unwrap();
+        assert!(v["elevation"].as_array().unwrap().iter().any(|e| e.is_null()));
+        let back = SeabedGrid::from_json(&v).unwrap();
+        let same = |a: &[f64], b: &[f64]| a.iter().zip(b).all(|(x, y)| x == y || (x.is_nan() && y.is_nan()));
+        assert!(same(&back.elevation, &g.elevation) && same(&back.uncertainty, &g.uncertainty) && same(&back.spread, &g.spread));
+        assert_eq!((back.hits, back.reached, back.nx), (g.hits.clone(), g.reached, g.nx));
+        // A grid stored before `spread` / `reached` existed still reads.
+        let mut old = v.clone();
+        old.as_object_mut().unwrap().remove("spread");
+        old.as_object_mut().unwrap().remove("reached");
+        assert!(SeabedGrid::from_json(&old).unwrap().spread.is_empty());
+        let mut bad = v.clone();
+        bad["nx"] = serde_json::json!(g.nx + 1);
+        assert!(SeabedGrid::from_json(&bad).unwrap_err().reason.contains("elevations"));
+        bad = v.clone();
+        bad.as_object_mut().unwrap().remove("hits");
+        assert!(SeabedGrid::from_json(&bad).unwrap_err().reason.contains("hits"));
+        bad = v;
+        bad["elevation"][0] = serde_json::json!("deep");
+        let e = SeabedGrid::from_json(&bad).unwrap_err();
+        assert!(e.reason.contains("elevation"), "{e}");
     }
 
     #[test]
