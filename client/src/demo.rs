@@ -281,14 +281,13 @@ fn write_plots(out: &mut Outputs, o: &DemoOptions, profiles: &score::Profiles, t
 /// client-side grid (estimator::grid, Gaussian-weighted mean): seabed z = vehicle depth (depth
 /// sensor, interpolated) + reconstructed range.
 fn write_sdpgd_grid(out: &mut Outputs, results: &Value, test: &crate::sim::Simulation, profiles: &score::Profiles) -> anyhow::Result<()> {
-    if let Some(g) = server_grid(results) {
-        return out.grid(&g);
-    }
+    let why = match server_grid(results) {
+        Ok(Some(g)) => return out.grid(&g),
+        Ok(None) => results.get("grid_error").and_then(|e| e.as_str()).map(|e| format!(" ({e})")).unwrap_or_default(),
+        Err(e) => format!(" that reads ({e})"),
+    };
     let (Some(depth), Some(m)) = (test.run.depth.as_ref(), profiles.methods.first()) else { return Ok(()) };
-    out.notes.push(format!(
-        "the results have no seabed grid{}: grid_sdpgd.png is gridded client-side",
-        results.get("grid_error").and_then(|e| e.as_str()).map(|e| format!(" ({e})")).unwrap_or_default()
-    ));
+    out.notes.push(format!("the results have no seabed grid{why}: grid_sdpgd.png is gridded client-side"));
     let soundings: Vec<estimator::grid::Sounding> = (0..profiles.times.len())
         .map(|k| estimator::grid::Sounding { x: m.1[k], y: m.2[k], z: score::interpolate(depth, 0, profiles.times[k]) + m.3[k], sigma: 0.0 })
         .collect();
@@ -307,22 +306,12 @@ pub fn outcome_json(o: &DemoOutcome) -> Value {
     json!({"job": o.job, "scores": o.scores, "files": o.files, "job_seconds": o.job_seconds, "notes": o.notes})
 }
 
-/// The service's seabed grid from a result document (`results.grid`; JSON null = empty cell),
-/// or `None` when the results have none.
-pub fn server_grid(results: &Value) -> Option<estimator::grid::SeabedGrid> {
-    let g = results.get("grid").filter(|g| g.is_object())?;
-    let floats = |k: &str| -> Option<Vec<f64>> { Some(g.get(k)?.as_array()?.iter().map(|v| v.as_f64().unwrap_or(f64::NAN)).collect()) };
-    let nx = g.get("nx")?.as_u64()? as usize;
-    let ny = g.get("ny")?.as_u64()? as usize;
-    let grid = estimator::grid::SeabedGrid {
-        nx,
-        ny,
-        x_min: g.get("x_min")?.as_f64()?,
-        y_min: g.get("y_min")?.as_f64()?,
-        cell_size: g.get("cell_size")?.as_f64()?,
-        elevation: floats("elevation")?,
-        uncertainty: floats("uncertainty")?,
-        hits: g.get("hits")?.as_array()?.iter().map(|v| v.as_u64().unwrap_or(0) as u32).collect(),
-    };
-    (grid.elevation.len() == nx * ny && grid.uncertainty.len() == nx * ny && grid.hits.len() == nx * ny).then_some(grid)
+/// The service's seabed grid from a result document (`results.grid`; JSON null = empty cell):
+/// `None` when the results have none, an error when it does not read
+/// ([`estimator::grid::SeabedGrid::from_json`], the service's own reader).
+pub fn server_grid(results: &Value) -> Result<Option<estimator::grid::SeabedGrid>, estimator::grid::GridError> {
+    match results.get("grid").filter(|g| g.is_object()) {
+        Some(g) => estimator::grid::SeabedGrid::from_json(g).map(Some),
+        None => Ok(None),
+    }
 }

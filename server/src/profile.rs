@@ -166,18 +166,8 @@ fn colour(t: f64) -> [u8; 3] {
 /// with the largest y; colour-mapped elevation (shallow dark, deep yellow), empty cells
 /// transparent.
 pub fn grid_png(grid: &Value) -> Result<Vec<u8>, String> {
-    let nx = grid.get("nx").and_then(Value::as_u64).ok_or("grid without nx")? as usize;
-    let ny = grid.get("ny").and_then(Value::as_u64).ok_or("grid without ny")? as usize;
-    let elev: Vec<f64> = grid
-        .get("elevation")
-        .and_then(Value::as_array)
-        .ok_or("grid without elevation")?
-        .iter()
-        .map(|v| v.as_f64().unwrap_or(f64::NAN))
-        .collect();
-    if nx == 0 || ny == 0 || elev.len() != nx * ny {
-        return Err(format!("grid of {nx} × {ny} with {} elevations", elev.len()));
-    }
+    let g = SeabedGrid::from_json(grid).map_err(|e| e.to_string())?;
+    let (nx, ny, elev) = (g.nx, g.ny, &g.elevation);
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     for v in elev.iter().filter(|v| v.is_finite()) {
         lo = lo.min(*v);
@@ -208,21 +198,22 @@ pub fn grid_png(grid: &Value) -> Result<Vec<u8>, String> {
     Ok(out)
 }
 
-/// Which soundings a grid is made of (`grid.soundings` of the execute request).
+/// Which soundings a grid is made of (`grid.soundings` of the execute request). The default,
+/// `all`, is the most accurate set `sdpgd survey` measures (docs/survey.md).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, serde::Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum SoundingSet {
-    /// The SDP-GD reconstruction of the depth beam at its footprint, and every other beam's
-    /// measured range at its footprint.
+    /// The default: the SDP-GD reconstruction of the depth beam at its footprint, and every
+    /// other beam's measured range at its footprint.
+    #[default]
     All,
     /// The depth beam's SDP-GD reconstruction at its footprint only.
     Estimated,
     /// Every beam's measured range at its footprint (the raw soundings).
     Measured,
     /// The thesis' profile: the depth beam's reconstruction straight under the vehicle, the beam
-    /// taken as vertical ([`SeabedProfile::soundings`]). The default until the footprint sets
-    /// are measured against the truth (`sdpgd survey`).
-    #[default]
+    /// taken as vertical ([`SeabedProfile::soundings`]); for runs without attitude, whose
+    /// footprints cannot be placed. Biased deep by r·(1 − cos α) for a beam α off vertical.
     Vertical,
 }
 

@@ -104,17 +104,9 @@ impl MapGrid {
     /// From a result document's `grid` member (the serialised `estimator::grid::SeabedGrid`
     /// plus `origin` and `frame`, as `exec` stores it).
     pub fn from_json(grid: &Value) -> Result<MapGrid, ExportError> {
-        let uint = |k: &'static str| grid.get(k).and_then(Value::as_u64).map(|v| v as usize).ok_or_else(|| err("grid", format!("no `{k}`")));
-        let float = |k: &'static str| grid.get(k).and_then(Value::as_f64).ok_or_else(|| err("grid", format!("no `{k}`")));
-        let floats = |k: &'static str| -> Result<Vec<f64>, ExportError> {
-            Ok(grid.get(k).and_then(Value::as_array).ok_or_else(|| err("grid", format!("no `{k}`")))?.iter().map(|v| v.as_f64().unwrap_or(f64::NAN)).collect())
-        };
-        let (nx, ny) = (uint("nx")?, uint("ny")?);
-        let (x_min, y_min, cell) = (float("x_min")?, float("y_min")?, float("cell_size")?);
-        let (z, u, h) = (floats("elevation")?, floats("uncertainty")?, floats("hits")?);
-        if nx == 0 || ny == 0 || [z.len(), u.len(), h.len()].iter().any(|&l| l != nx * ny) {
-            return Err(err("grid", format!("{nx} × {ny} cells with {} / {} / {} values", z.len(), u.len(), h.len())));
-        }
+        let g = estimator::grid::SeabedGrid::from_json(grid).map_err(|e| err("grid", e.reason))?;
+        let (nx, ny, x_min, y_min, cell) = (g.nx, g.ny, g.x_min, g.y_min, g.cell_size);
+        let (z, u) = (&g.elevation, &g.uncertainty);
         if grid.get("frame").and_then(Value::as_str).is_some_and(|f| f != "ned") {
             return Err(err("frame", "grid exports are defined for NED runs (x north, y east, z down); this run's frame is not NED"));
         }
@@ -148,7 +140,7 @@ impl MapGrid {
                 let filled = z[k].is_finite();
                 m.elevation.push(if filled { -z[k] } else { f64::NAN });
                 m.uncertainty.push(if filled { u[k] } else { f64::NAN });
-                m.count.push(if filled { h[k] } else { f64::NAN });
+                m.count.push(if filled { g.hits[k] as f64 } else { f64::NAN });
             }
         }
         Ok(m)
