@@ -15,7 +15,7 @@ use serde_json::{Value, json};
 
 use crate::error::{ApiError, decode_json, join_path};
 use crate::model::{JobErrorInfo, PROCESSES};
-use crate::profile::{Reconstruction, SeabedProfile, seabed_profile};
+use crate::profile::{Reconstruction, SeabedProfile, SoundingSet, seabed_profile};
 use crate::runs::Run;
 use crate::runs::problem::{BuiltProblem, ProblemSpec, build_problem};
 
@@ -39,10 +39,15 @@ pub struct GridRequest {
     /// `[xmin, xmax, ymin, ymax]`, m; default the soundings' bounding box padded by one cell.
     #[serde(default)]
     pub extent: Option<[f64; 4]>,
-    /// Which soundings to grid (`all`, `estimated`, `measured`, `vertical`; default `vertical`):
-    /// [`crate::profile::SoundingSet`].
+    /// Which soundings to grid: `all` (default: the depth beam's SDP-GD reconstruction and every
+    /// other beam's measured range, each at its seabed footprint), `estimated` (the depth beam's
+    /// reconstruction only), `measured` (every beam's measured range), `vertical` (the depth
+    /// beam's reconstruction straight under the vehicle, the thesis' profile; the only set for a
+    /// run without attitude). [`crate::profile::SoundingSet`].
+    /// Absent: `all` when the run's attitude and beam directions place footprints, else
+    /// `vertical`; the grid's `soundings` member says which was gridded.
     #[serde(default)]
-    pub soundings: crate::profile::SoundingSet,
+    pub soundings: Option<crate::profile::SoundingSet>,
 }
 
 impl GridRequest {
@@ -591,13 +596,16 @@ pub fn execute(req: &ExecuteRequest, runs: Option<&LoadedRuns>, hooks: &JobHooks
         grid_doc = Some(match &profile {
             None => (Value::Null, Some("no seabed profile: the problem has no depth row".to_string())),
             Some(p) => match guarded(|| grid_soundings(p, built.as_ref(), runs, g)).map_err(|m| JobFailure::new("internal", format!("gridding panicked: {m}")))? {
-                Ok(grid) => {
+                Ok((grid, set)) => {
                     let mut v = serde_json::to_value(&grid).unwrap_or(Value::Null);
-                    // Where the grid lies (for the exports, `crate::export`): the run's frame
-                    // and geodetic origin.
-                    if let (Value::Object(o), Some(r)) = (&mut v, runs) {
-                        o.insert("frame".into(), serde_json::to_value(r.run.frame).unwrap_or(Value::Null));
-                        o.insert("origin".into(), serde_json::to_value(r.run.origin).unwrap_or(Value::Null));
+                    // Which soundings, and where the grid lies (for the exports,
+                    // `crate::export`): the run's frame and geodetic origin.
+                    if let Value::Object(o) = &mut v {
+                        o.insert("soundings".into(), serde_json::to_value(set).unwrap_or(Value::Null));
+                        if let Some(r) = runs {
+                            o.insert("frame".into(), serde_json::to_value(r.run.frame).unwrap_or(Value::Null));
+                            o.insert("origin".into(), serde_json::to_value(r.run.origin).unwrap_or(Value::Null));
+                        }
                     }
                     (hooks.event)("grid", v.clone());
                     (v, None)
@@ -631,13 +639,24 @@ pub fn execute(req: &ExecuteRequest, runs: Option<&LoadedRuns>, hooks: &JobHooks
     Ok(doc)
 }
 
-/// The grid of a profile's soundings as `g` asks (`soundings`: which beams, where).
-fn grid_soundings(p: &SeabedProfile, built: Option<&BuiltProblem>, runs: Option<&LoadedRuns>, g: &GridRequest) -> Result<estimator::grid::SeabedGrid, String> {
-    let soundings = match (built, runs) {
-        (Some(b), Some(r)) => p.beam_soundings(b, &r.run, g.soundings)?,
-        _ => p.soundings(),
+/// The grid of a profile's soundings as `g` asks (`soundings`: which beams, where), and the
+/// set gridded: without `soundings`, every beam when their footprints can be placed, else the
+/// vertical profile.
+fn grid_soundings(
+    p: &SeabedProfile,
+    built: Option<&BuiltProblem>,
+    runs: Option<&LoadedRuns>,
+    g: &GridRequest,
+) -> Result<(estimator::grid::SeabedGrid, SoundingSet), String> {
+    let (soundings, set) = match (built, runs, g.soundings) {
+        (Some(b), Some(r), Some(set)) => (p.beam_soundings(b, &r.run, set)?, set),
+        (Some(b), Some(r), None) => match p.beam_soundings(b, &r.run, SoundingSet::All) {
+            Ok(s) if s.iter().any(|s| s.z.is_finite()) => (s, SoundingSet::All),
+            _ => (p.soundings(), SoundingSet::Vertical),
+        },
+        _ => (p.soundings(), SoundingSet::Vertical),
     };
-    estimator::grid::grid(&soundings, &g.spec()).map_err(|e| e.to_string())
+    Ok((estimator::grid::grid(&soundings, &g.spec()).map_err(|e| e.to_string())?, set))
 }
 
 #[allow(clippy::too_many_arguments)]

@@ -221,7 +221,7 @@ async fn get_process(Path(id): Path<String>) -> ApiResult<Json<crate::ogc::Proce
 #[utoipa::path(post, path = "/processes/{processId}/execution", tag = "jobs",
     params(("processId" = String, Path, description = "sdpgd, smoother or sonar-slam"),
            ("Idempotency-Key" = Option<String>, Header, pattern = "^[!-~]{1,200}$", description = "1 to 200 visible ASCII characters; same key + same body: the same job; different body: 409")),
-    request_body(content = Object, description = "execute request: {inputs: {problem} | {run, map_run, problem}, settings (schema: #/components/schemas/SolveSettings), compare, horizon, grid, baseline}"),
+    request_body(content = Object, description = "execute request: {inputs: {problem} | {run, map_run, problem}, settings (schema: #/components/schemas/SolveSettings), compare, horizon, grid (schema: #/components/schemas/GridRequest), baseline}"),
     responses((status = 201, body = JobView, description = "accepted; Location: /jobs/{jobId}"),
               (status = 200, body = JobView, description = "an idempotent retry: the existing job"),
               (status = 400, body = ProblemDetails), (status = 404, body = ProblemDetails), (status = 409, body = ProblemDetails),
@@ -518,6 +518,7 @@ async fn import_run(State(ctx): State<AppState>, q: Result<Query<Vec<(String, St
           get_result_output, get_grid_png, get_grid_tif, get_grid_asc, get_grid_xyz, job_events, create_run, append_batch, close_run, list_runs, get_run, get_run_data, delete_run, import_run,
           set_run_model, get_run_model, delete_run_model),
     components(schemas(ProblemDetails, JobView, JobStatus, JobErrorInfo, Link, JobEvent, RunSummary, RunState, JobList, RunList, ProcessList, ProcessSummary,
-                       RunModelRequest, RunModelView, crate::ogc::LandingPage, crate::ogc::Conformance, crate::ogc::ProcessDescription))
+                       RunModelRequest, RunModelView, crate::ogc::LandingPage, crate::ogc::Conformance, crate::ogc::ProcessDescription,
+                       crate::exec::GridRequest, crate::profile::SoundingSet))
 )]
 pub struct ApiDoc;

@@ -10,7 +10,13 @@ use sdpgd_proto::v1 as pb;
 use sdpgd_server::runs::{Frame, GroundTruth, InputKind, Run, Stream};
 use serde_json::{Value, json};
 
-/// A 30 s straight run north (x) at 1 m/s, 5 m deep, over the seabed above.
+/// cos α of `beam1`: its slant range is 1.2 × the vertical range, so on this seabed (which
+/// varies along x only) a beam α = acos(1/1.2) ≈ 33.6° off vertical towards starboard meets the
+/// seabed at the depth under the track, r·tan α ≈ 3.3 m east of it.
+const BEAM1_COS: f64 = 1.0 / 1.2;
+
+/// A 30 s straight run north (x) at 1 m/s, 5 m deep, over the seabed above; `beam0` vertical,
+/// `beam1` slanted to starboard (their directions given, as an imported vehicle profile gives them).
 fn straight_run() -> Run {
     let dur = 30.0;
     let t_dvl = times(5.0, dur);
@@ -32,8 +38,21 @@ fn straight_run() -> Run {
             ..GroundTruth::default()
         }),
         model: Some(model(0.5)),
+        beam_directions: Some(vec![[0.0, 0.0, 1.0], [0.0, (1.0 - BEAM1_COS * BEAM1_COS).sqrt(), BEAM1_COS]]),
         ..Run::default()
     }
+}
+
+/// Cells east of the track (y in 2…5 m, where `beam1` lands) with a sounding inside.
+fn cells_east_of_the_track(g: &Value) -> usize {
+    let (nx, ny) = (g["nx"].as_u64().unwrap() as usize, g["ny"].as_u64().unwrap() as usize);
+    let (y_min, cell) = (num(&g["y_min"]), num(&g["cell_size"]));
+    (0..nx * ny)
+        .filter(|c| {
+            let y = y_min + ((c / nx) as f64 + 0.5) * cell;
+            y > 2.0 && y < 5.0 && g["hits"][*c].as_u64() > Some(0)
+        })
+        .count()
 }
 
 async fn create_run(http: &str, run: &Run) -> String {
@@ -111,8 +130,13 @@ async fn a_run_job_with_a_grid_request_makes_the_profile_grid_and_png() {
             }
         }
     }
-    assert!(under >= 25, "only {under} cells under the track");
+    assert!(under >= 50, "only {under} cells under the two beams' tracks");
     assert!(empty > 0, "cells far from the track stay empty (null)");
+    // The default grids every beam at its footprint: beam1's trace 3.3 m east is filled (the
+    // check above held it to the seabed there too); cells are filled only where a sounding lies.
+    assert_eq!(g["soundings"], "all", "the default sounding set");
+    assert!(cells_east_of_the_track(g) >= 25, "beam1's trace: {} cells", cells_east_of_the_track(g));
+    assert!(g["reached"].as_u64().unwrap() as usize > nx * ny - empty, "the search radius reaches more cells than are filled");
 
     // The PNG: nx × ny.
     let r = reqwest::get(format!("{}/jobs/{id}/results/grid.png", s.http)).await.unwrap();
@@ -289,7 +313,7 @@ async fn grid_exports_are_georeferenced_and_the_same_over_rest_and_grpc() {
     let mut run = straight_run();
     run.origin = Some(sdpgd_server::runs::GeodeticOrigin { latitude: 50.0, longitude: 8.5 });
     let run = create_run(&s.http, &run).await;
-    let body = json!({"inputs": {"run": run}, "settings": settings(), "grid": {"cell_size": 1.0, "extent": [-10.0, 40.0, -10.0, 10.0]}});
+    let body = json!({"inputs": {"run": run}, "settings": settings(), "grid": {"cell_size": 1.0, "extent": [-10.0, 40.0, -10.0, 10.0], "soundings": "vertical"}});
     let (st, _, v) = submit(&s.http, "sdpgd", &body, None).await;
     assert_eq!(st, 201, "{v}");
     let id = v["jobID"].as_str().unwrap().to_string();
@@ -297,6 +321,8 @@ async fn grid_exports_are_georeferenced_and_the_same_over_rest_and_grpc() {
     assert_eq!(done["status"], "successful", "{done}");
     let (_, res) = get_json(&format!("{}/jobs/{id}/results", s.http)).await;
     let g = &res["grid"];
+    // Asked for the vertical profile: the depth beam under the track only.
+    assert_eq!((g["soundings"].as_str(), cells_east_of_the_track(g)), (Some("vertical"), 0), "{}", g["soundings"]);
     assert_eq!(g["origin"], json!({"latitude": 50.0, "longitude": 8.5}));
     assert_eq!(g["frame"], "ned");
     let (nx, ny) = (g["nx"].as_u64().unwrap() as usize, g["ny"].as_u64().unwrap() as usize);
