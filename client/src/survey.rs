@@ -74,11 +74,16 @@ pub struct GridScore {
     pub job: String,
     pub cells: usize,
     pub covered: usize,
+    /// covered / cells: cells with a sounding inside (the gridder fills no other).
     pub coverage: f64,
+    /// Cells within the search radius of a sounding (the coverage a radius fill would claim).
+    pub reached: usize,
     pub rmse: f64,
     pub bias: f64,
     pub within_1_sigma: f64,
     pub within_2_sigma: f64,
+    pub mean_uncertainty: f64,
+    pub mean_spread: f64,
     /// The job's run time, s (started → finished).
     pub job_seconds: Option<f64>,
 }
@@ -90,7 +95,40 @@ pub struct SurveyReport {
     pub duration_s: f64,
     pub extent: [f64; 4],
     pub grids: Vec<GridScore>,
+    /// The depth beam's ranges of the first job, SDP-GD against the raw measurement.
+    pub depth_beam: Option<BeamCheck>,
     pub wall_s: f64,
+}
+
+/// How far the SDP-GD depth-beam ranges are from the measured ones and from the truth (RMS over
+/// the samples where all three are finite; the profile's vertical-mapped seabed z, so range
+/// differences): why the `all` and `measured` grids are (or are not) alike.
+#[derive(Clone, Debug, Serialize)]
+pub struct BeamCheck {
+    pub samples: usize,
+    /// RMS of SDP-GD smoothed − measured.
+    pub estimated_minus_measured: f64,
+    /// RMS of SDP-GD smoothed − truth and of measured − truth.
+    pub estimated_rmse: f64,
+    pub measured_rmse: f64,
+}
+
+/// [`BeamCheck`] of a result document's `profile`.
+pub fn beam_check(results: &Value) -> Option<BeamCheck> {
+    let p = results.get("profile")?;
+    let col = |k: &str| -> Option<Vec<f64>> { Some(p.get(k)?.as_array()?.iter().map(|v| v.as_f64().unwrap_or(f64::NAN)).collect()) };
+    let (e, m, t) = (col("seabed_z_smoothed")?, col("seabed_z_measured")?, col("seabed_z_truth")?);
+    let (mut n, mut em, mut et, mut mt) = (0usize, 0.0, 0.0, 0.0);
+    for k in 0..e.len().min(m.len()).min(t.len()) {
+        if e[k].is_finite() && m[k].is_finite() && t[k].is_finite() {
+            n += 1;
+            em += (e[k] - m[k]).powi(2);
+            et += (e[k] - t[k]).powi(2);
+            mt += (m[k] - t[k]).powi(2);
+        }
+    }
+    let rms = |v: f64| (v / n as f64).sqrt();
+    (n > 0).then(|| BeamCheck { samples: n, estimated_minus_measured: rms(em), estimated_rmse: rms(et), measured_rmse: rms(mt) })
 }
 
 fn check(o: &SurveyOptions) -> anyhow::Result<()> {
@@ -115,43 +153,65 @@ fn track_box(run: &sdpgd_server::runs::Run, pad: f64) -> anyhow::Result<[f64; 4]
     Ok([x0 - pad, x1 + pad, y0 - pad, y1 + pad])
 }
 
-/// Score a result document's `grid` (nx, ny, x_min, y_min, cell_size, elevation and
-/// uncertainty with nulls for empty cells) against the seabed: (cells, covered, RMSE, bias,
-/// within 1σ, within 2σ).
-pub fn score_grid(grid: &Value, seabed: &Seabed) -> anyhow::Result<(usize, usize, f64, f64, f64, f64)> {
-    let uint = |k: &str| grid.get(k).and_then(Value::as_u64).map(|v| v as usize).with_context(|| format!("grid without {k}"));
-    let float = |k: &str| grid.get(k).and_then(Value::as_f64).with_context(|| format!("grid without {k}"));
-    let floats = |k: &str| -> anyhow::Result<Vec<f64>> {
-        Ok(grid.get(k).and_then(Value::as_array).with_context(|| format!("grid without {k}"))?.iter().map(|v| v.as_f64().unwrap_or(f64::NAN)).collect())
-    };
-    let (nx, ny, x_min, y_min, cell) = (uint("nx")?, uint("ny")?, float("x_min")?, float("y_min")?, float("cell_size")?);
-    let (elevation, uncertainty) = (floats("elevation")?, floats("uncertainty")?);
-    if elevation.len() != nx * ny || uncertainty.len() != nx * ny {
-        bail!("grid of {nx} × {ny} with {} elevations", elevation.len());
-    }
-    let (mut covered, mut se, mut sum, mut w1, mut w2) = (0usize, 0.0, 0.0, 0usize, 0usize);
-    for j in 0..ny {
-        for i in 0..nx {
-            let c = j * nx + i;
-            let z = elevation[c];
+/// A grid's scores against the seabed, over its covered cells (those with an elevation).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Scores {
+    pub cells: usize,
+    pub covered: usize,
+    /// Cells within the search radius of a sounding (what a radius fill would have claimed).
+    pub reached: usize,
+    pub rmse: f64,
+    pub bias: f64,
+    pub within_1_sigma: f64,
+    pub within_2_sigma: f64,
+    /// Mean stated uncertainty u_c and mean spread s_c over the covered cells (NaN spreads skipped).
+    pub mean_uncertainty: f64,
+    pub mean_spread: f64,
+}
+
+/// Score a result document's `grid` (read by [`estimator::grid::SeabedGrid::from_json`], the
+/// service's reader) against the seabed.
+pub fn score_grid(grid: &Value, seabed: &Seabed) -> anyhow::Result<Scores> {
+    let g = estimator::grid::SeabedGrid::from_json(grid)?;
+    let (mut covered, mut se, mut sum, mut w1, mut w2, mut su) = (0usize, 0.0, 0.0, 0usize, 0usize, 0.0);
+    let (mut ss, mut ns) = (0.0, 0usize);
+    for j in 0..g.ny {
+        for i in 0..g.nx {
+            let c = j * g.nx + i;
+            let z = g.elevation[c];
             if !z.is_finite() {
                 continue;
             }
-            let truth = seabed.height(x_min + (i as f64 + 0.5) * cell, y_min + (j as f64 + 0.5) * cell);
-            let e = z - truth;
+            let (x, y) = g.centre(i, j);
+            let e = z - seabed.height(x, y);
             covered += 1;
             se += e * e;
             sum += e;
-            let s = uncertainty[c];
-            w1 += usize::from(e.abs() <= s);
-            w2 += usize::from(e.abs() <= 2.0 * s);
+            let u = g.uncertainty[c];
+            su += u;
+            w1 += usize::from(e.abs() <= u);
+            w2 += usize::from(e.abs() <= 2.0 * u);
+            if let Some(s) = g.spread.get(c).filter(|s| s.is_finite()) {
+                ss += s;
+                ns += 1;
+            }
         }
     }
     if covered == 0 {
         bail!("the grid covers no cell");
     }
     let c = covered as f64;
-    Ok((nx * ny, covered, (se / c).sqrt(), sum / c, w1 as f64 / c, w2 as f64 / c))
+    Ok(Scores {
+        cells: g.nx * g.ny,
+        covered,
+        reached: g.reached,
+        rmse: (se / c).sqrt(),
+        bias: sum / c,
+        within_1_sigma: w1 as f64 / c,
+        within_2_sigma: w2 as f64 / c,
+        mean_uncertainty: su / c,
+        mean_spread: if ns > 0 { ss / ns as f64 } else { f64::NAN },
+    })
 }
 
 /// Simulate, grid each sounding set through the service, score.
@@ -179,47 +239,67 @@ pub async fn run_survey(o: &SurveyOptions) -> anyhow::Result<SurveyReport> {
         pending.push((set, jobs::submit(&mut api, "sdpgd", &body).await?));
     }
     let mut grids = Vec::new();
+    let mut depth_beam = None;
     for (set, job) in pending {
         let st = jobs::follow(&mut api, &job, o.quiet).await?;
         let results = api.results(&job).await?;
         let grid = results.get("grid").filter(|g| g.is_object()).with_context(|| format!("job {job} ({set}) made no grid: {}", results["grid_error"]))?;
-        let (cells, covered, rmse, bias, w1, w2) = score_grid(grid, &sim.seabed)?;
+        let sc = score_grid(grid, &sim.seabed)?;
+        if depth_beam.is_none() {
+            depth_beam = beam_check(&results);
+        }
         let t = |k: &str| st.get(k).and_then(|v| v.as_str()).and_then(sdpgd_server::model::parse_rfc3339);
         let job_seconds = t("finished").zip(t("started")).map(|(b, a)| (b - a) as f64 / 1000.0);
         grids.push(GridScore {
             soundings: set.into(),
             job,
-            cells,
-            covered,
-            coverage: covered as f64 / cells as f64,
-            rmse,
-            bias,
-            within_1_sigma: w1,
-            within_2_sigma: w2,
+            cells: sc.cells,
+            covered: sc.covered,
+            coverage: sc.covered as f64 / sc.cells as f64,
+            reached: sc.reached,
+            rmse: sc.rmse,
+            bias: sc.bias,
+            within_1_sigma: sc.within_1_sigma,
+            within_2_sigma: sc.within_2_sigma,
+            mean_uncertainty: sc.mean_uncertainty,
+            mean_spread: sc.mean_spread,
             job_seconds,
         });
     }
-    Ok(SurveyReport { run: sim.run.name.clone(), duration_s: config.duration, extent, grids, wall_s: t0.elapsed().as_secs_f64() })
+    Ok(SurveyReport { run: sim.run.name.clone(), duration_s: config.duration, extent, grids, depth_beam, wall_s: t0.elapsed().as_secs_f64() })
 }
 
 /// The report as a Markdown table.
 pub fn markdown(r: &SurveyReport) -> String {
     let mut s = format!(
-        "Run `{}` ({:.0} s simulated), grid extent x {:.1}…{:.1} m, y {:.1}…{:.1} m.\n\n| soundings | covered cells | coverage | RMSE (m) | bias (m) | within 1σ | within 2σ | job (s) |\n| --- | --- | --- | --- | --- | --- | --- | --- |\n",
+        "Run `{}` ({:.0} s simulated), grid extent x {:.1}…{:.1} m, y {:.1}…{:.1} m.\n\n| soundings | covered cells (a sounding inside) | coverage | reached (search radius) | RMSE (m) | bias (m) | within 1σ | within 2σ | mean σ̂ (m) | mean spread (m) | job (s) |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |\n",
         r.run, r.duration_s, r.extent[0], r.extent[1], r.extent[2], r.extent[3]
     );
     for g in &r.grids {
         s.push_str(&format!(
-            "| {} | {} / {} | {:.1} % | {:.3} | {:+.3} | {:.0} % | {:.0} % | {} |\n",
+            "| {} | {} / {} | {:.1} % | {:.1} % | {:.3} | {:+.3} | {:.0} % | {:.0} % | {:.3} | {:.3} | {} |\n",
             g.soundings,
             g.covered,
             g.cells,
             100.0 * g.coverage,
+            100.0 * g.reached as f64 / g.cells as f64,
             g.rmse,
             g.bias,
             100.0 * g.within_1_sigma,
             100.0 * g.within_2_sigma,
+            g.mean_uncertainty,
+            g.mean_spread,
             g.job_seconds.map(|t| format!("{t:.1}")).unwrap_or_else(|| "–".into())
+        ));
+    }
+    let cover = |set: &str| r.grids.iter().find(|g| g.soundings == set).map(|g| g.covered as f64);
+    if let (Some(a), Some(v)) = (cover("all"), cover("vertical")) {
+        s.push_str(&format!("\nCoverage with every beam / the vertical beam alone: {:.2}× (issue 13 target ≥ 3×).\n", a / v.max(1.0)));
+    }
+    if let Some(b) = &r.depth_beam {
+        s.push_str(&format!(
+            "Depth beam over {} samples: SDP-GD − measured RMS {:.4} m; RMSE against the truth SDP-GD {:.4} m, measured {:.4} m.\n",
+            b.samples, b.estimated_minus_measured, b.estimated_rmse, b.measured_rmse
         ));
     }
     s
