@@ -4,9 +4,11 @@
 //! Sign convention: NED, z positive **down**. `vehicle_z` is the vehicle's depth (depth sensor,
 //! else the measured state's z), the beam is taken as vertical, and the seabed's z is
 //! `seabed_z = vehicle_z + range` (a deeper seabed has a larger z), exactly as
-//! [`BuiltProblem::seabed_z`] and the client demo compute it. The grid's `elevation` is this
-//! seabed z. Its standard deviation is the depth row's posterior standard deviation
-//! (`predicted_std` / `smoothed_std`): the offset and the vehicle depth are taken as exact.
+//! [`BuiltProblem::seabed_z`] and the client demo compute it. Its standard deviation is the
+//! depth row's posterior standard deviation (`predicted_std` / `smoothed_std`): the offset and
+//! the vehicle depth are taken as exact. The grid is made of the soundings of a
+//! [`SoundingSet`]: by default every beam at its seabed footprint (NED z, down, as the profile's),
+//! the profile's vertical seabed z only for `vertical`.
 
 use estimator::grid::{GridSpec, SeabedGrid, Sounding};
 use faer::Mat;
