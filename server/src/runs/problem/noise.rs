@@ -433,12 +433,17 @@ mod tests {
         assert!((m1.measurement_var[0] - 9e-4).abs() < 1e-15);
     }
 
-    /// What the evidence chooses on this stage's own model. Measured (and kept here as a
-    /// property, not hidden): on a straight track the nominal x grows along the track, so the
-    /// random walk on the output map lets C_k x̄_k step by about |η_x|·x_k, more at the end
-    /// than at the start; the evidence then explains part of the noise as relief late in the
-    /// track and σ_v comes out below the truth (0.006 m at σ = 0.02 with seed 4). It never
-    /// comes out above it, nor below the floor.
+    /// What the evidence chooses on this stage's own model (kept as a property, not hidden):
+    /// σ_v comes out below the truth (0.006 m at σ = 0.02 with seed 4). Cause, measured in
+    /// session 7 (issue 16): the order-1 random walk on the output. At 5 Hz the smooth relief
+    /// moves by steps of the size of the noise that are strongly correlated from step to step;
+    /// a local-level model reads that positive correlation of the differences as less white
+    /// noise (its lag-1 moment gives r̂ ≈ r − Cov(step_k, step_k+1)). Not the growth of
+    /// x̄_kᵀ Σ_η x̄_k along the track: a Σ_η,k scaled to keep it constant raised the evidence
+    /// but left σ_v at 0.19–0.95× the truth. An order-2 (integrated random walk) prior chosen
+    /// by the evidence brings σ_v within 6 % here, but made the simulated D4 maps worse at
+    /// σ ≤ 0.01 (branch `wip/accuracy-order2`, not landed). It never comes out above 1.2× the
+    /// truth, nor at the floor.
     #[test]
     fn the_evidence_chooses_sigma_v_at_most_the_truth_and_refuses_a_bias() {
         for (seed, sigma) in [(4u64, 0.02), (5, 0.1)] {
