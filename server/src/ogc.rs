@@ -24,6 +24,8 @@ pub const CONFORMANCE: &[&str] = &[
 
 /// Media type of the OpenAPI document (`service-desc` link).
 pub const OPENAPI_MEDIA_TYPE: &str = "application/vnd.oai.openapi+json;version=3.1";
+/// Media type of its OpenAPI 3.0 form (a second `service-desc` link, for 3.0-only clients).
+pub const OPENAPI_3_0_MEDIA_TYPE: &str = "application/vnd.oai.openapi+json;version=3.0";
 
 /// Base of the OGC exception type URIs (`type` of problem details for unknown jobs and
 /// processes and for results not ready).
@@ -47,9 +49,13 @@ pub struct Conformance {
 }
 
 /// The landing page document.
-pub fn landing_page() -> LandingPage {
+/// The landing page; its links are absolute under `base` (`http://host:port`, from the request:
+/// OGC clients such as OWSLib's `api()` follow a link's `href` as it is), or relative when the
+/// request said no host.
+pub fn landing_page(base: Option<&str>) -> LandingPage {
+    let base = base.unwrap_or("");
     let titled = |rel: &str, href: &str, ty: &str, title: &str| {
-        let mut l = Link::new(rel, href, Some(ty));
+        let mut l = Link::new(rel, &format!("{base}{href}"), Some(ty));
         l.title = Some(title.into());
         l
     };
@@ -60,12 +66,27 @@ pub fn landing_page() -> LandingPage {
             titled("self", "/", "application/json", "this document"),
             titled("alternate", "/?f=html", "text/html", "the browser view"),
             titled("service-desc", "/openapi.json", OPENAPI_MEDIA_TYPE, "the OpenAPI document"),
+            titled("service-desc", "/openapi-3.0.json", OPENAPI_3_0_MEDIA_TYPE, "the OpenAPI document as OpenAPI 3.0"),
             titled("http://www.opengis.net/def/rel/ogc/1.0/conformance", "/conformance", "application/json", "conformance classes"),
             titled("conformance", "/conformance", "application/json", "conformance classes"),
             titled("http://www.opengis.net/def/rel/ogc/1.0/processes", "/processes", "application/json", "the processes"),
             titled("http://www.opengis.net/def/rel/ogc/1.0/job-list", "/jobs", "application/json", "the jobs"),
         ],
     }
+}
+
+/// The base URL of the request, `scheme://host`, from `X-Forwarded-Proto` / `X-Forwarded-Host`
+/// (a proxy in front, as deploy/nginx.conf sets them) or `Host`; `None` when there is no usable
+/// host (a value with characters a host cannot have is not echoed).
+pub fn request_base(headers: &axum::http::HeaderMap) -> Option<String> {
+    let first = |name: &str| headers.get(name).and_then(|v| v.to_str().ok()).and_then(|v| v.split(',').next()).map(str::trim).filter(|v| !v.is_empty());
+    let host = first("x-forwarded-host").or_else(|| first("host"))?;
+    let host_ok = host.len() <= 255 && host.chars().all(|c| c.is_ascii_alphanumeric() || ".-:[]_".contains(c));
+    let scheme = match first("x-forwarded-proto") {
+        Some("https") => "https",
+        _ => "http",
+    };
+    host_ok.then(|| format!("{scheme}://{host}"))
 }
 
 /// The conformance declaration.

@@ -8,7 +8,7 @@
 use serde_json::{Value, json};
 
 /// Operations that need no token (`auth` in `rest::router` wraps all the others).
-pub const OPEN_PATHS: &[&str] = &["/", "/conformance", "/healthz", "/readyz", "/metrics", "/openapi.json"];
+pub const OPEN_PATHS: &[&str] = &["/", "/conformance", "/healthz", "/readyz", "/metrics", "/openapi.json", "/openapi-3.0.json"];
 
 /// Name of the security scheme.
 pub const BEARER: &str = "bearer";
@@ -72,6 +72,82 @@ pub fn complete(mut doc: Value) -> Value {
         }
     }
     doc
+}
+
+/// The document as OpenAPI 3.0.3, for clients that read only 3.0: OWSLib's `api()` follows only a
+/// `service-desc` link of type `application/vnd.oai.openapi+json;version=3.0`. The 3.1
+/// constructs utoipa writes are rewritten to their 3.0 forms, everywhere in the document: a
+/// `type` list with `"null"` → the other type and `nullable: true`; `{"type": "null"}` members of
+/// `oneOf` / `anyOf` → `nullable: true` beside them; `const` → a one-value `enum`; a schema's
+/// `examples` list → `example` (its first); numeric `exclusiveMinimum` / `exclusiveMaximum` → the
+/// bound with the boolean flag; `propertyNames`, `contentMediaType`, `contentEncoding` and the
+/// license's SPDX `identifier`, which 3.0 lacks, are dropped. `tests/api` validates
+/// the result with openapi-spec-validator.
+pub fn to_openapi_3_0(mut doc: Value) -> Value {
+    downgrade(&mut doc);
+    doc["openapi"] = json!("3.0.3");
+    // 3.1's SPDX `identifier` of the license has no place in 3.0 (its `name` stays).
+    if let Some(license) = doc.pointer_mut("/info/license").and_then(Value::as_object_mut) {
+        license.remove("identifier");
+    }
+    doc
+}
+
+fn downgrade(v: &mut Value) {
+    match v {
+        Value::Array(items) => items.iter_mut().for_each(downgrade),
+        Value::Object(o) => {
+            if let Some(Value::Array(types)) = o.get("type").cloned() {
+                let rest: Vec<Value> = types.iter().filter(|t| *t != "null").cloned().collect();
+                if rest.len() < types.len() {
+                    o.insert("nullable".into(), json!(true));
+                }
+                match rest.as_slice() {
+                    [one] => {
+                        o.insert("type".into(), one.clone());
+                    }
+                    [] => {
+                        o.remove("type");
+                    }
+                    _ => {
+                        o.remove("type");
+                        o.insert("anyOf".into(), Value::Array(rest.into_iter().map(|t| json!({"type": t})).collect()));
+                    }
+                }
+            }
+            for key in ["oneOf", "anyOf"] {
+                if let Some(Value::Array(members)) = o.get_mut(key) {
+                    let before = members.len();
+                    members.retain(|m| m != &json!({"type": "null"}));
+                    if members.len() < before {
+                        o.insert("nullable".into(), json!(true));
+                    }
+                }
+            }
+            // JSON Schema 2020-12 keywords 3.0's schema dialect does not have (constraints on
+            // map keys and string contents; dropping them only loosens the description).
+            for k in ["propertyNames", "contentMediaType", "contentEncoding", "$schema"] {
+                o.remove(k);
+            }
+            if let Some(c) = o.remove("const") {
+                o.insert("enum".into(), json!([c]));
+            }
+            if let Some(Value::Array(ex)) = o.get("examples").cloned() {
+                o.remove("examples");
+                if let Some(first) = ex.into_iter().next() {
+                    o.insert("example".into(), first);
+                }
+            }
+            for (flag, bound) in [("exclusiveMinimum", "minimum"), ("exclusiveMaximum", "maximum")] {
+                if let Some(b) = o.get(flag).filter(|b| b.is_number()).cloned() {
+                    o.insert(bound.into(), b);
+                    o.insert(flag.into(), json!(true));
+                }
+            }
+            o.values_mut().for_each(downgrade);
+        }
+        _ => {}
+    }
 }
 
 /// The `settings` member of an execute request (`estimator::SolveSettings`; every member
@@ -170,10 +246,10 @@ fn default_description(code: &str) -> &'static str {
 
 #[cfg(test)]
 mod tests {
-    use super::solve_settings_schema;
+    use super::{solve_settings_schema, to_openapi_3_0};
     use estimator::settings::SdpForm;
     use estimator::{GdMethod, NoiseScaleMode, SolveSettings, WarmStart};
-    use serde_json::Value;
+    use serde_json::{Value, json};
 
     fn keys(v: &Value) -> Vec<String> {
         let mut k: Vec<String> = v.as_object().expect("object").keys().cloned().collect();
@@ -184,6 +260,37 @@ mod tests {
     /// The schema lists exactly the members the settings serialise to, every warm start and
     /// noise-scale kind with its fields, every SDP form and GD method; and what the schema
     /// describes decodes.
+    /// No 3.1-only construct is left in the 3.0 form of the served document.
+    #[test]
+    fn the_3_0_document_has_no_3_1_constructs() {
+        let doc = to_openapi_3_0(crate::rest::openapi_value());
+        assert_eq!(doc["openapi"], "3.0.3");
+        fn walk(v: &Value, path: &str, bad: &mut Vec<String>) {
+            match v {
+                Value::Array(a) => a.iter().enumerate().for_each(|(i, x)| walk(x, &format!("{path}/{i}"), bad)),
+                Value::Object(o) => {
+                    if o.get("type").is_some_and(|t| t.is_array() || t == "null") || o.contains_key("const") {
+                        bad.push(path.to_string());
+                    }
+                    if o.get("examples").is_some_and(Value::is_array) || o.get("exclusiveMinimum").is_some_and(Value::is_number) {
+                        bad.push(path.to_string());
+                    }
+                    o.iter().for_each(|(k, x)| walk(x, &format!("{path}/{k}"), bad));
+                }
+                _ => {}
+            }
+        }
+        let mut bad = Vec::new();
+        walk(&doc, "", &mut bad);
+        assert!(bad.is_empty(), "3.1 constructs left at {bad:?}");
+        // Same paths and schemas as the 3.1 document.
+        let full = crate::rest::openapi_value();
+        assert_eq!(keys(&doc["paths"]), keys(&full["paths"]));
+        assert_eq!(keys(&doc["components"]["schemas"]), keys(&full["components"]["schemas"]));
+        let nullable = json!({"type": ["string", "null"], "examples": ["a"]});
+        assert_eq!(to_openapi_3_0(json!({"s": nullable}))["s"], json!({"type": "string", "nullable": true, "example": "a"}));
+    }
+
     #[test]
     fn the_settings_schema_matches_the_settings() {
         let schema = solve_settings_schema();

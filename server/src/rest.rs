@@ -60,6 +60,7 @@ pub fn router(ctx: Arc<Ctx>) -> axum::Router {
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics_text))
         .route("/openapi.json", get(openapi_json))
+        .route("/openapi-3.0.json", get(openapi_3_0_json))
         .route("/conformance", get(conformance))
         // The browser view (crate::web): `/` for browsers, its assets under /ui/, no token.
         .route("/", get(root))
@@ -81,7 +82,7 @@ async fn root(req: Request) -> Response {
     if crate::web::wants_html(req.headers(), req.uri().query()) {
         return crate::web::index(req.headers());
     }
-    Json(crate::ogc::landing_page()).into_response()
+    Json(crate::ogc::landing_page(crate::ogc::request_base(req.headers()).as_deref())).into_response()
 }
 
 #[utoipa::path(get, path = "/conformance", tag = "ogc", responses((status = 200, body = crate::ogc::Conformance)))]
@@ -199,6 +200,11 @@ async fn metrics_text(State(ctx): State<AppState>) -> Response {
 
 async fn openapi_json() -> Json<Value> {
     Json(openapi_value())
+}
+
+/// The same document as OpenAPI 3.0.3 (for clients that read only 3.0, such as OWSLib's `api()`).
+async fn openapi_3_0_json() -> Json<Value> {
+    Json(crate::openapi::to_openapi_3_0(openapi_value()))
 }
 
 /// The OpenAPI document of the REST API, as JSON.

@@ -162,10 +162,26 @@ async fn landing_page_conformance_and_process_descriptions() {
     assert!(r.headers()["content-type"].to_str().unwrap().starts_with("application/json"));
     let landing: Value = r.json().await.unwrap();
     let link = |rel: &str| landing["links"].as_array().unwrap().iter().find(|l| l["rel"] == rel).map(|l| l["href"].as_str().unwrap().to_string());
-    assert_eq!(link("service-desc").as_deref(), Some("/openapi.json"));
-    assert_eq!(link("http://www.opengis.net/def/rel/ogc/1.0/conformance").as_deref(), Some("/conformance"));
-    assert_eq!(link("http://www.opengis.net/def/rel/ogc/1.0/processes").as_deref(), Some("/processes"));
-    assert_eq!(link("http://www.opengis.net/def/rel/ogc/1.0/job-list").as_deref(), Some("/jobs"));
+    assert_eq!(link("service-desc"), Some(format!("{}/openapi.json", s.http)), "absolute links, as OWSLib follows them");
+    let forwarded: Value = reqwest::Client::new()
+        .get(format!("{}/", s.http))
+        .header("x-forwarded-host", "maps.example.org")
+        .header("x-forwarded-proto", "https")
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert!(forwarded["links"].as_array().unwrap().iter().all(|l| l["href"].as_str().unwrap().starts_with("https://maps.example.org/")), "{forwarded}");
+    let odd: Value = reqwest::Client::new().get(format!("{}/", s.http)).header("x-forwarded-host", "evil\"host").send().await.unwrap().json().await.unwrap();
+    assert!(odd["links"][0]["href"].as_str().unwrap().starts_with('/'), "an impossible host is not echoed: {odd}");
+    let three = landing["links"].as_array().unwrap().iter().find(|l| l["type"] == "application/vnd.oai.openapi+json;version=3.0").expect("a 3.0 service-desc");
+    let (st, doc) = get_json(three["href"].as_str().unwrap()).await;
+    assert_eq!((st, doc["openapi"].as_str()), (200, Some("3.0.3")));
+    assert_eq!(link("http://www.opengis.net/def/rel/ogc/1.0/conformance"), Some(format!("{}/conformance", s.http)));
+    assert_eq!(link("http://www.opengis.net/def/rel/ogc/1.0/processes"), Some(format!("{}/processes", s.http)));
+    assert_eq!(link("http://www.opengis.net/def/rel/ogc/1.0/job-list"), Some(format!("{}/jobs", s.http)));
     let r = c.get(format!("{}/", s.http)).send().await.unwrap();
     assert!(r.headers()["content-type"].to_str().unwrap().starts_with("application/json"), "no Accept: JSON");
     let r = c.get(format!("{}/", s.http)).header("Accept", "text/html,application/xhtml+xml,*/*;q=0.8").send().await.unwrap();

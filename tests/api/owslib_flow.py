@@ -42,6 +42,19 @@ for rel in ["service-desc", "http://www.opengis.net/def/rel/ogc/1.0/conformance"
 desc = next(l for l in p.links if l["rel"] == "service-desc")
 doc = requests.get(requests.compat.urljoin(base + "/", desc["href"]), timeout=30).json()
 check(doc.get("openapi", "").startswith("3."), "service-desc is an OpenAPI document")
+# OWSLib's api() follows only an OpenAPI 3.0 service-desc link; the 3.0 form must be a valid 3.0
+# document with the same operations.
+api = p.api()
+check(api.get("openapi", "").startswith("3.0"), f"OWSLib's api() finds the OpenAPI 3.0 document ({api.get('openapi')})")
+from openapi_spec_validator import validate
+from openapi_spec_validator.validation.exceptions import OpenAPIValidationError
+try:
+    validate(api)
+    valid = "valid"
+except OpenAPIValidationError as e:
+    valid = f"invalid: {str(e)[:400]}"
+check(valid == "valid", f"the 3.0 document validates with openapi-spec-validator ({valid})")
+check(sorted(api["paths"]) == sorted(doc["paths"]), "the 3.0 and 3.1 documents list the same paths")
 
 conf = p.conformance()
 for c in ["core", "ogc-process-description", "json", "job-list", "dismiss"]:

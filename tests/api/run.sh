@@ -6,7 +6,7 @@ set -euo pipefail
 here=$(cd "$(dirname "$0")" && pwd)
 source "$SDPGD_REPO/tests/lib/python.sh"
 source "$SDPGD_REPO/tests/lib/server.sh"
-python_env OWSLib==0.35.0 || { echo "SKIP: api: Python with OWSLib 0.35.0 cannot be had here"; exit 0; }
+python_env OWSLib==0.35.0 openapi-spec-validator==0.7.1 || { echo "SKIP: api: Python with OWSLib 0.35.0 cannot be had here"; exit 0; }
 work=$(mktemp -d "${TMPDIR:-/tmp}/sdpgd-api-XXXXXX")
 trap 'stop_server; rm -rf "$work"' EXIT
 "$SDPGD_CLIENT_BIN" simulate --distortion 4 --noise 0.05 --seed 3 --duration 30 -o "$work/run.json" >/dev/null
