@@ -4,8 +4,7 @@
 
 mod common;
 
-use std::io::{BufRead, BufReader};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
 use common::*;
@@ -14,28 +13,8 @@ use sdpgd_server::store::JobStore;
 use sdpgd_server::store::sqlite::SqliteStore;
 use serde_json::{Value, json};
 
-struct Proc {
-    child: Child,
-    http: String,
-}
-
-fn start(dir: &std::path::Path) -> Proc {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_sdpgd-server"))
-        .arg("serve")
-        .env("SDPGD_DATA_DIR", dir)
-        .env("SDPGD_HTTP_ADDR", "127.0.0.1:0")
-        .env("SDPGD_GRPC_ADDR", "127.0.0.1:0")
-        .env("SDPGD_WORKERS", "1")
-        .env("SDPGD_LEASE_S", "2")
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("start sdpgd-server");
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).expect("address line");
-    let addrs: Value = serde_json::from_str(&line).unwrap_or_else(|e| panic!("bad address line {line:?}: {e}"));
-    Proc { child, http: format!("http://{}", addrs["http"].as_str().unwrap()) }
+fn start(dir: &std::path::Path) -> ServerProcess {
+    spawn_server(dir, &[("SDPGD_LEASE_S", "2")])
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -218,7 +197,6 @@ fn split(mut s: TestServer) -> TestServerParts {
 /// terminal status event — never re-run, never `failed` with "worker lost".
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn kill_9_at_completed_never_reruns_or_fails_a_solved_job() {
-    use futures::StreamExt;
     let dir = tempfile::tempdir().unwrap();
     let mut ids = Vec::new();
     for round in 0..4u64 {
@@ -227,44 +205,18 @@ async fn kill_9_at_completed_never_reruns_or_fails_a_solved_job() {
         let (st, _, v) = submit(&p.http, "sdpgd", &body, None).await;
         assert_eq!(st, 201, "{v}");
         let id = v["jobID"].as_str().unwrap().to_string();
-        let resp = reqwest::get(format!("{}/jobs/{id}/events", p.http)).await.expect("sse");
-        assert_eq!(resp.status(), 200);
-        let mut stream = resp.bytes_stream();
-        let (mut buf, deadline) = (String::new(), Instant::now() + Duration::from_secs(120));
-        'watch: loop {
-            let chunk = tokio::time::timeout_at(deadline.into(), stream.next()).await.expect("no `completed` event in time");
-            buf.push_str(&String::from_utf8_lossy(&chunk.expect("stream ended before `completed`").expect("chunk")));
-            while let Some(pos) = buf.find("\n\n") {
-                let block: String = buf.drain(..pos + 2).collect();
-                if parse_sse_block(&block).is_some_and(|e| e.event == "completed") {
-                    break 'watch;
-                }
-            }
-        }
+        watch_until(&format!("{}/jobs/{id}/events", p.http), "completed", Duration::from_secs(120)).await;
         p.child.kill().expect("SIGKILL");
         p.child.wait().unwrap();
         ids.push(id);
     }
     // Restart once more: recovery must find nothing of these jobs to re-run.
     let mut p = start(dir.path());
-    for id in &ids {
-        let done = wait_terminal(&p.http, id, Duration::from_secs(60)).await;
-        assert_eq!(done["status"], "successful", "{done}");
-        assert_eq!(done["attempts"], 1, "a job killed after `completed` ran again: {done}");
-        let (st, r) = get_json(&format!("{}/jobs/{id}/results", p.http)).await;
-        assert_eq!(st, 200, "{r}");
-    }
+    assert_successful_after_one_attempt(&p.http, &ids).await;
     p.child.kill().unwrap();
     p.child.wait().unwrap();
     let store = SqliteStore::open_dir(dir.path()).await.unwrap();
-    for id in &ids {
-        let evs = store.list_events(id, 0).await.unwrap();
-        let count = |kind: &str| evs.iter().filter(|e| e.kind == kind).count();
-        assert_eq!(count("completed"), 1, "job {id}: {evs:?}");
-        assert_eq!(evs.iter().filter(|e| e.is_terminal()).count(), 1, "job {id}: {evs:?}");
-        let statuses: Vec<&str> = evs.iter().filter(|e| e.kind == "status").map(|e| e.data["status"].as_str().unwrap()).collect();
-        assert_eq!(statuses, ["accepted", "running", "successful"], "job {id}");
-    }
+    assert_finished_exactly_once(&store, &ids).await;
 }
 
 /// A clean stop checkpoints SQLite's write-ahead log into the database file and removes it, so

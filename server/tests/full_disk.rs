@@ -6,9 +6,9 @@
 
 mod common;
 
-use std::io::{BufRead, BufReader, Write};
+use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use common::*;
@@ -34,35 +34,8 @@ impl Drop for Tmpfs {
     }
 }
 
-struct Proc {
-    child: Child,
-    http: String,
-}
-
-impl Drop for Proc {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn start(dir: &Path) -> Proc {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_sdpgd-server"))
-        .arg("serve")
-        .env("SDPGD_DATA_DIR", dir)
-        .env("SDPGD_HTTP_ADDR", "127.0.0.1:0")
-        .env("SDPGD_GRPC_ADDR", "127.0.0.1:0")
-        .env("SDPGD_WORKERS", "1")
-        .env("SDPGD_MIN_FREE_BYTES", (1u64 << 20).to_string())
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::inherit())
-        .spawn()
-        .expect("start sdpgd-server");
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).expect("address line");
-    let addrs: Value = serde_json::from_str(&line).unwrap_or_else(|e| panic!("bad address line {line:?}: {e}"));
-    Proc { child, http: format!("http://{}", addrs["http"].as_str().unwrap()) }
+fn start(dir: &Path) -> ServerProcess {
+    spawn_server(dir, &[("SDPGD_MIN_FREE_BYTES", &(1u64 << 20).to_string())])
 }
 
 async fn ready(http: &str) -> u16 {

@@ -769,7 +769,6 @@ async fn a_replica_that_loses_the_database_is_not_ready_and_recovers() {
 /// successful with its result, ran once, and has one `completed` and one terminal event.
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn kill_9_at_completed_on_postgres_never_reruns_or_fails_a_solved_job() {
-    use futures::StreamExt;
     let Some(db) = fresh_db("kill_9_at_completed_on_postgres_never_reruns_or_fails_a_solved_job").await else { return };
     let mut ids = Vec::new();
     for round in 0..3u64 {
@@ -779,42 +778,16 @@ async fn kill_9_at_completed_on_postgres_never_reruns_or_fails_a_solved_job() {
         let (st, _, v) = submit(&r.http, "sdpgd", &body, None).await;
         assert_eq!(st, 201, "{v}");
         let id = v["jobID"].as_str().unwrap().to_string();
-        let resp = reqwest::get(format!("{}/jobs/{id}/events", r.http)).await.expect("sse");
-        assert_eq!(resp.status(), 200);
-        let mut stream = resp.bytes_stream();
-        let (mut buf, deadline) = (String::new(), Instant::now() + Duration::from_secs(120));
-        'watch: loop {
-            let chunk = tokio::time::timeout_at(deadline.into(), stream.next()).await.expect("no `completed` event in time");
-            buf.push_str(&String::from_utf8_lossy(&chunk.expect("stream ended before `completed`").expect("chunk")));
-            while let Some(pos) = buf.find("\n\n") {
-                let block: String = buf.drain(..pos + 2).collect();
-                if parse_sse_block(&block).is_some_and(|e| e.event == "completed") {
-                    break 'watch;
-                }
-            }
-        }
+        watch_until(&format!("{}/jobs/{id}/events", r.http), "completed", Duration::from_secs(120)).await;
         r.child.kill().expect("SIGKILL");
         r.child.wait().unwrap();
         ids.push(id);
     }
     let mut r = Replica::start(&db.url, 1, 2.0, &[]);
     r.wait_ready(Duration::from_secs(30)).await;
-    for id in &ids {
-        let done = wait_terminal(&r.http, id, Duration::from_secs(60)).await;
-        assert_eq!(done["status"], "successful", "{done}");
-        assert_eq!(done["attempts"], 1, "a job killed after `completed` ran again: {done}");
-        let (st, res) = get_json(&format!("{}/jobs/{id}/results", r.http)).await;
-        assert_eq!(st, 200, "{res}");
-    }
+    assert_successful_after_one_attempt(&r.http, &ids).await;
     r.child.kill().unwrap();
     r.child.wait().unwrap();
     let store = PgStore::open(&db.url).await.unwrap();
-    for id in &ids {
-        let evs = store.list_events(id, 0).await.unwrap();
-        let count = |kind: &str| evs.iter().filter(|e| e.kind == kind).count();
-        assert_eq!(count("completed"), 1, "job {id}: {evs:?}");
-        assert_eq!(evs.iter().filter(|e| e.is_terminal()).count(), 1, "job {id}: {evs:?}");
-        let statuses: Vec<&str> = evs.iter().filter(|e| e.kind == "status").map(|e| e.data["status"].as_str().unwrap()).collect();
-        assert_eq!(statuses, ["accepted", "running", "successful"], "job {id}");
-    }
+    assert_finished_exactly_once(&store, &ids).await;
 }

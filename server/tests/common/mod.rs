@@ -3,6 +3,9 @@
 
 pub mod straight;
 
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use futures::StreamExt;
@@ -198,5 +201,84 @@ pub fn without_timings(v: &Value) -> Value {
         ),
         Value::Array(a) => Value::Array(a.iter().map(without_timings).collect()),
         other => other.clone(),
+    }
+}
+
+/// The `sdpgd-server` binary as a separate process on the embedded store in `dir` (ports 0, one
+/// worker, `RUST_LOG=warn`, plus `env`); killed when dropped.
+pub struct ServerProcess {
+    pub child: Child,
+    pub http: String,
+}
+
+impl Drop for ServerProcess {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Start [`ServerProcess`]; returns once it has printed its addresses.
+pub fn spawn_server(dir: &Path, env: &[(&str, &str)]) -> ServerProcess {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_sdpgd-server"));
+    cmd.arg("serve")
+        .env("SDPGD_DATA_DIR", dir)
+        .env("SDPGD_HTTP_ADDR", "127.0.0.1:0")
+        .env("SDPGD_GRPC_ADDR", "127.0.0.1:0")
+        .env("SDPGD_WORKERS", "1")
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::inherit());
+    for (k, v) in env {
+        cmd.env(k, v);
+    }
+    let mut child = cmd.spawn().expect("start sdpgd-server");
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).expect("address line");
+    let addrs: Value = serde_json::from_str(&line).unwrap_or_else(|e| panic!("bad address line {line:?}: {e}"));
+    ServerProcess { child, http: format!("http://{}", addrs["http"].as_str().unwrap()) }
+}
+
+/// Read the job event stream at `url` until an event of kind `kind` arrives; panics if the stream
+/// ends first or `timeout` passes.
+pub async fn watch_until(url: &str, kind: &str, timeout: Duration) {
+    let resp = reqwest::get(url).await.expect("sse");
+    assert_eq!(resp.status(), 200, "{url}");
+    let mut stream = resp.bytes_stream();
+    let (mut buf, deadline) = (String::new(), Instant::now() + timeout);
+    loop {
+        let chunk = tokio::time::timeout_at(deadline.into(), stream.next()).await.unwrap_or_else(|_| panic!("no `{kind}` event in time"));
+        buf.push_str(&String::from_utf8_lossy(&chunk.unwrap_or_else(|| panic!("stream ended before `{kind}`")).expect("chunk")));
+        while let Some(pos) = buf.find("\n\n") {
+            let block: String = buf.drain(..pos + 2).collect();
+            if parse_sse_block(&block).is_some_and(|e| e.event == kind) {
+                return;
+            }
+        }
+    }
+}
+
+/// Each job of `ids` (killed after its `completed` event, then recovered) is successful with its
+/// result after one attempt.
+pub async fn assert_successful_after_one_attempt(http: &str, ids: &[String]) {
+    for id in ids {
+        let done = wait_terminal(http, id, Duration::from_secs(60)).await;
+        assert_eq!(done["status"], "successful", "{done}");
+        assert_eq!(done["attempts"], 1, "a job killed after `completed` ran again: {done}");
+        let (st, r) = get_json(&format!("{http}/jobs/{id}/results")).await;
+        assert_eq!(st, 200, "{r}");
+    }
+}
+
+/// Each job's stored log has one `completed`, one terminal event, and the statuses accepted,
+/// running, successful: it finished exactly once.
+pub async fn assert_finished_exactly_once(store: &dyn sdpgd_server::store::JobStore, ids: &[String]) {
+    for id in ids {
+        let evs = store.list_events(id, 0).await.unwrap();
+        let count = |kind: &str| evs.iter().filter(|e| e.kind == kind).count();
+        assert_eq!(count("completed"), 1, "job {id}: {evs:?}");
+        assert_eq!(evs.iter().filter(|e| e.is_terminal()).count(), 1, "job {id}: {evs:?}");
+        let statuses: Vec<&str> = evs.iter().filter(|e| e.kind == "status").map(|e| e.data["status"].as_str().unwrap()).collect();
+        assert_eq!(statuses, ["accepted", "running", "successful"], "job {id}");
     }
 }
