@@ -33,6 +33,32 @@
 //! coordinate followed by golden-section refinement (tolerance 0.02 in log10), two rounds, about
 //! 70 filter passes in all.
 //!
+//! **Cross-validation instead of the likelihood** ([`Criterion::CrossValidation`]). The ratio of
+//! the prior's scales to σ_v² decides the map (the posterior mean depends on nothing else); the
+//! likelihood chooses it well when the model is right, but the seabed's relief is not a random
+//! walk: at the beam rate its steps are positively correlated, and the likelihood of the
+//! order-1 model reads that correlation as less white noise (σ_v far below the truth at σ =
+//! 0.1 on rough seabeds, the map then copies the noise). Generalised cross-validation (Craven &
+//! Wahba 1979) instead estimates the map's mean squared error at the samples whatever the
+//! prior, from the same filter plus one backward pass (the disturbance smoother of Durbin &
+//! Koopman 2012, §4.5): with u_k = e_k/S_k − g_kᵀ r_k and D_k = 1/S_k + g_kᵀ N_k g_k (r_k, N_k
+//! the backward recursion r_{k−1} = h_k e_k/S_k + L_kᵀ r_k, N_{k−1} = h_k h_kᵀ/S_k + L_kᵀ N_k L_k,
+//! L_k = I − g_k h_kᵀ), the residual is y_k − ŷ_k = R_k u_k and the hat matrix' diagonal
+//! 1 − H_kk = R_k D_k, so
+//!
+//! ```text
+//! GCV(λ_η, λ_0) = N · Σ_k (R_k u_k)² / (Σ_k R_k D_k)²
+//! ```
+//!
+//! ([`gcv_score`]; N observed samples, the sums over them; it depends on the ratios only).
+//! The search is the same, over the same bounds, minimising GCV; σ_v is then profiled by the
+//! likelihood at the chosen ratio (the closed form above). GCV has its own failure: a spurious
+//! minimum near interpolation (Σ_η large, 1 − H_kk → 0, numerator and denominator both → 0),
+//! which on the simulated grid (issue 16, session 8) sent 5 of 40 cases at σ ≥ 0.5 to the raw
+//! samples. Both criteria therefore fail the same way — by following the noise — so the choice
+//! kept is the **smoother of the two** (the smaller Σ_η ratio λ_η; `chosen_by` says whose).
+//! Cost: one likelihood search and one GCV search (each GCV pass about twice a filter pass).
+//!
 //! **Σ_x.** In this model the state deviation only adds μ_kᵀ P_k μ_k to the white output noise:
 //! the evidence cannot tell it from σ_v (the Laplace evidence of the full MAP cost, which can,
 //! drove the Σ_x factor to its lower bound on every recorded run probed in issue #16). The
@@ -55,6 +81,17 @@ pub const INITIAL_BOUNDS: (f64, f64) = (-6.0, 6.0);
 /// Largest share of σ_v² left to the state deviation's output contribution μ_kᵀ P_k μ_k.
 pub const STATE_SHARE: f64 = 1e-4;
 
+/// What chooses the ratio of the prior's scales to σ_v² (module documentation).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Criterion {
+    /// Type-II maximum likelihood: the exact evidence.
+    #[default]
+    Evidence,
+    /// Generalised cross-validation of the smoothed map; σ_v then by the likelihood.
+    CrossValidation,
+}
+
 /// Options of [`choose_row`].
 #[derive(Clone, Debug, PartialEq)]
 pub struct EvidenceOptions {
@@ -62,6 +99,8 @@ pub struct EvidenceOptions {
     pub sigma_v_floor: f64,
     /// A σ_v given by the caller: used as given, only the prior's scales are chosen.
     pub sigma_v: Option<f64>,
+    /// What chooses the prior's scales.
+    pub criterion: Criterion,
 }
 
 /// The scales chosen for one row and how.
@@ -77,6 +116,17 @@ pub struct RowEvidence {
     pub state_factor: f64,
     /// The exact log evidence log p(y) of the chosen problem's linear-Gaussian model.
     pub log_evidence: f64,
+    /// The criterion asked for.
+    #[serde(default)]
+    pub criterion: Criterion,
+    /// Whose choice was kept: with cross-validation, the smoother of the GCV and the likelihood
+    /// choices (module documentation).
+    #[serde(default)]
+    pub chosen_by: Criterion,
+    /// The GCV score (module documentation) at the chosen scales, in the row's units squared:
+    /// the estimate of the smoothed map's mean squared error plus σ_v² (cross-validation only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gcv: Option<f64>,
     /// Kalman filter passes used.
     pub evaluations: usize,
     /// σ_v at its floor (the data are reproduced to within the floor).
@@ -146,6 +196,24 @@ fn unsupported(reason: String) -> EstimatorError {
 /// The filter's sums for variances scaled as Σ_θ0·a_0, Σ_η·a_η, r_k·a_r + q_k·a_q:
 /// (N, Σ log S_k, Σ e_k²/S_k). `None` when a variance is not positive.
 fn filter(m: &RowModel, a0: f64, a_eta: f64, a_r: f64, a_q: f64) -> Option<(usize, f64, f64)> {
+    filter_pass(m, a0, a_eta, a_r, a_q, None)
+}
+
+/// What the backward pass of [`gcv_of`] needs from each observed step of the filter.
+#[derive(Default)]
+struct FilterRecord {
+    /// Observed step indices, in time order.
+    steps: Vec<usize>,
+    /// e_k, S_k and R_k per observed step.
+    e: Vec<f64>,
+    s: Vec<f64>,
+    r: Vec<f64>,
+    /// The gains g_k = P_k h_k / S_k, n_x per observed step.
+    g: Vec<f64>,
+}
+
+/// [`filter`], recording e_k, S_k, R_k and g_k into `record` when given.
+fn filter_pass(m: &RowModel, a0: f64, a_eta: f64, a_r: f64, a_q: f64, mut record: Option<&mut FilterRecord>) -> Option<(usize, f64, f64)> {
     let n_x = m.h.ncols();
     let n_t = m.h.nrows();
     let mut d = vec![0.0; n_x];
@@ -187,6 +255,13 @@ fn filter(m: &RowModel, a0: f64, a_eta: f64, a_r: f64, a_q: f64) -> Option<(usiz
             g[i] = ph[i] / s_k;
             d[i] += g[i] * e;
         }
+        if let Some(rec) = record.as_deref_mut() {
+            rec.steps.push(k);
+            rec.e.push(e);
+            rec.s.push(s_k);
+            rec.r.push(r_k);
+            rec.g.extend_from_slice(&g);
+        }
         // Joseph form, in O(n_x²): P⁺ = (I − g hᵀ) P (I − g hᵀ)ᵀ + r g gᵀ.
         // M = P − g (P h)ᵀ; P⁺ = M − (M h) gᵀ + r g gᵀ.
         for i in 0..n_x {
@@ -214,6 +289,62 @@ fn filter(m: &RowModel, a0: f64, a_eta: f64, a_r: f64, a_q: f64) -> Option<(usiz
         }
     }
     Some((n, logdet, quad))
+}
+
+/// The GCV score of a filter pass (module documentation) by the disturbance smoother's
+/// backward recursion: N · Σ (R_k u_k)² / (Σ R_k D_k)². `None` when the trace vanishes.
+fn gcv_of(m: &RowModel, rec: &FilterRecord) -> Option<f64> {
+    let n_x = m.h.ncols();
+    let mut r = vec![0.0; n_x];
+    let mut big_n = vec![0.0; n_x * n_x];
+    let mut ng = vec![0.0; n_x];
+    let (mut rss, mut trace) = (0.0, 0.0);
+    // Between observed steps the transition is the identity: r and N carry over unchanged.
+    for (j, &k) in rec.steps.iter().enumerate().rev() {
+        let (e, s_k, r_k) = (rec.e[j], rec.s[j], rec.r[j]);
+        let g = &rec.g[j * n_x..(j + 1) * n_x];
+        let (mut gr, mut gng) = (0.0, 0.0);
+        for a in 0..n_x {
+            let mut v = 0.0;
+            for b in 0..n_x {
+                v += big_n[a * n_x + b] * g[b];
+            }
+            ng[a] = v;
+            gr += g[a] * r[a];
+        }
+        for a in 0..n_x {
+            gng += g[a] * ng[a];
+        }
+        let u = e / s_k - gr;
+        let dk = 1.0 / s_k + gng;
+        rss += (r_k * u).powi(2);
+        trace += r_k * dk;
+        // r ← h e/S + Lᵀ r;  N ← h hᵀ/S + Lᵀ N L, with L = I − g hᵀ.
+        for a in 0..n_x {
+            let h_a = m.h[(k, a)];
+            r[a] += h_a * (e / s_k - gr);
+        }
+        for a in 0..n_x {
+            let h_a = m.h[(k, a)];
+            for b in 0..n_x {
+                let h_b = m.h[(k, b)];
+                big_n[a * n_x + b] += -h_a * ng[b] - ng[a] * h_b + h_a * h_b * (gng + 1.0 / s_k);
+            }
+        }
+    }
+    let n = rec.steps.len() as f64;
+    (trace > 0.0 && trace.is_finite() && rss.is_finite()).then(|| n * rss / (trace * trace))
+}
+
+/// The GCV score (module documentation) of the row problem as given: the estimate of the
+/// smoothed map's mean squared error at the samples plus σ_v², in the row's units squared.
+pub fn gcv_score(problem: &Problem) -> Result<f64, EstimatorError> {
+    let m = row_model(problem)?;
+    let mut rec = FilterRecord::default();
+    Ok(match filter_pass(&m, 1.0, 1.0, 1.0, 1.0, Some(&mut rec)) {
+        Some(_) => gcv_of(&m, &rec).unwrap_or(f64::INFINITY),
+        None => f64::INFINITY,
+    })
 }
 
 /// −2 log p(y) of the row's linear-Gaussian model (module documentation) for the problem as
@@ -247,13 +378,15 @@ struct Search<'a> {
     s0_sq: f64,
     bounds_s_sq: (f64, f64),
     fixed_s_sq: Option<f64>,
+    criterion: Criterion,
     best: (f64, f64, f64, f64),
     seen: Vec<(f64, f64, f64, f64)>,
     evaluations: usize,
 }
 
 impl Search<'_> {
-    /// −2 log p(y) profiled over s² at (log10 λ_η, log10 λ_0); returns it and the s².
+    /// The criterion at (log10 λ_η, log10 λ_0), smaller is better: −2 log p(y) profiled over s²,
+    /// or the GCV score (s² then profiled by the likelihood all the same).
     fn eval(&mut self, le: f64, l0: f64) -> f64 {
         if let Some(&(_, _, v, _)) = self.seen.iter().find(|&&(a, b, _, _)| a == le && b == l0) {
             return v;
@@ -262,13 +395,17 @@ impl Search<'_> {
         // At s = 1: Σ_η = λ_η Σ_η⁰ / s_0², Σ_θ0 = λ_0 Σ_θ0⁰ / s_0², r = σ_v,k²/s_0² (the row's
         // relative noise profile), q ignored (see the module documentation).
         self.evaluations += 1;
-        let v = match filter(self.m, lam_0 / self.s0_sq, lam_e / self.s0_sq, 1.0 / self.s0_sq, 0.0) {
+        let mut rec = (self.criterion == Criterion::CrossValidation).then(FilterRecord::default);
+        let v = match filter_pass(self.m, lam_0 / self.s0_sq, lam_e / self.s0_sq, 1.0 / self.s0_sq, 0.0, rec.as_mut()) {
             Some((n, logdet, quad)) if n > 0 => {
                 let s_sq = match self.fixed_s_sq {
                     Some(s) => s,
                     None => (quad / n as f64).clamp(self.bounds_s_sq.0, self.bounds_s_sq.1),
                 };
-                let v = n as f64 * (2.0 * std::f64::consts::PI * s_sq).ln() + logdet + quad / s_sq;
+                let v = match &rec {
+                    Some(rec) => gcv_of(self.m, rec).map_or(f64::INFINITY, |g| g),
+                    None => n as f64 * (2.0 * std::f64::consts::PI * s_sq).ln() + logdet + quad / s_sq,
+                };
                 self.seen.push((le, l0, v, s_sq));
                 if v < self.best.2 {
                     self.best = (le, l0, v, s_sq);
@@ -278,6 +415,29 @@ impl Search<'_> {
             _ => f64::INFINITY,
         };
         if v.is_finite() { v } else { f64::INFINITY }
+    }
+
+    /// The coordinate search of the module documentation: an integer grid on each coordinate,
+    /// then golden-section refinement, two rounds.
+    fn run(&mut self) {
+        let bounds = [STEP_BOUNDS, INITIAL_BOUNDS];
+        self.eval(0.0, 0.0);
+        for round in 0..2 {
+            for (coord, &(lo, hi)) in bounds.iter().enumerate() {
+                let width = if round == 0 {
+                    let mut t = lo;
+                    while t <= hi + 1e-9 {
+                        self.at(coord, t);
+                        t += 1.0;
+                    }
+                    1.0
+                } else {
+                    0.5
+                };
+                let centre = if coord == 0 { self.best.0 } else { self.best.1 };
+                self.golden(coord, (centre - width).max(lo), (centre + width).min(hi), 0.02);
+            }
+        }
     }
 
     fn at(&mut self, coord: usize, t: f64) -> f64 {
@@ -329,34 +489,37 @@ pub fn choose_row(problem: &Problem, options: &EvidenceOptions) -> Result<(Probl
     let floor_sq = options.sigma_v_floor.powi(2);
     let upper_sq = (10.0 * spread).powi(2).max(floor_sq);
     let s0_sq = m.r[0];
-    let mut s = Search {
-        m: &m,
-        s0_sq,
-        bounds_s_sq: (floor_sq, upper_sq),
-        fixed_s_sq: options.sigma_v.map(|v| v * v),
-        best: (0.0, 0.0, f64::INFINITY, s0_sq),
-        seen: Vec::new(),
-        evaluations: 0,
+    let search = |criterion| {
+        let mut s = Search {
+            m: &m,
+            s0_sq,
+            bounds_s_sq: (floor_sq, upper_sq),
+            fixed_s_sq: options.sigma_v.map(|v| v * v),
+            criterion,
+            best: (0.0, 0.0, f64::INFINITY, s0_sq),
+            seen: Vec::new(),
+            evaluations: 0,
+        };
+        s.run();
+        s
     };
-    let bounds = [STEP_BOUNDS, INITIAL_BOUNDS];
-    s.eval(0.0, 0.0);
-    for round in 0..2 {
-        for (coord, &(lo, hi)) in bounds.iter().enumerate() {
-            let width = if round == 0 {
-                let mut t = lo;
-                while t <= hi + 1e-9 {
-                    s.at(coord, t);
-                    t += 1.0;
-                }
-                1.0
+    let ml = search(Criterion::Evidence);
+    // Cross-validation keeps the smoother of its choice and the likelihood's (the smaller
+    // Σ_η ratio): both fail by following the noise — the likelihood where the relief's steps are
+    // correlated, GCV at its spurious minimum near interpolation (module documentation).
+    let (best, evaluations, chosen_by, gcv) = match options.criterion {
+        Criterion::Evidence => (ml.best, ml.evaluations, Criterion::Evidence, None),
+        Criterion::CrossValidation => {
+            let mut cv = search(Criterion::CrossValidation);
+            if cv.best.0 <= ml.best.0 {
+                (cv.best, ml.evaluations + cv.evaluations, Criterion::CrossValidation, Some(cv.best.2))
             } else {
-                0.5
-            };
-            let centre = if coord == 0 { s.best.0 } else { s.best.1 };
-            s.golden(coord, (centre - width).max(lo), (centre + width).min(hi), 0.02);
+                let g = cv.eval(ml.best.0, ml.best.1);
+                (ml.best, ml.evaluations + cv.evaluations, Criterion::Evidence, g.is_finite().then_some(g))
+            }
         }
-    }
-    let (le, l0, v, s_sq) = s.best;
+    };
+    let (le, l0, v, s_sq) = best;
     if !v.is_finite() {
         return Err(EstimatorError::Numerical { stage: "evidence".into(), reason: "the evidence could not be evaluated at any scale".into() });
     }
@@ -384,15 +547,23 @@ pub fn choose_row(problem: &Problem, options: &EvidenceOptions) -> Result<(Probl
             initial_factor,
             state_factor,
             log_evidence,
-            evaluations: s.evaluations + 1,
+            criterion: options.criterion,
+            chosen_by,
+            gcv,
+            evaluations: evaluations + 1,
             sigma_v_at_floor: !given && s_sq <= floor_sq * (1.0 + 1e-12),
             sigma_v_given: given,
             at_bounds,
             method: format!(
-                "type-II maximum likelihood, exact (Kalman prediction-error decomposition), {}; \
+                "{}, {}; \
                  coordinate search (grid, then golden section) over log10 of the Sigma_eta factor in [{}, {}] and of the \
                  Sigma_theta0 factor in [{}, {}]",
-                if given { "sigma_v as given" } else { "sigma_v profiled in closed form" },
+                match options.criterion {
+                    Criterion::Evidence => "type-II maximum likelihood, exact (Kalman prediction-error decomposition)",
+                    Criterion::CrossValidation =>
+                        "generalised cross-validation of the smoothed map (Kalman filter and disturbance smoother) for the prior's scales",
+                },
+                if given { "sigma_v as given" } else { "sigma_v profiled in closed form by the likelihood" },
                 STEP_BOUNDS.0,
                 STEP_BOUNDS.1,
                 INITIAL_BOUNDS.0,
@@ -464,6 +635,123 @@ mod tests {
         assert!((kf - dense).abs() < 1e-9 * dense.abs().max(1.0), "filter {kf} vs dense {dense}");
     }
 
+    /// The row's covariance of y − x̄ᵀμ and the signal's part of it, densely.
+    fn dense_covariances(p: &Problem) -> (Mat<f64>, Mat<f64>) {
+        let m = row_model(p).unwrap();
+        let (n, n_x) = (p.n_t(), p.n_x());
+        let Prior::RandomWalk { initial_cov, step_cov, .. } = &p.prior else { unreachable!() };
+        let signal = Mat::from_fn(n, n, |j, l| {
+            let mut s = 0.0;
+            for a in 0..n_x {
+                for b in 0..n_x {
+                    let mut c = initial_cov[(a, b)];
+                    for k in 0..j.min(l) {
+                        c += step_cov.at(k)[(a, b)];
+                    }
+                    s += m.h[(j, a)] * c * m.h[(l, b)];
+                }
+            }
+            s
+        });
+        let total = Mat::from_fn(n, n, |j, l| signal[(j, l)] + if j == l { m.r[j] + m.q[j] } else { 0.0 });
+        (total, signal)
+    }
+
+    #[test]
+    fn the_gcv_score_matches_the_dense_hat_matrix() {
+        // ŷ = Σ_s (Σ_s + R)⁻¹ ỹ, so ỹ − ŷ = R (Σ_s + R)⁻¹ ỹ and (I − H)_kk = R_k [(Σ_s + R)⁻¹]_kk.
+        use faer::linalg::solvers::{DenseSolveCore, Solve};
+        for (n, sigma, seed, gap) in [(15, 0.1, 3, None), (24, 0.02, 5, Some(7)), (30, 0.3, 6, Some(0))] {
+            let (mut p, _) = row_problem(n, sigma, seed);
+            if let Some(k) = gap {
+                p.measurements[(k, 0)] = f64::NAN;
+            }
+            let m = row_model(&p).unwrap();
+            let obs: Vec<usize> = (0..n).filter(|&k| m.innov[k].is_finite()).collect();
+            let (total, _) = dense_covariances(&p);
+            let sub = Mat::from_fn(obs.len(), obs.len(), |a, b| total[(obs[a], obs[b])]);
+            let llt = sub.llt(faer::Side::Lower).unwrap();
+            let inv = llt.inverse();
+            let y = Mat::from_fn(obs.len(), 1, |a, _| m.innov[obs[a]]);
+            let w = llt.solve(&y);
+            let r = |a: usize| m.r[obs[a]] + m.q[obs[a]];
+            let rss: f64 = (0..obs.len()).map(|a| (r(a) * w[(a, 0)]).powi(2)).sum();
+            let trace: f64 = (0..obs.len()).map(|a| r(a) * inv[(a, a)]).sum();
+            let dense = obs.len() as f64 * rss / (trace * trace);
+            let kf = gcv_score(&p).unwrap();
+            assert!((kf - dense).abs() < 1e-9 * dense, "n {n}, gap {gap:?}: filter {kf} vs dense {dense}");
+        }
+    }
+
+    /// The smoothed map x̄_kᵀθ̂_k of a chosen row problem (the dual Kalman smoother: with Σ_x as
+    /// small as the choice leaves it, the posterior mean the choice is about).
+    fn smoothed_map(p: &Problem) -> Vec<f64> {
+        let theta = crate::smoother::dual_kalman_smoother(p, &crate::control::Control::none()).unwrap();
+        (0..p.n_t()).map(|k| (0..p.n_x()).map(|a| p.nominal_state[(k, a)] * theta[k * p.n_x() + a]).sum()).collect()
+    }
+
+    fn rms(a: &[f64], b: &[f64]) -> f64 {
+        (a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>() / a.len() as f64).sqrt()
+    }
+
+    /// A relief whose steps are positively correlated at the sample spacing (a sum of smooth
+    /// octaves down to three samples), as the seabeds' relief is at the beam rate.
+    fn smooth_relief_problem(n_t: usize, sigma: f64, seed: u64) -> (Problem, Vec<f64>) {
+        let (mut p, _) = row_problem(n_t, 0.0, seed);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed + 100);
+        let noise = Normal::new(0.0, 1.0).unwrap();
+        let phases: Vec<f64> = (0..6).map(|_| 6.283 * noise.sample(&mut rng)).collect();
+        let truth: Vec<f64> = (0..n_t)
+            .map(|k| {
+                let t = k as f64 * 0.15;
+                (0..6).map(|o| 0.6 * 0.5f64.powi(o) * (0.5 * 2f64.powi(o) * t + phases[o as usize]).sin()).sum()
+            })
+            .collect();
+        for k in 0..n_t {
+            p.measurements[(k, 0)] = truth[k] + sigma * noise.sample(&mut rng);
+        }
+        (p, truth)
+    }
+
+    #[test]
+    fn cross_validation_maps_a_smooth_relief_closer_to_the_truth_than_the_likelihood() {
+        // The case of issue 16: at σ = 0.1 the likelihood of the order-1 model takes the
+        // correlated relief steps for less noise and its map follows the noise.
+        let opts = |criterion| EvidenceOptions { sigma_v_floor: 1e-3, sigma_v: None, criterion };
+        let (mut wins, mut ratio_sum, mut chosen_by_cv) = (0, 0.0, 0);
+        for seed in 1..=6u64 {
+            let (p, truth) = smooth_relief_problem(400, 0.1, seed);
+            let (ml, _) = choose_row(&p, &opts(Criterion::Evidence)).unwrap();
+            let (ml, ev_ml) = (ml, choose_row(&p, &opts(Criterion::Evidence)).unwrap().1);
+            let (cv, ev) = choose_row(&p, &opts(Criterion::CrossValidation)).unwrap();
+            assert_eq!(ev.criterion, Criterion::CrossValidation);
+            assert!(ev.gcv.is_some_and(|g| g > 0.0));
+            // The choice kept is never rougher than the likelihood's (the Σ_η ratio to σ_v²).
+            let ratio = |e: &RowEvidence| e.step_factor / e.sigma_v.powi(2);
+            assert!(ratio(&ev) <= ratio(&ev_ml) * (1.0 + 1e-9), "seed {seed}: {} > {}", ratio(&ev), ratio(&ev_ml));
+            assert_eq!(ev_ml.chosen_by, Criterion::Evidence);
+            let (e_ml, e_cv) = (rms(&smoothed_map(&ml), &truth), rms(&smoothed_map(&cv), &truth));
+            wins += (e_cv < e_ml) as usize;
+            chosen_by_cv += (ev.chosen_by == Criterion::CrossValidation) as usize;
+            ratio_sum += e_cv / e_ml;
+            // Whatever the criterion, the map must beat the raw samples (RMSE about σ).
+            assert!(e_cv < 0.1, "seed {seed}: cross-validated map {e_cv:.4} not below the noise");
+        }
+        assert!(chosen_by_cv >= 5, "GCV's choice kept in {chosen_by_cv} of 6");
+        assert!(wins >= 5 && ratio_sum / 6.0 < 0.95, "cross-validation better in {wins} of 6, mean ratio {:.3}", ratio_sum / 6.0);
+    }
+
+    /// Noise-free: the map reproduces the samples (within 3 mm here; σ_v need not reach its
+    /// floor, GCV leaves a little smoothing on a relief this smooth: 13 mm with seed 11).
+    #[test]
+    fn without_noise_cross_validation_reproduces_the_samples() {
+        let (p, truth) = smooth_relief_problem(500, 0.0, 11);
+        let opts = EvidenceOptions { sigma_v_floor: 1e-3, sigma_v: None, criterion: Criterion::CrossValidation };
+        let (chosen, ev) = choose_row(&p, &opts).unwrap();
+        let e = rms(&smoothed_map(&chosen), &truth);
+        assert!(e < 0.005, "map {e} m from the noise-free samples (sigma_v {})", ev.sigma_v);
+    }
+
     #[test]
     fn missing_samples_are_skipped() {
         let (mut p, _) = row_problem(40, 0.05, 4);
@@ -477,7 +765,7 @@ mod tests {
     fn the_evidence_peaks_near_the_true_sigma_v_over_seeds() {
         for (seed, sigma) in [(1u64, 0.05), (2, 0.1), (3, 0.2), (4, 0.05), (5, 0.1), (6, 0.3)] {
             let (p, _) = row_problem(1500, sigma, seed);
-            let (_, ev) = choose_row(&p, &EvidenceOptions { sigma_v_floor: 1e-3, sigma_v: None }).unwrap();
+            let (_, ev) = choose_row(&p, &EvidenceOptions { sigma_v_floor: 1e-3, sigma_v: None, criterion: Criterion::Evidence }).unwrap();
             let rel = ev.sigma_v / sigma - 1.0;
             assert!(rel.abs() < 0.1, "seed {seed}, sigma {sigma}: chose {} ({:+.1} %)", ev.sigma_v, 100.0 * rel);
         }
@@ -486,7 +774,7 @@ mod tests {
     #[test]
     fn without_noise_sigma_v_hits_its_floor() {
         let (p, _) = row_problem(600, 0.0, 7);
-        let (chosen, ev) = choose_row(&p, &EvidenceOptions { sigma_v_floor: 1e-3, sigma_v: None }).unwrap();
+        let (chosen, ev) = choose_row(&p, &EvidenceOptions { sigma_v_floor: 1e-3, sigma_v: None, criterion: Criterion::Evidence }).unwrap();
         assert!(ev.sigma_v_at_floor, "sigma_v = {}", ev.sigma_v);
         assert_eq!(ev.sigma_v, 1e-3);
         assert!(ev.log_evidence.is_finite());
@@ -498,7 +786,7 @@ mod tests {
     #[test]
     fn a_given_sigma_v_is_kept() {
         let (p, _) = row_problem(300, 0.1, 8);
-        let (_, ev) = choose_row(&p, &EvidenceOptions { sigma_v_floor: 1e-3, sigma_v: Some(0.25) }).unwrap();
+        let (_, ev) = choose_row(&p, &EvidenceOptions { sigma_v_floor: 1e-3, sigma_v: Some(0.25), criterion: Criterion::Evidence }).unwrap();
         assert_eq!(ev.sigma_v, 0.25);
         assert!(ev.sigma_v_given && !ev.sigma_v_at_floor);
     }
@@ -506,7 +794,7 @@ mod tests {
     #[test]
     fn the_chosen_scales_maximise_the_evidence_locally() {
         let (p, _) = row_problem(400, 0.1, 9);
-        let (chosen, ev) = choose_row(&p, &EvidenceOptions { sigma_v_floor: 1e-3, sigma_v: None }).unwrap();
+        let (chosen, ev) = choose_row(&p, &EvidenceOptions { sigma_v_floor: 1e-3, sigma_v: None, criterion: Criterion::Evidence }).unwrap();
         let at = |sv: f64, fs: f64, fi: f64| -0.5 * neg2_log_evidence(&rescaled_row(&p, sv, fs, fi, ev.state_factor)).unwrap();
         let best = at(ev.sigma_v, ev.step_factor, ev.initial_factor);
         assert!((best - ev.log_evidence).abs() < 1e-6 * best.abs());
@@ -521,7 +809,7 @@ mod tests {
     fn unsupported_problems_say_why() {
         let (mut p, _) = row_problem(20, 0.1, 1);
         p.estimate_bias = true;
-        let e = choose_row(&p, &EvidenceOptions { sigma_v_floor: 1e-3, sigma_v: None }).unwrap_err();
+        let e = choose_row(&p, &EvidenceOptions { sigma_v_floor: 1e-3, sigma_v: None, criterion: Criterion::Evidence }).unwrap_err();
         assert!(e.to_string().contains("bias"), "{e}");
     }
 }

@@ -136,8 +136,20 @@ fn by_default_the_samples_are_the_beams_own() {
     assert_eq!(choice.iter().map(|c| c.row.as_str()).collect::<Vec<_>>(), vec!["x", "y", "depth"]);
     for c in choice {
         assert!(c.evidence.log_evidence.is_finite() && c.evidence.evaluations > 10, "{c:?}");
+        assert_eq!(c.evidence.criterion, estimator::evidence::Criterion::Evidence);
     }
     assert!(b.noise_note.starts_with("chosen by the evidence"), "{}", b.noise_note);
+    // Cross-validation on request: the same rows, the criterion and the GCV score reported, and
+    // the choice kept never rougher than the evidence's (the Σ_η ratio to σ_v²).
+    let cv = build_problem(&run, &ProblemSpec { noise: NoisePreset::CrossValidation, ..ProblemSpec::default() }).unwrap();
+    assert!(cv.noise_note.starts_with("chosen by cross-validation"), "{}", cv.noise_note);
+    for (c, e) in cv.noise_choice.as_ref().unwrap().iter().zip(choice) {
+        assert_eq!(c.row, e.row);
+        assert_eq!(c.evidence.criterion, estimator::evidence::Criterion::CrossValidation);
+        assert!(c.evidence.gcv.is_some_and(|g| g.is_finite() && g >= 0.0), "{c:?}");
+        let ratio = |r: &estimator::evidence::RowEvidence| r.step_factor / r.sigma_v.powi(2);
+        assert!(ratio(&c.evidence) <= ratio(&e.evidence) * (1.0 + 1e-6), "{}: {c:?} vs {e:?}", c.row);
+    }
     let s = b.summary();
     assert!((s.rate_hz - 5.0).abs() < 1e-9);
     assert_eq!(s.noise_choice.as_ref().map(|c| c.len()), Some(3));
@@ -210,6 +222,9 @@ fn spec_json_has_documented_defaults_and_rejects_unknown_fields() {
     assert_eq!(s.rate_hz, None, "the samples as recorded");
     assert_eq!(s.model_rate_hz, 2.0);
     assert_eq!(s.noise, NoisePreset::Evidence);
+    let cv: ProblemSpec = serde_json::from_str(r#"{"noise": "cross_validation"}"#).unwrap();
+    assert_eq!(cv.noise, NoisePreset::CrossValidation);
+    assert!(serde_json::from_str::<ProblemSpec>(r#"{"noise": "gcv"}"#).is_err(), "an unknown preset is refused");
     let s: ProblemSpec = serde_json::from_str(
         r#"{"rows": ["depth"], "input": "control", "rate_hz": 6, "variant": "two_stage", "noise": "thesis", "model": {"identify": "black_box"}}"#,
     )
@@ -389,7 +404,7 @@ fn thesis_and_data_noise_presets() {
     }
     assert!(data.noise_note.contains("from the data"));
     // Overrides, used as given by every preset.
-    for noise in [NoisePreset::Data, NoisePreset::Evidence] {
+    for noise in [NoisePreset::Data, NoisePreset::Evidence, NoisePreset::CrossValidation] {
         let o = build_problem(&run, &ProblemSpec { measurement_std: Some(vec![0.5, 0.5, 0.05]), state_std: Some(vec![0.1; 6]), noise, ..ProblemSpec::default() }).unwrap();
         match (&o.problem.measurement_noise, &o.problem.state_covariance) {
             (MeasurementNoise::Blocks(b), StateCovariance::Independent { blocks }) => {
@@ -400,7 +415,7 @@ fn thesis_and_data_noise_presets() {
         }
     }
     // The evidence: noise-free data put every σ_v at its floor; Σ_x is scaled down.
-    let ev = build_problem(&run, &ProblemSpec::default()).unwrap();
+    let ev = build_problem(&run, &ProblemSpec { noise: NoisePreset::Evidence, ..ProblemSpec::default() }).unwrap();
     for c in ev.noise_choice.as_ref().unwrap() {
         assert!(c.evidence.sigma_v_at_floor, "{c:?}");
         assert_eq!(c.evidence.sigma_v, SIGMA_V_FLOOR);

@@ -123,6 +123,15 @@ pub enum NoisePreset {
     /// σ_v). A `measurement_std` or `state_std` given by the caller is used as given. The
     /// choices are in [`BuiltProblem::noise_choice`] and the note.
     Evidence,
+    /// As `evidence`, but the prior's scales (Σ_η and Σ_θ0 relative to σ_v², which alone decide
+    /// the map) chosen by generalised cross-validation of the smoothed map
+    /// ([`estimator::evidence::Criterion::CrossValidation`]); σ_v then by the likelihood at that
+    /// ratio; the choice kept is the smoother of GCV's and the likelihood's. Cross-validation
+    /// estimates the map's error at the samples whatever the prior, where the likelihood of the
+    /// random-walk prior reads the relief's correlated steps as less noise. Not the default:
+    /// measured better at σ = 0.1 m and worse on noise-free rough seabeds
+    /// (docs/experiments/issue16-cross-validation.md).
+    CrossValidation,
     /// The thesis' settings: independent Σ_x = 5·I per step, σ_v = 0.01 (Σ_v = 1e-4),
     /// random-walk prior with Σ_η = I, Σ_θ0 = I and prior C = [1 … 1]. Kept for reproducing
     /// the thesis; it gives reconstructions about 1 m off on synthetic depth profiles (§8).

@@ -7,7 +7,7 @@ use estimator::preprocess::{self, ResampleOptions};
 use estimator::problem::{MeasurementNoise, PerStep, Prior, SdpScaling, StateCovariance};
 use estimator::Problem;
 
-use estimator::evidence::{self, EvidenceOptions, RowEvidence};
+use estimator::evidence::{self, Criterion, EvidenceOptions, RowEvidence};
 use serde::{Deserialize, Serialize};
 
 use super::{NoisePreset, OutputRow, ProblemSpec};
@@ -119,16 +119,17 @@ pub(super) fn problem_with_noise(
     measured: &Mat<f64>,
     depth_noise_std: Option<f64>,
 ) -> Result<(Problem, String, Option<Vec<RowNoiseChoice>>), RunError> {
-    if spec.noise == NoisePreset::Evidence && spec.estimate_bias {
+    if matches!(spec.noise, NoisePreset::Evidence | NoisePreset::CrossValidation) && spec.estimate_bias {
         return Err(RunError::new(
             "problem.estimate_bias",
-            "the evidence's noise choice (noise = \"evidence\", the default) has no output bias; use \"noise\": \"data\" or \"thesis\" with estimate_bias",
+            "the chosen noise scales (noise = \"evidence\", the default, or \"cross_validation\") have no output bias; use \"noise\": \"data\" or \"thesis\" with estimate_bias",
         ));
     }
     let (noise, note) = noise_model(spec, rows, y, nominal, measured, depth_noise_std)?;
     let problem = assemble(nominal.clone(), y.clone(), noise, spec.estimate_bias)?;
     match spec.noise {
-        NoisePreset::Evidence => evidence_scales(problem, spec, rows, &note),
+        NoisePreset::Evidence => evidence_scales(problem, spec, rows, &note, Criterion::Evidence),
+        NoisePreset::CrossValidation => evidence_scales(problem, spec, rows, &note, Criterion::CrossValidation),
         _ => Ok((problem, note, None)),
     }
 }
@@ -136,14 +137,20 @@ pub(super) fn problem_with_noise(
 /// σ_v, Σ_η and Σ_θ0 per row by the exact evidence ([`estimator::evidence::choose_row`]) from
 /// the `data` preset's problem; Σ_x by the smallest per-row factor (a `state_std` or a
 /// `measurement_std` given by the caller is used as given).
-fn evidence_scales(base: Problem, spec: &ProblemSpec, rows: &[OutputRow], base_note: &str) -> Result<(Problem, String, Option<Vec<RowNoiseChoice>>), RunError> {
+fn evidence_scales(
+    base: Problem,
+    spec: &ProblemSpec,
+    rows: &[OutputRow],
+    base_note: &str,
+    criterion: Criterion,
+) -> Result<(Problem, String, Option<Vec<RowNoiseChoice>>), RunError> {
     let (n_y, n_x) = (base.n_y(), base.n_x());
     let given = given_measurement_std(spec, rows);
     let mut choices = Vec::with_capacity(n_y);
     for (i, row) in rows.iter().enumerate() {
-        let options = EvidenceOptions { sigma_v_floor: SIGMA_V_FLOOR, sigma_v: given.as_ref().map(|g| g[i]) };
+        let options = EvidenceOptions { sigma_v_floor: SIGMA_V_FLOOR, sigma_v: given.as_ref().map(|g| g[i]), criterion };
         let (_, ev) = evidence::choose_row(&base.row(i), &options)
-            .map_err(|e| RunError::new("problem.noise", format!("the evidence's choice for row \"{}\" failed: {e}", row.name())))?;
+            .map_err(|e| RunError::new("problem.noise", format!("the noise choice for row \"{}\" failed: {e}", row.name())))?;
         choices.push(RowNoiseChoice { row: row.name().to_string(), evidence: ev });
     }
     let state_factor = if spec.state_std.is_some() { 1.0 } else { choices.iter().map(|c| c.evidence.state_factor).fold(1.0, f64::min) };
@@ -167,24 +174,35 @@ fn evidence_scales(base: Problem, spec: &ProblemSpec, rows: &[OutputRow], base_n
         .map(|c| {
             let e = &c.evidence;
             format!(
-                "{}: sigma_v = {:.3e}{}, Sigma_eta x {:.3e}, Sigma_theta0 x {:.3e}, log evidence {:.3}, {} filter passes{}",
+                "{}: sigma_v = {:.3e}{}, Sigma_eta x {:.3e}, Sigma_theta0 x {:.3e}, log evidence {:.3}{}, {} filter passes{}",
                 c.row,
                 e.sigma_v,
                 if e.sigma_v_given { " (as given)" } else if e.sigma_v_at_floor { " (at its floor)" } else { "" },
                 e.step_factor,
                 e.initial_factor,
                 e.log_evidence,
+                e.gcv.map_or(String::new(), |g| format!(", GCV {g:.3e}")),
                 e.evaluations,
                 if e.at_bounds.is_empty() { String::new() } else { format!(", on the search bound of {}", e.at_bounds.join(", ")) }
             )
         })
         .collect();
+    let how = match criterion {
+        Criterion::Evidence => format!(
+            "chosen by the evidence: {}; type-II maximum likelihood per row, exact (Kalman prediction-error decomposition of the \
+             random-walk output-map model, sigma_v profiled in closed form, floor {SIGMA_V_FLOOR})",
+            parts.join("; ")
+        ),
+        Criterion::CrossValidation => format!(
+            "chosen by cross-validation: {}; the prior's scales per row by generalised cross-validation of the smoothed map \
+             (Kalman filter and disturbance smoother of the random-walk output-map model), sigma_v then by the likelihood at \
+             that ratio (closed form, floor {SIGMA_V_FLOOR})",
+            parts.join("; ")
+        ),
+    };
     let note = format!(
-        "chosen by the evidence: {}; type-II maximum likelihood per row, exact (Kalman prediction-error decomposition of the \
-         random-walk output-map model, sigma_v profiled in closed form, floor {SIGMA_V_FLOOR}), factors relative to the data \
-         preset below; Sigma_x x {state_factor:.3e}{} (in that model the state deviation only adds white output noise, which the \
-         evidence cannot tell from sigma_v). Base (data preset): {base_note}",
-        parts.join("; "),
+        "{how}, factors relative to the data preset below; Sigma_x x {state_factor:.3e}{} (in that model the state deviation only \
+         adds white output noise, which the evidence cannot tell from sigma_v). Base (data preset): {base_note}",
         if spec.state_std.is_some() { " (state_std as given)" } else { ", so that its output contribution is at most 1e-4 of sigma_v^2" }
     );
     Ok((p, note, Some(choices)))
@@ -226,7 +244,7 @@ pub(super) fn noise_model(
             );
             NoiseModel { measurement_var: sv, state, prior }
         }
-        NoisePreset::Data | NoisePreset::Evidence => {
+        NoisePreset::Data | NoisePreset::Evidence | NoisePreset::CrossValidation => {
             // σ_v per row from a smooth fit's residual.
             let sv: Vec<f64> = match user_sv {
                 Some(v) => v,
@@ -448,8 +466,7 @@ mod tests {
     fn the_evidence_chooses_sigma_v_at_most_the_truth_and_refuses_a_bias() {
         for (seed, sigma) in [(4u64, 0.02), (5, 0.1)] {
             let (nominal, y, measured) = data(sigma, seed);
-            let spec = ProblemSpec { rows: vec![OutputRow::Depth], ..ProblemSpec::default() };
-            assert_eq!(spec.noise, NoisePreset::Evidence, "the default");
+            let spec = ProblemSpec { rows: vec![OutputRow::Depth], noise: NoisePreset::Evidence, ..ProblemSpec::default() };
             let (p, note, choice) = problem_with_noise(&spec, &[OutputRow::Depth], &y, &nominal, &measured, None).unwrap();
             let c = &choice.unwrap()[0].evidence;
             assert!(c.sigma_v <= 1.2 * sigma && c.sigma_v > SIGMA_V_FLOOR, "seed {seed}: σ_v {} vs {sigma}", c.sigma_v);
