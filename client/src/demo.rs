@@ -4,7 +4,11 @@
 //! ports, SQLite store in a temporary folder), simulates two straight passes over the same seabed
 //! (map from one, test on the other), submits an `sdpgd` job on the test pass with the
 //! sonar-SLAM baseline for comparison, follows it live, scores both against the simulator's
-//! ground truth and writes the table, plots and the seabed image into the output folder.
+//! ground truth and writes the table, plots and the seabed image into the output folder. Then
+//! it flies a short lawnmower survey (3 lines × 30 m, 5 m apart), grids it through the service
+//! from every beam and from the raw soundings, scores both against the true seabed and writes
+//! the truth, estimate, difference and uncertainty maps on one extent and colour scale
+//! (`survey_*.png`) with the figures (`survey.md`, `survey.json`; [`crate::survey`]).
 
 use std::io::Write;
 use std::path::PathBuf;
@@ -193,6 +197,9 @@ async fn demo_against(o: &DemoOptions, url: &str) -> anyhow::Result<DemoOutcome>
         Ok(None) => out.notes.push("the server made no seabed grid image (grid.png): seabed_truth.png is the simulator's ground truth".into()),
         Err(e) => out.notes.push(format!("could not fetch the seabed grid image (grid.png): {e:#}")),
     }
+    if let Err(e) = survey_maps(&mut api, o, &mut out).await {
+        out.notes.push(format!("the survey maps (survey_*.png, survey.md) failed: {e:#}"));
+    }
     Ok(DemoOutcome { job, scores, table, files: out.files, job_seconds, notes: out.notes })
 }
 
@@ -213,6 +220,40 @@ async fn run_job(api: &mut Api, o: &DemoOptions, map: &crate::sim::Simulation, t
     let job_seconds = t0.elapsed().as_secs_f64();
     let results = api.results(&job).await?;
     Ok((job, results, job_seconds))
+}
+
+/// The demo's lawnmower survey (3 lines × 30 m, 5 m apart, the demo's distortion, noise and
+/// seed), gridded by the service at 1 m from every beam (`all`: the SDP-GD depth beam and the
+/// others' measured ranges) and from the raw soundings (`measured`), both scored against the true
+/// seabed; the maps of the `all` grid and the figures.
+async fn survey_maps(api: &mut Api, o: &DemoOptions, out: &mut Outputs) -> anyhow::Result<()> {
+    use crate::survey::{self, SurveyOptions, SurveyReport};
+    let t0 = Instant::now();
+    let so = SurveyOptions { distortion: o.distortion, noise: o.noise, seed: o.seed, tracks: 3, track_length: 30.0, track_spacing: 5.0, cell_size: 1.0, quiet: o.quiet, ..Default::default() };
+    let (sim, duration_s, extent) = survey::simulate_survey(&so)?;
+    eprintln!("simulated a {duration_s:.0} s lawnmower survey ({} lines × {} m, {} m apart); gridding it", so.tracks, so.track_length, so.track_spacing);
+    let run_id = jobs::upload(api, &sim.run).await.context("uploading the survey run")?;
+    let done = survey::grid_sets(api, &run_id, &["all", "measured"], &so, extent, &sim.seabed).await?;
+    let (files, scale) = survey::write_maps(&out.dir, &done[0].results["grid"], &sim.seabed, 8)?;
+    out.files.extend(files);
+    let report = SurveyReport {
+        run: sim.run.name.clone(),
+        duration_s,
+        extent,
+        grids: done.iter().map(|g| g.score.clone()).collect(),
+        depth_beam: survey::beam_check(&done[0].results),
+        wall_s: t0.elapsed().as_secs_f64(),
+    };
+    let text = format!(
+        "# Demo survey: grids against the true seabed\n\n{}\nMaps of the `all` grid, 8 px per 1 m cell, image x = north, y = east (down): survey_truth.png and survey_estimate.png on one elevation scale, {:.2} … {:.2} m (NED z, down; shallow bright, deep dark); survey_difference.png (estimate − truth: blue too shallow, red too deep) ±{:.2} m and survey_uncertainty.png (white 0 to dark red) 0 … {:.2} m, one metre scale; grey: no sounding in the cell.\n",
+        survey::markdown(&report),
+        scale.elevation_min,
+        scale.elevation_max,
+        scale.metres,
+        scale.metres
+    );
+    out.write("survey.md", text.as_bytes())?;
+    out.write("survey.json", serde_json::to_string_pretty(&json!({"report": report, "map_scale": scale}))?.as_bytes())
 }
 
 /// The files the demo writes (in `dir`) and what it has to say about them.

@@ -214,10 +214,10 @@ pub fn score_grid(grid: &Value, seabed: &Seabed) -> anyhow::Result<Scores> {
     })
 }
 
-/// Simulate, grid each sounding set through the service, score.
-pub async fn run_survey(o: &SurveyOptions) -> anyhow::Result<SurveyReport> {
+/// The lawnmower survey `o` describes, simulated: the simulation, its duration (s) and the grid
+/// extent (the track's box padded by 3 m).
+pub fn simulate_survey(o: &SurveyOptions) -> anyhow::Result<(crate::sim::Simulation, f64, [f64; 4])> {
     check(o)?;
-    let t0 = Instant::now();
     let legs = o.tracks as f64 * o.track_length + (o.tracks as f64 - 1.0) * o.track_spacing * 2.5;
     let config = SimConfig {
         name: Some(format!("survey-D{}-s{}-seed{}", o.distortion, o.noise, o.seed)),
@@ -230,27 +230,33 @@ pub async fn run_survey(o: &SurveyOptions) -> anyhow::Result<SurveyReport> {
     };
     let sim = simulate(&config).map_err(|e| anyhow::anyhow!("{e}"))?;
     let extent = track_box(&sim.run, 3.0)?;
-    let mut api = Api::connect_with_token(&o.server, o.protocol, o.token.as_deref()).await?;
-    let run_id = jobs::upload(&mut api, &sim.run).await?;
+    Ok((sim, config.duration, extent))
+}
+
+/// One sounding set's grid: its score and the job's results.
+pub struct GriddedSet {
+    pub score: GridScore,
+    pub results: Value,
+}
+
+/// Grid the uploaded run `run_id` from each of `sets` through the service (one `sdpgd` job per
+/// set, all submitted first) on `extent`, and score each grid against `seabed`.
+pub async fn grid_sets(api: &mut Api, run_id: &str, sets: &[&str], o: &SurveyOptions, extent: [f64; 4], seabed: &Seabed) -> anyhow::Result<Vec<GriddedSet>> {
     let mut pending = Vec::new();
-    for set in SETS {
-        let mut body = jobs::execute_body(&run_id, None, &jobs::JobSpec { settings: Some(json!({"posterior": true})), ..Default::default() });
+    for set in sets {
+        let mut body = jobs::execute_body(run_id, None, &jobs::JobSpec { settings: Some(json!({"posterior": true})), ..Default::default() });
         body["grid"] = json!({"cell_size": o.cell_size, "extent": extent, "soundings": set});
-        pending.push((set, jobs::submit(&mut api, "sdpgd", &body).await?));
+        pending.push((*set, jobs::submit(api, "sdpgd", &body).await?));
     }
-    let mut grids = Vec::new();
-    let mut depth_beam = None;
+    let mut out = Vec::new();
     for (set, job) in pending {
-        let st = jobs::follow(&mut api, &job, o.quiet).await?;
+        let st = jobs::follow(api, &job, o.quiet).await?;
         let results = api.results(&job).await?;
         let grid = results.get("grid").filter(|g| g.is_object()).with_context(|| format!("job {job} ({set}) made no grid: {}", results["grid_error"]))?;
-        let sc = score_grid(grid, &sim.seabed)?;
-        if depth_beam.is_none() {
-            depth_beam = beam_check(&results);
-        }
+        let sc = score_grid(grid, seabed)?;
         let t = |k: &str| st.get(k).and_then(|v| v.as_str()).and_then(sdpgd_server::model::parse_rfc3339);
         let job_seconds = t("finished").zip(t("started")).map(|(b, a)| (b - a) as f64 / 1000.0);
-        grids.push(GridScore {
+        let score = GridScore {
             soundings: set.into(),
             job,
             cells: sc.cells,
@@ -264,9 +270,108 @@ pub async fn run_survey(o: &SurveyOptions) -> anyhow::Result<SurveyReport> {
             mean_uncertainty: sc.mean_uncertainty,
             mean_spread: sc.mean_spread,
             job_seconds,
-        });
+        };
+        out.push(GriddedSet { score, results });
     }
-    Ok(SurveyReport { run: sim.run.name.clone(), duration_s: config.duration, extent, grids, depth_beam, wall_s: t0.elapsed().as_secs_f64() })
+    Ok(out)
+}
+
+/// Simulate, grid each sounding set through the service, score.
+pub async fn run_survey(o: &SurveyOptions) -> anyhow::Result<SurveyReport> {
+    let t0 = Instant::now();
+    let (sim, duration_s, extent) = simulate_survey(o)?;
+    let mut api = Api::connect_with_token(&o.server, o.protocol, o.token.as_deref()).await?;
+    let run_id = jobs::upload(&mut api, &sim.run).await?;
+    let done = grid_sets(&mut api, &run_id, &SETS, o, extent, &sim.seabed).await?;
+    let depth_beam = done.iter().find_map(|g| beam_check(&g.results));
+    let grids = done.into_iter().map(|g| g.score).collect();
+    Ok(SurveyReport { run: sim.run.name.clone(), duration_s, extent, grids, depth_beam, wall_s: t0.elapsed().as_secs_f64() })
+}
+
+/// The colour scales of the survey maps: elevation (NED z, m) of the truth and estimate maps,
+/// and the ± metres of the difference map, which the uncertainty map (0 … metres) shares.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct MapScale {
+    pub elevation_min: f64,
+    pub elevation_max: f64,
+    pub metres: f64,
+}
+
+/// The four maps of a grid against the truth, on the grid's cells (the same extent, `px` pixels
+/// a cell; image x = NED x to the right, image y = NED y downwards, as `grid_sdpgd.png`):
+/// `survey_truth.png` (z_true at each cell centre) and `survey_estimate.png` (ẑ) on one
+/// elevation scale (shallow bright); `survey_difference.png` (ẑ − z_true, blue too shallow,
+/// red too deep, ± `metres`) and `survey_uncertainty.png` (u, white 0 to dark red `metres`) on one
+/// metre scale, `metres` the 98th percentile of max(|ẑ − z_true|, u) over the covered cells.
+/// Empty cells are grey in the estimate maps.
+pub fn write_maps(dir: &std::path::Path, grid: &Value, seabed: &Seabed, px: u32) -> anyhow::Result<(Vec<std::path::PathBuf>, MapScale)> {
+    let g = estimator::grid::SeabedGrid::from_json(grid)?;
+    let n = g.nx * g.ny;
+    let truth: Vec<f64> = (0..n).map(|c| { let (x, y) = g.centre(c % g.nx, c / g.nx); seabed.height(x, y) }).collect();
+    let diff: Vec<f64> = (0..n).map(|c| g.elevation[c] - truth[c]).collect();
+    let (lo, hi) = truth.iter().chain(g.elevation.iter()).filter(|v| v.is_finite()).fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| (a.min(*v), b.max(*v)));
+    let mut big: Vec<f64> = (0..n).filter(|c| g.elevation[*c].is_finite()).map(|c| diff[c].abs().max(g.uncertainty[c])).collect();
+    big.sort_by(f64::total_cmp);
+    let metres = big.get((big.len() as f64 * 0.98) as usize).or(big.last()).copied().unwrap_or(1.0).max(1e-6);
+    let scale = MapScale { elevation_min: lo, elevation_max: hi, metres };
+    let span = (hi - lo).max(1e-9);
+    let elevation = |v: f64| viridis((hi - v) / span);
+    let maps: [(&str, &[f64], &dyn Fn(f64) -> [u8; 3]); 4] = [
+        ("survey_truth.png", &truth, &elevation),
+        ("survey_estimate.png", &g.elevation, &elevation),
+        ("survey_difference.png", &diff, &|d: f64| diverging(d / metres)),
+        ("survey_uncertainty.png", &g.uncertainty, &|u: f64| reds(u / metres)),
+    ];
+    let mut files = Vec::new();
+    for (name, values, colour) in maps {
+        let path = dir.join(name);
+        cells_png(&path, g.nx, g.ny, values, colour, px).with_context(|| format!("writing {}", path.display()))?;
+        files.push(path);
+    }
+    Ok((files, scale))
+}
+
+/// nx × ny cell values as a PNG of `px` pixels a cell (NaN grey).
+fn cells_png(path: &std::path::Path, nx: usize, ny: usize, values: &[f64], colour: &dyn Fn(f64) -> [u8; 3], px: u32) -> anyhow::Result<()> {
+    use plotters::prelude::*;
+    let px = px.clamp(1, 64);
+    let root = BitMapBackend::new(path, ((nx as u32 * px).max(1), (ny as u32 * px).max(1))).into_drawing_area();
+    root.fill(&RGBColor(200, 200, 200)).map_err(|e| anyhow::anyhow!("{e}"))?;
+    for j in 0..ny {
+        for i in 0..nx {
+            let v = values[j * nx + i];
+            if !v.is_finite() {
+                continue;
+            }
+            let [r, g, b] = colour(v);
+            let (x0, y0) = ((i as u32 * px) as i32, (j as u32 * px) as i32);
+            root.draw(&Rectangle::new([(x0, y0), (x0 + px as i32, y0 + px as i32)], RGBColor(r, g, b).filled())).map_err(|e| anyhow::anyhow!("{e}"))?;
+        }
+    }
+    root.present().map_err(|e| anyhow::anyhow!("{e}"))
+}
+
+fn lerp(stops: &[[f64; 3]], t: f64) -> [u8; 3] {
+    let t = t.clamp(0.0, 1.0) * (stops.len() - 1) as f64;
+    let i = (t.floor() as usize).min(stops.len() - 2);
+    let w = t - i as f64;
+    let c = |k: usize| (stops[i][k] + w * (stops[i + 1][k] - stops[i][k])).round() as u8;
+    [c(0), c(1), c(2)]
+}
+
+/// t in [0, 1]: dark blue → yellow (the other seabed images' ramp).
+fn viridis(t: f64) -> [u8; 3] {
+    lerp(&[[68.0, 1.0, 84.0], [59.0, 82.0, 139.0], [33.0, 145.0, 140.0], [94.0, 201.0, 98.0], [253.0, 231.0, 37.0]], t)
+}
+
+/// t in [−1, 1]: blue (−1) → white (0) → red (+1).
+fn diverging(t: f64) -> [u8; 3] {
+    lerp(&[[33.0, 102.0, 172.0], [247.0, 247.0, 247.0], [178.0, 24.0, 43.0]], 0.5 * (t + 1.0))
+}
+
+/// t in [0, 1]: white → dark red.
+fn reds(t: f64) -> [u8; 3] {
+    lerp(&[[255.0, 255.0, 255.0], [252.0, 146.0, 114.0], [165.0, 15.0, 21.0]], t)
 }
 
 /// The report as a Markdown table.

@@ -64,6 +64,18 @@ pub enum JobInputs {
     Inline { problem: Value },
     /// A run (and, for sonar-slam, a map run) with the problem builder's options.
     Run { run: String, map_run: Option<String>, spec: ProblemSpec },
+    /// A survey's runs (process `survey-grid`, [`crate::survey`]).
+    Survey(crate::survey::SurveyInputs),
+}
+
+impl JobInputs {
+    /// The problem builder's options, for run and survey inputs.
+    pub fn spec(&self) -> Option<&ProblemSpec> {
+        match self {
+            JobInputs::Inline { .. } => None,
+            JobInputs::Run { spec, .. } | JobInputs::Survey(crate::survey::SurveyInputs { spec, .. }) => Some(spec),
+        }
+    }
 }
 
 /// A decoded, validated execute request.
@@ -90,6 +102,7 @@ impl ExecuteRequest {
     pub fn run_ids(&self) -> Vec<String> {
         match &self.inputs {
             JobInputs::Inline { .. } => vec![],
+            JobInputs::Survey(s) => s.runs.clone(),
             JobInputs::Run { run, map_run, .. } => {
                 let mut v = vec![run.clone()];
                 if let Some(m) = map_run {
@@ -146,7 +159,9 @@ pub fn decode_execute(process_id: &str, body: &Value) -> Result<ExecuteRequest, 
     check_keys(map, &["inputs", "settings", "compare", "horizon", "grid", "baseline", "response", "outputs"], "")?;
     let inputs_v = map.get("inputs").ok_or_else(|| ApiError::invalid("inputs", "required"))?;
     let inputs_m = expect_object(inputs_v, "inputs")?;
-    let inputs = if inputs_m.contains_key("run") {
+    let inputs = if process_id == crate::survey::PROCESS {
+        JobInputs::Survey(crate::survey::decode_inputs(inputs_m)?)
+    } else if inputs_m.contains_key("run") {
         check_keys(inputs_m, &["run", "map_run", "problem"], "inputs")?;
         let run = id_string(&inputs_m["run"], "inputs.run")?;
         let map_run = match inputs_m.get("map_run") {
@@ -188,6 +203,9 @@ pub fn decode_execute(process_id: &str, body: &Value) -> Result<ExecuteRequest, 
         if !PROCESSES.contains(&c.as_str()) {
             return Err(ApiError::invalid(format!("compare[{i}]"), format!("unknown process `{c}`; expected one of {}", PROCESSES.join(", "))));
         }
+        if c == crate::survey::PROCESS || process_id == crate::survey::PROCESS {
+            return Err(ApiError::invalid(format!("compare[{i}]"), "a survey grid is not compared with other methods, nor compares them"));
+        }
         if c == process_id || compare[..i].contains(c) {
             return Err(ApiError::invalid(format!("compare[{i}]"), format!("`{c}` is already computed by this job")));
         }
@@ -201,7 +219,7 @@ pub fn decode_execute(process_id: &str, body: &Value) -> Result<ExecuteRequest, 
         Some(Horizon::Windows { window: 0 }) => return Err(ApiError::invalid("horizon.window", "must be at least 1")),
         _ => {}
     }
-    if let (Some(Horizon::Windows { .. }), JobInputs::Run { spec, .. }) = (&horizon, &inputs) {
+    if let (Some(Horizon::Windows { .. }), Some(spec)) = (&horizon, inputs.spec()) {
         if spec.variant == crate::runs::problem::Variant::TwoStage {
             return Err(ApiError::unprocessable(
                 "horizon",
@@ -213,6 +231,9 @@ pub fn decode_execute(process_id: &str, body: &Value) -> Result<ExecuteRequest, 
         None | Some(Value::Null) => None,
         Some(v) => Some(decode_json(v.clone(), "grid")?),
     };
+    if grid.is_none() && process_id == crate::survey::PROCESS {
+        return Err(ApiError::invalid("grid", "required: the survey's grid (`cell_size`, optional `extent`, `soundings`)"));
+    }
     if let Some(g) = &grid {
         if !(g.cell_size.is_finite() && g.cell_size > 0.0) {
             return Err(ApiError::invalid("grid.cell_size", "must be a positive finite size in m"));
@@ -233,13 +254,13 @@ pub fn decode_execute(process_id: &str, body: &Value) -> Result<ExecuteRequest, 
                     "the seabed grid needs positions: give a run job (`inputs.run`) whose problem has the depth row; an inline problem has none",
                 ));
             }
-            JobInputs::Run { spec, .. } => {
+            JobInputs::Run { spec, .. } | JobInputs::Survey(crate::survey::SurveyInputs { spec, .. }) => {
                 if !spec.rows.contains(&crate::runs::problem::OutputRow::Depth) {
                     return Err(ApiError::unprocessable("grid", "the seabed grid needs the depth row in `inputs.problem.rows`"));
                 }
             }
         }
-        if process_id != "sdpgd" {
+        if process_id != "sdpgd" && process_id != crate::survey::PROCESS {
             return Err(ApiError::unprocessable("grid", "the seabed grid is made from the sdpgd reconstruction: use process `sdpgd`"));
         }
     }
@@ -469,7 +490,7 @@ pub struct JobFailure {
 }
 
 impl JobFailure {
-    fn new(code: &'static str, message: impl Into<String>) -> Self {
+    pub(crate) fn new(code: &'static str, message: impl Into<String>) -> Self {
         JobFailure { code, message: message.into() }
     }
     /// As the job's error info.
@@ -501,9 +522,12 @@ pub struct JobHooks<'a> {
 }
 
 /// The runs a job reads, loaded by the worker.
+#[derive(Default)]
 pub struct LoadedRuns {
     pub run: Run,
     pub map_run: Option<Run>,
+    /// A survey job's runs and base (then `run` is unused: [`crate::survey::load`]).
+    pub survey: Option<crate::survey::SurveyLoaded>,
 }
 
 /// Which fast path a problem takes (reported with results and by `estimate`).
@@ -541,12 +565,27 @@ pub fn estimate_event(e: &Estimate, window: Option<usize>) -> Value {
     })
 }
 
+/// The `profile` event: the whole seabed profile for up to [`ROW_RESULT_MAX_STEPS`] steps;
+/// a longer one sends its summary only (`steps`, `arrays_in_results`, the convention and the
+/// position source) and the arrays stay in the results' `profile` — an hour-long run's profile
+/// is about 5 MB of JSON, stored as an event and fanned out to every watcher otherwise.
+pub fn profile_event(p: &SeabedProfile) -> Value {
+    let steps = p.t.len();
+    if steps <= ROW_RESULT_MAX_STEPS {
+        return serde_json::to_value(p).unwrap_or(Value::Null);
+    }
+    json!({"steps": steps, "arrays_in_results": true, "convention": p.convention, "position_source": p.position_source})
+}
+
 fn finite(x: f64) -> Value {
     if x.is_finite() { json!(x) } else { Value::Null }
 }
 
 /// Run the job's method(s) and return the result document.
 pub fn execute(req: &ExecuteRequest, runs: Option<&LoadedRuns>, hooks: &JobHooks) -> Result<Value, JobFailure> {
+    if let JobInputs::Survey(s) = &req.inputs {
+        return crate::survey::execute(req, s, runs.and_then(|r| r.survey.as_ref()), hooks);
+    }
     let ctl = Control::new(hooks.progress, hooks.cancel.clone(), hooks.deadline);
     // The problem (and what we know about it).
     let mut navigation: Option<NavigationPair> = None;
@@ -561,11 +600,10 @@ pub fn execute(req: &ExecuteRequest, runs: Option<&LoadedRuns>, hooks: &JobHooks
         }
         JobInputs::Run { spec, .. } => {
             let runs = runs.ok_or_else(|| JobFailure::new("internal", "the job's runs were not loaded"))?;
-            let built = guarded(|| build_problem(&runs.run, spec))
-                .map_err(|m| JobFailure::new("internal", format!("problem builder failed: {m}")))?
-                .map_err(|e| JobFailure::new("invalid_run", format!("{}: {}", e.field, e.reason)))?;
+            let built = build_run(&runs.run, spec)?;
             (built.problem.clone(), json!({"form": "run"}), vec![built.noise_note.clone()], Some(built))
         }
+        JobInputs::Survey(_) => return Err(JobFailure::new("internal", "a survey job is run by crate::survey")),
     };
     let problem = match &req.horizon {
         Some(Horizon::Truncate { max_steps }) if *max_steps < problem.n_t() => slice_problem(&problem, 0, *max_steps),
@@ -639,15 +677,53 @@ pub fn execute(req: &ExecuteRequest, runs: Option<&LoadedRuns>, hooks: &JobHooks
     Ok(doc)
 }
 
-/// The grid of a profile's soundings as `g` asks (`soundings`: which beams, where), and the
-/// set gridded: without `soundings`, every beam when their footprints can be placed, else the
-/// vertical profile.
+/// A run's problem, built (a failure is the job's `invalid_run`).
+fn build_run(run: &Run, spec: &ProblemSpec) -> Result<BuiltProblem, JobFailure> {
+    guarded(|| build_problem(run, spec))
+        .map_err(|m| JobFailure::new("internal", format!("problem builder failed: {m}")))?
+        .map_err(|e| JobFailure::new("invalid_run", format!("{}: {}", e.field, e.reason)))
+}
+
+/// One run's soundings as a `sdpgd` run job with `grid` `g` grids them (the survey grid's
+/// per-run step, [`crate::survey`]): the run's problem built, the sdpgd reconstruction solved
+/// with `req`'s settings and horizon (its events through `hooks`), its profile's soundings of
+/// `g.soundings`, and the set gridded.
+pub fn run_soundings(req: &ExecuteRequest, runs: &LoadedRuns, g: &GridRequest, hooks: &JobHooks) -> Result<(Vec<estimator::grid::Sounding>, SoundingSet), JobFailure> {
+    let JobInputs::Run { spec, .. } = &req.inputs else { return Err(JobFailure::new("internal", "run_soundings needs run inputs")) };
+    let built = build_run(&runs.run, spec)?;
+    let problem = match &req.horizon {
+        Some(Horizon::Truncate { max_steps }) if *max_steps < built.problem.n_t() => slice_problem(&built.problem, 0, *max_steps),
+        _ => built.problem.clone(),
+    };
+    let ctl = Control::new(hooks.progress, hooks.cancel.clone(), hooks.deadline);
+    let mut profile = None;
+    let warnings = [built.noise_note.clone()];
+    run_method("sdpgd", &problem, &json!({"form": "run"}), &warnings, Some(&built), None, Some(runs), req, &ctl, hooks, Some(&mut profile))?;
+    let p = profile.ok_or_else(|| JobFailure::new("invalid_run", "no seabed profile: the problem has no depth row"))?;
+    guarded(|| soundings_of(&p, Some(&built), Some(runs), g))
+        .map_err(|m| JobFailure::new("internal", format!("soundings panicked: {m}")))?
+        .map_err(|e| JobFailure::new("invalid_request", e))
+}
+
+/// The grid of a profile's soundings as `g` asks ([`soundings_of`]), and the set gridded.
 fn grid_soundings(
     p: &SeabedProfile,
     built: Option<&BuiltProblem>,
     runs: Option<&LoadedRuns>,
     g: &GridRequest,
 ) -> Result<(estimator::grid::SeabedGrid, SoundingSet), String> {
+    let (soundings, set) = soundings_of(p, built, runs, g)?;
+    Ok((estimator::grid::grid(&soundings, &g.spec()).map_err(|e| e.to_string())?, set))
+}
+
+/// A profile's soundings as `g` asks (`soundings`: which beams, where), and the set: without
+/// `soundings`, every beam when their footprints can be placed, else the vertical profile.
+fn soundings_of(
+    p: &SeabedProfile,
+    built: Option<&BuiltProblem>,
+    runs: Option<&LoadedRuns>,
+    g: &GridRequest,
+) -> Result<(Vec<estimator::grid::Sounding>, SoundingSet), String> {
     let (soundings, set) = match (built, runs, g.soundings) {
         (Some(b), Some(r), Some(set)) => (p.beam_soundings(b, &r.run, set)?, set),
         (Some(b), Some(r), None) => match p.beam_soundings(b, &r.run, SoundingSet::All) {
@@ -656,7 +732,7 @@ fn grid_soundings(
         },
         _ => (p.soundings(), SoundingSet::Vertical),
     };
-    Ok((estimator::grid::grid(&soundings, &g.spec()).map_err(|e| e.to_string())?, set))
+    Ok((soundings, set))
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -679,7 +755,7 @@ fn run_method(
     let make_profile = |other: Option<&BuiltProblem>, rec: Reconstruction| {
         if let (Some(b), Some(slot)) = (other.or(built), profile_slot) {
             if let Some(p) = seabed_profile(b, &rec) {
-                (hooks.event)("profile", serde_json::to_value(&p).unwrap_or(Value::Null));
+                (hooks.event)("profile", profile_event(&p));
                 *slot = Some(p);
             }
         }
@@ -798,6 +874,7 @@ fn run_method(
                 (JobInputs::Inline { .. }, None) => {
                     return Err(JobFailure::new("unsupported", format!("{method} needs runs or an inline problem with a `navigation` block")));
                 }
+                (JobInputs::Survey(_), _) => return Err(JobFailure::new("unsupported", format!("{method} does not run on a survey"))),
             };
             settings.prefilter = prefilter;
             let t0 = Instant::now();
@@ -1025,6 +1102,41 @@ mod tests {
                 assert_eq!(slice_problem(&p, 0, n_t), p, "the whole horizon is the problem itself");
             }
         }
+    }
+
+    fn profile_of(steps: usize) -> SeabedProfile {
+        let v = |c: f64| (0..steps).map(|k| c + k as f64).collect::<Vec<f64>>();
+        SeabedProfile {
+            convention: crate::profile::CONVENTION,
+            position_source: "reconstruction",
+            t: v(0.0),
+            x: v(1.0),
+            y: v(2.0),
+            vehicle_z: v(3.0),
+            range_predicted: v(4.0),
+            range_smoothed: v(5.0),
+            seabed_z_predicted: v(6.0),
+            seabed_z_smoothed: v(7.0),
+            seabed_z_predicted_std: Some(v(8.0)),
+            seabed_z_smoothed_std: None,
+            seabed_z_measured: v(9.0),
+            seabed_z_truth: None,
+        }
+    }
+
+    /// Up to the row_result limit the event is the whole profile (what the results keep);
+    /// beyond it a summary without per-step arrays.
+    #[test]
+    fn the_profile_event_carries_arrays_only_up_to_the_step_limit() {
+        let short = profile_of(ROW_RESULT_MAX_STEPS);
+        assert_eq!(profile_event(&short), serde_json::to_value(&short).unwrap());
+        let long = profile_of(ROW_RESULT_MAX_STEPS + 1);
+        let ev = profile_event(&long);
+        assert_eq!(ev["steps"], json!(ROW_RESULT_MAX_STEPS + 1));
+        assert_eq!(ev["arrays_in_results"], json!(true));
+        assert_eq!(ev["position_source"], json!("reconstruction"));
+        assert!(ev.get("t").is_none() && ev.get("seabed_z_smoothed").is_none(), "{ev}");
+        assert!(ev.to_string().len() < 1_000);
     }
 
     #[test]

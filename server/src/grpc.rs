@@ -266,6 +266,25 @@ impl Sdpgd for GrpcService {
         record("GetGridExport", out)
     }
 
+    async fn get_grid_tile(&self, req: Request<pb::GridTileRequest>) -> Result<Response<pb::GridTile>, Status> {
+        use crate::export::Format;
+        let r = req.into_inner();
+        let format = match pb::GridFormat::try_from(r.format) {
+            Ok(pb::GridFormat::Unspecified) => None,
+            Ok(pb::GridFormat::Geotiff) => Some(Format::GeoTiff),
+            Ok(pb::GridFormat::EsriAscii) => Some(Format::Asc),
+            Ok(pb::GridFormat::Xyz) => Some(Format::Xyz),
+            Err(_) => return record("GetGridTile", Err(ApiError::invalid("format", "unknown GridFormat"))),
+        };
+        let t = crate::survey::TileRequest { col: r.col, row: r.row, size: r.size };
+        let out = ops::get_grid_tile(&self.ctx, &r.job_id, t, format).await.map(|data| pb::GridTile {
+            job_id: r.job_id.clone(),
+            content_type: format.map_or("application/json", |f| f.content_type()).into(),
+            data,
+        });
+        record("GetGridTile", out)
+    }
+
     type WatchJobStream = EventStream;
 
     async fn watch_job(&self, req: Request<pb::WatchJobRequest>) -> Result<Response<Self::WatchJobStream>, Status> {

@@ -41,6 +41,7 @@ pub mod readiness;
 pub mod rest;
 pub mod runs;
 pub mod store;
+pub mod survey;
 pub mod telemetry;
 pub mod web;
 pub mod worker;

@@ -4,7 +4,7 @@ use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
 /// The processes the service runs.
-pub const PROCESSES: [&str; 5] = ["sdpgd", "smoother", "smoothing-spline", "sonar-slam", "sonar-slam-prefiltered"];
+pub const PROCESSES: [&str; 6] = ["sdpgd", "smoother", "smoothing-spline", "sonar-slam", "sonar-slam-prefiltered", "survey-grid"];
 
 /// Lifecycle of a job (OGC API – Processes statuses).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, ToSchema)]

@@ -159,6 +159,11 @@ pub fn outputs_of(process_id: &str) -> Vec<(&'static str, &'static str, Value)> 
     };
     match process_id {
         "sdpgd" => estimate(true),
+        "survey-grid" => vec![
+            ("grid", "the survey's seabed grid over every run's soundings (nx × ny cells, NED down; only its size and placement when larger than one document: read it in tiles)", object("nx × ny cells of seabed z, NED down")),
+            ("runs", "per run: its id, soundings gridded, sounding set, and the job that reconstructed it (null: this one)", json!({"type": "array", "items": {"type": "object"}})),
+            ("parts", "per run: its mergeable per-cell sums on the survey's lattice (what `inputs.base` of a later job reuses)", json!({"type": "array", "items": {"type": "object"}})),
+        ],
         "smoother" => estimate(false),
         "smoothing-spline" => vec![
             ("predicted", "each measurement row smoothed by the cubic smoothing spline (n_T × n_y)", series("n_T rows of n_y numbers")),
@@ -180,6 +185,22 @@ pub fn describe(summary: ProcessSummary) -> ProcessDescription {
     let input = |title: &str, description: &str, schema: Value| {
         json!({"title": title, "description": description, "minOccurs": 0, "maxOccurs": 1, "schema": schema})
     };
+    if id == crate::survey::PROCESS {
+        let mut runs = input(
+            "runs",
+            "The ids of the survey's closed runs (1 to 200, distinct), gridded together on one NED origin; each is reconstructed unless `base` has it.",
+            json!({"type": "array", "minItems": 1, "maxItems": crate::survey::MAX_RUNS, "uniqueItems": true, "items": {"type": "string", "pattern": RUN_ID_PATTERN}}),
+        );
+        runs["minOccurs"] = json!(1);
+        inputs.insert("runs".into(), runs);
+        inputs.insert(
+            "base".into(),
+            input("base", "A successful survey-grid job: its runs' parts are reused (not reconstructed) and merged with the runs named here; same grid cell size, extent and sounding set.", json!({"type": "string", "pattern": RUN_ID_PATTERN})),
+        );
+        inputs.insert("problem".into(), input("problem", "The problem builder's options for every run (rows, rate_hz, variant, …).", json!({"type": "object"})));
+        let outputs = outputs_of(&id).into_iter().map(|(k, desc, schema)| (k.to_string(), json!({"title": k, "description": desc, "schema": schema}))).collect();
+        return ProcessDescription { summary, inputs, outputs };
+    }
     inputs.insert(
         "problem".into(),
         input(

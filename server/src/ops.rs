@@ -29,6 +29,7 @@ pub const CORE_OPERATIONS: &[(&str, &str)] = &[
     ("get_results", "GetResults"),
     ("get_grid_png", "GetGridImage"),
     ("get_grid_export", "GetGridExport"),
+    ("get_grid_tile", "GetGridTile"),
     ("watch_job", "WatchJob"),
     ("create_run", "CreateRun"),
     ("upload_run", "UploadRun"),
@@ -90,6 +91,10 @@ pub struct ProcessList {
 
 fn process(id: &str) -> ProcessSummary {
     let (title, description) = match id {
+        "survey-grid" => (
+            "Survey grid over many runs",
+            "One seabed grid over a survey's runs (`inputs.runs`): each run reconstructed by sdpgd as a run job with `grid` would be, every run's soundings gridded together (Gaussian-weighted elevation, uncertainty, spread, hits). The result keeps each run's mergeable per-cell sums (`parts`): a job with `inputs.base` (an earlier survey-grid job) adds runs without redoing the base's. Large grids in tiles: GET /jobs/{jobId}/results/grid/tiles/{col}/{row}.",
+        ),
         "sdpgd" => (
             "SDP-GD output-map estimation",
             "MAP estimation of the time-varying output maps C_k (SDP warm start with Clarabel PSD cones, quasi-Newton refinement) of an inline problem or a run.",
@@ -147,6 +152,20 @@ pub async fn get_grid_export(ctx: &Ctx, id: &str, format: crate::export::Format)
     crate::export::export(grid, format).map_err(|e| ApiError::unprocessable(e.field, e.reason))
 }
 
+/// Tile (col, row) of a successful job's grid, `size` cells a side (REST
+/// `grid/tiles/{col}/{row}`, gRPC `GetGridTile`): as a grid document (`format` None) or as a
+/// file of that format (the tile's own GeoTIFF / ASC / XYZ). A survey grid larger than one
+/// document is read this way ([`crate::survey::tile`]).
+pub async fn get_grid_tile(ctx: &Ctx, id: &str, t: crate::survey::TileRequest, format: Option<crate::export::Format>) -> Result<Vec<u8>, ApiError> {
+    let (_, doc) = get_result_document(ctx, id).await?;
+    let id = id.to_string();
+    let tile = tokio::task::spawn_blocking(move || crate::survey::tile(&id, &doc, t)).await.map_err(|e| ApiError::Internal(format!("tile task: {e}")))??;
+    match format {
+        None => serde_json::to_vec(&tile).map_err(|e| ApiError::Internal(e.to_string())),
+        Some(f) => crate::export::export(&tile, f).map_err(|e| ApiError::unprocessable(e.field, e.reason)),
+    }
+}
+
 /// One process's description: its summary with inputs and outputs (OGC process description).
 pub fn get_process(id: &str) -> Result<crate::ogc::ProcessDescription, ApiError> {
     exec::check_process(id)?;
@@ -187,6 +206,7 @@ pub async fn submit_job(ctx: &Ctx, req: SubmitRequest) -> Result<Submitted, ApiE
                 .await
                 .map_err(|e| ApiError::Internal(format!("validation task: {e}")))??;
         }
+        JobInputs::Survey(s) => crate::survey::check_submission(ctx, s, &parsed).await?,
         JobInputs::Run { run, map_run, .. } => {
             for (field, id) in [("inputs.run", Some(run)), ("inputs.map_run", map_run.as_ref())] {
                 if let Some(id) = id {

@@ -47,6 +47,7 @@ pub fn router(ctx: Arc<Ctx>) -> axum::Router {
         .route("/jobs/{job_id}/results/grid.tif", secured(get(get_grid_tif)))
         .route("/jobs/{job_id}/results/grid.asc", secured(get(get_grid_asc)))
         .route("/jobs/{job_id}/results/grid.xyz", secured(get(get_grid_xyz)))
+        .route("/jobs/{job_id}/results/grid/tiles/{col}/{row}", secured(get(get_grid_tile)))
         .route("/jobs/{job_id}/results/{output_id}", secured(get(get_result_output)))
         .route("/jobs/{job_id}/events", secured(get(job_events)))
         .route("/runs", secured(get(list_runs).post(create_run)))
@@ -343,6 +344,43 @@ async fn get_grid_xyz(State(ctx): State<AppState>, Path(id): Path<String>) -> Ap
     grid_export(&ctx, &id, crate::export::Format::Xyz).await
 }
 
+/// `grid/tiles/{col}/{row}` query.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TileQuery {
+    /// Cells a side (default 512).
+    size: Option<String>,
+    /// `json` (default), `tif`, `asc` or `xyz`.
+    format: Option<String>,
+}
+
+/// A tile index or size from the path or query, naming the field.
+fn tile_number(v: &str, field: &str) -> ApiResult<u32> {
+    v.trim().parse::<u32>().map_err(|_| ApiError::invalid(field, format!("must be a non-negative integer, got `{}`", v.chars().take(40).collect::<String>())))
+}
+
+#[utoipa::path(get, path = "/jobs/{jobId}/results/grid/tiles/{col}/{row}", tag = "jobs",
+    params(("jobId" = String, Path), ("col" = u32, Path, description = "tile column, along x (north) from the grid's x_min"), ("row" = u32, Path, description = "tile row, along y (east) from y_min"),
+           ("size" = Option<u32>, Query, description = "cells a side, 1 to 2000 (default 512)"), ("format" = Option<String>, Query, description = "json (default: the grid document of the tile), tif, asc or xyz (the tile as that export)")),
+    responses((status = 200, description = "the tile: a grid document (the job's grid members over the tile's cells, x_min/y_min of the tile, `tile`: {col, row, size, cols, rows}) or the tile's export file; a survey-grid job's tiles are made from its merged per-run sums, so grids larger than one document are read this way"),
+              (status = 400, body = ProblemDetails, description = "bad col, row, size or format (named)"),
+              (status = 404, body = ProblemDetails, description = "unknown job, results not ready, or the job made no grid")))]
+async fn get_grid_tile(
+    State(ctx): State<AppState>,
+    Path((id, col, row)): Path<(String, String, String)>,
+    q: Result<Query<TileQuery>, QueryRejection>,
+) -> ApiResult<Response> {
+    let q = query(q)?;
+    let t = crate::survey::TileRequest { col: tile_number(&col, "col")?, row: tile_number(&row, "row")?, size: q.size.as_deref().map(|s| tile_number(s, "size")).transpose()? };
+    let format = match q.format.as_deref() {
+        None | Some("json") => None,
+        Some(f) => Some(crate::export::Format::parse(f).ok_or_else(|| ApiError::invalid("format", format!("`{f}`: expected json, tif, asc or xyz")))?),
+    };
+    let bytes = ops::get_grid_tile(&ctx, &id, t, format).await?;
+    let ct = format.map_or("application/json", |f| f.content_type());
+    Ok(([(header::CONTENT_TYPE, HeaderValue::from_static(ct))], bytes).into_response())
+}
+
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct EventsQuery {
@@ -521,7 +559,7 @@ async fn import_run(State(ctx): State<AppState>, q: Result<Query<Vec<(String, St
 #[openapi(
     info(title = "sdpgd", description = "SDP-GD estimation of time-varying output maps as a service (OGC API – Processes style jobs, runs)."),
     paths(root, conformance, healthz, readyz, metrics_text, list_processes, get_process, execute, list_jobs, get_job, cancel_job, delete_job, get_results,
-          get_result_output, get_grid_png, get_grid_tif, get_grid_asc, get_grid_xyz, job_events, create_run, append_batch, close_run, list_runs, get_run, get_run_data, delete_run, import_run,
+          get_result_output, get_grid_png, get_grid_tif, get_grid_asc, get_grid_xyz, get_grid_tile, job_events, create_run, append_batch, close_run, list_runs, get_run, get_run_data, delete_run, import_run,
           set_run_model, get_run_model, delete_run_model),
     components(schemas(ProblemDetails, JobView, JobStatus, JobErrorInfo, Link, JobEvent, RunSummary, RunState, JobList, RunList, ProcessList, ProcessSummary,
                        RunModelRequest, RunModelView, crate::ogc::LandingPage, crate::ogc::Conformance, crate::ogc::ProcessDescription,

@@ -132,6 +132,10 @@ fn decode_request(job: &JobRecord) -> Result<ExecuteRequest, Finish> {
 /// The runs the request reads (none for inline problems); a run deleted since submission fails
 /// the job.
 async fn load_runs(ctx: &Ctx, req: &ExecuteRequest) -> Result<Option<LoadedRuns>, Finish> {
+    if let exec::JobInputs::Survey(s) = &req.inputs {
+        let survey = crate::survey::load(ctx, s).await.map_err(|(code, message)| failed(code, message))?;
+        return Ok(Some(LoadedRuns { survey: Some(survey), ..LoadedRuns::default() }));
+    }
     let exec::JobInputs::Run { run, map_run, .. } = &req.inputs else { return Ok(None) };
     let load = |id: &str, what: &str| {
         let (id, what) = (id.to_string(), what.to_string());
@@ -148,7 +152,7 @@ async fn load_runs(ctx: &Ctx, req: &ExecuteRequest) -> Result<Option<LoadedRuns>
         Some(m) => Some(load(m, "map run").await?),
         None => None,
     };
-    Ok(Some(LoadedRuns { run, map_run }))
+    Ok(Some(LoadedRuns { run, map_run, survey: None }))
 }
 
 /// The event pump: the one consumer of the solve's events, so the store's sequence order is the

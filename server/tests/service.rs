@@ -478,7 +478,7 @@ async fn health_metrics_auth_and_reflection() {
     let mut req = tonic::Request::new(pb::ListProcessesRequest {});
     req.metadata_mut().insert("authorization", "Bearer s3cret".parse().unwrap());
     let l = g.list_processes(req).await.unwrap().into_inner();
-    assert_eq!(l.processes.iter().map(|p| p.id.as_str()).collect::<Vec<_>>(), ["sdpgd", "smoother", "smoothing-spline", "sonar-slam", "sonar-slam-prefiltered"]);
+    assert_eq!(l.processes.iter().map(|p| p.id.as_str()).collect::<Vec<_>>(), ["sdpgd", "smoother", "smoothing-spline", "sonar-slam", "sonar-slam-prefiltered", "survey-grid"]);
     let ch = tonic::transport::Channel::from_shared(s.grpc.clone()).unwrap().connect().await.unwrap();
     let mut h = tonic_health::pb::health_client::HealthClient::new(ch);
     let st = h.check(tonic_health::pb::HealthCheckRequest { service: "sdpgd.v1.Sdpgd".into() }).await.unwrap().into_inner();

@@ -93,13 +93,19 @@ def close(a, b, tol):
     return abs(a - b) <= tol * max(1.0, abs(b))
 
 
-def submit_grid_job(run_doc):
+def upload(run_doc):
     st, _, body = request("POST", "/runs", run_doc)
     check(st == 201, f"run uploaded ({st} {body[:200]!r})")
-    run_id = json.loads(body)["id"]
-    st, _, body = request("POST", "/processes/sdpgd/execution",
-                          {"inputs": {"run": run_id}, "settings": {"posterior": True}, "grid": {"cell_size": 1.0}})
-    check(st == 201, f"job submitted ({st} {body[:200]!r})")
+    return json.loads(body)["id"]
+
+
+def submit_grid_job(run_doc):
+    return run_grid_job("sdpgd", {"inputs": {"run": upload(run_doc)}, "settings": {"posterior": True}, "grid": {"cell_size": 1.0}})
+
+
+def run_grid_job(process, request_body):
+    st, _, body = request("POST", f"/processes/{process}/execution", request_body)
+    check(st == 201, f"{process} job submitted ({st} {body[:200]!r})")
     job = json.loads(body)["jobID"]
     deadline = time.time() + 300
     while time.time() < deadline:
@@ -147,6 +153,15 @@ def compare_band(got, want, what):
 def local_geotransform(g):
     cell = g["cell_size"]
     return [g["y_min"], cell, 0.0, g["x_min"] + g["nx"] * cell, 0.0, -cell]
+
+
+def download(path, name):
+    st, headers, body = request("GET", path)
+    check(st == 200, f"GET {path} → {st} {headers.get('Content-Type')}")
+    out = os.path.join(work, name)
+    with open(out, "wb") as f:
+        f.write(body)
+    return out
 
 
 def check_tif(path, g, label, origin):
@@ -246,6 +261,21 @@ for label, origin in [("utm", ORIGIN), ("local", None)]:
     check_tif(files["tif"], grid, label, origin)
     check_asc(files["asc"], grid, label)
     check_xyz(files["xyz"], grid, label, origin)
+
+# A survey grid over two runs (process survey-grid, docs/survey.md): its exports, and a tile's
+# GeoTIFF (the way a survey larger than one document is read), each against its JSON.
+second = dict(run_doc, name="gis survey second", origin=ORIGIN)
+second["ranges"] = dict(run_doc["ranges"], values=[[r + 0.05 if r is not None else None for r in row] for row in run_doc["ranges"]["values"]])
+ids = [upload(dict(run_doc, name="gis survey first", origin=ORIGIN)), upload(second)]
+job, grid = run_grid_job("survey-grid", {"inputs": {"runs": ids}, "settings": {"posterior": True}, "grid": {"cell_size": 1.0}})
+check(grid.get("origin") == ORIGIN and grid.get("soundings") == "all", f"survey: the grid records the runs' origin and sounding set")
+check_tif(download(f"/jobs/{job}/results/grid.tif", "survey.tif"), grid, "survey", ORIGIN)
+check_asc(download(f"/jobs/{job}/results/grid.asc", "survey.asc"), grid, "survey")
+check_xyz(download(f"/jobs/{job}/results/grid.xyz", "survey.xyz"), grid, "survey", ORIGIN)
+st, _, body = request("GET", f"/jobs/{job}/results/grid/tiles/0/0?size=16")
+tile = json.loads(body)
+check(st == 200 and tile["nx"] == min(16, grid["nx"]) and tile["ny"] == min(16, grid["ny"]), f"survey tile (0, 0) of 16 cells: {tile.get('nx')} × {tile.get('ny')}")
+check_tif(download(f"/jobs/{job}/results/grid/tiles/0/0?size=16&format=tif", "survey-tile.tif"), tile, "survey tile", ORIGIN)
 
 st, _, _ = request("GET", "/jobs/no-such-job/results/grid.tif")
 check(st == 404, "grid.tif of an unknown job: 404")
