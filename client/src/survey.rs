@@ -72,18 +72,9 @@ pub struct GridScore {
     /// `grid.soundings` of the job.
     pub soundings: String,
     pub job: String,
-    pub cells: usize,
-    pub covered: usize,
-    /// covered / cells: cells with a sounding inside (the gridder fills no other).
-    pub coverage: f64,
-    /// Cells within the search radius of a sounding (the coverage a radius fill would claim).
-    pub reached: usize,
-    pub rmse: f64,
-    pub bias: f64,
-    pub within_1_sigma: f64,
-    pub within_2_sigma: f64,
-    pub mean_uncertainty: f64,
-    pub mean_spread: f64,
+    /// The scores, as members of this object (`cells`, `covered`, `coverage`, …).
+    #[serde(flatten)]
+    pub scores: Scores,
     /// The job's run time, s (started → finished).
     pub job_seconds: Option<f64>,
 }
@@ -154,10 +145,12 @@ fn track_box(run: &sdpgd_server::runs::Run, pad: f64) -> anyhow::Result<[f64; 4]
 }
 
 /// A grid's scores against the seabed, over its covered cells (those with an elevation).
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct Scores {
     pub cells: usize,
     pub covered: usize,
+    /// covered / cells: cells with a sounding inside (the gridder fills no other).
+    pub coverage: f64,
     /// Cells within the search radius of a sounding (what a radius fill would have claimed).
     pub reached: usize,
     pub rmse: f64,
@@ -204,6 +197,7 @@ pub fn score_grid(grid: &Value, seabed: &Seabed) -> anyhow::Result<Scores> {
     Ok(Scores {
         cells: g.nx * g.ny,
         covered,
+        coverage: covered as f64 / (g.nx * g.ny) as f64,
         reached: g.reached,
         rmse: (se / c).sqrt(),
         bias: sum / c,
@@ -253,24 +247,10 @@ pub async fn grid_sets(api: &mut Api, run_id: &str, sets: &[&str], o: &SurveyOpt
         let st = jobs::follow(api, &job, o.quiet).await?;
         let results = api.results(&job).await?;
         let grid = results.get("grid").filter(|g| g.is_object()).with_context(|| format!("job {job} ({set}) made no grid: {}", results["grid_error"]))?;
-        let sc = score_grid(grid, seabed)?;
+        let scores = score_grid(grid, seabed)?;
         let t = |k: &str| st.get(k).and_then(|v| v.as_str()).and_then(sdpgd_server::model::parse_rfc3339);
         let job_seconds = t("finished").zip(t("started")).map(|(b, a)| (b - a) as f64 / 1000.0);
-        let score = GridScore {
-            soundings: set.into(),
-            job,
-            cells: sc.cells,
-            covered: sc.covered,
-            coverage: sc.covered as f64 / sc.cells as f64,
-            reached: sc.reached,
-            rmse: sc.rmse,
-            bias: sc.bias,
-            within_1_sigma: sc.within_1_sigma,
-            within_2_sigma: sc.within_2_sigma,
-            mean_uncertainty: sc.mean_uncertainty,
-            mean_spread: sc.mean_spread,
-            job_seconds,
-        };
+        let score = GridScore { soundings: set.into(), job, scores, job_seconds };
         out.push(GriddedSet { score, results });
     }
     Ok(out)
@@ -381,23 +361,24 @@ pub fn markdown(r: &SurveyReport) -> String {
         r.run, r.duration_s, r.extent[0], r.extent[1], r.extent[2], r.extent[3]
     );
     for g in &r.grids {
+        let sc = &g.scores;
         s.push_str(&format!(
             "| {} | {} / {} | {:.1} % | {:.1} % | {:.3} | {:+.3} | {:.0} % | {:.0} % | {:.3} | {:.3} | {} |\n",
             g.soundings,
-            g.covered,
-            g.cells,
-            100.0 * g.coverage,
-            100.0 * g.reached as f64 / g.cells as f64,
-            g.rmse,
-            g.bias,
-            100.0 * g.within_1_sigma,
-            100.0 * g.within_2_sigma,
-            g.mean_uncertainty,
-            g.mean_spread,
+            sc.covered,
+            sc.cells,
+            100.0 * sc.coverage,
+            100.0 * sc.reached as f64 / sc.cells as f64,
+            sc.rmse,
+            sc.bias,
+            100.0 * sc.within_1_sigma,
+            100.0 * sc.within_2_sigma,
+            sc.mean_uncertainty,
+            sc.mean_spread,
             g.job_seconds.map(|t| format!("{t:.1}")).unwrap_or_else(|| "–".into())
         ));
     }
-    let cover = |set: &str| r.grids.iter().find(|g| g.soundings == set).map(|g| g.covered as f64);
+    let cover = |set: &str| r.grids.iter().find(|g| g.soundings == set).map(|g| g.scores.covered as f64);
     if let (Some(a), Some(v)) = (cover("all"), cover("vertical")) {
         s.push_str(&format!("\nCoverage with every beam / the vertical beam alone: {:.2}× (issue 13 target ≥ 3×).\n", a / v.max(1.0)));
     }
@@ -408,4 +389,46 @@ pub fn markdown(r: &SurveyReport) -> String {
         ));
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn a_score() -> GridScore {
+        let scores = Scores {
+            cells: 40,
+            covered: 10,
+            coverage: 0.25,
+            reached: 30,
+            rmse: 0.5,
+            bias: -0.1,
+            within_1_sigma: 0.7,
+            within_2_sigma: 0.9,
+            mean_uncertainty: 0.4,
+            mean_spread: f64::NAN,
+        };
+        GridScore { soundings: "all".into(), job: "j1".into(), scores, job_seconds: Some(2.5) }
+    }
+
+    #[test]
+    fn a_grid_score_is_one_flat_object_in_the_report_order() {
+        let text = serde_json::to_string(&a_score()).unwrap();
+        let keys = [
+            "soundings", "job", "cells", "covered", "coverage", "reached", "rmse", "bias", "within_1_sigma", "within_2_sigma", "mean_uncertainty", "mean_spread",
+            "job_seconds",
+        ];
+        let at: Vec<usize> = keys.iter().map(|k| text.find(&format!("\"{k}\":")).unwrap_or_else(|| panic!("no `{k}` in {text}"))).collect();
+        assert!(at.windows(2).all(|w| w[0] < w[1]), "keys out of order: {text}");
+        let v: Value = serde_json::from_str(&text).unwrap();
+        assert_eq!(v.as_object().unwrap().len(), keys.len(), "{text}");
+        assert_eq!((v["coverage"].as_f64(), v["reached"].as_u64(), v["mean_spread"].is_null()), (Some(0.25), Some(30), true));
+    }
+
+    #[test]
+    fn the_markdown_row_reads_the_scores() {
+        let r = SurveyReport { run: "r".into(), duration_s: 10.0, extent: [0.0, 1.0, 0.0, 1.0], grids: vec![a_score()], depth_beam: None, wall_s: 1.0 };
+        let md = markdown(&r);
+        assert!(md.contains("| all | 10 / 40 | 25.0 % | 75.0 % | 0.500 | -0.100 | 70 % | 90 % | 0.400 | NaN | 2.5 |"), "{md}");
+    }
 }
