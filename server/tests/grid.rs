@@ -7,40 +7,14 @@ use std::time::Duration;
 use common::*;
 use common::straight::*;
 use sdpgd_proto::v1 as pb;
-use sdpgd_server::runs::{Frame, GroundTruth, InputKind, Run, Stream};
+use sdpgd_server::runs::Run;
 use serde_json::{Value, json};
 
-/// cos α of `beam1`: its slant range is 1.2 × the vertical range, so on this seabed (which
-/// varies along x only) a beam α = acos(1/1.2) ≈ 33.6° off vertical towards starboard meets the
-/// seabed at the depth under the track, r·tan α ≈ 3.3 m east of it.
-const BEAM1_COS: f64 = 1.0 / 1.2;
-
-/// A 30 s straight run north (x) at 1 m/s, 5 m deep, over the seabed above; `beam0` vertical,
-/// `beam1` slanted to starboard (their directions given, as an imported vehicle profile gives them).
+/// A 30 s straight run north (x) at 1 m/s, 5 m deep, over the seabed of `common::straight`;
+/// `beam0` vertical, `beam1` slanted to starboard (their directions given, as an imported vehicle
+/// profile gives them).
 fn straight_run() -> Run {
-    let dur = 30.0;
-    let t_dvl = times(5.0, dur);
-    let t_att = times(10.0, dur);
-    let t_gt = times(20.0, dur);
-    let ranges: Vec<Vec<f64>> = t_dvl.iter().map(|&t| vec![range_at(t), 1.2 * range_at(t)]).collect();
-    Run {
-        name: "grid straight".into(),
-        frame: Frame::Ned,
-        input_kind: Some(InputKind::VelocityCommand),
-        inputs: Some(Stream::new(&["surge", "heave", "yaw_rate"], t_att.clone(), t_att.iter().map(|_| vec![SPEED, 0.0, 0.0]).collect())),
-        dvl_velocity: Some(Stream::new(&["u", "v", "w"], t_dvl.clone(), t_dvl.iter().map(|_| vec![SPEED, 0.0, 0.0]).collect())),
-        ranges: Some(Stream::new(&["beam0", "beam1"], t_dvl.clone(), ranges.clone())),
-        attitude: Some(Stream::new(&["roll", "pitch", "yaw"], t_att.clone(), t_att.iter().map(|_| vec![0.0, 0.0, 0.0]).collect())),
-        depth: Some(Stream::new(&["depth"], t_dvl.clone(), t_dvl.iter().map(|_| vec![DEPTH]).collect())),
-        ground_truth: Some(GroundTruth {
-            position: Some(Stream::new(&["x", "y", "z"], t_gt.clone(), t_gt.iter().map(|&t| vec![SPEED * t, 0.0, DEPTH]).collect())),
-            ranges: Some(Stream::new(&["beam0", "beam1"], t_dvl.clone(), ranges)),
-            ..GroundTruth::default()
-        }),
-        model: Some(model(0.5)),
-        beam_directions: Some(vec![[0.0, 0.0, 1.0], [0.0, (1.0 - BEAM1_COS * BEAM1_COS).sqrt(), BEAM1_COS]]),
-        ..Run::default()
-    }
+    StraightRun { name: "grid straight".into(), slant_side: Some(1.0), ..StraightRun::default() }.build()
 }
 
 /// Cells east of the track (y in 2…5 m, where `beam1` lands) with a sounding inside.

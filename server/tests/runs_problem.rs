@@ -6,7 +6,7 @@ use faer::Mat;
 
 use estimator::sysid;
 use sdpgd_server::runs::problem::*;
-use sdpgd_server::runs::{Frame, GroundTruth, InputKind, Run, Stream, VehicleModel};
+use sdpgd_server::runs::{GroundTruth, InputKind, Run, Stream, VehicleModel};
 
 mod common;
 use common::straight::*;
@@ -14,28 +14,7 @@ use common::straight::*;
 /// A 30 s straight run north at 1 m/s, 5 m deep: DVL 5 Hz, attitude 10 Hz, commands 10 Hz,
 /// ranges 5 Hz (4 beams, beam 0 vertical), depth 5 Hz, ground truth 20 Hz.
 fn straight_run() -> Run {
-    let dur = 30.0;
-    let t_dvl = times(5.0, dur);
-    let t_att = times(10.0, dur);
-    let t_gt = times(20.0, dur);
-    let ranges: Vec<Vec<f64>> = t_dvl.iter().map(|&t| vec![range_at(t), 1.2 * range_at(t), 1.2 * range_at(t), 1.2 * range_at(t)]).collect();
-    Run {
-        name: "synthetic straight".into(),
-        frame: Frame::Ned,
-        input_kind: Some(InputKind::VelocityCommand),
-        inputs: Some(Stream::new(&["surge", "heave", "yaw_rate"], t_att.clone(), t_att.iter().map(|_| vec![SPEED, 0.0, 0.0]).collect())),
-        dvl_velocity: Some(Stream::new(&["u", "v", "w"], t_dvl.clone(), t_dvl.iter().map(|_| vec![SPEED, 0.0, 0.0]).collect())),
-        ranges: Some(Stream::new(&["beam0", "beam1", "beam2", "beam3"], t_dvl.clone(), ranges.clone())),
-        attitude: Some(Stream::new(&["roll", "pitch", "yaw"], t_att.clone(), t_att.iter().map(|_| vec![0.0, 0.0, 0.0]).collect())),
-        depth: Some(Stream::new(&["depth"], t_dvl.clone(), t_dvl.iter().map(|_| vec![DEPTH]).collect())),
-        ground_truth: Some(GroundTruth {
-            position: Some(Stream::new(&["x", "y", "z"], t_gt.clone(), t_gt.iter().map(|&t| vec![SPEED * t, 0.0, DEPTH]).collect())),
-            ranges: Some(Stream::new(&["beam0", "beam1", "beam2", "beam3"], t_dvl.clone(), ranges)),
-            ..GroundTruth::default()
-        }),
-        model: Some(model(0.5)),
-        ..Run::default()
-    }
+    StraightRun { name: "synthetic straight".into(), beams: 4, ..StraightRun::default() }.build()
 }
 
 /// The thesis' mode: a uniform 2 Hz grid, anti-aliased resampling, the `data` noise preset.

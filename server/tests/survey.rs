@@ -12,30 +12,15 @@ use common::*;
 use estimator::grid::{GridSpec, SeabedGrid, Sounding};
 use sdpgd_proto::v1 as pb;
 use sdpgd_server::exec::{JobHooks, LoadedRuns, decode_execute, run_soundings};
-use sdpgd_server::runs::{Frame, GroundTruth, InputKind, Run, Stream};
+use sdpgd_server::runs::Run;
 use serde_json::{Value, json};
 
-/// A straight run north like `tests/grid.rs`'s: `beam0` vertical, `beam1` 33.6° off vertical
-/// towards `side` (+1 starboard, −1 port), its ranges `offset` metres longer (a seabed measured
-/// a little deeper), `dur` seconds long.
+/// A straight run north (`common::straight`, as `tests/grid.rs`'s): `beam0` vertical, `beam1`
+/// 33.6° off vertical towards `side` (+1 starboard, −1 port), its ranges `offset` metres longer
+/// (a seabed measured a little deeper), `dur` seconds long, no true positions.
 fn line(side: f64, offset: f64, dur: f64) -> Run {
-    let cos: f64 = 1.0 / 1.2;
-    let (t_dvl, t_att) = (times(5.0, dur), times(10.0, dur));
-    let ranges: Vec<Vec<f64>> = t_dvl.iter().map(|&t| vec![range_at(t) + offset, 1.2 * range_at(t) + offset]).collect();
-    Run {
-        name: format!("survey line {side} {offset}"),
-        frame: Frame::Ned,
-        input_kind: Some(InputKind::VelocityCommand),
-        inputs: Some(Stream::new(&["surge", "heave", "yaw_rate"], t_att.clone(), t_att.iter().map(|_| vec![SPEED, 0.0, 0.0]).collect())),
-        dvl_velocity: Some(Stream::new(&["u", "v", "w"], t_dvl.clone(), t_dvl.iter().map(|_| vec![SPEED, 0.0, 0.0]).collect())),
-        ranges: Some(Stream::new(&["beam0", "beam1"], t_dvl.clone(), ranges.clone())),
-        attitude: Some(Stream::new(&["roll", "pitch", "yaw"], t_att.clone(), t_att.iter().map(|_| vec![0.0, 0.0, 0.0]).collect())),
-        depth: Some(Stream::new(&["depth"], t_dvl.clone(), t_dvl.iter().map(|_| vec![DEPTH]).collect())),
-        ground_truth: Some(GroundTruth { ranges: Some(Stream::new(&["beam0", "beam1"], t_dvl, ranges)), ..GroundTruth::default() }),
-        model: Some(model(0.5)),
-        beam_directions: Some(vec![[0.0, 0.0, 1.0], [0.0, side * (1.0 - cos * cos).sqrt(), cos]]),
-        ..Run::default()
-    }
+    StraightRun { name: format!("survey line {side} {offset}"), duration: dur, range_offset: offset, slant_side: Some(side), true_positions: false, ..StraightRun::default() }
+        .build()
 }
 
 fn settings() -> Value {
