@@ -610,19 +610,7 @@ mod tests {
         let (p, _) = row_problem(12, 0.1, 3);
         let m = row_model(&p).unwrap();
         let n = 12;
-        let n_x = 2;
-        // Σ_θ of the stacked d: Cov(d_j, d_l) = Σ_θ0 + min(j, l) Σ_η.
-        let Prior::RandomWalk { initial_cov, step_cov, .. } = &p.prior else { unreachable!() };
-        let cov = Mat::from_fn(n, n, |j, l| {
-            let mut s = m.r[j] * (j == l) as usize as f64 + m.q[j] * (j == l) as usize as f64;
-            for a in 0..n_x {
-                for b in 0..n_x {
-                    let c = initial_cov[(a, b)] + j.min(l) as f64 * step_cov.at(0)[(a, b)];
-                    s += m.h[(j, a)] * c * m.h[(l, b)];
-                }
-            }
-            s
-        });
+        let cov = dense_covariance(&p);
         let llt = cov.llt(faer::Side::Lower).unwrap();
         let l = llt.L();
         let logdet: f64 = (0..n).map(|i| 2.0 * l[(i, i)].ln()).sum();
@@ -635,12 +623,13 @@ mod tests {
         assert!((kf - dense).abs() < 1e-9 * dense.abs().max(1.0), "filter {kf} vs dense {dense}");
     }
 
-    /// The row's covariance of y − x̄ᵀμ and the signal's part of it, densely.
-    fn dense_covariances(p: &Problem) -> (Mat<f64>, Mat<f64>) {
+    /// The row's covariance of y − x̄ᵀμ, densely: H Σ_θ Hᵀ + R (+ the state part q), with
+    /// Cov(θ_j, θ_l) = Σ_θ0 + Σ_{k < min(j, l)} Σ_η,k.
+    fn dense_covariance(p: &Problem) -> Mat<f64> {
         let m = row_model(p).unwrap();
         let (n, n_x) = (p.n_t(), p.n_x());
         let Prior::RandomWalk { initial_cov, step_cov, .. } = &p.prior else { unreachable!() };
-        let signal = Mat::from_fn(n, n, |j, l| {
+        Mat::from_fn(n, n, |j, l| {
             let mut s = 0.0;
             for a in 0..n_x {
                 for b in 0..n_x {
@@ -651,10 +640,8 @@ mod tests {
                     s += m.h[(j, a)] * c * m.h[(l, b)];
                 }
             }
-            s
-        });
-        let total = Mat::from_fn(n, n, |j, l| signal[(j, l)] + if j == l { m.r[j] + m.q[j] } else { 0.0 });
-        (total, signal)
+            s + if j == l { m.r[j] + m.q[j] } else { 0.0 }
+        })
     }
 
     #[test]
@@ -668,7 +655,7 @@ mod tests {
             }
             let m = row_model(&p).unwrap();
             let obs: Vec<usize> = (0..n).filter(|&k| m.innov[k].is_finite()).collect();
-            let (total, _) = dense_covariances(&p);
+            let total = dense_covariance(&p);
             let sub = Mat::from_fn(obs.len(), obs.len(), |a, b| total[(obs[a], obs[b])]);
             let llt = sub.llt(faer::Side::Lower).unwrap();
             let inv = llt.inverse();
