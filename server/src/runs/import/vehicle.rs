@@ -24,9 +24,8 @@ const BUILTIN: &[(&str, &str)] = &[("desistek_saga", include_str!("../../../prof
 pub const DEFAULT_PROFILE: &str = "desistek_saga";
 
 static DEFAULT: LazyLock<LoadedProfile> = LazyLock::new(|| {
-    builtin(DEFAULT_PROFILE)
-        .and_then(|text| parse_profile(text))
-        .expect("the built-in default profile parses (a unit test checks it)")
+    let text = builtin(DEFAULT_PROFILE).expect("the default profile is built in");
+    parse_profile(text).expect("the built-in default profile parses (a unit test checks it)")
 });
 
 /// The default profile, loaded.
@@ -34,12 +33,9 @@ pub fn default_profile() -> &'static LoadedProfile {
     &DEFAULT
 }
 
-/// The TOML text of built-in profile `name`.
-pub fn builtin(name: &str) -> Result<&'static str, ImportError> {
-    BUILTIN.iter().find(|(n, _)| *n == name).map(|(_, t)| *t).ok_or_else(|| {
-        let names: Vec<&str> = BUILTIN.iter().map(|(n, _)| *n).collect();
-        opt_err("profile", format!("`{name}` is neither a built-in profile ({}) nor a profile document (TOML or JSON)", names.join(", ")))
-    })
+/// The TOML text of built-in profile `name`, if there is one.
+pub fn builtin(name: &str) -> Option<&'static str> {
+    BUILTIN.iter().find(|(n, _)| *n == name).map(|(_, t)| *t)
 }
 
 /// Body-frame convention of a profile's mountings.
@@ -207,13 +203,14 @@ pub fn parse_profile(text: &str) -> Result<LoadedProfile, ImportError> {
 /// A profile by built-in name or as a document.
 pub fn resolve_profile(value: &str) -> Result<LoadedProfile, ImportError> {
     let v = value.trim();
-    if BUILTIN.iter().any(|(n, _)| *n == v) {
-        return parse_profile(builtin(v)?);
+    if let Some(text) = builtin(v) {
+        return parse_profile(text);
     }
     if v.contains('=') || v.starts_with('{') || v.contains('\n') {
         return parse_profile(v);
     }
-    builtin(v).and_then(parse_profile)
+    let names: Vec<&str> = BUILTIN.iter().map(|(n, _)| *n).collect();
+    Err(opt_err("profile", format!("`{v}` is neither a built-in profile ({}) nor a profile document (TOML or JSON)", names.join(", "))))
 }
 
 /// Convert a vector or rotation target from the profile's convention to FRD.
@@ -359,6 +356,7 @@ mod tests {
         assert_eq!(field(&format!("{base}ranges = [\"a\"]\n[[beams]]\ntilt_deg = 10.0\n")), "profile.beams[0]");
         assert_eq!(field("name = \"v\"\nbody = \"sideways\"\n"), "profile");
         let e = resolve_profile("bluerov").unwrap_err();
-        assert!(e.to_string().contains("desistek_saga"), "{e}");
+        assert!(e.to_string().contains("desistek_saga") && e.to_string().contains("`bluerov` is neither a built-in profile"), "{e}");
+        assert_eq!(e.field().as_deref(), Some("profile"));
     }
 }
