@@ -5,7 +5,7 @@
 use std::time::Instant;
 
 use estimator::baselines::BaselineError;
-use estimator::baselines::sonar_slam::SonarSlamSettings;
+use estimator::baselines::sonar_slam::{Navigation, SonarSlamSettings};
 use estimator::format::{NavigationPair, mat_to_json, parse_problem};
 use estimator::problem::{MeasurementNoise, PerStep, Prior, Problem, SdpScaling, StateCovariance};
 use estimator::{CancelToken, Control, Estimate, EstimatorError, ProgressEvent, SolveSettings};
@@ -150,51 +150,83 @@ pub fn check_process(process_id: &str) -> Result<(), ApiError> {
 }
 
 /// Decode and validate an execute request body (everything except the inline problem's
-/// contents, which [`check_inline_problem`] parses, and the existence of runs).
+/// contents, which [`check_inline_problem`] parses, and the existence of runs). The members are
+/// checked in this order, so the first error of a body with several is always the same one.
 pub fn decode_execute(process_id: &str, body: &Value) -> Result<ExecuteRequest, ApiError> {
     check_process(process_id)?;
     let map = expect_object(body, "")
         .map_err(|_| ApiError::invalid("", format!("the execute request must be a JSON object, found {}", kind_of(body))))?;
     // `response` and `outputs` are the OGC execute members (checked by `ogc::execute_members`).
     check_keys(map, &["inputs", "settings", "compare", "horizon", "grid", "baseline", "response", "outputs"], "")?;
+    let inputs = decode_inputs(process_id, map)?;
+    let settings = decode_settings(map)?;
+    let compare = decode_compare(process_id, map)?;
+    let horizon = decode_horizon(map, &inputs)?;
+    let grid = decode_grid(process_id, map, &inputs)?;
+    let baseline = decode_baseline(map)?;
+    check_navigation(process_id, &compare, &inputs)?;
+    Ok(ExecuteRequest { process_id: process_id.to_string(), inputs, settings, compare, horizon, grid, baseline })
+}
+
+type JsonMap = serde_json::Map<String, Value>;
+
+/// An optional member that must be an object when present, decoded (absent or null: the default).
+fn optional_object<T: serde::de::DeserializeOwned + Default>(v: Option<&Value>, field: &str) -> Result<T, ApiError> {
+    match v {
+        None | Some(Value::Null) => Ok(T::default()),
+        Some(v) => {
+            expect_object(v, field)?;
+            decode_json(v.clone(), field)
+        }
+    }
+}
+
+/// `inputs`: a survey's runs (process `survey-grid`), a run with the builder's options, or an
+/// inline problem.
+fn decode_inputs(process_id: &str, map: &JsonMap) -> Result<JobInputs, ApiError> {
     let inputs_v = map.get("inputs").ok_or_else(|| ApiError::invalid("inputs", "required"))?;
     let inputs_m = expect_object(inputs_v, "inputs")?;
-    let inputs = if process_id == crate::survey::PROCESS {
-        JobInputs::Survey(crate::survey::decode_inputs(inputs_m)?)
+    if process_id == crate::survey::PROCESS {
+        Ok(JobInputs::Survey(crate::survey::decode_inputs(inputs_m)?))
     } else if inputs_m.contains_key("run") {
-        check_keys(inputs_m, &["run", "map_run", "problem"], "inputs")?;
-        let run = id_string(&inputs_m["run"], "inputs.run")?;
-        let map_run = match inputs_m.get("map_run") {
-            None | Some(Value::Null) => None,
-            Some(v) => Some(id_string(v, "inputs.map_run")?),
-        };
-        let spec: ProblemSpec = match inputs_m.get("problem") {
-            None | Some(Value::Null) => ProblemSpec::default(),
-            Some(v) => {
-                expect_object(v, "inputs.problem")?;
-                decode_json(v.clone(), "inputs.problem")?
-            }
-        };
-        if spec.rate_hz.is_some_and(|r| !(r.is_finite() && r > 0.0)) {
-            return Err(ApiError::invalid("inputs.problem.rate_hz", "must be a positive finite rate in Hz (or absent: the samples as recorded)"));
-        }
-        JobInputs::Run { run, map_run, spec }
+        decode_run_inputs(inputs_m)
     } else {
-        check_keys(inputs_m, &["problem"], "inputs")?;
-        let problem = inputs_m
-            .get("problem")
-            .ok_or_else(|| ApiError::invalid("inputs", "needs `problem` (an inline problem) or `run` (a run id)"))?;
-        expect_object(problem, "inputs.problem")?;
-        JobInputs::Inline { problem: problem.clone() }
+        decode_inline_inputs(inputs_m)
+    }
+}
+
+/// `inputs` of a run job: `run`, optional `map_run` and `problem` (the builder's options).
+fn decode_run_inputs(inputs_m: &JsonMap) -> Result<JobInputs, ApiError> {
+    check_keys(inputs_m, &["run", "map_run", "problem"], "inputs")?;
+    let run = id_string(&inputs_m["run"], "inputs.run")?;
+    let map_run = match inputs_m.get("map_run") {
+        None | Some(Value::Null) => None,
+        Some(v) => Some(id_string(v, "inputs.map_run")?),
     };
-    let settings: SolveSettings = match map.get("settings") {
-        None | Some(Value::Null) => SolveSettings::default(),
-        Some(v) => {
-            expect_object(v, "settings")?;
-            decode_json(v.clone(), "settings")?
-        }
-    };
+    let spec: ProblemSpec = optional_object(inputs_m.get("problem"), "inputs.problem")?;
+    if spec.rate_hz.is_some_and(|r| !(r.is_finite() && r > 0.0)) {
+        return Err(ApiError::invalid("inputs.problem.rate_hz", "must be a positive finite rate in Hz (or absent: the samples as recorded)"));
+    }
+    Ok(JobInputs::Run { run, map_run, spec })
+}
+
+/// `inputs` of an inline problem: `problem` (parsed later, [`check_inline_problem`]).
+fn decode_inline_inputs(inputs_m: &JsonMap) -> Result<JobInputs, ApiError> {
+    check_keys(inputs_m, &["problem"], "inputs")?;
+    let problem = inputs_m.get("problem").ok_or_else(|| ApiError::invalid("inputs", "needs `problem` (an inline problem) or `run` (a run id)"))?;
+    expect_object(problem, "inputs.problem")?;
+    Ok(JobInputs::Inline { problem: problem.clone() })
+}
+
+/// `settings`, decoded and validated.
+fn decode_settings(map: &JsonMap) -> Result<SolveSettings, ApiError> {
+    let settings: SolveSettings = optional_object(map.get("settings"), "settings")?;
     settings.validate().map_err(|e| ApiError::invalid(join_path("settings", &e.field), e.reason))?;
+    Ok(settings)
+}
+
+/// `compare`: known processes, none a survey grid, none twice or the job's own.
+fn decode_compare(process_id: &str, map: &JsonMap) -> Result<Vec<String>, ApiError> {
     let compare: Vec<String> = match map.get("compare") {
         None | Some(Value::Null) => vec![],
         Some(v) => decode_json(v.clone(), "compare")?,
@@ -210,6 +242,11 @@ pub fn decode_execute(process_id: &str, body: &Value) -> Result<ExecuteRequest, 
             return Err(ApiError::invalid(format!("compare[{i}]"), format!("`{c}` is already computed by this job")));
         }
     }
+    Ok(compare)
+}
+
+/// `horizon`: at least one step or window, and no windows of the two-stage variant.
+fn decode_horizon(map: &JsonMap, inputs: &JobInputs) -> Result<Option<Horizon>, ApiError> {
     let horizon: Option<Horizon> = match map.get("horizon") {
         None | Some(Value::Null) => None,
         Some(v) => Some(decode_json(v.clone(), "horizon")?),
@@ -227,6 +264,11 @@ pub fn decode_execute(process_id: &str, body: &Value) -> Result<ExecuteRequest, 
             ));
         }
     }
+    Ok(horizon)
+}
+
+/// `grid` (required by a survey), checked by [`check_grid`].
+fn decode_grid(process_id: &str, map: &JsonMap, inputs: &JobInputs) -> Result<Option<GridRequest>, ApiError> {
     let grid: Option<GridRequest> = match map.get("grid") {
         None | Some(Value::Null) => None,
         Some(v) => Some(decode_json(v.clone(), "grid")?),
@@ -235,35 +277,47 @@ pub fn decode_execute(process_id: &str, body: &Value) -> Result<ExecuteRequest, 
         return Err(ApiError::invalid("grid", "required: the survey's grid (`cell_size`, optional `extent`, `soundings`)"));
     }
     if let Some(g) = &grid {
-        if !(g.cell_size.is_finite() && g.cell_size > 0.0) {
-            return Err(ApiError::invalid("grid.cell_size", "must be a positive finite size in m"));
+        check_grid(g, process_id, inputs)?;
+    }
+    Ok(grid)
+}
+
+/// A grid request's cell size and extent (at most [`estimator::grid::MAX_CELLS`] cells), and
+/// that the job makes a seabed profile to grid: an sdpgd or survey job over runs with the depth row.
+fn check_grid(g: &GridRequest, process_id: &str, inputs: &JobInputs) -> Result<(), ApiError> {
+    if !(g.cell_size.is_finite() && g.cell_size > 0.0) {
+        return Err(ApiError::invalid("grid.cell_size", "must be a positive finite size in m"));
+    }
+    if let Some([x0, x1, y0, y1]) = g.extent {
+        if !([x0, x1, y0, y1].iter().all(|v| v.is_finite()) && x0 < x1 && y0 < y1) {
+            return Err(ApiError::invalid("grid.extent", "must be [xmin, xmax, ymin, ymax] with xmin < xmax and ymin < ymax"));
         }
-        if let Some([x0, x1, y0, y1]) = g.extent {
-            if !([x0, x1, y0, y1].iter().all(|v| v.is_finite()) && x0 < x1 && y0 < y1) {
-                return Err(ApiError::invalid("grid.extent", "must be [xmin, xmax, ymin, ymax] with xmin < xmax and ymin < ymax"));
-            }
-            let cells = ((x1 - x0) / g.cell_size).ceil() * ((y1 - y0) / g.cell_size).ceil();
-            if !(cells <= estimator::grid::MAX_CELLS as f64) {
-                return Err(ApiError::invalid("grid.cell_size", format!("the extent at this cell size is {cells} cells, more than {}", estimator::grid::MAX_CELLS)));
-            }
-        }
-        match &inputs {
-            JobInputs::Inline { .. } => {
-                return Err(ApiError::unprocessable(
-                    "grid",
-                    "the seabed grid needs positions: give a run job (`inputs.run`) whose problem has the depth row; an inline problem has none",
-                ));
-            }
-            JobInputs::Run { spec, .. } | JobInputs::Survey(crate::survey::SurveyInputs { spec, .. }) => {
-                if !spec.rows.contains(&crate::runs::problem::OutputRow::Depth) {
-                    return Err(ApiError::unprocessable("grid", "the seabed grid needs the depth row in `inputs.problem.rows`"));
-                }
-            }
-        }
-        if process_id != "sdpgd" && process_id != crate::survey::PROCESS {
-            return Err(ApiError::unprocessable("grid", "the seabed grid is made from the sdpgd reconstruction: use process `sdpgd`"));
+        let cells = ((x1 - x0) / g.cell_size).ceil() * ((y1 - y0) / g.cell_size).ceil();
+        if !(cells <= estimator::grid::MAX_CELLS as f64) {
+            return Err(ApiError::invalid("grid.cell_size", format!("the extent at this cell size is {cells} cells, more than {}", estimator::grid::MAX_CELLS)));
         }
     }
+    match inputs {
+        JobInputs::Inline { .. } => {
+            return Err(ApiError::unprocessable(
+                "grid",
+                "the seabed grid needs positions: give a run job (`inputs.run`) whose problem has the depth row; an inline problem has none",
+            ));
+        }
+        JobInputs::Run { spec, .. } | JobInputs::Survey(crate::survey::SurveyInputs { spec, .. }) => {
+            if !spec.rows.contains(&crate::runs::problem::OutputRow::Depth) {
+                return Err(ApiError::unprocessable("grid", "the seabed grid needs the depth row in `inputs.problem.rows`"));
+            }
+        }
+    }
+    if process_id != "sdpgd" && process_id != crate::survey::PROCESS {
+        return Err(ApiError::unprocessable("grid", "the seabed grid is made from the sdpgd reconstruction: use process `sdpgd`"));
+    }
+    Ok(())
+}
+
+/// `baseline`: the sonar-SLAM settings (the pre-filter is the process's), validated.
+fn decode_baseline(map: &JsonMap) -> Result<SonarSlamSettings, ApiError> {
     let baseline: SonarSlamSettings = match map.get("baseline") {
         None | Some(Value::Null) => SonarSlamSettings::default(),
         Some(v) => {
@@ -278,9 +332,15 @@ pub fn decode_execute(process_id: &str, body: &Value) -> Result<ExecuteRequest, 
         }
     };
     baseline.validate().map_err(|e| ApiError::invalid(join_path("baseline", e.field()), baseline_reason(&e)))?;
+    Ok(baseline)
+}
+
+/// A sonar-SLAM baseline (the process or one compared) needs navigation data: a test run and a
+/// map run, or an inline problem with a `navigation` block.
+fn check_navigation(process_id: &str, compare: &[String], inputs: &JobInputs) -> Result<(), ApiError> {
     let sonar: Vec<&str> = std::iter::once(process_id).chain(compare.iter().map(String::as_str)).filter(|p| is_sonar_slam(p)).collect();
     if let Some(p) = sonar.first() {
-        match &inputs {
+        match inputs {
             JobInputs::Inline { problem } if problem.get("navigation").is_none_or(Value::is_null) => {
                 return Err(ApiError::unprocessable(
                     "inputs.run",
@@ -295,7 +355,7 @@ pub fn decode_execute(process_id: &str, body: &Value) -> Result<ExecuteRequest, 
             _ => {}
         }
     }
-    Ok(ExecuteRequest { process_id: process_id.to_string(), inputs, settings, compare, horizon, grid, baseline })
+    Ok(())
 }
 
 /// A baseline error's reason (its field is reported separately).
@@ -620,12 +680,13 @@ pub fn execute(req: &ExecuteRequest, runs: Option<&LoadedRuns>, hooks: &JobHooks
     methods.extend(req.compare.iter().cloned());
     let mut results = serde_json::Map::new();
     let mut profile: Option<SeabedProfile> = None;
+    let input = MethodInput { problem: &problem, structure: &structure, warnings: &warnings, built: built.as_ref(), navigation: navigation.as_ref(), runs, req, ctl: &ctl, hooks };
     for m in &methods {
         if hooks.cancel.is_cancelled() {
             return Err(JobFailure::new("cancelled", "cancelled while running"));
         }
         let slot = if *m == req.process_id { Some(&mut profile) } else { None };
-        let r = run_method(m, &problem, &structure, &warnings, built.as_ref(), navigation.as_ref(), runs, req, &ctl, hooks, slot)?;
+        let r = run_method(m, &input, slot)?;
         results.insert(m.clone(), r);
     }
     // The seabed grid from the profile's soundings (the whole grid in one `grid` event).
@@ -698,7 +759,9 @@ pub fn run_soundings(req: &ExecuteRequest, runs: &LoadedRuns, g: &GridRequest, h
     let ctl = Control::new(hooks.progress, hooks.cancel.clone(), hooks.deadline);
     let mut profile = None;
     let warnings = [built.noise_note.clone()];
-    run_method("sdpgd", &problem, &json!({"form": "run"}), &warnings, Some(&built), None, Some(runs), req, &ctl, hooks, Some(&mut profile))?;
+    let structure = json!({"form": "run"});
+    let input = MethodInput { problem: &problem, structure: &structure, warnings: &warnings, built: Some(&built), navigation: None, runs: Some(runs), req, ctl: &ctl, hooks };
+    run_method("sdpgd", &input, Some(&mut profile))?;
     let p = profile.ok_or_else(|| JobFailure::new("invalid_run", "no seabed profile: the problem has no depth row"))?;
     guarded(|| soundings_of(&p, Some(&built), Some(runs), g))
         .map_err(|m| JobFailure::new("internal", format!("soundings panicked: {m}")))?
@@ -735,159 +798,212 @@ fn soundings_of(
     Ok((soundings, set))
 }
 
-#[allow(clippy::too_many_arguments)]
-fn run_method(
-    method: &str,
-    problem: &Problem,
-    structure: &Value,
-    warnings: &[String],
-    built: Option<&BuiltProblem>,
-    navigation: Option<&NavigationPair>,
-    runs: Option<&LoadedRuns>,
-    req: &ExecuteRequest,
-    ctl: &Control,
-    hooks: &JobHooks,
-    profile_slot: Option<&mut Option<SeabedProfile>>,
-) -> Result<Value, JobFailure> {
-    // The seabed profile of an sdpgd reconstruction over a run with the depth row: computed,
-    // sent as the `profile` event and kept for the results and the grid.
-    // `other`: a built problem to use instead of the job's (the two-stage variant's rows).
-    let make_profile = |other: Option<&BuiltProblem>, rec: Reconstruction| {
-        if let (Some(b), Some(slot)) = (other.or(built), profile_slot) {
-            if let Some(p) = seabed_profile(b, &rec) {
-                (hooks.event)("profile", profile_event(&p));
-                *slot = Some(p);
-            }
-        }
-    };
+/// What a method runs on: the job's problem and what is known about it, the request, the
+/// solver's control and the job's hooks.
+struct MethodInput<'a> {
+    problem: &'a Problem,
+    /// The problem's `structure` member (an inline problem's fast paths, a run's `{"form": "run"}`).
+    structure: &'a Value,
+    warnings: &'a [String],
+    built: Option<&'a BuiltProblem>,
+    navigation: Option<&'a NavigationPair>,
+    runs: Option<&'a LoadedRuns>,
+    req: &'a ExecuteRequest,
+    ctl: &'a Control<'a>,
+    hooks: &'a JobHooks<'a>,
+}
+
+/// Run one method on the job's problem and return its result document. The job's own method
+/// (`profile_slot` given) keeps the seabed profile of an sdpgd reconstruction.
+fn run_method(method: &str, m: &MethodInput, profile_slot: Option<&mut Option<SeabedProfile>>) -> Result<Value, JobFailure> {
     match method {
-        "sdpgd" => {
-            let st: estimator::format::Structure = serde_json::from_value(structure.clone()).unwrap_or(estimator::format::Structure {
-                form: "run".into(),
-                state_covariance: String::new(),
-                measurement_noise: String::new(),
-                prior: String::new(),
-            });
-            match &req.horizon {
-                Some(Horizon::Windows { window }) if *window < problem.n_t() => {
-                    let mut out = Vec::new();
-                    let n_y = problem.n_y();
-                    let nan = || Mat::<f64>::from_fn(problem.n_t(), n_y, |_, _| f64::NAN);
-                    let mut all = [nan(), nan(), nan(), nan()];
-                    let (mut has_pstd, mut has_sstd) = (true, true);
-                    let mut start = 0;
-                    let mut w = 0;
-                    while start < problem.n_t() {
-                        let len = (*window).min(problem.n_t() - start);
-                        let sub = slice_problem(problem, start, len);
-                        let on_part = |e: &Estimate| (hooks.event)("row_result", estimate_event(e, Some(w)));
-                        let sol = guarded(|| estimator::solve(&sub, &req.settings, ctl, &on_part))
-                            .map_err(|m| JobFailure::new("internal", format!("solver panicked: {m}")))??;
-                        has_pstd &= sol.predicted_std.is_some();
-                        has_sstd &= sol.smoothed_std.is_some();
-                        for (dst, src) in all.iter_mut().zip([Some(&sol.predicted), Some(&sol.smoothed), sol.predicted_std.as_ref(), sol.smoothed_std.as_ref()]) {
-                            if let Some(src) = src {
-                                for k in 0..len.min(src.nrows()) {
-                                    for i in 0..n_y.min(src.ncols()) {
-                                        dst[(start + k, i)] = src[(k, i)];
-                                    }
-                                }
-                            }
-                        }
-                        let mut j = estimator::format::solution_to_json(&sol, &sub, &st, warnings);
-                        if let Value::Object(o) = &mut j {
-                            o.insert("start_step".into(), json!(start));
-                            o.insert("steps".into(), json!(len));
-                        }
-                        out.push(j);
-                        start += len;
-                        w += 1;
-                    }
-                    make_profile(None, Reconstruction {
-                        predicted: &all[0],
-                        smoothed: &all[1],
-                        predicted_std: has_pstd.then_some(&all[2]),
-                        smoothed_std: has_sstd.then_some(&all[3]),
-                    });
-                    Ok(json!({"structure": structure, "windows": out, "window": window, "n_t": problem.n_t()}))
-                }
-                _ => {
-                    let on_part = |e: &Estimate| (hooks.event)("row_result", estimate_event(e, None));
-                    let sol = guarded(|| estimator::solve(problem, &req.settings, ctl, &on_part))
-                        .map_err(|m| JobFailure::new("internal", format!("solver panicked: {m}")))??;
-                    let mut j = estimator::format::solution_to_json(&sol, problem, &st, warnings);
-                    if let Value::Object(o) = &mut j {
-                        o.insert("structure".into(), structure.clone());
-                    }
-                    match (built, two_stage(req)) {
-                        (Some(b), true) => {
-                            let (depth_doc, combined) = solve_depth_stage(b, problem, &sol, req, ctl, hooks)?;
-                            if let Value::Object(o) = &mut j {
-                                o.insert("depth_stage".into(), depth_doc);
-                            }
-                            let all_rows = BuiltProblem { rows: combined.rows.clone(), ..b.clone() };
-                            make_profile(Some(&all_rows), combined.reconstruction());
-                        }
-                        _ => make_profile(None, Reconstruction {
-                            predicted: &sol.predicted,
-                            smoothed: &sol.smoothed,
-                            predicted_std: sol.predicted_std.as_ref(),
-                            smoothed_std: sol.smoothed_std.as_ref(),
-                        }),
-                    }
-                    Ok(j)
-                }
-            }
-        }
-        "smoother" => {
-            let t0 = Instant::now();
-            let z = guarded(|| estimator::smoother::dual_kalman_smoother(problem, ctl))
-                .map_err(|m| JobFailure::new("internal", format!("smoother panicked: {m}")))??;
-            smoother_json(problem, &z, t0.elapsed().as_secs_f64())
-        }
-        "smoothing-spline" => {
-            let t0 = Instant::now();
-            let times = spline_times(problem, built)?;
-            let mut doc = guarded(|| smoothing_spline_json(problem, &times, built.map(|b| b.row_names.as_slice())))
-                .map_err(|m| JobFailure::new("internal", format!("smoothing spline panicked: {m}")))??;
-            if let Value::Object(o) = &mut doc {
-                o.insert("timings".into(), json!({"total": t0.elapsed().as_secs_f64()}));
-            }
-            Ok(doc)
-        }
-        "sonar-slam" | "sonar-slam-prefiltered" => {
-            let prefilter = method == "sonar-slam-prefiltered";
-            // (map run, test run, settings): from the runs, or from the inline problem's
-            // `navigation` block (whose own settings then apply).
-            let (map_nav, test_nav, mut settings) = match (&req.inputs, navigation) {
-                (JobInputs::Inline { .. }, Some(nav)) => (nav.map.clone(), nav.test.clone(), nav.settings.clone()),
-                (JobInputs::Run { spec, .. }, _) => {
-                    let (Some(runs), Some(built)) = (runs, built) else {
-                        return Err(JobFailure::new("internal", "the job's runs were not loaded"));
-                    };
-                    let map_run = runs.map_run.as_ref().ok_or_else(|| JobFailure::new("unsupported", format!("{method} needs inputs.map_run")))?;
-                    let map_built = guarded(|| build_problem(map_run, spec))
-                        .map_err(|m| JobFailure::new("internal", format!("problem builder failed: {m}")))?
-                        .map_err(|e| JobFailure::new("invalid_run", format!("map run: {}: {}", e.field, e.reason)))?;
-                    (map_built.navigation, built.navigation.clone(), req.baseline.clone())
-                }
-                (JobInputs::Inline { .. }, None) => {
-                    return Err(JobFailure::new("unsupported", format!("{method} needs runs or an inline problem with a `navigation` block")));
-                }
-                (JobInputs::Survey(_), _) => return Err(JobFailure::new("unsupported", format!("{method} does not run on a survey"))),
-            };
-            settings.prefilter = prefilter;
-            let t0 = Instant::now();
-            let r = guarded(|| estimator::baselines::sonar_slam::sonar_slam(&map_nav, &test_nav, &settings))
-                .map_err(|m| JobFailure::new("internal", format!("baseline panicked: {m}")))?
-                .map_err(|e| JobFailure::new("baseline_error", e.to_string()))?;
-            let mut doc = estimator::format::sonar_slam_to_json(&r, &settings);
-            if let Value::Object(o) = &mut doc {
-                o.insert("timings".into(), json!({"total": t0.elapsed().as_secs_f64()}));
-            }
-            Ok(doc)
-        }
+        "sdpgd" => run_sdpgd(m, profile_slot),
+        "smoother" => run_smoother(m),
+        "smoothing-spline" => run_smoothing_spline(m),
+        "sonar-slam" | "sonar-slam-prefiltered" => run_sonar_slam(method, m),
         other => Err(JobFailure::new("unsupported", format!("unknown method `{other}`"))),
+    }
+}
+
+/// The seabed profile of an sdpgd reconstruction over a run with the depth row (`built`: the
+/// job's problem, or the two-stage variant's rows): computed, sent as the `profile` event and
+/// kept in `slot` for the results and the grid.
+fn keep_profile(built: Option<&BuiltProblem>, slot: Option<&mut Option<SeabedProfile>>, hooks: &JobHooks, rec: Reconstruction) {
+    if let (Some(b), Some(slot)) = (built, slot) {
+        if let Some(p) = seabed_profile(b, &rec) {
+            (hooks.event)("profile", profile_event(&p));
+            *slot = Some(p);
+        }
+    }
+}
+
+/// The sdpgd reconstruction: in windows (`horizon.windows` shorter than the horizon) or whole.
+fn run_sdpgd(m: &MethodInput, profile_slot: Option<&mut Option<SeabedProfile>>) -> Result<Value, JobFailure> {
+    let st: estimator::format::Structure = serde_json::from_value(m.structure.clone()).unwrap_or(estimator::format::Structure {
+        form: "run".into(),
+        state_covariance: String::new(),
+        measurement_noise: String::new(),
+        prior: String::new(),
+    });
+    match &m.req.horizon {
+        Some(Horizon::Windows { window }) if *window < m.problem.n_t() => {
+            let (doc, stitched) = sdpgd_in_windows(m, *window, &st)?;
+            keep_profile(m.built, profile_slot, m.hooks, stitched.reconstruction());
+            Ok(doc)
+        }
+        _ => sdpgd_whole(m, &st, profile_slot),
+    }
+}
+
+/// The windows' reconstructions on the whole horizon (the std only when every window has it).
+struct Stitched {
+    /// predicted, smoothed, predicted_std, smoothed_std (n_T × n_y; NaN where a window had none).
+    parts: [Mat<f64>; 4],
+    has_predicted_std: bool,
+    has_smoothed_std: bool,
+}
+
+impl Stitched {
+    fn new(n_t: usize, n_y: usize) -> Self {
+        let nan = || Mat::<f64>::from_fn(n_t, n_y, |_, _| f64::NAN);
+        Stitched { parts: [nan(), nan(), nan(), nan()], has_predicted_std: true, has_smoothed_std: true }
+    }
+
+    /// Window `sol`'s rows at steps `start .. start + len`.
+    fn add(&mut self, sol: &estimator::Solution, start: usize, len: usize) {
+        self.has_predicted_std &= sol.predicted_std.is_some();
+        self.has_smoothed_std &= sol.smoothed_std.is_some();
+        let n_y = self.parts[0].ncols();
+        for (dst, src) in self.parts.iter_mut().zip([Some(&sol.predicted), Some(&sol.smoothed), sol.predicted_std.as_ref(), sol.smoothed_std.as_ref()]) {
+            if let Some(src) = src {
+                for k in 0..len.min(src.nrows()) {
+                    for i in 0..n_y.min(src.ncols()) {
+                        dst[(start + k, i)] = src[(k, i)];
+                    }
+                }
+            }
+        }
+    }
+
+    fn reconstruction(&self) -> Reconstruction<'_> {
+        Reconstruction {
+            predicted: &self.parts[0],
+            smoothed: &self.parts[1],
+            predicted_std: self.has_predicted_std.then_some(&self.parts[2]),
+            smoothed_std: self.has_smoothed_std.then_some(&self.parts[3]),
+        }
+    }
+}
+
+/// sdpgd on consecutive windows of `window` steps, each its own problem ([`slice_problem`]):
+/// the document (`windows`, each with its `start_step` and `steps`) and the stitched reconstruction.
+fn sdpgd_in_windows(m: &MethodInput, window: usize, st: &estimator::format::Structure) -> Result<(Value, Stitched), JobFailure> {
+    let (problem, n_t) = (m.problem, m.problem.n_t());
+    let mut out = Vec::new();
+    let mut stitched = Stitched::new(n_t, problem.n_y());
+    let (mut start, mut w) = (0, 0);
+    while start < n_t {
+        let len = window.min(n_t - start);
+        let sub = slice_problem(problem, start, len);
+        let on_part = |e: &Estimate| (m.hooks.event)("row_result", estimate_event(e, Some(w)));
+        let sol = guarded(|| estimator::solve(&sub, &m.req.settings, m.ctl, &on_part))
+            .map_err(|msg| JobFailure::new("internal", format!("solver panicked: {msg}")))??;
+        stitched.add(&sol, start, len);
+        let mut j = estimator::format::solution_to_json(&sol, &sub, st, m.warnings);
+        if let Value::Object(o) = &mut j {
+            o.insert("start_step".into(), json!(start));
+            o.insert("steps".into(), json!(len));
+        }
+        out.push(j);
+        start += len;
+        w += 1;
+    }
+    Ok((json!({"structure": m.structure, "windows": out, "window": window, "n_t": n_t}), stitched))
+}
+
+/// sdpgd on the whole horizon, then the two-stage variant's depth stage ([`solve_depth_stage`]);
+/// the profile of the whole reconstruction is kept.
+fn sdpgd_whole(m: &MethodInput, st: &estimator::format::Structure, profile_slot: Option<&mut Option<SeabedProfile>>) -> Result<Value, JobFailure> {
+    let on_part = |e: &Estimate| (m.hooks.event)("row_result", estimate_event(e, None));
+    let sol = guarded(|| estimator::solve(m.problem, &m.req.settings, m.ctl, &on_part))
+        .map_err(|msg| JobFailure::new("internal", format!("solver panicked: {msg}")))??;
+    let mut j = estimator::format::solution_to_json(&sol, m.problem, st, m.warnings);
+    if let Value::Object(o) = &mut j {
+        o.insert("structure".into(), m.structure.clone());
+    }
+    match (m.built, two_stage(m.req)) {
+        (Some(b), true) => {
+            let (depth_doc, combined) = solve_depth_stage(b, m.problem, &sol, m.req, m.ctl, m.hooks)?;
+            if let Value::Object(o) = &mut j {
+                o.insert("depth_stage".into(), depth_doc);
+            }
+            let all_rows = BuiltProblem { rows: combined.rows.clone(), ..b.clone() };
+            keep_profile(Some(&all_rows), profile_slot, m.hooks, combined.reconstruction());
+        }
+        _ => keep_profile(m.built, profile_slot, m.hooks, Reconstruction {
+            predicted: &sol.predicted,
+            smoothed: &sol.smoothed,
+            predicted_std: sol.predicted_std.as_ref(),
+            smoothed_std: sol.smoothed_std.as_ref(),
+        }),
+    }
+    Ok(j)
+}
+
+/// The `smoother` process: the dual Kalman smoother.
+fn run_smoother(m: &MethodInput) -> Result<Value, JobFailure> {
+    let t0 = Instant::now();
+    let z = guarded(|| estimator::smoother::dual_kalman_smoother(m.problem, m.ctl))
+        .map_err(|msg| JobFailure::new("internal", format!("smoother panicked: {msg}")))??;
+    smoother_json(m.problem, &z, t0.elapsed().as_secs_f64())
+}
+
+/// The `smoothing-spline` process ([`smoothing_spline_json`]) with its run time.
+fn run_smoothing_spline(m: &MethodInput) -> Result<Value, JobFailure> {
+    let t0 = Instant::now();
+    let times = spline_times(m.problem, m.built)?;
+    let mut doc = guarded(|| smoothing_spline_json(m.problem, &times, m.built.map(|b| b.row_names.as_slice())))
+        .map_err(|msg| JobFailure::new("internal", format!("smoothing spline panicked: {msg}")))??;
+    if let Value::Object(o) = &mut doc {
+        o.insert("timings".into(), json!({"total": t0.elapsed().as_secs_f64()}));
+    }
+    Ok(doc)
+}
+
+/// A sonar-SLAM baseline (`sonar-slam-prefiltered`: with the pre-filtered map) with its run time.
+fn run_sonar_slam(method: &str, m: &MethodInput) -> Result<Value, JobFailure> {
+    let prefilter = method == "sonar-slam-prefiltered";
+    let (map_nav, test_nav, mut settings) = sonar_slam_inputs(method, m)?;
+    settings.prefilter = prefilter;
+    let t0 = Instant::now();
+    let r = guarded(|| estimator::baselines::sonar_slam::sonar_slam(&map_nav, &test_nav, &settings))
+        .map_err(|msg| JobFailure::new("internal", format!("baseline panicked: {msg}")))?
+        .map_err(|e| JobFailure::new("baseline_error", e.to_string()))?;
+    let mut doc = estimator::format::sonar_slam_to_json(&r, &settings);
+    if let Value::Object(o) = &mut doc {
+        o.insert("timings".into(), json!({"total": t0.elapsed().as_secs_f64()}));
+    }
+    Ok(doc)
+}
+
+/// A sonar-SLAM baseline's (map run, test run, settings): from the runs (the map run's problem
+/// built with the job's options), or from the inline problem's `navigation` block (whose own
+/// settings then apply).
+fn sonar_slam_inputs(method: &str, m: &MethodInput) -> Result<(Navigation, Navigation, SonarSlamSettings), JobFailure> {
+    match (&m.req.inputs, m.navigation) {
+        (JobInputs::Inline { .. }, Some(nav)) => Ok((nav.map.clone(), nav.test.clone(), nav.settings.clone())),
+        (JobInputs::Run { spec, .. }, _) => {
+            let (Some(runs), Some(built)) = (m.runs, m.built) else {
+                return Err(JobFailure::new("internal", "the job's runs were not loaded"));
+            };
+            let map_run = runs.map_run.as_ref().ok_or_else(|| JobFailure::new("unsupported", format!("{method} needs inputs.map_run")))?;
+            let map_built = guarded(|| build_problem(map_run, spec))
+                .map_err(|msg| JobFailure::new("internal", format!("problem builder failed: {msg}")))?
+                .map_err(|e| JobFailure::new("invalid_run", format!("map run: {}: {}", e.field, e.reason)))?;
+            Ok((map_built.navigation, built.navigation.clone(), m.req.baseline.clone()))
+        }
+        (JobInputs::Inline { .. }, None) => Err(JobFailure::new("unsupported", format!("{method} needs runs or an inline problem with a `navigation` block"))),
+        (JobInputs::Survey(_), _) => Err(JobFailure::new("unsupported", format!("{method} does not run on a survey"))),
     }
 }
 
