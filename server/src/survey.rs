@@ -10,7 +10,8 @@
 //! document (`estimator::grid::MAX_CELLS`) are served in tiles ([`tile`]).
 //!
 //! The runs of one survey share one NED origin and frame: their x, y are gridded as they are.
-//! A run whose frame or geodetic origin differs from the first one's fails the job, naming it.
+//! A run whose frame or geodetic origin differs from the base's runs' (or the first run's) is
+//! refused at submission, naming it (`inputs.runs[i]`, [`check_submission`]).
 
 use std::time::Instant;
 
@@ -126,8 +127,20 @@ fn base_parts(id: &str, doc: &Value) -> Result<Vec<RunPart>, String> {
 }
 
 /// Submission checks of a survey request (before it is queued): every run exists and is
-/// closed, the base job is a successful survey-grid job on the same lattice and sounding set.
+/// closed, the base job is a successful survey-grid job on the same lattice and sounding set,
+/// and every run lies on the survey's NED origin.
 pub async fn check_submission(ctx: &crate::ops::Ctx, s: &SurveyInputs, req: &ExecuteRequest) -> Result<(), ApiError> {
+    check_runs(ctx, s).await?;
+    let base = match &s.base {
+        Some(id) => Some((id.as_str(), check_base(ctx, id, req).await?)),
+        None => None,
+    };
+    check_one_origin(ctx, s, base.as_ref().map(|(id, parts)| (*id, parts.as_slice()))).await
+}
+
+/// Every run of `inputs.runs` exists (else NOT_FOUND naming it, as an unknown `inputs.run`) and
+/// is closed.
+async fn check_runs(ctx: &crate::ops::Ctx, s: &SurveyInputs) -> Result<(), ApiError> {
     for (i, id) in s.runs.iter().enumerate() {
         let field = format!("inputs.runs[{i}]");
         match ctx.store.get_run(id).await? {
@@ -138,8 +151,12 @@ pub async fn check_submission(ctx: &crate::ops::Ctx, s: &SurveyInputs, req: &Exe
             _ => {}
         }
     }
-    let Some(base) = &s.base else { return Ok(()) };
-    let job = ctx.store.get_job(base).await?.ok_or_else(|| ApiError::UnknownReference { field: "inputs.base".into(), what: "job", id: base.clone() })?;
+    Ok(())
+}
+
+/// `inputs.base`: a successful survey-grid job on the request's lattice and sounding set; its parts.
+async fn check_base(ctx: &crate::ops::Ctx, base: &str, req: &ExecuteRequest) -> Result<Vec<RunPart>, ApiError> {
+    let job = ctx.store.get_job(base).await?.ok_or_else(|| ApiError::UnknownReference { field: "inputs.base".into(), what: "job", id: base.to_string() })?;
     if job.process_id != PROCESS {
         return Err(ApiError::invalid("inputs.base", format!("job `{base}` is a `{}` job; the base must be a `{PROCESS}` job", job.process_id)));
     }
@@ -161,7 +178,55 @@ pub async fn check_submission(ctx: &crate::ops::Ctx, s: &SurveyInputs, req: &Exe
             ));
         }
     }
+    Ok(parts)
+}
+
+/// Every run of `inputs.runs` on one frame and geodetic origin: the base's runs' (its parts all
+/// share one, [`common_place`] held when it ran), else the first run's. A run that differs is
+/// unprocessable, naming `inputs.runs[i]`: the runs could not make one grid. A run's frame and
+/// origin are fixed when it is created (batches and models do not change them, ids are not
+/// reused), so this holds when the job runs; [`common_place`] checks again there.
+async fn check_one_origin(ctx: &crate::ops::Ctx, s: &SurveyInputs, base: Option<(&str, &[RunPart])>) -> Result<(), ApiError> {
+    let mut first: Option<((Frame, Option<GeodeticOrigin>), String)> =
+        base.and_then(|(id, parts)| parts.first().map(|p| ((p.frame, p.origin), format!("the base job `{id}`'s runs'"))));
+    for (i, id) in s.runs.iter().enumerate() {
+        let field = format!("inputs.runs[{i}]");
+        let place = ctx.store.get_run_place(id).await?.ok_or_else(|| ApiError::UnknownReference { field: field.clone(), what: "run", id: id.clone() })?;
+        match &first {
+            None => first = Some((place, format!("run `{id}`'s"))),
+            Some((reference, whose)) if !same_place(place, *reference) => {
+                return Err(ApiError::unprocessable(
+                    field,
+                    format!(
+                        "run `{id}`: its frame or geodetic origin ({}) differs from {whose} ({}); a survey grids runs of one NED origin",
+                        place_name(place),
+                        place_name(*reference)
+                    ),
+                ));
+            }
+            _ => {}
+        }
+    }
     Ok(())
+}
+
+/// Whether two runs' x, y are on one grid: the same frame and the same origin (or both none).
+fn same_place(a: (Frame, Option<GeodeticOrigin>), b: (Frame, Option<GeodeticOrigin>)) -> bool {
+    let same_origin = match (a.1, b.1) {
+        (None, None) => true,
+        (Some(a), Some(b)) => (a.latitude - b.latitude).abs() < 1e-9 && (a.longitude - b.longitude).abs() < 1e-9,
+        _ => false,
+    };
+    a.0 == b.0 && same_origin
+}
+
+/// `ned, origin 50° 8.5°` / `ned, no origin`.
+fn place_name((frame, origin): (Frame, Option<GeodeticOrigin>)) -> String {
+    let frame = serde_json::to_value(frame).ok().and_then(|v| v.as_str().map(str::to_string)).unwrap_or_default();
+    match origin {
+        Some(o) => format!("{frame}, origin {}° {}°", o.latitude, o.longitude),
+        None => format!("{frame}, no origin"),
+    }
 }
 
 fn set_name(s: SoundingSet) -> String {
@@ -250,15 +315,12 @@ pub fn execute(req: &ExecuteRequest, s: &SurveyInputs, loaded: Option<&SurveyLoa
 }
 
 /// The frame and origin every part shares (the first's), or the job fails naming the run.
+/// Submission refuses such runs already ([`check_one_origin`]; a run's frame and origin never
+/// change); this stays as the merge's own guard (e.g. a job queued before that check existed).
 fn common_place(parts: &[RunPart]) -> Result<(Frame, Option<GeodeticOrigin>), JobFailure> {
     let Some(first) = parts.first() else { return Err(JobFailure::new("invalid_request", "inputs.runs: no runs")) };
     for p in &parts[1..] {
-        let same_origin = match (p.origin, first.origin) {
-            (None, None) => true,
-            (Some(a), Some(b)) => (a.latitude - b.latitude).abs() < 1e-9 && (a.longitude - b.longitude).abs() < 1e-9,
-            _ => false,
-        };
-        if p.frame != first.frame || !same_origin {
+        if !same_place((p.frame, p.origin), (first.frame, first.origin)) {
             return Err(JobFailure::new(
                 "invalid_run",
                 format!("run {}: its frame or geodetic origin differs from run {}'s; a survey grids runs of one NED origin", p.run, first.run),

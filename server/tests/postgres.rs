@@ -218,6 +218,14 @@ async fn contract(store: Arc<dyn JobStore>) {
     assert!(store.delete_run("r2").await.unwrap());
     assert!(!store.delete_run("r2").await.unwrap());
     assert!(store.get_run("r2").await.unwrap().is_none());
+    // A run's frame and origin, read without its streams (the survey's submission check).
+    use sdpgd_server::runs::{Frame, GeodeticOrigin};
+    assert_eq!(store.get_run_place("r1").await.unwrap(), Some((Frame::Ned, None)));
+    let origin = GeodeticOrigin { latitude: 50.123456789, longitude: -8.5 };
+    store.create_run("r3", &Run { frame: Frame::Enu, origin: Some(origin), ..run_json("three", &[0.0]) }, false).await.unwrap();
+    assert_eq!(store.get_run_place("r3").await.unwrap(), Some((Frame::Enu, Some(origin))));
+    assert_eq!(store.get_run_place("nope").await.unwrap(), None);
+    assert!(store.delete_run("r3").await.unwrap());
 
     // Runs of a job are recorded (listing by run).
     let mut with_run = new_job("jr", now_ms(), None, "h");

@@ -31,8 +31,9 @@ const GRID: f64 = 1.0;
 
 async fn create_run(http: &str, run: &Run) -> String {
     let r = reqwest::Client::new().post(format!("{http}/runs")).json(run).send().await.unwrap();
-    assert_eq!(r.status(), 201);
-    r.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_string()
+    let (st, v) = (r.status(), r.json::<Value>().await.unwrap());
+    assert_eq!(st, 201, "{v}");
+    v["id"].as_str().unwrap().to_string()
 }
 
 /// Submit a survey job, wait for it, return (job id, results).
@@ -218,5 +219,64 @@ async fn bad_survey_requests_are_refused_naming_the_field() {
     let (_, d) = get_json(&format!("{}/processes/survey-grid", s.http)).await;
     assert_eq!(d["inputs"]["runs"]["schema"]["type"], "array", "{d}");
     assert!(d["outputs"]["parts"].is_object(), "{d}");
+    s.stop().await;
+}
+
+/// Issue 13's submission checks: an unknown run or base job is refused as process `sdpgd`
+/// refuses an unknown `inputs.run` (400 `unknown_reference` naming the field over REST,
+/// NOT_FOUND with `x-field` over gRPC), and runs that cannot make one grid (another frame or
+/// geodetic origin than the base's runs' or the first run's) are unprocessable at submission
+/// (422 / FAILED_PRECONDITION naming `inputs.runs[i]`), not a job that fails later.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn unknown_runs_and_runs_off_the_survey_origin_are_refused_at_submission() {
+    use sdpgd_server::runs::{Frame, GeodeticOrigin};
+    let s = TestServer::start(|_| {}).await;
+    let here = GeodeticOrigin { latitude: 50.0, longitude: 8.5 };
+    let placed = |frame: Frame, origin: Option<GeodeticOrigin>| Run { frame, origin, ..line(1.0, 0.0, 10.0) };
+    let none = create_run(&s.http, &placed(Frame::Ned, None)).await;
+    let b = create_run(&s.http, &placed(Frame::Ned, Some(here))).await;
+    let c = create_run(&s.http, &placed(Frame::Ned, Some(here))).await;
+    let north = create_run(&s.http, &placed(Frame::Ned, Some(GeodeticOrigin { latitude: 50.001, longitude: 8.5 }))).await;
+    // (ENU: the beam directions would be FLU, so none are given.)
+    let enu = create_run(&s.http, &Run { beam_directions: None, ..placed(Frame::Enu, Some(here)) }).await;
+    let (base, _) = survey(&s.http, json!({"runs": [b]})).await;
+    let mut grpc = s.grpc_client().await;
+    let grpc_refusal = |e: tonic::Status| (e.code(), e.metadata().get("x-field").and_then(|v| v.to_str().ok()).map(str::to_string));
+
+    // Process sdpgd's answer to an unknown run, the one to match.
+    let run_job = json!({"inputs": {"run": "no-such-run"}, "settings": settings()});
+    let (st, _, v) = submit(&s.http, "sdpgd", &run_job, None).await;
+    assert_eq!((st, v["field"].as_str(), v["code"].as_str()), (400, Some("inputs.run"), Some("unknown_reference")), "{v}");
+    let e = grpc.execute(pb::ExecuteRequest { process_id: "sdpgd".into(), request_json: run_job.to_string(), idempotency_key: String::new() }).await.unwrap_err();
+    assert_eq!(grpc_refusal(e), (tonic::Code::NotFound, Some("inputs.run".to_string())));
+
+    for (inputs, status, field, code) in [
+        (json!({"runs": [b, c, "no-such-run"]}), 400, "inputs.runs[2]", "unknown_reference"),
+        (json!({"runs": [c], "base": "no-such-job"}), 400, "inputs.base", "unknown_reference"),
+        (json!({"runs": [b, none]}), 422, "inputs.runs[1]", "unprocessable"),
+        (json!({"runs": [none, b]}), 422, "inputs.runs[1]", "unprocessable"),
+        (json!({"runs": [b, c, north]}), 422, "inputs.runs[2]", "unprocessable"),
+        (json!({"runs": [b, enu]}), 422, "inputs.runs[1]", "unprocessable"),
+        (json!({"runs": [none], "base": base}), 422, "inputs.runs[0]", "unprocessable"),
+        (json!({"runs": [c, enu], "base": base}), 422, "inputs.runs[1]", "unprocessable"),
+    ] {
+        let body = json!({"inputs": inputs, "settings": settings(), "grid": {"cell_size": GRID}});
+        let (st, _, v) = submit(&s.http, "survey-grid", &body, None).await;
+        assert_eq!((st, v["field"].as_str(), v["code"].as_str()), (status, Some(field), Some(code)), "{body}: {v}");
+        if status == 422 {
+            assert!(v["detail"].as_str().is_some_and(|d| d.contains("differs from") && d.contains("one NED origin")), "{v}");
+        }
+        let e = grpc.execute(pb::ExecuteRequest { process_id: "survey-grid".into(), request_json: body.to_string(), idempotency_key: String::new() }).await.unwrap_err();
+        let want = if status == 400 { tonic::Code::NotFound } else { tonic::Code::FailedPrecondition };
+        assert_eq!(grpc_refusal(e), (want, Some(field.to_string())), "{body}");
+    }
+    // None of them was queued: the base is the only survey job.
+    let (_, list) = get_json(&format!("{}/jobs?processID=survey-grid", s.http)).await;
+    assert_eq!(list["jobs"].as_array().map(Vec::len), Some(1), "{list}");
+
+    // A run at the base's origin joins it; the grid keeps the origin.
+    let (_, res) = survey(&s.http, json!({"runs": [c], "base": base})).await;
+    assert_eq!(res["grid"]["origin"], json!({"latitude": 50.0, "longitude": 8.5}), "{}", res["grid"]);
+    assert_eq!(res["runs"].as_array().map(Vec::len), Some(2));
     s.stop().await;
 }

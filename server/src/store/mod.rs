@@ -16,7 +16,7 @@ pub mod sqlite;
 use async_trait::async_trait;
 
 use crate::model::{JobErrorInfo, JobEvent, JobRecord, JobStatus, NewJob, Page, RunSummary};
-use crate::runs::{Run, RunBatch, RunError, VehicleModel};
+use crate::runs::{Frame, GeodeticOrigin, Run, RunBatch, RunError, VehicleModel};
 
 /// A store failure (not a domain outcome).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -211,6 +211,10 @@ pub trait JobStore: Send + Sync + 'static {
     async fn get_run(&self, id: &str) -> Result<Option<RunSummary>, StoreError>;
     /// A run with its data.
     async fn get_run_data(&self, id: &str) -> Result<Option<(RunSummary, Run)>, StoreError>;
+    /// A run's frame and geodetic origin, read in the database without loading its streams (a
+    /// survey's submission check). Both are fixed when the run is created: batches and models
+    /// do not change them.
+    async fn get_run_place(&self, id: &str) -> Result<Option<(Frame, Option<GeodeticOrigin>)>, StoreError>;
     /// Runs, newest first, limit+1 pagination.
     async fn list_runs(&self, limit: usize, cursor: Option<&str>) -> Result<Page<RunSummary>, StoreError>;
     /// Delete a run; false when it did not exist.

@@ -70,7 +70,7 @@ use async_trait::async_trait;
 use sqlx::postgres::{PgConnectOptions, PgListener, PgPoolOptions, PgRow};
 use sqlx::{PgPool, SqlSafeStr, Transaction};
 
-use super::rows::{event_from_row, get_i64, get_str, job_from_row, run_from_row};
+use super::rows::{event_from_row, get_i64, get_str, job_from_row, place_from_row, run_from_row};
 use tokio::sync::watch;
 
 use super::*;
@@ -854,6 +854,15 @@ impl JobStore for PgStore {
             }
             None => Ok(None),
         }
+    }
+
+    async fn get_run_place(&self, id: &str) -> Result<Option<(Frame, Option<GeodeticOrigin>)>, StoreError> {
+        let row = sqlx::query("SELECT (data::jsonb -> 'frame')::text AS frame, (data::jsonb -> 'origin')::text AS origin FROM runs WHERE id = $1")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await
+            .map_err(unavailable)?;
+        row.as_ref().map(place_from_row).transpose()
     }
 
     async fn list_runs(&self, limit: usize, cursor: Option<&str>) -> Result<Page<RunSummary>, StoreError> {

@@ -5,6 +5,7 @@ use sqlx::Row;
 
 use super::StoreError;
 use crate::model::{JobEvent, JobRecord, RunState, RunSummary, rfc3339};
+use crate::runs::{Frame, GeodeticOrigin};
 
 /// A row of either database, read column by column (every column is an `i64` or a `String`).
 pub(super) trait StoreRow {
@@ -96,4 +97,18 @@ pub(super) fn run_from_row<R: StoreRow>(row: &R) -> Result<RunSummary, StoreErro
         updated: rfc3339(get_i64(row, "updated_ms")?),
         streams: serde_json::from_str(&streams).map_err(|e| StoreError::Corrupt(format!("streams: {e}")))?,
     })
+}
+
+/// A run's frame and origin from the JSON text of its data's `frame` and `origin` members
+/// (columns `frame` and `origin`; NULL where the member is absent: the defaults).
+pub(super) fn place_from_row<R: StoreRow>(row: &R) -> Result<(Frame, Option<GeodeticOrigin>), StoreError> {
+    let frame = match opt_str(row, "frame")? {
+        Some(t) => serde_json::from_str(&t).map_err(|e| StoreError::Corrupt(format!("run data frame: {e}")))?,
+        None => Frame::default(),
+    };
+    let origin = match opt_str(row, "origin")? {
+        Some(t) => serde_json::from_str(&t).map_err(|e| StoreError::Corrupt(format!("run data origin: {e}")))?,
+        None => None,
+    };
+    Ok((frame, origin))
 }

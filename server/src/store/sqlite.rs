@@ -13,7 +13,7 @@ use async_trait::async_trait;
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 use sqlx::{SqlSafeStr, SqlitePool, Transaction};
 
-use super::rows::{event_from_row, get_i64, get_str, job_from_row, run_from_row};
+use super::rows::{event_from_row, get_i64, get_str, job_from_row, place_from_row, run_from_row};
 
 use super::*;
 use crate::model::{JobView, RunState, now_ms, rfc3339};
@@ -818,6 +818,15 @@ impl JobStore for SqliteStore {
             }
             None => Ok(None),
         }
+    }
+
+    async fn get_run_place(&self, id: &str) -> Result<Option<(Frame, Option<GeodeticOrigin>)>, StoreError> {
+        let row = sqlx::query("SELECT data -> '$.frame' AS frame, data -> '$.origin' AS origin FROM runs WHERE id = $1")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await
+            .map_err(unavailable)?;
+        row.as_ref().map(place_from_row).transpose()
     }
 
     async fn list_runs(&self, limit: usize, cursor: Option<&str>) -> Result<Page<RunSummary>, StoreError> {
