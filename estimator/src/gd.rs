@@ -6,11 +6,14 @@
 //!   safeguarded cubic interpolation). A trial point where J = +∞ (Σ_y not PD) counts as a
 //!   failed sufficient-decrease test, so the step shrinks.
 //! - **Newton / Levenberg–Marquardt** for the independent model with a random-walk prior:
-//!   (H + λI) p = −∇J solved by the block-tridiagonal Cholesky of [`BlockHessian`] (the bias as
-//!   a Schur-complement border); the step is accepted when the ratio ρ of actual to predicted
-//!   decrease exceeds 10⁻⁴, and λ follows Nielsen's update (λ·max(1/3, 1 − (2ρ−1)³) on success,
-//!   λ·ν with ν doubling on failure or when H + λI is not PD). If it stalls away from a
-//!   stationary point, L-BFGS continues from its best point (`method` is then "lbfgs").
+//!   (H + λD) p = −∇J solved by the block-tridiagonal Cholesky of [`BlockHessian`] (the bias as
+//!   a Schur-complement border), D Marquardt's scaling (per unknown the largest |H_ii| seen,
+//!   Moré 1978), so λ damps every direction alike however far the curvatures are apart; the
+//!   step is accepted when the ratio ρ of actual to predicted decrease exceeds 10⁻⁴, and λ
+//!   follows Nielsen's update (λ·max(1/3, 1 − (2ρ−1)³) on success, λ·ν with ν doubling on
+//!   failure or when H + λD is not PD). A small decrease stops it (`CostTolerance`) only after a
+//!   nearly undamped step (λ ≤ 10⁻²). If it stalls away from a stationary point, L-BFGS
+//!   continues from its best point (`method` is then "lbfgs").
 //!
 //! Both are monotone: the returned point never has a higher J than the warm start. No parallel
 //! reductions, so the result is bit-for-bit reproducible.
@@ -372,29 +375,42 @@ fn interpolate(a: &Trial, b: &Trial) -> f64 {
 // ---------------------------------------------------------------------------------------------
 // Newton / Levenberg–Marquardt on the block-tridiagonal Hessian.
 
-fn max_abs_diag(h: &BlockHessian) -> f64 {
-    let (nb, b2) = (h.nb, h.nb * h.nb);
-    let mut m: f64 = 0.0;
+/// Marquardt's scaling D of the damping H + λD: per unknown the largest |H_ii| seen so far
+/// (Moré 1978), floored at 10⁻¹² of the largest so that an unknown without curvature is still
+/// damped. With D = I (the unscaled λI) a Hessian whose diagonal spans many orders of magnitude
+/// — the position rows at σ_v's floor, where x̄ grows along the track — has its weakly curved
+/// directions damped by λ sized for the strongest, and Newton crawls.
+fn update_scaling(h: &BlockHessian, d: &mut [f64]) {
+    let (nb, b2, nth) = (h.nb, h.nb * h.nb, h.n_t * h.nb);
     for k in 0..h.n_t {
         for i in 0..nb {
-            m = m.max(h.diag[k * b2 + i * nb + i].abs());
+            let v = h.diag[k * b2 + i * nb + i].abs();
+            d[k * nb + i] = d[k * nb + i].max(v);
         }
     }
     for i in 0..h.ne {
-        m = m.max(h.corner[i * h.ne + i].abs());
+        d[nth + i] = d[nth + i].max(h.corner[i * h.ne + i].abs());
     }
-    m
+    let floor = 1e-12 * d.iter().fold(0.0f64, |m, &v| m.max(v)).max(1e-300);
+    for v in d.iter_mut() {
+        *v = v.max(floor);
+    }
 }
+
+/// A step damped by at most λ = 10⁻² (relative to D) is taken as Newton's for the stopping test.
+const NEAR_NEWTON: f64 = 1e-2;
 
 fn newton(model: &CostModel, mut s: State, settings: &GdSettings, ctl: &Control, iter0: usize) -> Result<Run, EstimatorError> {
     let n = s.x.len();
     let Some(mut h) = model.block_hessian(&s.x) else {
         return Ok(Run { state: s, iterations: iter0, stop: StopReason::NoProgress });
     };
-    let scale = max_abs_diag(&h).max(1e-8);
-    let mut lambda = 1e-6 * scale;
-    let lambda_min = 1e-15 * scale;
-    let lambda_max = 1e16 * scale;
+    let mut scaling = vec![0.0; n];
+    update_scaling(&h, &mut scaling);
+    // λ is relative to D: the step is the Newton step shortened by about 1/(1 + λ) in every
+    // direction alike.
+    let mut lambda = 1e-6;
+    let (lambda_min, lambda_max) = (1e-15, 1e16);
     let mut nu = 2.0;
     let mut p = vec![0.0; n];
     let mut hp = vec![0.0; n];
@@ -407,7 +423,7 @@ fn newton(model: &CostModel, mut s: State, settings: &GdSettings, ctl: &Control,
         }
         iter += 1;
         let mut accepted = false;
-        if let Some(fac) = h.factor(lambda) {
+        if let Some(fac) = h.factor_damped(lambda, Some(&scaling)) {
             for i in 0..n {
                 p[i] = -s.g[i];
             }
@@ -422,17 +438,21 @@ fn newton(model: &CostModel, mut s: State, settings: &GdSettings, ctl: &Control,
                     let actual = s.f - ft;
                     let rho = actual / pred;
                     if rho > 1e-4 && ft < s.f {
+                        let lambda_step = lambda;
                         let new_h = model.block_hessian(&xt);
                         if let Some(nh) = new_h {
                             accepted = true;
                             h = nh;
+                            update_scaling(&h, &mut scaling);
                             std::mem::swap(&mut s.x, &mut xt);
                             std::mem::swap(&mut s.g, &mut gt);
                             s.f = ft;
                             lambda = (lambda * (1.0f64 / 3.0).max(1.0 - (2.0 * rho - 1.0).powi(3))).max(lambda_min);
                             nu = 2.0;
                             ctl.report(Stage::Gd, iter, s.f);
-                            if actual <= settings.cost_rel_tol * s.f.abs().max(1.0) && !grad_converged(&s, settings) {
+                            // A small decrease says J is flat only when the step was nearly
+                            // Newton's: a heavily damped step is short whatever the gap.
+                            if lambda_step <= NEAR_NEWTON && actual <= settings.cost_rel_tol * s.f.abs().max(1.0) && !grad_converged(&s, settings) {
                                 return Ok(Run { state: s, iterations: iter, stop: StopReason::CostTolerance });
                             }
                         }

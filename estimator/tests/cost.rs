@@ -171,3 +171,38 @@ fn prior_logdet_matches_dense() {
         assert!(rel(model.prior_logdet(), ld) < 1e-10, "{prior:?}: {} vs {ld}", model.prior_logdet());
     }
 }
+
+/// Marquardt's damping H + λD (D a positive diagonal, one entry per unknown, the bias border
+/// included): the factor's solve leaves a residual at rounding level, for D = I as `factor`
+/// and for a D spanning twelve orders of magnitude.
+#[test]
+fn damped_factor_solves_h_plus_lambda_d() {
+    for (s, bias) in [false, true].into_iter().enumerate() {
+        let spec = RandomProblemSpec { n_t: 7, n_x: 3, n_y: 2, covariance: CovarianceKind::Independent, prior: PriorKind::RandomWalk, bias, missing_fraction: 0.2 };
+        let p = random_problem(500 + s as u64, spec);
+        let model = CostModel::new(&p).unwrap();
+        // At J's minimiser H is positive definite, so every H + λD with D ≻ 0 is.
+        let z0 = test_point(&p, 9);
+        let z = estimator::gd::minimize(&p, z0, &estimator::GdSettings::default(), &estimator::Control::none()).unwrap().z;
+        let h = model.block_hessian(&z).unwrap();
+        let n = h.dim();
+        let b: Vec<f64> = (0..n).map(|i| ((i * 7 + 3) % 11) as f64 - 5.0).collect();
+        let ones = vec![1.0; n];
+        let wide: Vec<f64> = (0..n).map(|i| 10f64.powi((i % 13) as i32 - 6)).collect();
+        for (lambda, d) in [(0.5, &ones), (2.0, &wide), (1e3, &wide)] {
+            let fac = h.factor_damped(lambda, Some(d)).expect("H + λD is positive definite here");
+            let mut x = b.clone();
+            fac.solve(&mut x);
+            let mut hx = vec![0.0; n];
+            h.matvec(&x, &mut hx);
+            let scale = b.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            let worst = (0..n).map(|i| (hx[i] + lambda * d[i] * x[i] - b[i]).abs()).fold(0.0, f64::max) / scale;
+            assert!(worst < 1e-9, "bias {bias}, λ {lambda}: residual {worst}");
+        }
+        // D = I is `factor`.
+        let (mut a, mut c) = (b.clone(), b.clone());
+        h.factor(0.5).unwrap().solve(&mut a);
+        h.factor_damped(0.5, None).unwrap().solve(&mut c);
+        assert_eq!(a, c);
+    }
+}

@@ -129,13 +129,22 @@ impl BlockHessian {
 
     /// Cholesky factorisation of H + λI; `None` when it is not positive definite.
     pub fn factor(&self, lambda: f64) -> Option<BlockFactor> {
+        self.factor_damped(lambda, None)
+    }
+
+    /// Cholesky factorisation of H + λD, D = diag(`scale`) (one entry per unknown, in the
+    /// order of [`BlockHessian::matvec`]; `None` = I): Marquardt's scaled damping. `None`
+    /// when it is not positive definite.
+    pub fn factor_damped(&self, lambda: f64, scale: Option<&[f64]>) -> Option<BlockFactor> {
         let (nb, ne, n_t) = (self.nb, self.ne, self.n_t);
         let b2 = nb * nb;
+        let nth = n_t * nb;
+        let d = |i: usize| scale.map_or(1.0, |s| s[i]);
         let mut ld = self.diag.clone();
         let mut ls = self.sub.clone();
         for k in 0..n_t {
             for i in 0..nb {
-                ld[k * b2 + i * nb + i] += lambda;
+                ld[k * b2 + i * nb + i] += lambda * d(k * nb + i);
             }
         }
         for k in 0..n_t {
@@ -167,7 +176,6 @@ impl BlockHessian {
         let mut f = BlockFactor { n_t, nb, ne, ld, ls, x: Vec::new(), schur: Vec::new() };
         if ne > 0 {
             // X = T⁻¹ E column by column; S = D + λI − Eᵀ X.
-            let nth = n_t * nb;
             let mut x = vec![0.0; nth * ne];
             let mut col = vec![0.0; nth];
             for c in 0..ne {
@@ -181,7 +189,7 @@ impl BlockHessian {
             }
             let mut s = self.corner.clone();
             for i in 0..ne {
-                s[i * ne + i] += lambda;
+                s[i * ne + i] += lambda * d(nth + i);
             }
             for i in 0..ne {
                 for j in 0..ne {
