@@ -4,7 +4,8 @@
 //! (batched SDP warm start, GD, posterior). Prints, per row, σ_v chosen, the GD iterations and
 //! stop reason, and the times; for measuring where a long run's time goes (issue 10).
 //!
-//! `cargo run --release --workspace --example run_timing -- [<duration_s>] [seed=<s>] [lawnmower] [warm=smoother|prior|sdp]`
+//! `cargo run --release --workspace --example run_timing -- [<duration_s>] [seed=<s>] [lawnmower] [warm=smoother|prior|sdp] [tol=<t>]`
+//! (`tol`: Clarabel's gap and feasibility tolerances for the SDP warm start, default the settings').
 use std::time::Instant;
 
 use estimator::{Control, SolveSettings, WarmStart};
@@ -36,7 +37,10 @@ fn main() {
     for c in built.noise_choice.iter().flatten() {
         println!("  {}: sigma_v {:.3e}{}, step x{:.3e}, initial x{:.3e}", c.row, c.evidence.sigma_v, if c.evidence.sigma_v_at_floor { " (floor)" } else { "" }, c.evidence.step_factor, c.evidence.initial_factor);
     }
-    let settings = SolveSettings { warm_start: warm, ..SolveSettings::default() };
+    let mut settings = SolveSettings { warm_start: warm, ..SolveSettings::default() };
+    if let Some(tol) = args.iter().find_map(|a| a.strip_prefix("tol=").and_then(|t| t.parse::<f64>().ok())) {
+        (settings.sdp.tol_gap_abs, settings.sdp.tol_gap_rel, settings.sdp.tol_feas) = (tol, tol, tol);
+    }
     let t0 = Instant::now();
     let sol = estimator::solve(&built.problem, &settings, &Control::none(), &|_| {}).expect("solve");
     println!("solve {:.2} s, J {:.6}", t0.elapsed().as_secs_f64(), sol.cost);
