@@ -77,8 +77,20 @@ pub async fn serve(
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     config.validate()?;
-    telemetry::init_metrics();
     let store = open_store(&config).await?;
+    serve_store(config, store, http, grpc, shutdown).await
+}
+
+/// [`serve`] on a store the caller opened (the fault tests wrap one to inject outages).
+pub async fn serve_store(
+    config: Config,
+    store: Arc<dyn store::JobStore>,
+    http: TcpListener,
+    grpc: TcpListener,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    config.validate()?;
+    telemetry::init_metrics();
     recover_interrupted(store.as_ref(), &config).await?;
     let (stop_tx, stop_rx) = watch::channel(false);
     let ctx = Arc::new(ops::Ctx {
@@ -87,6 +99,7 @@ pub async fn serve(
         hub: events::EventHub::default(),
         queued: Default::default(),
         running: Default::default(),
+        leases: Default::default(),
         instance_id: uuid::Uuid::new_v4().simple().to_string()[..12].to_string(),
         shutting_down: Default::default(),
         shutdown: stop_rx.clone(),
@@ -141,23 +154,43 @@ async fn recover_interrupted(store: &dyn store::JobStore, config: &Config) -> an
 }
 
 /// Maintenance, once a lease period: expired leases (other processes sharing a store) and
-/// retention of finished jobs.
+/// retention of finished jobs ([`maintain`]).
 fn spawn_maintenance(ctx: Arc<ops::Ctx>, mut stop: watch::Receiver<bool>) -> tokio::task::JoinHandle<()> {
     tokio::spawn(async move {
+        let mut after_outage = false;
         loop {
             tokio::select! {
                 _ = tokio::time::sleep(Duration::from_secs_f64(ctx.config.lease_s.max(1.0))) => {}
                 _ = stop.changed() => return,
             }
-            if let Ok(r) = ctx.store.recover(ctx.config.max_attempts, false).await {
-                if !r.requeued.is_empty() {
-                    ctx.queued.notify_waiters();
-                }
-            }
-            let before = model::now_ms() - (ctx.config.retention_s as i64).saturating_mul(1000);
-            let _ = ctx.store.purge_finished(before).await;
+            after_outage = !maintain(&ctx, after_outage).await;
         }
     })
+}
+
+/// One maintenance round; false when the store failed in it. First the leases held here are
+/// renewed ([`worker::renew_held_leases`]): after an outage longer than the lease a job a worker
+/// here still solves or finishes has an expired lease, and the recovery must not re-queue it
+/// (the finish would then be refused and the solved job run again). Recovery runs only once
+/// every renewal succeeded, and not in the first round after a round the store failed in: a
+/// holder on another replica, whose heartbeats failed through the same outage, gets a lease
+/// period with the store back to renew before its expired lease is taken.
+async fn maintain(ctx: &ops::Ctx, after_outage: bool) -> bool {
+    if !worker::renew_held_leases(ctx).await {
+        return false;
+    }
+    if !after_outage {
+        match ctx.store.recover(ctx.config.max_attempts, false).await {
+            Ok(r) if !r.requeued.is_empty() => ctx.queued.notify_waiters(),
+            Ok(_) => {}
+            Err(e) => {
+                tracing::warn!(error = %e, "recovering expired leases failed");
+                return false;
+            }
+        }
+    }
+    let before = model::now_ms() - (ctx.config.retention_s as i64).saturating_mul(1000);
+    ctx.store.purge_finished(before).await.is_ok()
 }
 
 /// The REST listener, until `stop` turns true (requests in flight finish).

@@ -53,6 +53,11 @@ pub struct Ctx {
     pub queued: Arc<Notify>,
     /// Cancellation tokens of the jobs running here.
     pub running: Mutex<HashMap<String, estimator::CancelToken>>,
+    /// The leases this process's workers hold, job id → lease owner, from the claim until the
+    /// job's outcome is stored or given up (solving and finishing alike). The maintenance loop
+    /// renews them before it recovers expired leases (`worker::renew_held_leases`), so it never
+    /// re-queues a job that a worker here is still trying to finish after an outage.
+    pub leases: Mutex<HashMap<String, String>>,
     /// Identity of this process (prefix of worker lease owners).
     pub instance_id: String,
     /// Set when shutting down: workers stop claiming, interrupted jobs are re-queued.

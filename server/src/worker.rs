@@ -48,6 +48,7 @@ async fn worker_loop(ctx: Arc<Ctx>, index: usize, mut stop: watch::Receiver<bool
             Ok(Some((job, ev))) => {
                 ctx.hub.publish(&job.id, ev);
                 let span = tracing::info_span!("job", job_id = %job.id, process = %job.process_id, request_id = job.request_id.as_deref().unwrap_or(""), attempt = job.attempts);
+                let _held = HeldLease::new(&ctx, &job.id, &owner);
                 run_job(&ctx, job, &owner).instrument(span).await;
             }
             Ok(None) => {
@@ -63,6 +64,44 @@ async fn worker_loop(ctx: Arc<Ctx>, index: usize, mut stop: watch::Receiver<bool
             }
         }
     }
+}
+
+/// A lease a worker here holds, listed in [`Ctx::leases`] while this guard lives (from the claim
+/// until the job's outcome is stored or given up).
+struct HeldLease<'a> {
+    ctx: &'a Ctx,
+    id: String,
+}
+
+impl<'a> HeldLease<'a> {
+    fn new(ctx: &'a Ctx, id: &str, owner: &str) -> Self {
+        ctx.leases.lock().unwrap_or_else(|e| e.into_inner()).insert(id.to_string(), owner.to_string());
+        HeldLease { ctx, id: id.to_string() }
+    }
+}
+
+impl Drop for HeldLease<'_> {
+    fn drop(&mut self) {
+        self.ctx.leases.lock().unwrap_or_else(|e| e.into_inner()).remove(&self.id);
+    }
+}
+
+/// Renew the lease of every job a worker here holds ([`Ctx::leases`]); false when the store
+/// failed for any of them. The maintenance loop calls this before it recovers expired leases:
+/// a worker retrying its finish through an outage renews only between retries (up to
+/// [`FINISH_RETRY_MAX`] apart), so without this the first recovery after the outage could
+/// re-queue the job it is about to finish.
+pub async fn renew_held_leases(ctx: &Ctx) -> bool {
+    let held: Vec<(String, String)> =
+        ctx.leases.lock().unwrap_or_else(|e| e.into_inner()).iter().map(|(id, owner)| (id.clone(), owner.clone())).collect();
+    let mut ok = true;
+    for (id, owner) in held {
+        if let Err(e) = ctx.store.heartbeat(&id, &owner, lease_ms(ctx)).await {
+            tracing::warn!(job_id = %id, error = %e, "could not renew a lease held here");
+            ok = false;
+        }
+    }
+    ok
 }
 
 /// Events from the solver threads to the pump.
@@ -390,9 +429,13 @@ const FINISH_TRIES_AT_SHUTDOWN: u32 = 3;
 
 /// `store.finish`, retried while the store is unavailable: a solve that succeeded is not thrown
 /// away because its result could not be written for a moment. Each retry first renews the
-/// lease, so the job stays this worker's through an outage shorter than the lease, and gives up
-/// when the lease is reported lost (another worker or recovery has the job). At shutdown it
-/// gives up after a few tries; the job is then recovered at the next start.
+/// lease, and gives up when the lease is reported lost (another worker or recovery has the job).
+/// Through an outage longer than the lease the job stays this worker's too: the lease expires
+/// in the database, but this process's maintenance loop renews the leases held here before it
+/// recovers expired ones ([`renew_held_leases`]), so once the store is back the job is renewed,
+/// not re-queued, and the next retry lands (`server/tests/postgres.rs` and `durability.rs`
+/// cut the store at this finish for over three leases). At shutdown it gives up after a few
+/// tries; the job is then recovered at the next start.
 async fn store_finish(ctx: &Ctx, id: &str, owner: &str, fin: Finish) -> Option<Finished> {
     let mut pause = FINISH_RETRY_FIRST;
     let mut tries_at_shutdown = 0;

@@ -5,12 +5,16 @@
 mod common;
 
 use std::process::Command;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use common::*;
-use sdpgd_server::model::{JobStatus, NewJob, now_ms};
-use sdpgd_server::store::JobStore;
+use sdpgd_server::model::{JobEvent, JobRecord, JobStatus, NewJob, Page, RunSummary, now_ms};
+use sdpgd_server::runs::{Run, RunBatch, VehicleModel};
 use sdpgd_server::store::sqlite::SqliteStore;
+use sdpgd_server::store::{
+    AppendOutcome, CancelOutcome, Finish, Finished, Heartbeat, InsertOutcome, JobFilter, JobStore, ModelOutcome, Recovery, StoreError,
+};
 use serde_json::{Value, json};
 
 fn start(dir: &std::path::Path) -> ServerProcess {
@@ -238,4 +242,186 @@ async fn clean_shutdown_leaves_no_write_ahead_log() {
     std::fs::copy(tmp.path().join("sdpgd.db"), copy.path().join("sdpgd.db")).unwrap();
     let store = SqliteStore::open_dir(copy.path()).await.unwrap();
     assert_eq!(store.get_job(&id).await.unwrap().unwrap().status, JobStatus::Successful);
+}
+
+/// An outage of the embedded store, injected at the trait: every call fails for `outage` from the
+/// moment a successful job's finish is first attempted (that finish fails too) — on SQLite, where
+/// no proxy can cut a connection, the database outage exactly between a solve's last event and
+/// its finish.
+struct OutageAtFinish {
+    inner: Arc<dyn JobStore>,
+    outage: Duration,
+    began: Arc<Mutex<Option<Instant>>>,
+}
+
+impl OutageAtFinish {
+    fn gate(&self) -> Result<(), StoreError> {
+        match *self.began.lock().unwrap() {
+            Some(t) if t.elapsed() < self.outage => Err(StoreError::Unavailable("injected outage".into())),
+            _ => Ok(()),
+        }
+    }
+}
+
+#[async_trait::async_trait]
+impl JobStore for OutageAtFinish {
+    async fn ping(&self) -> Result<(), StoreError> {
+        self.gate()?;
+        self.inner.ping().await
+    }
+    async fn close(&self) -> Result<(), StoreError> {
+        self.inner.close().await
+    }
+    fn is_shared(&self) -> bool {
+        self.inner.is_shared()
+    }
+    async fn insert_job(&self, job: NewJob, max_queued: usize) -> Result<InsertOutcome, StoreError> {
+        self.gate()?;
+        self.inner.insert_job(job, max_queued).await
+    }
+    async fn claim_next(&self, owner: &str, lease_ms: i64) -> Result<Option<(JobRecord, JobEvent)>, StoreError> {
+        self.gate()?;
+        self.inner.claim_next(owner, lease_ms).await
+    }
+    async fn heartbeat(&self, id: &str, owner: &str, lease_ms: i64) -> Result<Heartbeat, StoreError> {
+        self.gate()?;
+        self.inner.heartbeat(id, owner, lease_ms).await
+    }
+    async fn set_progress(&self, id: &str, owner: &str, progress: u8, message: &str) -> Result<(), StoreError> {
+        self.gate()?;
+        self.inner.set_progress(id, owner, progress, message).await
+    }
+    async fn append_event(&self, id: &str, kind: &str, data: &Value) -> Result<Option<JobEvent>, StoreError> {
+        self.gate()?;
+        self.inner.append_event(id, kind, data).await
+    }
+    async fn finish(&self, id: &str, owner: &str, finish: &Finish) -> Result<Option<Finished>, StoreError> {
+        if finish.status == JobStatus::Successful {
+            self.began.lock().unwrap().get_or_insert_with(Instant::now);
+        }
+        self.gate()?;
+        self.inner.finish(id, owner, finish).await
+    }
+    async fn requeue(&self, id: &str, owner: &str, message: &str) -> Result<Option<(JobRecord, JobEvent)>, StoreError> {
+        self.gate()?;
+        self.inner.requeue(id, owner, message).await
+    }
+    async fn request_cancel(&self, id: &str) -> Result<Option<CancelOutcome>, StoreError> {
+        self.gate()?;
+        self.inner.request_cancel(id).await
+    }
+    async fn get_job(&self, id: &str) -> Result<Option<JobRecord>, StoreError> {
+        self.gate()?;
+        self.inner.get_job(id).await
+    }
+    async fn get_result(&self, id: &str) -> Result<Option<Value>, StoreError> {
+        self.gate()?;
+        self.inner.get_result(id).await
+    }
+    async fn list_events(&self, id: &str, after: u64) -> Result<Vec<JobEvent>, StoreError> {
+        self.gate()?;
+        self.inner.list_events(id, after).await
+    }
+    async fn list_jobs(&self, filter: &JobFilter) -> Result<Page<JobRecord>, StoreError> {
+        self.gate()?;
+        self.inner.list_jobs(filter).await
+    }
+    async fn delete_job(&self, id: &str) -> Result<Option<JobRecord>, StoreError> {
+        self.gate()?;
+        self.inner.delete_job(id).await
+    }
+    async fn recover(&self, max_attempts: u32, all_running: bool) -> Result<Recovery, StoreError> {
+        self.gate()?;
+        self.inner.recover(max_attempts, all_running).await
+    }
+    async fn purge_finished(&self, before_ms: i64) -> Result<u64, StoreError> {
+        self.gate()?;
+        self.inner.purge_finished(before_ms).await
+    }
+    async fn counts(&self) -> Result<Vec<(JobStatus, u64)>, StoreError> {
+        self.gate()?;
+        self.inner.counts().await
+    }
+    async fn create_run(&self, id: &str, run: &Run, open: bool) -> Result<RunSummary, StoreError> {
+        self.gate()?;
+        self.inner.create_run(id, run, open).await
+    }
+    async fn append_batch(&self, id: &str, batch: &RunBatch, max_samples: u64) -> Result<AppendOutcome, StoreError> {
+        self.gate()?;
+        self.inner.append_batch(id, batch, max_samples).await
+    }
+    async fn set_run_model(&self, id: &str, model: Option<&VehicleModel>) -> Result<ModelOutcome, StoreError> {
+        self.gate()?;
+        self.inner.set_run_model(id, model).await
+    }
+    async fn close_run(&self, id: &str) -> Result<Option<RunSummary>, StoreError> {
+        self.gate()?;
+        self.inner.close_run(id).await
+    }
+    async fn get_run(&self, id: &str) -> Result<Option<RunSummary>, StoreError> {
+        self.gate()?;
+        self.inner.get_run(id).await
+    }
+    async fn get_run_data(&self, id: &str) -> Result<Option<(RunSummary, Run)>, StoreError> {
+        self.gate()?;
+        self.inner.get_run_data(id).await
+    }
+    async fn list_runs(&self, limit: usize, cursor: Option<&str>) -> Result<Page<RunSummary>, StoreError> {
+        self.gate()?;
+        self.inner.list_runs(limit, cursor).await
+    }
+    async fn delete_run(&self, id: &str) -> Result<bool, StoreError> {
+        self.gate()?;
+        self.inner.delete_run(id).await
+    }
+}
+
+/// The store outage of `postgres.rs::an_outage_in_the_finish_longer_than_the_lease_neither_reruns_nor_fails_the_job`
+/// on SQLite: every store call fails for 7 s from the job's first finish attempt, with a 2 s
+/// lease and the maintenance loop (which re-queues expired leases) running every 2 s. The job
+/// ends successful after one attempt, its result and `completed` stored once, never `failed`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_outage_in_the_finish_longer_than_the_lease_neither_reruns_nor_fails_the_job_on_sqlite() {
+    let outage = Duration::from_secs(7);
+    let began: Arc<Mutex<Option<Instant>>> = Arc::default();
+    let inner: Arc<Mutex<Option<Arc<dyn JobStore>>>> = Arc::default();
+    let (b, i) = (began.clone(), inner.clone());
+    let s = TestServer::start_with_store(
+        |c| {
+            c.workers = 1;
+            c.lease_s = 2.0;
+        },
+        move |store| -> Arc<dyn JobStore> {
+            *i.lock().unwrap() = Some(store.clone());
+            Arc::new(OutageAtFinish { inner: store, outage, began: b })
+        },
+    )
+    .await;
+    let inner = inner.lock().unwrap().clone().unwrap();
+    let body = json!({"inputs": {"problem": synthetic_problem(300, 12)}, "settings": quick_settings()});
+    let (st, _, v) = submit(&s.http, "sdpgd", &body, None).await;
+    assert_eq!(st, 201, "{v}");
+    let id = v["jobID"].as_str().unwrap().to_string();
+    let t0 = Instant::now();
+    let cut_at = loop {
+        if let Some(t) = *began.lock().unwrap() {
+            break t;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(120), "the job never reached its finish");
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    };
+    // The premise, read past the outage: still running, its lease expired.
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let during = inner.get_job(&id).await.unwrap().unwrap();
+    assert_eq!(during.status, JobStatus::Running, "{during:?}");
+    assert!(during.lease_expires_ms.is_some_and(|t| t < now_ms()), "the lease expired during the outage: {during:?}");
+    assert!(inner.get_result(&id).await.unwrap().is_none());
+
+    tokio::time::sleep_until((cut_at + outage + Duration::from_millis(50)).into()).await;
+    let done = wait_terminal(&s.http, &id, Duration::from_secs(60)).await;
+    eprintln!("finished {:?} after the outage ({outage:?}, 2 s lease)", (cut_at + outage).elapsed());
+    assert_eq!(done["status"], "successful", "{done}");
+    assert_successful_after_one_attempt(&s.http, std::slice::from_ref(&id)).await;
+    assert_finished_exactly_once(inner.as_ref(), std::slice::from_ref(&id)).await;
+    s.stop().await;
 }

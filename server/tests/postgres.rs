@@ -799,3 +799,49 @@ async fn kill_9_at_completed_on_postgres_never_reruns_or_fails_a_solved_job() {
     let store = PgStore::open(&db.url).await.unwrap();
     assert_finished_exactly_once(&store, &ids).await;
 }
+
+/// How long the finish-outage tests keep the store away: over three 2 s leases.
+const FINISH_OUTAGE: Duration = Duration::from_secs(7);
+
+/// A database outage exactly between a solve's last event and its finish, longer than the
+/// lease: the proxy cuts the replica off from PostgreSQL the moment the finish transaction
+/// sends its `completed` event (the job's update and its result already sent in that
+/// transaction, which PostgreSQL rolls back when the connection drops), for 7 s with a 2 s
+/// lease. (The `completed` event is written by the finish itself, so a watcher that sees it has
+/// seen the finish commit: the cut has to come from the connection.) The worker retries its
+/// finish; the replica's own maintenance loop, which re-queues expired leases, must renew this
+/// one instead. The job ends successful after one attempt with one result, one `completed`, one
+/// terminal event and no `failed` or second `running` on the way.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn an_outage_in_the_finish_longer_than_the_lease_neither_reruns_nor_fails_the_job() {
+    let Some(db) = fresh_db("an_outage_in_the_finish_longer_than_the_lease_neither_reruns_nor_fails_the_job").await else { return };
+    let proxy = Proxy::start(postgres_addr()).await;
+    let r = Replica::start(&db.url_via(proxy.addr), 1, 2.0, &[]);
+    r.wait_ready(Duration::from_secs(30)).await;
+    let tripped = proxy.cut_when_sent(b"completed");
+    let body = json!({"inputs": {"problem": synthetic_problem(300, 12)}, "settings": quick_settings()});
+    let (st, _, v) = submit(&r.http, "sdpgd", &body, None).await;
+    assert_eq!(st, 201, "{v}");
+    let id = v["jobID"].as_str().unwrap().to_string();
+    let cut_at = tokio::time::timeout(Duration::from_secs(120), tripped).await.expect("the finish never reached the proxy").unwrap();
+
+    // The premise, read past the proxy: still running, its lease expired during the outage.
+    let direct = PgStore::open(&db.url).await.unwrap();
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let during = direct.get_job(&id).await.unwrap().unwrap();
+    assert_eq!(during.status, JobStatus::Running, "{during:?}");
+    assert!(during.lease_expires_ms.is_some_and(|t| t < now_ms()), "the lease expired during the outage: {during:?}");
+    assert!(direct.get_result(&id).await.unwrap().is_none(), "the cut finish stored nothing");
+
+    tokio::time::sleep_until((cut_at + FINISH_OUTAGE).into()).await;
+    proxy.restore();
+    let restored = Instant::now();
+    r.wait_ready(Duration::from_secs(30)).await;
+    let done = wait_terminal(&r.http, &id, Duration::from_secs(60)).await;
+    eprintln!("finished {:?} after the restore ({:?} outage, 2 s lease)", restored.elapsed(), FINISH_OUTAGE);
+    assert_successful_after_one_attempt(&r.http, std::slice::from_ref(&id)).await;
+    assert_eq!(done["status"], "successful", "{done}");
+    assert_finished_exactly_once(&direct, std::slice::from_ref(&id)).await;
+    let results: i64 = sqlx::query_scalar("SELECT count(*) FROM job_results WHERE job_id = $1").bind(&id).fetch_one(direct.pool()).await.unwrap();
+    assert_eq!(results, 1);
+}

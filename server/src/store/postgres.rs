@@ -59,8 +59,11 @@
 //! acquire timeout with [`StoreError::Unavailable`] (503 / UNAVAILABLE). Workers retry their
 //! claims every second; a running job's heartbeats fail, so its lease may expire and another
 //! replica may take the job over — the worker here then finds its lease lost and stops without
-//! storing anything. The relay re-listens and replays as above. Nothing needs a restart when the
-//! database returns.
+//! storing anything. Its own replica does not take it: the maintenance loop renews the leases
+//! held here before it recovers expired ones, and every replica waits one maintenance round
+//! after an outage it saw before recovering (`maintain` in `lib.rs`), so a worker still solving
+//! or retrying its finish keeps the job. The relay re-listens and replays as above. Nothing
+//! needs a restart when the database returns.
 
 use std::collections::HashMap;
 use std::str::FromStr;

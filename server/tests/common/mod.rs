@@ -6,11 +6,13 @@ pub mod straight;
 use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use futures::StreamExt;
 use sdpgd_proto::v1 as pb;
 use sdpgd_server::Config;
+use sdpgd_server::store::JobStore;
 use serde_json::{Value, json};
 
 /// A server running in this process.
@@ -25,18 +27,24 @@ pub struct TestServer {
 impl TestServer {
     /// Start with the embedded store in a fresh temp dir; `tune` adjusts the config.
     pub async fn start(tune: impl FnOnce(&mut Config)) -> TestServer {
+        Self::start_with_store(tune, |store| store).await
+    }
+
+    /// As [`TestServer::start`], on the store `wrap` makes of the embedded one (a fault injector).
+    pub async fn start_with_store(tune: impl FnOnce(&mut Config), wrap: impl FnOnce(Arc<dyn JobStore>) -> Arc<dyn JobStore>) -> TestServer {
         let dir = tempfile::tempdir().expect("temp dir");
         let mut cfg = Config::embedded(dir.path().to_path_buf());
         cfg.workers = 2;
         cfg.lease_s = 3.0;
         cfg.shutdown_grace_s = 5.0;
         tune(&mut cfg);
+        let store = wrap(sdpgd_server::open_store(&cfg).await.expect("open the store"));
         let http = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let grpc = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let http_addr = format!("http://{}", http.local_addr().unwrap());
         let grpc_addr = format!("http://{}", grpc.local_addr().unwrap());
         let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-        let handle = tokio::spawn(sdpgd_server::serve(cfg, http, grpc, async move {
+        let handle = tokio::spawn(sdpgd_server::serve_store(cfg, store, http, grpc, async move {
             let _ = rx.await;
         }));
         let s = TestServer { http: http_addr, grpc: grpc_addr, dir, stop: Some(tx), handle: Some(handle) };
@@ -258,13 +266,13 @@ pub async fn watch_until(url: &str, kind: &str, timeout: Duration) {
     }
 }
 
-/// Each job of `ids` (killed after its `completed` event, then recovered) is successful with its
-/// result after one attempt.
+/// Each job of `ids` (killed or cut off from its store after its solve, then recovered) is
+/// successful with its result after one attempt.
 pub async fn assert_successful_after_one_attempt(http: &str, ids: &[String]) {
     for id in ids {
         let done = wait_terminal(http, id, Duration::from_secs(60)).await;
         assert_eq!(done["status"], "successful", "{done}");
-        assert_eq!(done["attempts"], 1, "a job killed after `completed` ran again: {done}");
+        assert_eq!(done["attempts"], 1, "a job that had solved ran again: {done}");
         let (st, r) = get_json(&format!("{http}/jobs/{id}/results")).await;
         assert_eq!(st, 200, "{r}");
     }

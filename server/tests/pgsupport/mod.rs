@@ -170,12 +170,26 @@ impl Drop for Replica {
 }
 
 /// A TCP proxy in front of PostgreSQL. `cut` closes every proxied connection and refuses new
-/// ones (accepts and closes them at once); `restore` forwards again.
+/// ones (accepts and closes them at once); `restore` forwards again. `cut_when_sent` arms a
+/// tripwire: the proxy cuts by itself the moment a client sends given bytes, which are not
+/// forwarded (the database never sees the statement that carries them).
 pub struct Proxy {
     pub addr: SocketAddr,
     up: Arc<AtomicBool>,
-    conns: Arc<Mutex<Vec<tokio::task::JoinHandle<()>>>>,
+    conns: Conns,
+    tripwire: Tripwire,
     accept: tokio::task::JoinHandle<()>,
+}
+
+type Conns = Arc<Mutex<Vec<tokio::task::JoinHandle<()>>>>;
+/// The armed pattern and whom to tell when it tripped.
+type Tripwire = Arc<Mutex<Option<(Vec<u8>, tokio::sync::oneshot::Sender<Instant>)>>>;
+
+fn cut_all(up: &AtomicBool, conns: &Conns) {
+    up.store(false, Ordering::SeqCst);
+    for h in conns.lock().unwrap().drain(..) {
+        h.abort();
+    }
 }
 
 impl Proxy {
@@ -184,20 +198,21 @@ impl Proxy {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let addr = listener.local_addr().unwrap();
         let up = Arc::new(AtomicBool::new(true));
-        let conns: Arc<Mutex<Vec<tokio::task::JoinHandle<()>>>> = Arc::default();
+        let conns: Conns = Arc::default();
+        let tripwire: Tripwire = Arc::default();
         let accept = {
-            let up = up.clone();
-            let conns = conns.clone();
+            let (up, conns, tripwire) = (up.clone(), conns.clone(), tripwire.clone());
             tokio::spawn(async move {
                 loop {
-                    let Ok((mut client, _)) = listener.accept().await else { return };
+                    let Ok((client, _)) = listener.accept().await else { return };
                     if !up.load(Ordering::SeqCst) {
                         drop(client);
                         continue;
                     }
+                    let (up2, conns2, tripwire2) = (up.clone(), conns.clone(), tripwire.clone());
                     let h = tokio::spawn(async move {
-                        if let Ok(mut server) = tokio::net::TcpStream::connect(upstream).await {
-                            let _ = tokio::io::copy_bidirectional(&mut client, &mut server).await;
+                        if let Ok(server) = tokio::net::TcpStream::connect(upstream).await {
+                            forward(client, server, &up2, &conns2, &tripwire2).await;
                         }
                     });
                     let mut c = conns.lock().unwrap();
@@ -206,20 +221,66 @@ impl Proxy {
                 }
             })
         };
-        Proxy { addr, up, conns, accept }
+        Proxy { addr, up, conns, tripwire, accept }
     }
 
     /// Cut the database off: close the proxied connections, refuse new ones.
     pub fn cut(&self) {
-        self.up.store(false, Ordering::SeqCst);
-        for h in self.conns.lock().unwrap().drain(..) {
-            h.abort();
-        }
+        cut_all(&self.up, &self.conns);
     }
 
     /// Forward again.
     pub fn restore(&self) {
         self.up.store(true, Ordering::SeqCst);
+    }
+
+    /// Cut (as [`Proxy::cut`]) the moment a client sends `pattern`, once; the chunk holding it
+    /// is dropped. The receiver gets the time of the cut.
+    pub fn cut_when_sent(&self, pattern: &[u8]) -> tokio::sync::oneshot::Receiver<Instant> {
+        let (tx, rx) = tokio::sync::oneshot::channel();
+        *self.tripwire.lock().unwrap() = Some((pattern.to_vec(), tx));
+        rx
+    }
+}
+
+/// Copy both ways; client → server chunk by chunk, watching for the tripwire's pattern (also
+/// across two chunks).
+async fn forward(client: tokio::net::TcpStream, server: tokio::net::TcpStream, up: &AtomicBool, conns: &Conns, tripwire: &Tripwire) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let (mut cr, mut cw) = client.into_split();
+    let (mut sr, mut sw) = server.into_split();
+    let down = async move {
+        let _ = tokio::io::copy(&mut sr, &mut cw).await;
+    };
+    let upward = async move {
+        let (mut buf, mut tail) = (vec![0u8; 64 * 1024], Vec::<u8>::new());
+        loop {
+            let n = match cr.read(&mut buf).await {
+                Ok(0) | Err(_) => return,
+                Ok(n) => n,
+            };
+            let mut seen = tail.clone();
+            seen.extend_from_slice(&buf[..n]);
+            let tripped = {
+                let mut t = tripwire.lock().unwrap();
+                let hit = t.as_ref().is_some_and(|(p, _)| seen.windows(p.len()).any(|w| w == p.as_slice()));
+                if hit { t.take() } else { None }
+            };
+            if let Some((_, tx)) = tripped {
+                cut_all(up, conns);
+                let _ = tx.send(Instant::now());
+                return;
+            }
+            if sw.write_all(&buf[..n]).await.is_err() {
+                return;
+            }
+            let keep = seen.len().min(256);
+            tail = seen[seen.len() - keep..].to_vec();
+        }
+    };
+    tokio::select! {
+        _ = down => {}
+        _ = upward => {}
     }
 }
 
