@@ -12,7 +12,8 @@
 //! - [`store`]: the [`store::JobStore`] trait, its SQLite implementation (embedded default) and
 //!   its PostgreSQL implementation (several replicas on one database);
 //! - [`worker`]: the worker pool; [`events`]: live fan-out of job events;
-//! - [`rest`], [`grpc`]: the transports; [`telemetry`]: metrics and logs;
+//! - [`rest`], [`grpc`]: the transports; [`openapi`] completes the OpenAPI document, [`schema`]
+//!   holds the schemas of request members decoded by hand; [`telemetry`]: metrics and logs;
 //! - [`runs`]: vehicle runs (the recorded streams a user brings), their import from ROS bags, and
 //!   the estimation problems built from them.
 //!
@@ -40,6 +41,7 @@ pub mod profile;
 pub mod readiness;
 pub mod rest;
 pub mod runs;
+pub mod schema;
 pub mod store;
 pub mod survey;
 pub mod telemetry;

@@ -289,12 +289,12 @@ pub struct RunModelRequest {
     /// Identify it (`runs::problem::IdentifySpec`: `structure`, `from_run`, `rate_hz`, `input`,
     /// `start_s`, `end_s`, `identification_fraction`, `max_gap_s`; all optional).
     #[serde(default)]
-    #[schema(value_type = Option<Object>)]
+    #[schema(value_type = Option<crate::runs::problem::IdentifySpec>)]
     pub identify: Option<serde_json::Value>,
     /// Store this model as given (the run's `model` format: `states`, `inputs`, `dt`, `A`, `B`,
     /// optional `source` and `velocity_frame`).
     #[serde(default)]
-    #[schema(value_type = Option<Object>)]
+    #[schema(value_type = Option<crate::runs::VehicleModel>)]
     pub model: Option<serde_json::Value>,
 }
 
@@ -317,7 +317,6 @@ pub struct RunModelView {
     /// The run it is stored with.
     pub run: RunSummary,
     /// The model (`states`, `inputs`, `dt`, `A`, `B`, `source`, `velocity_frame`).
-    #[schema(value_type = Object)]
     pub model: crate::runs::VehicleModel,
     /// The identification report (thesis Tables 5-1 / 5-2: fit % and RMSE per state on the
     /// identification and validation data, spectral radius, refinement), when identified by

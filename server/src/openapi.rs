@@ -151,16 +151,17 @@ fn downgrade(v: &mut Value) {
 }
 
 /// The `settings` member of an execute request (`estimator::SolveSettings`; every member
-/// optional, defaults as listed). The request body itself is described as an object (its
-/// `inputs` depend on the process), so this schema documents `settings` without constraining
-/// the body.
+/// optional, defaults as listed), referenced by `schema::ExecuteBody`. Hand-written because
+/// the estimator has no utoipa; `tests::the_settings_schema_matches_the_settings` keeps it in
+/// step, and each bound it states is one `SolveSettings::validate` enforces at submission.
 pub fn solve_settings_schema() -> Value {
     let kind = |k: &str, description: &str, props: Value, required: &[&str]| {
         let mut p = props.as_object().cloned().unwrap_or_default();
         p.insert("kind".into(), json!({"type": "string", "enum": [k]}));
         let mut req = vec!["kind".to_string()];
         req.extend(required.iter().map(|s| s.to_string()));
-        json!({"type": "object", "description": description, "properties": p, "required": req, "additionalProperties": false})
+        // No `additionalProperties: false`: serde ignores unknown members of a tagged variant.
+        json!({"type": "object", "description": description, "properties": p, "required": req})
     };
     let tol = |d: &str| json!({"type": "number", "exclusiveMinimum": 0, "description": d});
     json!({

@@ -228,7 +228,7 @@ async fn get_process(Path(id): Path<String>) -> ApiResult<Json<crate::ogc::Proce
 #[utoipa::path(post, path = "/processes/{processId}/execution", tag = "jobs",
     params(("processId" = String, Path, description = "sdpgd, smoother or sonar-slam"),
            ("Idempotency-Key" = Option<String>, Header, pattern = "^[!-~]{1,200}$", description = "1 to 200 visible ASCII characters; same key + same body: the same job; different body: 409")),
-    request_body(content = Object, description = "execute request: {inputs: {problem} | {run, map_run, problem}, settings (schema: #/components/schemas/SolveSettings), compare, horizon, grid (schema: #/components/schemas/GridRequest), baseline}"),
+    request_body(content = crate::schema::ExecuteBody, description = "the execute request: `inputs` (an inline problem, a run, or a survey's runs), optional `settings`, `compare`, `horizon`, `grid`, `baseline`, and the OGC members `response` and `outputs`"),
     responses((status = 201, body = JobView, description = "accepted; Location: /jobs/{jobId}"),
               (status = 200, body = JobView, description = "an idempotent retry: the existing job"),
               (status = 400, body = ProblemDetails), (status = 404, body = ProblemDetails), (status = 409, body = ProblemDetails),
@@ -456,7 +456,7 @@ struct CreateRunQuery {
 }
 
 #[utoipa::path(post, path = "/runs", tag = "runs", params(CreateRunQuery),
-    request_body(content = Object, description = "a Run (sdpgd_server::runs::Run)"),
+    request_body(content = Run, description = "the run: its name, frame and recorded streams (each `columns`, `t`, `values`)"),
     responses((status = 201, body = RunSummary), (status = 400, body = ProblemDetails), (status = 413, body = ProblemDetails)))]
 async fn create_run(State(ctx): State<AppState>, q: Result<Query<CreateRunQuery>, QueryRejection>, body: Result<Bytes, BytesRejection>) -> ApiResult<Response> {
     let q = query(q)?;
@@ -468,7 +468,7 @@ async fn create_run(State(ctx): State<AppState>, q: Result<Query<CreateRunQuery>
 }
 
 #[utoipa::path(post, path = "/runs/{runId}/batches", tag = "runs", params(("runId" = String, Path)),
-    request_body(content = Object, description = "a RunBatch"),
+    request_body(content = RunBatch, description = "samples appended to an open run: the same streams (same columns), later times"),
     responses((status = 200, body = RunSummary), (status = 400, body = ProblemDetails), (status = 404, body = ProblemDetails),
               (status = 409, body = ProblemDetails, description = "the run is closed"), (status = 413, body = ProblemDetails)))]
 async fn append_batch(State(ctx): State<AppState>, Path(id): Path<String>, body: Result<Bytes, BytesRejection>) -> ApiResult<Json<RunSummary>> {
@@ -529,7 +529,7 @@ async fn get_run(State(ctx): State<AppState>, Path(id): Path<String>) -> ApiResu
 }
 
 #[utoipa::path(get, path = "/runs/{runId}/data", tag = "runs", params(("runId" = String, Path)),
-    responses((status = 200, body = Object, description = "the full Run"), (status = 404, body = ProblemDetails)))]
+    responses((status = 200, body = Run, description = "the full Run"), (status = 404, body = ProblemDetails)))]
 async fn get_run_data(State(ctx): State<AppState>, Path(id): Path<String>) -> ApiResult<Json<Run>> {
     Ok(Json(ops::get_run_data(&ctx, &id).await?.1))
 }
@@ -563,6 +563,6 @@ async fn import_run(State(ctx): State<AppState>, q: Result<Query<Vec<(String, St
           set_run_model, get_run_model, delete_run_model),
     components(schemas(ProblemDetails, JobView, JobStatus, JobErrorInfo, Link, JobEvent, RunSummary, RunState, JobList, RunList, ProcessList, ProcessSummary,
                        RunModelRequest, RunModelView, crate::ogc::LandingPage, crate::ogc::Conformance, crate::ogc::ProcessDescription,
-                       crate::exec::GridRequest, crate::profile::SoundingSet))
+                       crate::exec::GridRequest, crate::profile::SoundingSet, crate::schema::ExecuteBody, Run, RunBatch))
 )]
 pub struct ApiDoc;

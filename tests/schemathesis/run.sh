@@ -7,7 +7,8 @@
 # before the application sees the request), which schemathesis reports as undocumented. The
 # token semantics are tested in server/tests/api.rs instead (every secured operation 401 without
 # it, undeclared methods 405 with or without it).
-# (positive_data_acceptance excluded, see below.) Prints `SKIP: …` and exits 0 where Python or PyPI cannot be had.
+# (positive_data_acceptance excluded, see below; two stateful checks off for the run's model
+# sub-resource, see schemathesis.toml.) Prints `SKIP: …` and exits 0 where Python or PyPI cannot be had.
 # Runtime bound: SDPGD_SCHEMATHESIS_EXAMPLES (default 25) examples per operation and phase.
 set -euo pipefail
 source "$SDPGD_REPO/tests/lib/python.sh"
@@ -26,4 +27,4 @@ start_server SDPGD_AUTH_TOKEN=$token SDPGD_MAX_BODY_BYTES=262144 SDPGD_WORKERS=1
 common=(--checks all --exclude-checks positive_data_acceptance -n "$examples" --seed 11 --no-color --request-timeout 30
         --report junit --report-dir "$SDPGD_ARTIFACTS/schemathesis")
 echo "schemathesis: with the token"
-"$st" run "$SDPGD_HTTP/openapi.json" "${common[@]}" -H "Authorization: Bearer $token"
+"$st" --config-file "$SDPGD_REPO/tests/schemathesis/schemathesis.toml" run "$SDPGD_HTTP/openapi.json" "${common[@]}" -H "Authorization: Bearer $token"

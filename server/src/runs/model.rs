@@ -14,9 +14,10 @@
 
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
+use utoipa::ToSchema;
 
 /// World-frame convention of positions and attitude.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Frame {
     /// x north, y east, z down (REP-105 `*_ned`, UUV Simulator's `world_ned`).
@@ -27,7 +28,7 @@ pub enum Frame {
 }
 
 /// What the input stream holds.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum InputKind {
     /// Velocity commands (the thesis' *reference input*): columns e.g. surge, heave, yaw rate.
@@ -37,7 +38,7 @@ pub enum InputKind {
 }
 
 /// One time-stamped stream: `values[k]` was recorded at `t[k]`; `null` marks a missing value.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Stream {
     /// Column names, e.g. `["u", "v", "w"]`.
@@ -132,7 +133,7 @@ impl Stream {
 
 /// The discrete linear vehicle model x_{k+1} = A x_k + B u_k at sample time `dt`.
 #[allow(non_snake_case)]
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct VehicleModel {
     /// State names, e.g. `["x", "y", "z", "vx", "vy", "vz"]`.
@@ -152,11 +153,12 @@ pub struct VehicleModel {
     /// attitude; see `estimator::sysid`, "Velocity frame"). A body-frame model needs the run's attitude
     /// at every sample time.
     #[serde(default)]
+    #[schema(value_type = crate::schema::VelocityFrame)]
     pub velocity_frame: estimator::sysid::VelocityFrame,
 }
 
 /// Ground truth recorded with a run (simulator, or `pose_gt` in a bag).
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct GroundTruth {
     /// True position `[x, y, z]`.
@@ -177,7 +179,7 @@ pub struct GroundTruth {
 }
 
 /// A geodetic position, degrees on WGS 84 (latitude north positive, longitude east positive).
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct GeodeticOrigin {
     /// Latitude, degrees, −90 … 90.
@@ -200,7 +202,7 @@ impl GeodeticOrigin {
 }
 
 /// A vehicle run.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct Run {
     /// Human-readable name (e.g. the bag's file name).
@@ -253,7 +255,7 @@ pub struct Run {
 }
 
 /// A batch of samples appended to an open run: the same streams, later times.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct RunBatch {
     #[serde(default)]

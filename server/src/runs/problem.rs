@@ -49,7 +49,7 @@ pub use noise::{RowNoiseChoice, SIGMA_V_FLOOR, smooth_fit_noise_std};
 use stages::spec_err;
 
 /// One output row of the problem.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum OutputRow {
     /// World x position (north in NED).
@@ -72,7 +72,7 @@ impl OutputRow {
 }
 
 /// Which input drives the model.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum InputChoice {
     /// Velocity commands (the thesis' *reference input*) with the closed-loop model.
@@ -83,7 +83,7 @@ pub enum InputChoice {
 }
 
 /// The thesis' problem variations.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum Variant {
     /// All requested rows at once on the model's nominal state.
@@ -98,7 +98,7 @@ pub enum Variant {
 }
 
 /// Noise scales and prior.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum NoisePreset {
     /// Derived from the data (default): σ_v per row from the residual of a smooth (7-point local
@@ -139,7 +139,7 @@ pub enum NoisePreset {
 }
 
 /// Where the vehicle model comes from.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "snake_case")]
 pub enum ModelChoice {
     /// The run's model when it has one at the problem's sample time, else a grey box identified
@@ -150,12 +150,13 @@ pub enum ModelChoice {
     /// when given, else `model_rate_hz`).
     Run,
     /// Identify from the run itself (`{"identify": "grey_box"}` or `"black_box"`).
+    #[schema(value_type = crate::schema::ModelStructure)]
     Identify(ModelStructure),
 }
 
 /// What to build from a run (the `problem` object of an execute request on a run).
 /// Every field is optional; the defaults are given per field.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct ProblemSpec {
     /// Output rows, in order; default `["x", "y", "depth"]`.
@@ -231,10 +232,11 @@ impl Default for ProblemSpec {
 
 /// How to identify a vehicle model to store with a run (`PUT /runs/{id}/model` with
 /// `{"identify": {…}}`). Every field is optional.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(default, deny_unknown_fields)]
 pub struct IdentifySpec {
     /// `"grey_box"` (default, 9 + 3·n_u parameters) or `"black_box"` (36 + 6·n_u + 18).
+    #[schema(value_type = crate::schema::ModelStructure)]
     pub structure: ModelStructure,
     /// Identify from this run (e.g. a chirp run over the same vehicle); default the run the
     /// model is stored with. Its inputs must have the same columns.
