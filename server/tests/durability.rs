@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use common::*;
 use sdpgd_server::model::{JobEvent, JobRecord, JobStatus, NewJob, Page, RunSummary, now_ms};
-use sdpgd_server::runs::{Run, RunBatch, VehicleModel};
+use sdpgd_server::runs::{Frame, GeodeticOrigin, Run, RunBatch, VehicleModel};
 use sdpgd_server::store::sqlite::SqliteStore;
 use sdpgd_server::store::{
     AppendOutcome, CancelOutcome, Finish, Finished, Heartbeat, InsertOutcome, JobFilter, JobStore, ModelOutcome, Recovery, StoreError,
@@ -365,6 +365,10 @@ impl JobStore for OutageAtFinish {
     async fn get_run_data(&self, id: &str) -> Result<Option<(RunSummary, Run)>, StoreError> {
         self.gate()?;
         self.inner.get_run_data(id).await
+    }
+    async fn get_run_place(&self, id: &str) -> Result<Option<(Frame, Option<GeodeticOrigin>)>, StoreError> {
+        self.gate()?;
+        self.inner.get_run_place(id).await
     }
     async fn list_runs(&self, limit: usize, cursor: Option<&str>) -> Result<Page<RunSummary>, StoreError> {
         self.gate()?;
