@@ -4,8 +4,10 @@
 //! (batched SDP warm start, GD, posterior). Prints, per row, σ_v chosen, the GD iterations and
 //! stop reason, and the times; for measuring where a long run's time goes (issue 10).
 //!
-//! `cargo run --release --workspace --example run_timing -- [<duration_s>] [seed=<s>] [lawnmower] [warm=smoother|prior|sdp] [tol=<t>]`
-//! (`tol`: Clarabel's gap and feasibility tolerances for the SDP warm start, default the settings').
+//! `cargo run --release --workspace --example run_timing -- [<duration_s>] [seed=<s>] [lawnmower] [warm=smoother|prior|sdp] [tol=<t>] [build-only]`
+//! (`tol`: Clarabel's gap and feasibility tolerances for the SDP warm start, default the settings';
+//! `build-only`: stop after building the problem and print a fingerprint of it.)
+use std::hash::{DefaultHasher, Hash, Hasher};
 use std::time::Instant;
 
 use estimator::{Control, SolveSettings, WarmStart};
@@ -37,6 +39,10 @@ fn main() {
     for c in built.noise_choice.iter().flatten() {
         println!("  {}: sigma_v {:.3e}{}, step x{:.3e}, initial x{:.3e}", c.row, c.evidence.sigma_v, if c.evidence.sigma_v_at_floor { " (floor)" } else { "" }, c.evidence.step_factor, c.evidence.initial_factor);
     }
+    if args.iter().any(|a| a == "build-only") {
+        println!("fingerprint {:016x} (hash of the built problem's Debug text: equal = the same problem bit for bit)", fingerprint(&built));
+        return;
+    }
     let mut settings = SolveSettings { warm_start: warm, ..SolveSettings::default() };
     if let Some(tol) = args.iter().find_map(|a| a.strip_prefix("tol=").and_then(|t| t.parse::<f64>().ok())) {
         (settings.sdp.tol_gap_abs, settings.sdp.tol_gap_rel, settings.sdp.tol_feas) = (tol, tol, tol);
@@ -50,4 +56,11 @@ fn main() {
             e.rows, e.timings.warm_start_s, e.timings.gd_s, e.iterations, e.stop_reason, e.gradient_norm, e.timings.posterior_s, e.cost_warm_start, e.cost
         );
     }
+}
+
+/// A hash of everything built (`{:?}` prints every f64 in its shortest round-trip form).
+fn fingerprint(built: &sdpgd_server::runs::problem::BuiltProblem) -> u64 {
+    let mut h = DefaultHasher::new();
+    format!("{built:?}").hash(&mut h);
+    h.finish()
 }
