@@ -666,30 +666,129 @@ fn free_run(A: &Mat<f64>, B: &Mat<f64>, data: &IdData, start: usize) -> (Mat<f64
     }
 }
 
-/// Scaled free-run simulation residuals (states, and for the black box the position outputs).
-fn sim_residuals(layout: &Layout, p: &[f64], data: &IdData, start: usize, scales: &[f64; 6]) -> Vec<f64> {
-    let (A, B, C) = layout.unpack(p);
-    let n = data.states.nrows();
-    let (xi, sim) = free_run(&A, &B, data, start);
-    let mut r = Vec::with_capacity((n - start) * 9);
-    for k in 0..n - start {
-        for j in 0..6 {
-            let m = data.states[(start + k, j)];
-            if m.is_finite() {
-                r.push((m - sim[(k, j)]) / scales[j]);
+/// What every free run of the simulation-error cost shares, prepared once per identification
+/// instead of once per evaluation: the measured states and inputs from row `start` (row-major),
+/// the rotations R_k (body frame) and the channel scales. The Levenberg–Marquardt refinement
+/// evaluates the cost 2·n_p + 1 times per iteration (the central-difference Jacobian), so
+/// [`FreeRunData::residuals`] is the refinement's inner loop; its arithmetic is the one of
+/// [`simulate`] / `simulate_body` and of the direct residuals in the tests, operation for
+/// operation (the same residuals bit for bit).
+struct FreeRunData {
+    /// x_k for k ≥ `start`, NaN = missing.
+    states: Vec<[f64; 6]>,
+    /// u_k for k ≥ `start`, `n_u` per row.
+    inputs: Vec<f64>,
+    n_u: usize,
+    /// R_k for k ≥ `start` when the velocities are in the body frame.
+    rotations: Option<Vec<Mat3>>,
+    scales: [f64; 6],
+}
+
+/// A model's matrices as plain arrays for the free run: A (6×6), B (6 × n_u, row-major), and
+/// the black box' C (3×6).
+struct RunMatrices {
+    a: [[f64; 6]; 6],
+    b: Vec<f64>,
+    c: Option<[[f64; 6]; 3]>,
+}
+
+impl RunMatrices {
+    fn new(layout: &Layout, p: &[f64]) -> Self {
+        let (A, B, C) = layout.unpack(p);
+        RunMatrices {
+            a: std::array::from_fn(|i| std::array::from_fn(|j| A[(i, j)])),
+            b: (0..6 * layout.n_u).map(|i| B[(i / layout.n_u, i % layout.n_u)]).collect(),
+            c: C.map(|C| std::array::from_fn(|i| std::array::from_fn(|j| C[(i, j)]))),
+        }
+    }
+
+    /// A x + B u (the sums in the order of [`simulate`] and `step_body`).
+    fn step(&self, x: &[f64; 6], u: &[f64]) -> [f64; 6] {
+        let n_u = u.len();
+        std::array::from_fn(|i| {
+            let mut v = 0.0;
+            for j in 0..6 {
+                v += self.a[i][j] * x[j];
+            }
+            for j in 0..n_u {
+                v += self.b[i * n_u + j] * u[j];
+            }
+            v
+        })
+    }
+}
+
+impl FreeRunData {
+    fn new(data: &IdData, start: usize) -> Self {
+        let n = data.states.nrows();
+        let n_u = data.inputs.ncols();
+        FreeRunData {
+            states: (start..n).map(|k| std::array::from_fn(|j| data.states[(k, j)])).collect(),
+            inputs: (start..n).flat_map(|k| (0..n_u).map(move |j| data.inputs[(k, j)])).collect(),
+            n_u,
+            rotations: data.attitude.as_ref().map(|att| rotations(&att[start..])),
+            scales: channel_scales(&data.states),
+        }
+    }
+
+    fn input(&self, k: usize) -> &[f64] {
+        &self.inputs[k * self.n_u..(k + 1) * self.n_u]
+    }
+
+    /// Scaled free-run simulation residuals of the parameters `p` (states, and for the black
+    /// box the position outputs C ξ_k), in time order.
+    fn residuals(&self, layout: &Layout, p: &[f64]) -> Vec<f64> {
+        let mats = RunMatrices::new(layout, p);
+        let n = self.states.len();
+        let mut r = Vec::with_capacity(n * 9);
+        let mut cur = match &self.rotations {
+            None => self.states[0],
+            Some(r_all) => to_body(&self.states[0], &r_all[0]),
+        };
+        for k in 0..n {
+            let world = match &self.rotations {
+                None => cur,
+                Some(r_all) => to_world(&cur, &r_all[k]),
+            };
+            self.push_residuals(&mut r, k, &cur, &world, mats.c.as_ref());
+            if k + 1 < n {
+                cur = self.next_state(&mats, &cur, k);
             }
         }
-        if let Some(C) = &C {
+        r
+    }
+
+    /// The free run's next state: x̂_{k+1} = A x̂_k + B u_k, or in the body frame `step_body`'s
+    /// ξ_{k+1} (positions advanced by R_k times the model's position increment).
+    fn next_state(&self, mats: &RunMatrices, cur: &[f64; 6], k: usize) -> [f64; 6] {
+        let z = mats.step(cur, self.input(k));
+        match &self.rotations {
+            None => z,
+            Some(r_all) => {
+                let d = rot(&r_all[k], [z[0] - cur[0], z[1] - cur[1], z[2] - cur[2]]);
+                [cur[0] + d[0], cur[1] + d[1], cur[2] + d[2], z[3], z[4], z[5]]
+            }
+        }
+    }
+
+    /// Row k's residuals: the measured states against the world state, then (black box) the
+    /// measured positions against C ξ_k.
+    fn push_residuals(&self, r: &mut Vec<f64>, k: usize, xi: &[f64; 6], world: &[f64; 6], c: Option<&[[f64; 6]; 3]>) {
+        let m = &self.states[k];
+        for j in 0..6 {
+            if m[j].is_finite() {
+                r.push((m[j] - world[j]) / self.scales[j]);
+            }
+        }
+        if let Some(c) = c {
             for i in 0..3 {
-                let m = data.states[(start + k, i)];
-                if m.is_finite() {
-                    let y: f64 = (0..6).map(|j| C[(i, j)] * xi[(k, j)]).sum();
-                    r.push((m - y) / scales[i]);
+                if m[i].is_finite() {
+                    let y: f64 = (0..6).map(|j| c[i][j] * xi[j]).sum();
+                    r.push((m[i] - y) / self.scales[i]);
                 }
             }
         }
     }
-    r
 }
 
 fn sum_sq(r: &[f64]) -> f64 {
@@ -714,15 +813,26 @@ fn is_stable(structure: ModelStructure, A: &Mat<f64>) -> bool {
     }
 }
 
+/// Column `i` of the central-difference Jacobian of the residuals at `p` (step relative to
+/// |p_i| or to the regressor's RMS `reg_i`).
+fn jacobian_column(layout: &Layout, run: &FreeRunData, p: &[f64], i: usize, reg_i: f64) -> Vec<f64> {
+    let h = 1e-6 * p[i].abs().max(1.0 / reg_i);
+    let mut pp = p.to_vec();
+    pp[i] += h;
+    let rp = run.residuals(layout, &pp);
+    pp[i] -= 2.0 * h;
+    let rm = run.residuals(layout, &pp);
+    rp.iter().zip(&rm).map(|(a, b)| (a - b) / (2.0 * h)).collect()
+}
+
 /// Levenberg–Marquardt on the simulation error with a central-difference Jacobian; with
 /// `options.enforce_stability`, candidate steps outside the stable set are rejected.
-fn refine(layout: &Layout, p0: Vec<f64>, data: &IdData, start: usize, options: &IdOptions) -> (Vec<f64>, RefinementReport) {
+fn refine(layout: &Layout, p0: Vec<f64>, data: &IdData, run: &FreeRunData, options: &IdOptions) -> (Vec<f64>, RefinementReport) {
     use faer::linalg::solvers::Solve;
-    let scales = channel_scales(&data.states);
     let reg = layout.regressor_rms(data);
     let n_p = p0.len();
     let mut p = p0;
-    let mut r = sim_residuals(layout, &p, data, start, &scales);
+    let mut r = run.residuals(layout, &p);
     let mut cost = sum_sq(&r);
     let cost_initial = cost;
     let mut lambda = 1e-3;
@@ -736,18 +846,8 @@ fn refine(layout: &Layout, p0: Vec<f64>, data: &IdData, start: usize, options: &
         iterations += 1;
         // Jacobian of the residuals, m × n_p.
         let m = r.len();
-        let mut jac = Mat::<f64>::zeros(m, n_p);
-        for i in 0..n_p {
-            let h = 1e-6 * p[i].abs().max(1.0 / reg[i]);
-            let mut pp = p.clone();
-            pp[i] += h;
-            let rp = sim_residuals(layout, &pp, data, start, &scales);
-            pp[i] -= 2.0 * h;
-            let rm = sim_residuals(layout, &pp, data, start, &scales);
-            for a in 0..m {
-                jac[(a, i)] = (rp[a] - rm[a]) / (2.0 * h);
-            }
-        }
+        let columns: Vec<Vec<f64>> = (0..n_p).map(|i| jacobian_column(layout, run, &p, i, reg[i])).collect();
+        let jac = Mat::<f64>::from_fn(m, n_p, |a, i| columns[i][a]);
         let jtj = jac.transpose() * &jac;
         let rv = Mat::from_fn(m, 1, |a, _| r[a]);
         let jtr = jac.transpose() * &rv;
@@ -770,7 +870,7 @@ fn refine(layout: &Layout, p0: Vec<f64>, data: &IdData, start: usize, options: &
                 rejected += 1;
             }
             let (rc, cc) = if admissible {
-                let rc = sim_residuals(layout, &cand, data, start, &scales);
+                let rc = run.residuals(layout, &cand);
                 let cc = sum_sq(&rc);
                 (rc, cc)
             } else {
@@ -907,9 +1007,9 @@ fn estimate(
 ) -> (Vec<f64>, ModelStart, Option<RefinementReport>) {
     let mut p = least_squares_start(layout, data, xi, rows);
     let mut origin = ModelStart::LeastSquares;
+    let run = FreeRunData::new(data, start);
     if options.enforce_stability {
-        let scales = channel_scales(&data.states);
-        let cost = |q: &[f64]| sum_sq(&sim_residuals(layout, q, data, start, &scales));
+        let cost = |q: &[f64]| sum_sq(&run.residuals(layout, q));
         match layout.structure {
             ModelStructure::GreyBox => {
                 let rho = stability_radius(ModelStructure::GreyBox, &layout.unpack(&p).0);
@@ -940,7 +1040,7 @@ fn estimate(
         }
     }
     if options.refine {
-        let (pr, rep) = refine(layout, p, data, start, options);
+        let (pr, rep) = refine(layout, p, data, &run, options);
         (pr, origin, Some(rep))
     } else {
         (p, origin, None)
@@ -1071,4 +1171,67 @@ pub fn identify(data: &IdData, validation: Option<&IdData>, options: &IdOptions)
             refinement,
         },
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The direct path the refinement used before [`FreeRunData`]: `free_run` (inputs copied,
+    /// rotations rebuilt, both state matrices filled) and the residuals read off them.
+    fn direct_residuals(layout: &Layout, p: &[f64], data: &IdData, start: usize) -> Vec<f64> {
+        let scales = channel_scales(&data.states);
+        let (A, B, C) = layout.unpack(p);
+        let n = data.states.nrows();
+        let (xi, sim) = free_run(&A, &B, data, start);
+        let mut r = Vec::new();
+        for k in 0..n - start {
+            for j in 0..6 {
+                let m = data.states[(start + k, j)];
+                if m.is_finite() {
+                    r.push((m - sim[(k, j)]) / scales[j]);
+                }
+            }
+            if let Some(C) = &C {
+                for i in 0..3 {
+                    let m = data.states[(start + k, i)];
+                    if m.is_finite() {
+                        let y: f64 = (0..6).map(|j| C[(i, j)] * xi[(k, j)]).sum();
+                        r.push((m - y) / scales[i]);
+                    }
+                }
+            }
+        }
+        r
+    }
+
+    /// A wavy run with missing samples (the first two rows among them) and an attitude that turns.
+    fn wavy_data(n: usize, with_attitude: bool) -> IdData {
+        let wave = |k: usize, j: usize| ((k as f64) * (0.07 + 0.013 * j as f64) + j as f64).sin() * (1.0 + j as f64);
+        IdData {
+            states: Mat::from_fn(n, 6, |k, j| if k < 2 || (k * 7 + j) % 23 == 0 { f64::NAN } else { wave(k, j) + 0.1 * k as f64 }),
+            inputs: Mat::from_fn(n, 3, |k, j| wave(k, j + 6)),
+            dt: 0.5,
+            attitude: with_attitude.then(|| (0..n).map(|k| [0.05 * wave(k, 9), 0.03 * wave(k, 10), 0.01 * k as f64]).collect()),
+        }
+    }
+
+    #[test]
+    fn the_prepared_free_run_gives_the_direct_residuals_bit_for_bit() {
+        for structure in [ModelStructure::GreyBox, ModelStructure::BlackBox] {
+            for with_attitude in [false, true] {
+                let data = wavy_data(300, with_attitude);
+                let layout = Layout { structure, n_u: 3, dt: data.dt };
+                let p: Vec<f64> = (0..layout.n_params()).map(|i| 0.15 * ((i as f64) * 1.7).cos()).collect();
+                let start = first_complete(&data.states).unwrap();
+                assert_eq!(start, 2);
+                let fast = FreeRunData::new(&data, start).residuals(&layout, &p);
+                let direct = direct_residuals(&layout, &p, &data, start);
+                assert!(fast.len() > 1000 && fast.iter().all(|v| v.is_finite()), "{structure:?}: {} residuals", fast.len());
+                let fast_bits: Vec<u64> = fast.iter().map(|v| v.to_bits()).collect();
+                let direct_bits: Vec<u64> = direct.iter().map(|v| v.to_bits()).collect();
+                assert_eq!(fast_bits, direct_bits, "{structure:?}, attitude {with_attitude}");
+            }
+        }
+    }
 }
