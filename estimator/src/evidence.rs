@@ -139,18 +139,38 @@ pub struct RowEvidence {
     pub method: String,
 }
 
-/// The pieces of a single-row problem the filter needs.
+/// The pieces of a single-row problem the filter needs, as plain row-major arrays (the search
+/// runs about 70 filter passes over them).
 struct RowModel {
-    /// x̄_k, n_T × n_x.
-    h: Mat<f64>,
+    n_x: usize,
+    /// x̄_k, n_T × n_x, row-major.
+    h: Vec<f64>,
     /// y_k − x̄_kᵀ μ_k (NaN = missing).
     innov: Vec<f64>,
     /// μ_kᵀ P_k μ_k.
     q: Vec<f64>,
     /// σ_v,k².
     r: Vec<f64>,
-    initial: Mat<f64>,
-    step: PerStep<Mat<f64>>,
+    /// Σ_θ0, n_x × n_x row-major.
+    initial: Vec<f64>,
+    /// Σ_η,k, n_x × n_x row-major.
+    step: PerStep<Vec<f64>>,
+}
+
+impl RowModel {
+    fn n_t(&self) -> usize {
+        self.innov.len()
+    }
+
+    /// x̄_k.
+    fn h_row(&self, k: usize) -> &[f64] {
+        &self.h[k * self.n_x..(k + 1) * self.n_x]
+    }
+}
+
+/// A matrix as one row-major vector.
+fn row_major(m: &Mat<f64>) -> Vec<f64> {
+    (0..m.nrows()).flat_map(|i| (0..m.ncols()).map(move |j| m[(i, j)])).collect()
 }
 
 fn row_model(problem: &Problem) -> Result<RowModel, EstimatorError> {
@@ -186,7 +206,15 @@ fn row_model(problem: &Problem) -> Result<RowModel, EstimatorError> {
         q.push(s.max(0.0));
         innov.push(problem.measurements[(k, 0)] - m);
     }
-    Ok(RowModel { h: problem.nominal_state.clone(), innov, q, r, initial: initial_cov.clone(), step: step_cov.clone() })
+    Ok(RowModel {
+        n_x,
+        h: row_major(&problem.nominal_state),
+        innov,
+        q,
+        r,
+        initial: row_major(initial_cov),
+        step: step_cov.map(row_major),
+    })
 }
 
 fn unsupported(reason: String) -> EstimatorError {
@@ -214,36 +242,33 @@ struct FilterRecord {
 
 /// [`filter`], recording e_k, S_k, R_k and g_k into `record` when given.
 fn filter_pass(m: &RowModel, a0: f64, a_eta: f64, a_r: f64, a_q: f64, mut record: Option<&mut FilterRecord>) -> Option<(usize, f64, f64)> {
-    let n_x = m.h.ncols();
-    let n_t = m.h.nrows();
+    let n_x = m.n_x;
     let mut d = vec![0.0; n_x];
-    let mut p: Vec<f64> = (0..n_x * n_x).map(|i| a0 * m.initial[(i / n_x, i % n_x)]).collect();
+    let mut p: Vec<f64> = m.initial.iter().map(|v| a0 * v).collect();
     let (mut n, mut logdet, mut quad) = (0usize, 0.0, 0.0);
     let mut ph = vec![0.0; n_x];
     let mut g = vec![0.0; n_x];
-    for k in 0..n_t {
+    let mut mh = vec![0.0; n_x];
+    for k in 0..m.n_t() {
         if k > 0 {
-            let s = m.step.at(k - 1);
-            for i in 0..n_x * n_x {
-                p[i] += a_eta * s[(i / n_x, i % n_x)];
+            for (p_i, s_i) in p.iter_mut().zip(m.step.at(k - 1)) {
+                *p_i += a_eta * s_i;
             }
         }
         let e0 = m.innov[k];
         if !e0.is_finite() {
             continue;
         }
+        let h = m.h_row(k);
         // S = hᵀ P h + r; k = P h / S.
         let mut s_k = a_r * m.r[k] + a_q * m.q[k];
         let r_k = s_k;
         let mut e = e0;
-        for i in 0..n_x {
-            let mut v = 0.0;
-            for j in 0..n_x {
-                v += p[i * n_x + j] * m.h[(k, j)];
-            }
+        for (i, p_row) in p.chunks_exact(n_x.max(1)).enumerate() {
+            let v = dot(p_row, h);
             ph[i] = v;
-            s_k += m.h[(k, i)] * v;
-            e -= m.h[(k, i)] * d[i];
+            s_k += h[i] * v;
+            e -= h[i] * d[i];
         }
         if !(s_k > 0.0 && s_k.is_finite()) {
             return None;
@@ -262,39 +287,48 @@ fn filter_pass(m: &RowModel, a0: f64, a_eta: f64, a_r: f64, a_q: f64, mut record
             rec.r.push(r_k);
             rec.g.extend_from_slice(&g);
         }
-        // Joseph form, in O(n_x²): P⁺ = (I − g hᵀ) P (I − g hᵀ)ᵀ + r g gᵀ.
-        // M = P − g (P h)ᵀ; P⁺ = M − (M h) gᵀ + r g gᵀ.
-        for i in 0..n_x {
-            for j in 0..n_x {
-                p[i * n_x + j] -= g[i] * ph[j];
-            }
-        }
-        let mut mh = vec![0.0; n_x];
-        for i in 0..n_x {
-            for j in 0..n_x {
-                mh[i] += p[i * n_x + j] * m.h[(k, j)];
-            }
-        }
-        for i in 0..n_x {
-            for j in 0..n_x {
-                p[i * n_x + j] += -mh[i] * g[j] + r_k * g[i] * g[j];
-            }
-        }
-        for i in 0..n_x {
-            for j in 0..i {
-                let v = 0.5 * (p[i * n_x + j] + p[j * n_x + i]);
-                p[i * n_x + j] = v;
-                p[j * n_x + i] = v;
-            }
-        }
+        joseph_update(&mut p, &mut mh, h, &g, &ph, r_k);
     }
     Some((n, logdet, quad))
+}
+
+/// Σ_j a_j b_j, summed from 0 in index order.
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).fold(0.0, |v, (x, y)| v + x * y)
+}
+
+/// The Joseph-form update in O(n_x²): P⁺ = (I − g hᵀ) P (I − g hᵀ)ᵀ + r g gᵀ, as
+/// M = P − g (P h)ᵀ; P⁺ = M − (M h) gᵀ + r g gᵀ, then symmetrised. `mh` is scratch (n_x).
+fn joseph_update(p: &mut [f64], mh: &mut [f64], h: &[f64], g: &[f64], ph: &[f64], r_k: f64) {
+    let n_x = h.len();
+    // P's rows (a positive chunk length: with n_x = 0, P is empty and nothing runs).
+    let row_len = n_x.max(1);
+    for (p_row, g_i) in p.chunks_exact_mut(row_len).zip(g) {
+        for (p_ij, ph_j) in p_row.iter_mut().zip(ph) {
+            *p_ij -= g_i * ph_j;
+        }
+    }
+    for (mh_i, p_row) in mh.iter_mut().zip(p.chunks_exact(row_len)) {
+        *mh_i = dot(p_row, h);
+    }
+    for ((p_row, mh_i), g_i) in p.chunks_exact_mut(row_len).zip(mh.iter()).zip(g) {
+        for (p_ij, g_j) in p_row.iter_mut().zip(g) {
+            *p_ij += -mh_i * g_j + r_k * g_i * g_j;
+        }
+    }
+    for i in 0..n_x {
+        for j in 0..i {
+            let v = 0.5 * (p[i * n_x + j] + p[j * n_x + i]);
+            p[i * n_x + j] = v;
+            p[j * n_x + i] = v;
+        }
+    }
 }
 
 /// The GCV score of a filter pass (module documentation) by the disturbance smoother's
 /// backward recursion: N · Σ (R_k u_k)² / (Σ R_k D_k)². `None` when the trace vanishes.
 fn gcv_of(m: &RowModel, rec: &FilterRecord) -> Option<f64> {
-    let n_x = m.h.ncols();
+    let n_x = m.n_x;
     let mut r = vec![0.0; n_x];
     let mut big_n = vec![0.0; n_x * n_x];
     let mut ng = vec![0.0; n_x];
@@ -320,14 +354,15 @@ fn gcv_of(m: &RowModel, rec: &FilterRecord) -> Option<f64> {
         rss += (r_k * u).powi(2);
         trace += r_k * dk;
         // r ← h e/S + Lᵀ r;  N ← h hᵀ/S + Lᵀ N L, with L = I − g hᵀ.
+        let h = m.h_row(k);
         for a in 0..n_x {
-            let h_a = m.h[(k, a)];
+            let h_a = h[a];
             r[a] += h_a * (e / s_k - gr);
         }
         for a in 0..n_x {
-            let h_a = m.h[(k, a)];
+            let h_a = h[a];
             for b in 0..n_x {
-                let h_b = m.h[(k, b)];
+                let h_b = h[b];
                 big_n[a * n_x + b] += -h_a * ng[b] - ng[a] * h_b + h_a * h_b * (gng + 1.0 / s_k);
             }
         }
@@ -604,6 +639,98 @@ mod tests {
         (p, truth)
     }
 
+    /// The filter pass as written before [`RowModel`] held row-major arrays: every entry read
+    /// from the problem's matrices, the scratch M h allocated per step. The reference of
+    /// [`filter_pass`]'s arithmetic.
+    fn direct_filter(problem: &Problem, m: &RowModel, a0: f64, a_eta: f64, a_r: f64, a_q: f64) -> Option<(usize, f64, f64)> {
+        let Prior::RandomWalk { initial_cov, step_cov, .. } = &problem.prior else { unreachable!() };
+        let h = &problem.nominal_state;
+        let (n_t, n_x) = (h.nrows(), h.ncols());
+        let mut d = vec![0.0; n_x];
+        let mut p: Vec<f64> = (0..n_x * n_x).map(|i| a0 * initial_cov[(i / n_x, i % n_x)]).collect();
+        let (mut n, mut logdet, mut quad) = (0usize, 0.0, 0.0);
+        let mut ph = vec![0.0; n_x];
+        let mut g = vec![0.0; n_x];
+        for k in 0..n_t {
+            if k > 0 {
+                let s = step_cov.at(k - 1);
+                for i in 0..n_x * n_x {
+                    p[i] += a_eta * s[(i / n_x, i % n_x)];
+                }
+            }
+            let e0 = m.innov[k];
+            if !e0.is_finite() {
+                continue;
+            }
+            let mut s_k = a_r * m.r[k] + a_q * m.q[k];
+            let r_k = s_k;
+            let mut e = e0;
+            for i in 0..n_x {
+                let mut v = 0.0;
+                for j in 0..n_x {
+                    v += p[i * n_x + j] * h[(k, j)];
+                }
+                ph[i] = v;
+                s_k += h[(k, i)] * v;
+                e -= h[(k, i)] * d[i];
+            }
+            if !(s_k > 0.0 && s_k.is_finite()) {
+                return None;
+            }
+            n += 1;
+            logdet += s_k.ln();
+            quad += e * e / s_k;
+            for i in 0..n_x {
+                g[i] = ph[i] / s_k;
+                d[i] += g[i] * e;
+            }
+            for i in 0..n_x {
+                for j in 0..n_x {
+                    p[i * n_x + j] -= g[i] * ph[j];
+                }
+            }
+            let mut mh = vec![0.0; n_x];
+            for i in 0..n_x {
+                for j in 0..n_x {
+                    mh[i] += p[i * n_x + j] * h[(k, j)];
+                }
+            }
+            for i in 0..n_x {
+                for j in 0..n_x {
+                    p[i * n_x + j] += -mh[i] * g[j] + r_k * g[i] * g[j];
+                }
+            }
+            for i in 0..n_x {
+                for j in 0..i {
+                    let v = 0.5 * (p[i * n_x + j] + p[j * n_x + i]);
+                    p[i * n_x + j] = v;
+                    p[j * n_x + i] = v;
+                }
+            }
+        }
+        Some((n, logdet, quad))
+    }
+
+    #[test]
+    fn the_row_major_filter_gives_the_direct_filters_sums_bit_for_bit() {
+        let (mut p, _) = row_problem(200, 0.05, 11);
+        p.measurements[(17, 0)] = f64::NAN;
+        p.measurements[(0, 0)] = f64::NAN;
+        let bits = |v: Option<(usize, f64, f64)>| v.map(|(n, a, b)| (n, a.to_bits(), b.to_bits()));
+        for varying in [false, true] {
+            if varying {
+                let Prior::RandomWalk { step_cov, .. } = &mut p.prior else { unreachable!() };
+                *step_cov = PerStep::Varying((0..200).map(|k| Mat::from_fn(2, 2, |i, j| if i == j { 1e-3 * (1.0 + 0.01 * k as f64) } else { 1e-4 })).collect());
+            }
+            let m = row_model(&p).unwrap();
+            for (a0, a_eta, a_r, a_q) in [(1.0, 1.0, 1.0, 1.0), (3.7e2, 1e-6, 1e2, 0.0), (1e-4, 5e3, 0.3, 2.0)] {
+                let fast = filter_pass(&m, a0, a_eta, a_r, a_q, None);
+                assert!(fast.is_some_and(|(n, _, _)| n == 198), "{fast:?}");
+                assert_eq!(bits(fast), bits(direct_filter(&p, &m, a0, a_eta, a_r, a_q)), "varying {varying}, scales {a0} {a_eta} {a_r} {a_q}");
+            }
+        }
+    }
+
     #[test]
     fn the_joseph_filter_matches_the_dense_gaussian_evidence() {
         // Small problem: y ~ N(H μ, H Σ_θ Hᵀ + R) with Σ_θ the random walk's covariance.
@@ -637,7 +764,7 @@ mod tests {
                     for k in 0..j.min(l) {
                         c += step_cov.at(k)[(a, b)];
                     }
-                    s += m.h[(j, a)] * c * m.h[(l, b)];
+                    s += m.h_row(j)[a] * c * m.h_row(l)[b];
                 }
             }
             s + if j == l { m.r[j] + m.q[j] } else { 0.0 }
