@@ -192,7 +192,13 @@ async fn maintain(ctx: &ops::Ctx, after_outage: bool) -> bool {
         }
     }
     let before = model::now_ms() - (ctx.config.retention_s as i64).saturating_mul(1000);
-    ctx.store.purge_finished(before).await.is_ok()
+    match ctx.store.purge_finished(before).await {
+        Ok(_) => true,
+        Err(e) => {
+            tracing::warn!(error = %e, "purging finished jobs past their retention failed");
+            false
+        }
+    }
 }
 
 /// The REST listener, until `stop` turns true (requests in flight finish).
