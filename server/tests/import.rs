@@ -1778,3 +1778,132 @@ fn readers_keep_only_the_bytes_of_the_topics_in_use() {
         assert!(kept_n > 0, "{what}");
     }
 }
+
+// ---------------------------------------------------------------------------------------------
+// The DVL's lever arm (issue #15): a DVL measures the velocity of the point where it sits, so
+// the body origin's is v_o = R·v_dvl − ω × r. A recording made to that model, with every term
+// known in closed form: the body origin's velocity and the body rate are linear in time (so the
+// IMU rate interpolated to the DVL's times is exact), the DVL sits off the origin on all three
+// axes and is turned 30° about the body's z axis.
+
+/// Body origin's velocity, FLU, m/s, at bag time t.
+fn lever_v_origin(t: f64) -> [f64; 3] {
+    [0.9 + 0.02 * t, 0.05, -0.1 + 0.01 * t]
+}
+/// Body rate, FLU, rad/s (a turn to port of 0.3 rad/s slowing down, some roll and pitch).
+fn lever_omega(t: f64) -> [f64; 3] {
+    [0.01, -0.02 + 0.004 * t, 0.3 - 0.02 * t]
+}
+/// The DVL's position, FLU, m: 0.6 m ahead, 0.1 m to starboard, 0.25 m below the origin.
+const LEVER_ARM_FLU: [f64; 3] = [0.6, -0.1, -0.25];
+const LEVER_YAW: f64 = std::f64::consts::FRAC_PI_6;
+/// The IMU stops at this time; the DVL records on to 5 s.
+const LEVER_IMU_END: f64 = 4.0;
+
+fn cross3(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+}
+
+/// The profile: FLU, the DVL turned by `LEVER_YAW` (rows: DVL → body) at `LEVER_ARM_FLU`.
+fn lever_profile(lever_arm: bool) -> String {
+    let (c, s) = (LEVER_YAW.cos(), LEVER_YAW.sin());
+    let arm = if lever_arm { format!("lever_arm = {LEVER_ARM_FLU:?}\n") } else { String::new() };
+    format!(
+        "name = \"lever\"\nbody = \"flu\"\n[topics]\nnamespace = \"/auv\"\ninput = \"velocity_command\"\nvelocity_command = \"cmd_vel\"\ndvl = \"dvl/twist\"\nattitude = \"imu/data\"\n[dvl]\nrotation = [[{c}, {}, 0.0], [{s}, {c}, 0.0], [0.0, 0.0, 1.0]]\n{arm}",
+        -s
+    )
+}
+
+/// 5 s: `cmd_vel` at 10 Hz; the IMU (level, heading along ENU x, rate `lever_omega`) at 50 Hz
+/// from 0.013 s to `LEVER_IMU_END`; the DVL at 7 Hz from 0.031 s, so that its times fall between
+/// the IMU's, reporting in its own frame the velocity of the point where it sits.
+fn lever_arm_bag() -> Vec<u8> {
+    let mut w = BagWriter::new();
+    let cmd = w.conn("/auv/cmd_vel", "geometry_msgs/Twist", MD5_TWIST, twist_def());
+    let dvl = w.conn("/auv/dvl/twist", "geometry_msgs/TwistWithCovarianceStamped", "8927a1a12fb2607ceea095b2dc440a96", twist_with_covariance_stamped_def());
+    let imu = w.conn("/auv/imu/data", "sensor_msgs/Imu", MD5_IMU, imu_def());
+    for t in (0..50).map(|k| k as f64 * 0.1) {
+        w.msg(cmd, t, Enc::default().f64s(&[0.9, 0.0, 0.0, 0.0, 0.0, 0.0]).0);
+    }
+    for (k, t) in (0..).map(|k| 0.013 + k as f64 * 0.02).take_while(|t| *t <= LEVER_IMU_END).enumerate() {
+        let m = Enc::default().header(k as u32, t, "base_link").f64s(&[0.0, 0.0, 0.0, 1.0]).f64s(&[0.0; 9]).f64s(&lever_omega(t)).f64s(&[0.0; 9]).f64s(&[0.0; 3]).f64s(&[0.0; 9]);
+        w.msg(imu, t, m.0);
+    }
+    let (c, s) = (LEVER_YAW.cos(), LEVER_YAW.sin());
+    for (k, t) in (0..).map(|k| 0.031 + k as f64 / 7.0).take_while(|t| *t < 5.0).enumerate() {
+        // Velocity of the DVL's point, FLU body, then in the DVL's frame (Rᵀ, R = yaw by 30°).
+        let (vo, wr) = (lever_v_origin(t), cross3(lever_omega(t), LEVER_ARM_FLU));
+        let vp = [vo[0] + wr[0], vo[1] + wr[1], vo[2] + wr[2]];
+        let v_dvl = [c * vp[0] + s * vp[1], -s * vp[0] + c * vp[1], vp[2]];
+        let twist = Enc::default().header(k as u32, t, "dvl_link").f64s(&v_dvl).f64s(&[0.0; 3]).f64s(&[0.0; 36]);
+        w.msg(dvl, t, twist.0);
+    }
+    w.write(Compression::None, 2)
+}
+
+#[test]
+fn the_dvl_lever_arm_moves_its_velocity_to_the_body_origin() {
+    let bag = lever_arm_bag();
+    let import_with = |profile: &str, time: TimeSource| {
+        let mut o = ImportOptions::default();
+        o.apply_override("profile", profile).unwrap();
+        o.time = time;
+        import::import(&bag, &o).unwrap()
+    };
+    for time in [TimeSource::Record, TimeSource::Header] {
+        let out = import_with(&lever_profile(true), time);
+        let v = stream(&out.run.dvl_velocity, "dvl");
+        assert_eq!(v.len(), 35, "{time:?}");
+        let (mut inside, mut beyond) = (0, 0);
+        for (t, row) in v.t.iter().zip(&v.values) {
+            if *t > LEVER_IMU_END + 0.02 {
+                // More than one IMU period after its last sample: no body rate, so no velocity.
+                assert!(row.iter().all(Option::is_none), "{time:?} t = {t}: {row:?}");
+                beyond += 1;
+                continue;
+            }
+            // The body origin's velocity, FLU → the NED run's FRD body: y and z flip.
+            let vo = lever_v_origin(*t);
+            let want = [vo[0], -vo[1], -vo[2]];
+            let got: Vec<f64> = row.iter().map(|x| x.unwrap()).collect();
+            for i in 0..3 {
+                assert!((got[i] - want[i]).abs() < 1e-9, "{time:?} t = {t}: {got:?} vs {want:?}");
+            }
+            inside += 1;
+        }
+        assert_eq!((inside, beyond), (28, 7), "{time:?}");
+        let flags = flags(&out.report, "dvl_velocity", "u");
+        assert_eq!(flags.unmatched, 7, "{time:?}");
+        // The attitude stream is still there (its messages are decoded once, for both).
+        assert_eq!(stream(&out.run.attitude, "attitude").len(), 200, "{time:?}");
+    }
+
+    // Without the lever arm the same recording gives the velocity at the sensor, wrong here by
+    // |ω × r| ≈ 3–19 cm/s: the correction is not a rounding matter.
+    let at_sensor = import_with(&lever_profile(false), TimeSource::Record);
+    let v = stream(&at_sensor.run.dvl_velocity, "dvl");
+    let u = col(v, "u");
+    let worst = v.t.iter().zip(&u).map(|(t, u)| (u - lever_v_origin(*t)[0]).abs()).fold(0.0, f64::max);
+    assert!(worst > 0.02, "the surge at the sensor differs from the origin's by {worst}");
+
+    // The same lever arm given as an override, in FRD (y and z flip from FLU), is the same run.
+    let mut o = ImportOptions::default();
+    o.apply_override("profile", &lever_profile(false)).unwrap();
+    o.apply_override("dvl_lever_arm", "[0.6, 0.1, 0.25]").unwrap();
+    assert_eq!(import::import(&bag, &o).unwrap().run, import_with(&lever_profile(true), TimeSource::Record).run);
+
+    // A lever arm needs the body rate: without an attitude topic, or with one that has no
+    // angular_velocity, the import fails naming what is missing.
+    let mut no_imu = o.clone();
+    no_imu.apply_override("attitude", "none").unwrap();
+    let e = import::import(&bag, &no_imu).unwrap_err();
+    assert_eq!(e.field().as_deref(), Some("sensors.dvl_lever_arm"), "{e}");
+    assert!(e.to_string().contains("angular rate"), "{e}");
+    let mut pose_as_imu = o.clone();
+    pose_as_imu.apply_override("attitude", "cmd_vel").unwrap();
+    let e = import::import(&bag, &pose_as_imu).unwrap_err();
+    assert!(e.to_string().contains("angular_velocity"), "{e}");
+    // And a lever arm that is no position is refused, naming the field.
+    assert_eq!(o.apply_override("dvl_lever_arm", "[600, 0, 0]").unwrap_err().field().as_deref(), Some("sensors.dvl_lever_arm"));
+    assert_eq!(o.apply_override("dvl_lever_arm", "0.6").unwrap_err().field().as_deref(), Some("sensors.dvl_lever_arm"));
+}

@@ -35,7 +35,10 @@
 //! documents; `enu` keeps REP-103 ENU with an FLU body). See [`frames`] for the matrices. The
 //! DVL's own frame is mapped to the FRD body by the profile's DVL rotation (`sensors.dvl_to_body`,
 //! [`frames::SAGA_DVL_TO_FRD`] for the built-in profile), and the profile's beam directions become
-//! the run's `beam_directions` (in the run's body frame).
+//! the run's `beam_directions` (in the run's body frame). A DVL with a lever arm r
+//! (`sensors.dvl_lever_arm`, FRD) has its velocity moved to the body origin,
+//! `v = R·v_dvl − ω × r`, with the body rate ω of the attitude topic's `angular_velocity`
+//! interpolated to the DVL's times (`BodyRates`; `docs/vehicle-profiles.md`).
 //!
 //! ## Times
 //!
@@ -352,7 +355,8 @@ impl ImportOptions {
     /// `input_columns` (`all`, `nonzero` or a comma list), `velocity_command`,
     /// `thruster_commands` and `ranges` (comma lists), `dvl`, `attitude`, `ground_truth`,
     /// `current`, `optional` (a comma list of roles that may be absent), `dvl_to_body` (a 3×3
-    /// rotation DVL → FRD body as JSON rows). An empty value or `none` leaves a role out.
+    /// rotation DVL → FRD body as JSON rows), `dvl_lever_arm` (the DVL's position in the FRD
+    /// body, metres, as JSON `[x, y, z]`). An empty value or `none` leaves a role out.
     /// Changing the number of `ranges` topics drops the profile's beam directions (they belong
     /// to its topics); give a profile with `[[beams]]` for the new ones.
     pub fn apply_override(&mut self, key: &str, value: &str) -> Result<(), ImportError> {
@@ -400,6 +404,9 @@ impl ImportOptions {
             }
             "dvl_to_body" => {
                 next.sensors.dvl_to_body = serde_json::from_str(v).map_err(|e| opt_err("sensors.dvl_to_body", format!("expected a 3×3 rotation as JSON rows, e.g. [[1,0,0],[0,1,0],[0,0,1]]: {e}")))?
+            }
+            "dvl_lever_arm" => {
+                next.sensors.dvl_lever_arm = serde_json::from_str(v).map_err(|e| opt_err("sensors.dvl_lever_arm", format!("expected the DVL's position in the FRD body, metres, as JSON, e.g. [0.4,0,0.2]: {e}")))?
             }
             "namespace" => t.namespace = v.to_string(),
             "input" => t.input = parse("topics.input", v)?,
@@ -688,6 +695,9 @@ fn validate_options(o: &ImportOptions) -> Result<(), ImportError> {
             "sensors.dvl_to_body",
             "must be a proper rotation matrix (orthonormal rows, determinant +1)",
         ));
+    }
+    if let Some(reason) = vehicle::lever_arm_problem(o.sensors.dvl_lever_arm) {
+        return Err(opt_err("sensors.dvl_lever_arm", reason));
     }
     if !o.sensors.beams.is_empty() && o.sensors.beams.len() != t.ranges.len() {
         return Err(opt_err(
@@ -1206,6 +1216,8 @@ struct Conversions {
     dvl_to_run: Mat3,
     /// FRD body → run body.
     frd_to_run: Mat3,
+    /// The DVL's lever arm in the run's body frame, metres.
+    dvl_lever_arm: [f64; 3],
     quaternion_norm_tolerance: f64,
 }
 
@@ -1217,6 +1229,7 @@ impl Conversions {
             world: if same { frames::IDENTITY } else { frames::ENU_NED },
             body: if same { frames::IDENTITY } else { frames::FLU_FRD },
             dvl_to_run: frames::mul(&frd_to_run, &o.sensors.dvl_to_body),
+            dvl_lever_arm: frames::apply(&frd_to_run, o.sensors.dvl_lever_arm),
             frd_to_run,
             quaternion_norm_tolerance: o.limits.quaternion_norm_tolerance,
         }
@@ -1347,11 +1360,94 @@ fn thruster_inputs(ctx: &mut Ctx<'_>) -> Result<Option<(Stream, StreamReport)>, 
     Ok(Some(b.finish()))
 }
 
-/// The `dvl_velocity` stream: the DVL's velocity rotated into the run's body frame; invalid
-/// (covariance −1), non-finite and implausibly fast samples flagged.
-fn dvl_velocity(ctx: &mut Ctx<'_>, conv: &Conversions) -> Result<Option<(Stream, StreamReport)>, ImportError> {
+/// The body's angular rate over time, from the attitude topic's `angular_velocity`
+/// (`sensor_msgs/Imu`), in the run's body frame: what the DVL's lever-arm correction needs.
+struct BodyRates {
+    /// Sample times (the stream's clock), increasing, with their rates; non-finite samples left out.
+    t: Vec<f64>,
+    w: Vec<[f64; 3]>,
+    /// How far outside `t`'s span a rate is still held (the median sample period).
+    hold: f64,
+}
+
+impl BodyRates {
+    /// The rates of the attitude messages `msgs` (topic `topic`), in the run's body frame. The
+    /// IMU is taken to report in the source's body frame (REP-103 FLU for an ENU source, FRD for
+    /// a NED one), the same frame the attitude's orientation is read in.
+    fn new(ctx: &Ctx<'_>, conv: &Conversions, topic: &str, msgs: &[Decoded]) -> Result<BodyRates, ImportError> {
+        let label = "attitude (body rate for the DVL lever arm)";
+        let first = msgs.first().ok_or_else(|| opt_err("sensors.dvl_lever_arm", format!("needs the body's angular rate, but the attitude topic `{topic}` has no messages")))?;
+        let wp = pick_vector(&first.value, &["angular_velocity"], false).ok_or_else(|| missing_field(label, topic, &first.value, "angular_velocity"))?;
+        let mut samples: Vec<(f64, [f64; 3])> = msgs
+            .iter()
+            .filter_map(|m| {
+                let w = vec_at(&m.value, &wp, &["x", "y", "z"]);
+                w.iter().all(|x| x.is_finite()).then(|| (ctx.time_of(m), frames::apply(&conv.body, [w[0], w[1], w[2]])))
+            })
+            .collect();
+        samples.sort_by(|a, b| a.0.total_cmp(&b.0));
+        samples.dedup_by(|a, b| a.0 == b.0);
+        if samples.is_empty() {
+            return Err(missing_field(label, topic, &first.value, "angular_velocity (finite in at least one message)"));
+        }
+        let (t, w): (Vec<f64>, Vec<[f64; 3]>) = samples.into_iter().unzip();
+        let hold = median_period(&t).unwrap_or(0.0);
+        Ok(BodyRates { t, w, hold })
+    }
+
+    /// The rate at time `at`: linear between the samples around it, the first (last) sample's
+    /// within one period before (after) the span, `None` further out.
+    fn at(&self, at: f64) -> Option<[f64; 3]> {
+        let (t, w) = (&self.t, &self.w);
+        let n = t.len();
+        if at <= t[0] {
+            return (t[0] - at <= self.hold).then_some(w[0]);
+        }
+        if at >= t[n - 1] {
+            return (at - t[n - 1] <= self.hold).then_some(w[n - 1]);
+        }
+        let k = t.partition_point(|&x| x <= at);
+        let s = (at - t[k - 1]) / (t[k] - t[k - 1]);
+        Some([0, 1, 2].map(|i| w[k - 1][i] + s * (w[k][i] - w[k - 1][i])))
+    }
+}
+
+fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+}
+
+/// The attitude messages the DVL's lever-arm correction needs (decoded once, also for the
+/// attitude stream); `None` when the lever arm is zero or there is no DVL.
+fn lever_arm_attitude(ctx: &mut Ctx<'_>) -> Result<Option<Vec<Decoded>>, ImportError> {
+    let o = ctx.options;
+    let dvl_recorded = o.topics.dvl.as_ref().is_some_and(|d| ctx.find(&resolve_topic(&o.topics.namespace, d)).is_some());
+    if o.sensors.dvl_lever_arm == [0.0; 3] || !dvl_recorded {
+        return Ok(None);
+    }
+    let Some(name) = o.topics.attitude.clone() else {
+        return Err(opt_err("sensors.dvl_lever_arm", "needs the body's angular rate: give the attitude topic (a sensor_msgs/Imu with angular_velocity, attitude=TOPIC), or a zero lever arm"));
+    };
+    match ctx.decode(Role::Attitude, "attitude", &name)? {
+        Some(msgs) => Ok(Some(msgs)),
+        None => Err(opt_err(
+            "sensors.dvl_lever_arm",
+            format!("needs the body's angular rate, but the attitude topic `{}` is not in the recording (it is optional, but the lever arm needs it)", resolve_topic(&o.topics.namespace, &name)),
+        )),
+    }
+}
+
+/// The `dvl_velocity` stream: the DVL's velocity rotated into the run's body frame, and, when
+/// the DVL has a lever arm r, moved to the body origin: `v = R·v_dvl − ω × r` with the body rate
+/// ω of `attitude` (interpolated to the DVL's times, [`BodyRates`]). Invalid (covariance −1),
+/// non-finite and implausibly fast samples flagged, and with a lever arm the samples without
+/// a body rate near them (`unmatched`).
+fn dvl_velocity(ctx: &mut Ctx<'_>, conv: &Conversions, attitude: Option<&[Decoded]>) -> Result<Option<(Stream, StreamReport)>, ImportError> {
     let Some(name) = ctx.options.topics.dvl.clone() else { return Ok(None) };
     let max_speed = ctx.options.limits.max_speed;
+    let rates = match (attitude, &ctx.options.topics.attitude) {
+        (Some(msgs), Some(att)) => Some(BodyRates::new(ctx, conv, &ctx.topic_name(att), msgs)?),
+        _ => None,
+    };
     let Some(msgs) = ctx.decode(Role::Dvl, "DVL velocity", &name)? else { return Ok(None) };
     let topic = ctx.topic_name(&name);
     let mut b = Builder::new("dvl_velocity", vec![topic.clone()], &["u", "v", "w"]);
@@ -1369,7 +1465,15 @@ fn dvl_velocity(ctx: &mut Ctx<'_>, conv: &Conversions) -> Result<Option<(Stream,
             } else if (v[0] * v[0] + v[1] * v[1] + v[2] * v[2]).sqrt() > max_speed {
                 b.flags.iter_mut().for_each(|f| f.out_of_range += 1);
             } else {
-                row = frames::apply(&conv.dvl_to_run, [v[0], v[1], v[2]]).iter().map(|&x| Some(x)).collect();
+                let at_sensor = frames::apply(&conv.dvl_to_run, [v[0], v[1], v[2]]);
+                match rates.as_ref().map(|r| r.at(ctx.time_of(m))) {
+                    None => row = at_sensor.map(Some).to_vec(),
+                    Some(Some(w)) => {
+                        let wr = cross(w, conv.dvl_lever_arm);
+                        row = [0, 1, 2].map(|i| Some(at_sensor[i] - wr[i])).to_vec();
+                    }
+                    Some(None) => b.flags.iter_mut().for_each(|f| f.unmatched += 1),
+                }
             }
             b.t.push(ctx.time_of(m));
             b.rows.push(row);
@@ -1422,10 +1526,16 @@ fn beam_ranges(ctx: &mut Ctx<'_>) -> Result<Option<(Stream, StreamReport)>, Impo
 }
 
 /// The `attitude` stream (`[roll, pitch, yaw]` in the run's frames) from the attitude topic's
-/// orientation quaternion.
-fn attitude(ctx: &mut Ctx<'_>, conv: &Conversions) -> Result<Option<(Stream, StreamReport)>, ImportError> {
+/// orientation quaternion; `decoded` are its messages when already decoded.
+fn attitude(ctx: &mut Ctx<'_>, conv: &Conversions, decoded: Option<Vec<Decoded>>) -> Result<Option<(Stream, StreamReport)>, ImportError> {
     let Some(name) = ctx.options.topics.attitude.clone() else { return Ok(None) };
-    let Some(msgs) = ctx.decode(Role::Attitude, "attitude", &name)? else { return Ok(None) };
+    let msgs = match decoded {
+        Some(m) => m,
+        None => match ctx.decode(Role::Attitude, "attitude", &name)? {
+            Some(m) => m,
+            None => return Ok(None),
+        },
+    };
     let topic = ctx.topic_name(&name);
     let mut b = Builder::new("attitude", vec![topic.clone()], &["roll", "pitch", "yaw"]);
     if let Some(first) = msgs.first() {
@@ -1595,7 +1705,8 @@ fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<Import
         run.inputs = Some(s);
         reports.push(r);
     }
-    if let Some((s, r)) = dvl_velocity(&mut ctx, &conv)? {
+    let lever_attitude = lever_arm_attitude(&mut ctx)?;
+    if let Some((s, r)) = dvl_velocity(&mut ctx, &conv, lever_attitude.as_deref())? {
         run.dvl_velocity = Some(s);
         reports.push(r);
     }
@@ -1606,7 +1717,7 @@ fn assemble(raw: RawBag, format: &str, options: &ImportOptions) -> Result<Import
             run.beam_directions = Some(o.sensors.beams.iter().map(|d| frames::apply(&conv.frd_to_run, *d)).collect());
         }
     }
-    if let Some((s, r)) = attitude(&mut ctx, &conv)? {
+    if let Some((s, r)) = attitude(&mut ctx, &conv, lever_attitude)? {
         run.attitude = Some(s);
         reports.push(r);
     }

@@ -98,6 +98,11 @@ impl Role {
 pub struct SensorGeometry {
     /// Rotation DVL frame → FRD body (rows); a proper rotation.
     pub dvl_to_body: Mat3,
+    /// Where the DVL sits: its lever arm from the body origin, metres, FRD body. Zero (the
+    /// default) takes the DVL's velocity as the body origin's; otherwise the importer removes
+    /// ω × r with the body rate ω of the attitude topic (`v_body = R·v_dvl − ω × r`).
+    #[serde(default)]
+    pub dvl_lever_arm: [f64; 3],
     /// Direction of each `topics.ranges` beam (unit vectors, FRD body), in order; empty when the
     /// profile gives none.
     #[serde(default)]
@@ -164,6 +169,10 @@ pub struct DvlMounting {
     /// Rotation DVL frame → body (rows), in the profile's `body` convention. A DVL that reports
     /// in the body frame has the identity.
     pub rotation: Mat3,
+    /// The DVL's position relative to the body origin, metres, in the profile's `body`
+    /// convention; left out, zero.
+    #[serde(default)]
+    pub lever_arm: Option<[f64; 3]>,
 }
 
 /// How one range beam points: a unit vector, or tilt and azimuth.
@@ -226,12 +235,16 @@ fn load(p: VehicleProfile) -> Result<LoadedProfile, ImportError> {
         return Err(opt_err("profile.name", "must not be empty"));
     }
     let b = to_frd(p.body);
-    let dvl_to_body = match (&p.topics.dvl, &p.dvl) {
+    let (dvl_to_body, dvl_lever_arm) = match (&p.topics.dvl, &p.dvl) {
         (_, Some(m)) => {
             if !frames::is_rotation(&m.rotation, 1e-6) {
                 return Err(opt_err("profile.dvl.rotation", "must be a proper rotation matrix (orthonormal rows, determinant +1)"));
             }
-            frames::mul(&b, &m.rotation)
+            let r = m.lever_arm.unwrap_or([0.0; 3]);
+            if let Some(reason) = lever_arm_problem(r) {
+                return Err(opt_err("profile.dvl.lever_arm", reason));
+            }
+            (frames::mul(&b, &m.rotation), frames::apply(&b, r))
         }
         (Some(_), None) => {
             return Err(opt_err(
@@ -239,7 +252,7 @@ fn load(p: VehicleProfile) -> Result<LoadedProfile, ImportError> {
                 "missing: `topics.dvl` is set, so the profile must say how the DVL is mounted (`[dvl] rotation = ...`; a DVL that reports in the body frame has the identity)",
             ))
         }
-        (None, None) => frames::IDENTITY,
+        (None, None) => (frames::IDENTITY, [0.0; 3]),
     };
     if !p.beams.is_empty() && p.beams.len() != p.topics.ranges.len() {
         return Err(opt_err(
@@ -267,7 +280,20 @@ fn load(p: VehicleProfile) -> Result<LoadedProfile, ImportError> {
         current: t.current,
         optional: t.optional,
     };
-    Ok(LoadedProfile { name: p.name, description: p.description, topics, sensors: SensorGeometry { dvl_to_body, beams } })
+    Ok(LoadedProfile { name: p.name, description: p.description, topics, sensors: SensorGeometry { dvl_to_body, dvl_lever_arm, beams } })
+}
+
+/// Largest lever arm accepted, metres: a sensor further from the body origin is a typo (or
+/// millimetres), not a vehicle.
+pub const MAX_LEVER_ARM_M: f64 = 100.0;
+
+/// Why `r` is not a lever arm (non-finite, or beyond [`MAX_LEVER_ARM_M`]), if it is not.
+pub fn lever_arm_problem(r: [f64; 3]) -> Option<String> {
+    if r.iter().any(|x| !x.is_finite()) {
+        return Some(format!("must be three finite numbers of metres (is {r:?})"));
+    }
+    let n = (r[0] * r[0] + r[1] * r[1] + r[2] * r[2]).sqrt();
+    (n > MAX_LEVER_ARM_M).then(|| format!("is {n} m from the body origin; give it in metres (at most {MAX_LEVER_ARM_M} m)"))
 }
 
 /// A beam's unit vector in the profile's convention.
@@ -314,6 +340,7 @@ mod tests {
         assert_eq!(p.topics.namespace, "/desistek_saga");
         assert_eq!(p.topics.ranges.len(), 4);
         assert_eq!(p.sensors.dvl_to_body, frames::SAGA_DVL_TO_FRD);
+        assert_eq!(p.sensors.dvl_lever_arm, [0.0; 3], "the thesis imports stay as they were");
         let janus = estimator::footprint::default_janus();
         for (a, b) in p.sensors.beams.iter().zip(janus) {
             assert!(a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-12), "{a:?} vs {b:?}");
@@ -333,11 +360,14 @@ mod tests {
             ranges = ["/alt"]
             [dvl]
             rotation = [[1, 0, 0], [0, 1, 0], [0, 0, 1]]
+            lever_arm = [0.5, 0.1, -0.3]
             [[beams]]
             direction = [0, 0, -1]
         "#;
         let p = parse_profile(text).unwrap();
         assert_eq!(p.sensors.dvl_to_body, frames::FLU_FRD);
+        // 0.5 m ahead, 0.1 m to port, 0.3 m below: FRD (0.5, −0.1, 0.3).
+        assert_eq!(p.sensors.dvl_lever_arm, [0.5, -0.1, 0.3]);
         assert_eq!(p.sensors.beams, vec![[0.0, 0.0, 1.0]]);
         assert!(p.topics.attitude.is_none() && p.topics.ground_truth.is_none(), "no defaults leak in");
         // The same as JSON.
@@ -351,6 +381,8 @@ mod tests {
         let base = "name = \"v\"\nbody = \"frd\"\n[topics]\ninput = \"velocity_command\"\nvelocity_command = \"c\"\n";
         assert_eq!(field(&format!("{base}dvl = \"d\"\n")), "profile.dvl");
         assert_eq!(field(&format!("{base}dvl = \"d\"\n[dvl]\nrotation = [[1,0,0],[0,1,0],[0,0,-1]]\n")), "profile.dvl.rotation");
+        assert_eq!(field(&format!("{base}dvl = \"d\"\n[dvl]\nrotation = [[1,0,0],[0,1,0],[0,0,1]]\nlever_arm = [0, 0, 250]\n")), "profile.dvl.lever_arm");
+        assert_eq!(field(&format!("{base}dvl = \"d\"\n[dvl]\nrotation = [[1,0,0],[0,1,0],[0,0,1]]\nlever_arm = [0, 0]\n")), "profile");
         assert_eq!(field(&format!("{base}ranges = [\"a\", \"b\"]\n[[beams]]\ntilt_deg = 10.0\nazimuth_deg = 0.0\n")), "profile.beams");
         assert_eq!(field(&format!("{base}ranges = [\"a\"]\n[[beams]]\ndirection = [0, 0, -1]\n")), "profile.beams[0]");
         assert_eq!(field(&format!("{base}ranges = [\"a\"]\n[[beams]]\ntilt_deg = 10.0\n")), "profile.beams[0]");
