@@ -1327,6 +1327,9 @@ impl CdrEnc {
 struct McapWriter {
     head: Vec<u8>,
     ids: u16,
+    /// Written as the first chunk's first record's length (before compression and CRC, so
+    /// that only the length is wrong).
+    corrupt_len: Option<u64>,
 }
 
 fn mcap_record(op: u8, content: &[u8]) -> Vec<u8> {
@@ -1346,7 +1349,7 @@ impl McapWriter {
     fn new() -> Self {
         let mut head = b"\x89MCAP0\r\n".to_vec();
         head.extend(mcap_record(0x01, &[mcap_str("ros2"), mcap_str("sdpgd test")].concat()));
-        McapWriter { head, ids: 0 }
+        McapWriter { head, ids: 0, corrupt_len: None }
     }
     fn channel(&mut self, topic: &str, ty: &str, def: String) -> u16 {
         self.ids += 1;
@@ -1385,6 +1388,9 @@ impl McapWriter {
                 ]
                 .concat();
                 recs.extend(mcap_record(0x05, &m));
+            }
+            if let (0, Some(len)) = (ci, self.corrupt_len) {
+                recs[1..9].copy_from_slice(&len.to_le_bytes());
             }
             let stored = match compression {
                 "" => recs.clone(),
@@ -1433,7 +1439,12 @@ fn synthetic_mcap(corrupt_dvl: bool) -> Vec<u8> {
 }
 
 fn synthetic_mcap_with(corrupt_dvl: bool, compression: &str) -> Vec<u8> {
+    synthetic_mcap_full(corrupt_dvl, compression, None)
+}
+
+fn synthetic_mcap_full(corrupt_dvl: bool, compression: &str, corrupt_len: Option<u64>) -> Vec<u8> {
     let mut w = McapWriter::new();
+    w.corrupt_len = corrupt_len;
     let chan = |w: &mut McapWriter, topic: &str, ty: &str, def: String| w.channel(topic, ty, def);
     let cmd = chan(&mut w, "/desistek_saga/cmd_vel", "geometry_msgs/msg/Twist", twist_def());
     let dvl = chan(
@@ -1626,6 +1637,26 @@ fn damaged_mcap_files_are_errors_not_panics() {
         }
         if let Ok(out) = import::import(&d, &o) {
             assert!(out.run.validate().is_ok());
+        }
+    }
+}
+
+/// A record length inside a chunk that is wrong (near 2⁶⁴, 1 TiB, past the 256 MiB chunk
+/// limit, or a few bytes too long, so that the next length is read from message bytes) is an
+/// error naming the chunk, with every compression, and never an allocation of that length: the
+/// `mcap` crate's own `MessageStream` aborts the process on the zstd cases (mcap.rs explains).
+#[test]
+fn a_corrupt_length_inside_a_chunk_is_an_error() {
+    let mut o = ImportOptions::default();
+    o.apply_overrides([("ranges", "dvl_sonar0"), ("optional", "current")]).unwrap();
+    // The first record is a `cmd_vel` message: 2 + 4 + 8 + 8 header bytes and 52 of CDR.
+    let true_len = 74u64;
+    for compression in ["", "lz4", "zstd"] {
+        assert!(import::import(&synthetic_mcap_full(false, compression, Some(true_len)), &o).is_ok(), "`{compression}`: the true length imports");
+        for bad in [u64::MAX - 600, 1 << 40, 300 << 20, true_len + 51] {
+            let e = import::import(&synthetic_mcap_full(false, compression, Some(bad)), &o).unwrap_err();
+            assert_eq!(e.code(), "import.corrupt", "`{compression}`, length {bad}: {e}");
+            assert!(e.to_string().contains("MCAP chunk"), "`{compression}`, length {bad}: {e}");
         }
     }
 }

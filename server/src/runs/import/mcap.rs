@@ -1,8 +1,14 @@
 //! MCAP files (ROS2 recordings): records, chunks (none, lz4, zstd; CRC-checked) and channels.
 //!
-//! The record layer is read here, not through the `mcap` crate: that crate reserves a chunk's or
-//! record's announced size before checking it, and a corrupt size aborts the process (found by
-//! this module's fuzz test). Here every length is checked against the bytes that are there,
+//! The record layer is read here, not through the `mcap` crate. Measured again with mcap 0.26
+//! (issue #15): its `MessageStream` still reserves a record's announced size inside a chunk, so a
+//! zstd chunk whose first record's length is off by a few bytes reads the next length from
+//! message bytes and aborts the process ("memory allocation of 1099511627785 bytes failed",
+//! SIGABRT). Its sans-I/O `LinearReader` with a record-length limit reads such files safely, and
+//! a reader on it is written (`docs/experiments/issue15-mcap-crate.patch`), but the crate's
+//! `binrw_derive` turns on `proc-macro2/span-locations` and more `syn` features, which rebuilds
+//! every proc macro and everything after it in the workspace: not landed in a session's last hour
+//! (`docs/experiments/README.md`). Here every length is checked against the bytes that are there,
 //! decompression is bounded by the chunk's announced size (itself bounded), and errors carry
 //! byte offsets. Messages on channels with `cdr` encoding and a `ros2msg` schema are decoded
 //! later from the schema text ([`super::msgdef::Dialect::Ros2`], [`super::wire::decode_cdr`]);
