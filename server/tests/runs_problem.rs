@@ -567,3 +567,37 @@ fn a_recorded_thesis_run_builds_and_solves() {
     eprintln!("D0_Test1 depth row, thesis noise settings: RMSE of C_k x̄_k {rmse_t:.3e} m, of the smoothed reconstruction {rmse_ts:.3e} m");
     assert!(rmse_t.is_finite());
 }
+
+/// The built-in Desistek SAGA profile's beam directions are the recorded vehicle's: its fore
+/// (dvl_sonar0) and aft (dvl_sonar2) beams trace one seabed line on a straight run, so on a
+/// noise-free recording their footprints agree to about 6 cm (robust std). (With the Janus "x" the profile
+/// had before, the two never fell on one line and the nearest pair, 0 and 1, disagreed by
+/// 0.36 m; issue 16, docs/experiments/issue16-redundancy.md.)
+#[test]
+fn the_saga_profile_puts_the_fore_and_aft_beams_on_one_seabed_line() {
+    use estimator::footprint::{footprint, track_agreement};
+    use sdpgd_server::runs::import::{ImportOptions, import};
+    let Some(dir) = thesis_runs() else {
+        eprintln!("SKIPPED the_saga_profile_puts_the_fore_and_aft_beams_on_one_seabed_line: ../shared/data/thesis-runs not found (set SDPGD_THESIS_RUNS)");
+        return;
+    };
+    let bytes = std::fs::read(dir.join("S0.22_D10_R0.5_D0_Test1.bag")).unwrap();
+    let run = import(&bytes, &ImportOptions::default()).unwrap().run;
+    let b = build_problem(&run, &ProblemSpec::default()).unwrap();
+    let gt = b.ground_truth.as_ref().expect("pose_gt is in the bag");
+    let ranges = run.ranges.as_ref().unwrap();
+    let dirs = run.beam_directions.as_ref().expect("the profile gives the beams' directions");
+    let feet = |c: usize| -> Vec<[f64; 3]> {
+        (0..b.times.len())
+            .map(|k| {
+                let i = ranges.t.partition_point(|s| *s < b.times[k] - 1e-6);
+                let r = ranges.values.get(i).filter(|_| (ranges.t[i] - b.times[k]).abs() < 1e-6).and_then(|row| row[c]).unwrap_or(f64::NAN);
+                footprint([gt.position[(k, 0)], gt.position[(k, 1)], gt.position[(k, 2)]], b.attitude[k], dirs[c], r)
+            })
+            .collect()
+    };
+    let (fore, aft) = (feet(0), feet(2));
+    let (sigma, n) = track_agreement(&fore, &aft, 0.5, 0.5).expect("the aft beam's footprints fall on the fore beam's track");
+    eprintln!("D0_Test1: fore/aft beam footprints agree to {sigma:.4} m (robust std of {n} elevation differences)");
+    assert!(n > 250 && sigma < 0.1, "fore/aft agreement {sigma} m from {n} pairs");
+}

@@ -341,9 +341,13 @@ mod tests {
         assert_eq!(p.topics.ranges.len(), 4);
         assert_eq!(p.sensors.dvl_to_body, frames::SAGA_DVL_TO_FRD);
         assert_eq!(p.sensors.dvl_lever_arm, [0.0; 3], "the thesis imports stay as they were");
-        let janus = estimator::footprint::default_janus();
-        for (a, b) in p.sensors.beams.iter().zip(janus) {
-            assert!(a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-12), "{a:?} vs {b:?}");
+        // UUV Simulator's DVL macro: sonars 0.52 rad off the DVL's boresight in a "+" pattern,
+        // forward, left, aft, right (FRD), not the simulator's Janus "x".
+        let (s, c) = 0.52f64.sin_cos();
+        let plus = [[s, 0.0, c], [0.0, -s, c], [-s, 0.0, c], [0.0, s, c]];
+        assert_eq!(p.sensors.beams.len(), 4);
+        for (a, b) in p.sensors.beams.iter().zip(plus) {
+            assert!(a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-7), "{a:?} vs {b:?}");
         }
         assert!(p.topics.optional.is_empty());
     }
