@@ -42,8 +42,13 @@ pub fn complete(mut doc: Value) -> Value {
                 let mut has_input = has_body;
                 for p in op.get_mut("parameters").and_then(Value::as_array_mut).into_iter().flatten() {
                     has_input |= p.get("in").and_then(Value::as_str) != Some("path");
-                    if let Some(Value::Array(types)) = p.pointer_mut("/schema/type") {
-                        types.retain(|t| t != "null");
+                    if let Some(t) = p.pointer_mut("/schema/type") {
+                        if let Value::Array(types) = t {
+                            types.retain(|t| t != "null");
+                            if let [one] = types.as_slice() {
+                                *t = one.clone();
+                            }
+                        }
                     }
                 }
                 op.insert("security".into(), if open { json!([]) } else { json!([{BEARER: []}]) });
@@ -71,7 +76,49 @@ pub fn complete(mut doc: Value) -> Value {
             }
         }
     }
+    nullable_as_any_of(&mut doc);
     doc
+}
+
+/// Keywords that describe a whole schema (annotations): they stay beside the `anyOf` that
+/// [`nullable_as_any_of`] makes, every other keyword moves into its non-null branch.
+const ANNOTATIONS: &[&str] = &["description", "title", "default", "examples", "example", "deprecated", "readOnly", "writeOnly"];
+
+/// Every nullable schema of the document in one form, `anyOf` of the schema and
+/// `{"type": "null"}`: `{"type": ["number", "null"], "format": "double", "description": d}` →
+/// `{"description": d, "anyOf": [{"type": "number", "format": "double"}, {"type": "null"}]}`
+/// (the same instances, JSON Schema 2020-12 §10.2.1.2). utoipa writes a `type` list for every
+/// `Option<T>` field; schemathesis 4.3.2's coverage phase crashes on a list `type` beside only
+/// `format` (`TypeError: unhashable type: 'list'`, schemathesis#3194, fixed upstream in 4.3.10),
+/// and generated clients handle the `anyOf` form at least as well. Example values (`default`,
+/// `example(s)`, `enum`, `const`) are data, not schemas, and are not walked.
+fn nullable_as_any_of(v: &mut Value) {
+    match v {
+        Value::Array(items) => items.iter_mut().for_each(nullable_as_any_of),
+        Value::Object(o) => {
+            for (k, x) in o.iter_mut() {
+                if !matches!(k.as_str(), "default" | "example" | "examples" | "enum" | "const") {
+                    nullable_as_any_of(x);
+                }
+            }
+            let Some(Value::Array(types)) = o.get("type") else { return };
+            let rest: Vec<Value> = types.iter().filter(|t| *t != "null").cloned().collect();
+            if rest.len() == types.len() || rest.is_empty() {
+                return;
+            }
+            let mut branch = serde_json::Map::new();
+            for (k, x) in std::mem::take(o) {
+                if ANNOTATIONS.contains(&k.as_str()) || k.starts_with("x-") {
+                    o.insert(k, x);
+                } else {
+                    branch.insert(k, x);
+                }
+            }
+            branch.insert("type".into(), if let [one] = rest.as_slice() { one.clone() } else { Value::Array(rest) });
+            o.insert("anyOf".into(), json!([branch, {"type": "null"}]));
+        }
+        _ => {}
+    }
 }
 
 /// The document as OpenAPI 3.0.3, for clients that read only 3.0: OWSLib's `api()` follows only a
@@ -116,12 +163,23 @@ fn downgrade(v: &mut Value) {
                 }
             }
             for key in ["oneOf", "anyOf"] {
-                if let Some(Value::Array(members)) = o.get_mut(key) {
-                    let before = members.len();
-                    members.retain(|m| m != &json!({"type": "null"}));
-                    if members.len() < before {
-                        o.insert("nullable".into(), json!(true));
-                    }
+                let Some(Value::Array(members)) = o.get_mut(key) else { continue };
+                let before = members.len();
+                members.retain(|m| m != &json!({"type": "null"}));
+                if members.len() == before {
+                    continue;
+                }
+                let lone = match members.as_slice() {
+                    [Value::Object(m)] if !m.contains_key("$ref") => Some(m.clone()),
+                    _ => None,
+                };
+                o.insert("nullable".into(), json!(true));
+                // `anyOf: [S, null]` (`complete`'s nullable form) → S's keywords beside
+                // `nullable`, as 3.0 writes it; a `$ref` stays in its list (3.0 ignores a
+                // `$ref`'s siblings).
+                if let Some(m) = lone.filter(|m| m.keys().all(|k| !o.contains_key(k))) {
+                    o.remove(key);
+                    o.extend(m);
                 }
             }
             // JSON Schema 2020-12 keywords 3.0's schema dialect does not have (constraints on
@@ -290,6 +348,39 @@ mod tests {
         assert_eq!(keys(&doc["components"]["schemas"]), keys(&full["components"]["schemas"]));
         let nullable = json!({"type": ["string", "null"], "examples": ["a"]});
         assert_eq!(to_openapi_3_0(json!({"s": nullable}))["s"], json!({"type": "string", "nullable": true, "example": "a"}));
+        // `complete`'s nullable form comes back as 3.0 writes it.
+        let any_of = json!({"description": "d", "anyOf": [{"type": "number", "format": "double", "minimum": 0}, {"type": "null"}]});
+        assert_eq!(to_openapi_3_0(json!({"s": any_of}))["s"], json!({"description": "d", "type": "number", "format": "double", "minimum": 0, "nullable": true}));
+        let to_ref = json!({"oneOf": [{"$ref": "#/components/schemas/X"}, {"type": "null"}]});
+        assert_eq!(to_openapi_3_0(json!({"s": to_ref}))["s"], json!({"oneOf": [{"$ref": "#/components/schemas/X"}], "nullable": true}));
+    }
+
+    /// Every nullable schema of the served document is `anyOf` with `{"type": "null"}`, never a
+    /// `type` list (schemathesis 4.3.2's coverage phase crashes on a list beside `format`; see
+    /// `nullable_as_any_of`); parameters are never null, so theirs have a plain `type`.
+    #[test]
+    fn no_schema_of_the_document_has_a_type_list() {
+        let doc = crate::rest::openapi_value();
+        fn walk(v: &Value, path: &str, lists: &mut Vec<String>) {
+            match v {
+                Value::Array(a) => a.iter().enumerate().for_each(|(i, x)| walk(x, &format!("{path}/{i}"), lists)),
+                Value::Object(o) => {
+                    if o.get("type").is_some_and(Value::is_array) {
+                        lists.push(path.to_string());
+                    }
+                    o.iter().filter(|(k, _)| !matches!(k.as_str(), "default" | "example" | "examples" | "enum" | "const")).for_each(|(k, x)| walk(x, &format!("{path}/{k}"), lists));
+                }
+                _ => {}
+            }
+        }
+        let mut lists = Vec::new();
+        walk(&doc, "", &mut lists);
+        assert!(lists.is_empty(), "type lists at {lists:?}");
+        // The stream values: numbers or null (a gap), as the run decoder takes them.
+        let values = &doc["components"]["schemas"]["Stream"]["properties"]["values"]["items"]["items"];
+        assert_eq!(values["anyOf"], json!([{"type": "number", "format": "double"}, {"type": "null"}]), "{values}");
+        let p = &doc["components"]["schemas"]["BaselineSettings"]["properties"]["prefilter_sample_rate_hz"];
+        assert!(p["description"].is_string() && p["anyOf"][1] == json!({"type": "null"}), "{p}");
     }
 
     #[test]

@@ -23,8 +23,31 @@ start_server SDPGD_AUTH_TOKEN=$token SDPGD_MAX_BODY_BYTES=262144 SDPGD_WORKERS=1
 
 # positive_data_acceptance is excluded: a schema-valid body is not necessarily a solvable request
 # (an inline problem's matrices must agree in n_T, n_x, n_y; runs must exist), which JSON Schema
-# cannot say; every other check runs.
+# cannot say; every other check runs. Hypothesis' `too_slow` health check is off: it times the
+# generation of inputs on this machine (the execute body's schema is large), not the API, and it
+# failed a run at load 8 on two cores.
 common=(--checks all --exclude-checks positive_data_acceptance -n "$examples" --seed 11 --no-color --request-timeout 30
-        --report junit --report-dir "$SDPGD_ARTIFACTS/schemathesis")
-echo "schemathesis: with the token"
-"$st" --config-file "$SDPGD_REPO/tests/schemathesis/schemathesis.toml" run "$SDPGD_HTTP/openapi.json" "${common[@]}" -H "Authorization: Bearer $token"
+        --suppress-health-check too_slow --report junit)
+
+# One schemathesis run (`$1` names it: its output goes to $SDPGD_ARTIFACTS/schemathesis-$1.log, its
+# JUnit report under $SDPGD_ARTIFACTS/schemathesis/$1). Fails on a finding (schemathesis' exit
+# status) and also on an internal error: schemathesis 4.3.2 reports a crash in one of its worker
+# threads (a Python traceback) and still exits 0 with every check passed.
+run_schemathesis() {
+  local name=$1 log="$SDPGD_ARTIFACTS/schemathesis-$1.log" rc
+  shift
+  echo "schemathesis: $name"
+  set +e
+  "$st" --config-file "$SDPGD_REPO/tests/schemathesis/schemathesis.toml" run "$SDPGD_HTTP/openapi.json" "${common[@]}" \
+    --report-dir "$SDPGD_ARTIFACTS/schemathesis/$name" "$@" 2>&1 | tee "$log"
+  rc=${PIPESTATUS[0]}
+  set -e
+  if grep -qE 'Traceback \(most recent call last\)|Exception in thread|Internal error' "$log"; then
+    echo "FAIL: schemathesis ($name) had an internal error (see above and $log); its verdict does not cover what it skipped"
+    return 1
+  fi
+  [ "$rc" -eq 0 ] || echo "FAIL: schemathesis ($name) exited with $rc"
+  return "$rc"
+}
+
+run_schemathesis with-token -H "Authorization: Bearer $token"
