@@ -4,9 +4,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::SettingsError;
 
-/// How the GD stage is started.
+/// How the GD stage is started. Decoded through [`WarmStartForm`], which refuses members the
+/// kind does not have.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case", tag = "kind")]
+#[serde(rename_all = "snake_case", tag = "kind", from = "WarmStartForm")]
 pub enum WarmStart {
     /// The SDP surrogate over the whole horizon (thesis variation 1/2).
     SdpFullHorizon,
@@ -24,6 +25,34 @@ pub enum WarmStart {
     /// on ties). The estimate names the winner in `warm_start` and lists every start in
     /// `starts`.
     MultiStart { sdp_batch_size: Option<usize> },
+}
+
+/// The accepted JSON of [`WarmStart`]: the same kinds and members, with the unit variants as
+/// empty struct variants, because serde's `deny_unknown_fields` holds for a struct variant of an
+/// internally tagged enum but not for a unit variant (serde-rs/serde#2123: `{"kind":
+/// "smoother", "batch_size": 3}` would decode as `Smoother`).
+#[derive(Deserialize)]
+#[serde(rename_all = "snake_case", tag = "kind", deny_unknown_fields)]
+enum WarmStartForm {
+    SdpFullHorizon {},
+    SdpBatched { batch_size: usize },
+    PriorMean {},
+    Smoother {},
+    Given { theta: Vec<f64> },
+    MultiStart { sdp_batch_size: Option<usize> },
+}
+
+impl From<WarmStartForm> for WarmStart {
+    fn from(f: WarmStartForm) -> Self {
+        match f {
+            WarmStartForm::SdpFullHorizon {} => WarmStart::SdpFullHorizon,
+            WarmStartForm::SdpBatched { batch_size } => WarmStart::SdpBatched { batch_size },
+            WarmStartForm::PriorMean {} => WarmStart::PriorMean,
+            WarmStartForm::Smoother {} => WarmStart::Smoother,
+            WarmStartForm::Given { theta } => WarmStart::Given { theta },
+            WarmStartForm::MultiStart { sdp_batch_size } => WarmStart::MultiStart { sdp_batch_size },
+        }
+    }
 }
 
 impl Default for WarmStart {
@@ -140,9 +169,10 @@ impl Default for GdSettings {
     }
 }
 
-/// How the noise scales are chosen (method note §8).
+/// How the noise scales are chosen (method note §8). Decoded through [`NoiseScaleForm`]
+/// (members the kind does not have are refused).
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case", tag = "kind")]
+#[serde(rename_all = "snake_case", tag = "kind", from = "NoiseScaleForm")]
 pub enum NoiseScaleMode {
     /// Solve exactly the problem as given.
     #[default]
@@ -150,6 +180,23 @@ pub enum NoiseScaleMode {
     /// Multiply Σ_x and Σ_v by scalars chosen to maximise the Laplace approximation of the
     /// evidence p(y); the chosen factors are reported with the result.
     Evidence,
+}
+
+/// The accepted JSON of [`NoiseScaleMode`] (empty struct variants, as [`WarmStartForm`]).
+#[derive(Deserialize)]
+#[serde(rename_all = "snake_case", tag = "kind", deny_unknown_fields)]
+enum NoiseScaleForm {
+    AsGiven {},
+    Evidence {},
+}
+
+impl From<NoiseScaleForm> for NoiseScaleMode {
+    fn from(f: NoiseScaleForm) -> Self {
+        match f {
+            NoiseScaleForm::AsGiven {} => NoiseScaleMode::AsGiven,
+            NoiseScaleForm::Evidence {} => NoiseScaleMode::Evidence,
+        }
+    }
 }
 
 /// Everything a solve needs besides the problem.
@@ -223,5 +270,48 @@ impl SolveSettings {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    /// Every warm-start and noise-scale kind refuses a member it does not have, the unit kinds
+    /// too (serde alone lets those through), and the error names the member; what serialises
+    /// decodes back.
+    #[test]
+    fn tagged_settings_refuse_members_their_kind_does_not_have() {
+        let starts = [
+            WarmStart::SdpFullHorizon,
+            WarmStart::SdpBatched { batch_size: 4 },
+            WarmStart::PriorMean,
+            WarmStart::Smoother,
+            WarmStart::Given { theta: vec![0.5] },
+            WarmStart::MultiStart { sdp_batch_size: None },
+            WarmStart::MultiStart { sdp_batch_size: Some(3) },
+        ];
+        for w in starts {
+            let mut v = serde_json::to_value(&w).unwrap();
+            assert_eq!(serde_json::from_value::<WarmStart>(v.clone()).unwrap(), w);
+            v["batch_sise"] = json!(3);
+            let e = serde_json::from_value::<WarmStart>(v.clone()).expect_err(&v.to_string()).to_string();
+            assert!(e.contains("unknown field `batch_sise`"), "{v}: {e}");
+        }
+        let e = serde_json::from_value::<WarmStart>(json!({"kind": "smoother", "batch_size": 3})).unwrap_err().to_string();
+        assert!(e.contains("unknown field `batch_size`"), "{e}");
+        // multi_start's member is optional.
+        let m: WarmStart = serde_json::from_value(json!({"kind": "multi_start"})).unwrap();
+        assert_eq!(m, WarmStart::MultiStart { sdp_batch_size: None });
+        for n in [NoiseScaleMode::AsGiven, NoiseScaleMode::Evidence] {
+            let mut v = serde_json::to_value(&n).unwrap();
+            assert_eq!(serde_json::from_value::<NoiseScaleMode>(v.clone()).unwrap(), n);
+            v["factor"] = json!(2);
+            let e = serde_json::from_value::<NoiseScaleMode>(v.clone()).expect_err(&v.to_string()).to_string();
+            assert!(e.contains("unknown field `factor`"), "{v}: {e}");
+        }
+        let s: SolveSettings = serde_json::from_value(json!({"warm_start": {"kind": "smoother"}, "noise_scale": {"kind": "evidence"}})).unwrap();
+        assert_eq!((s.warm_start, s.noise_scale), (WarmStart::Smoother, NoiseScaleMode::Evidence));
     }
 }

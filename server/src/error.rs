@@ -254,11 +254,39 @@ impl From<crate::runs::RunError> for ApiError {
 
 /// Decode JSON into `T`, reporting the failing JSON path under `prefix`.
 pub fn decode_json<T: serde::de::DeserializeOwned>(value: serde_json::Value, prefix: &str) -> Result<T, ApiError> {
-    serde_path_to_error::deserialize(value).map_err(|e| {
-        let inner = e.path().to_string();
-        let field = join_path(prefix, if inner == "." { "" } else { &inner });
-        ApiError::invalid(field, e.into_inner().to_string())
+    serde_path_to_error::deserialize(&value).map_err(|e| {
+        let path = e.path().to_string();
+        let mut inner = if path == "." { String::new() } else { path };
+        let reason = e.into_inner().to_string();
+        if let Some(member) = unknown_member_below(&value, &inner, &reason) {
+            inner = join_path(&inner, member);
+        }
+        ApiError::invalid(join_path(prefix, &inner), reason)
     })
+}
+
+/// The member serde calls unknown (`unknown field `x`, …`) when it is a member of the object
+/// at `path` rather than `path` itself: serde buffers an internally tagged enum's members
+/// before it decodes the variant, so the path of an unknown member of, say, a warm start stops
+/// at `warm_start` (of a plain struct it ends at the member).
+fn unknown_member_below<'a>(value: &serde_json::Value, path: &str, reason: &'a str) -> Option<&'a str> {
+    let member = reason.strip_prefix("unknown field `")?.split('`').next()?;
+    let at = path_value(value, path)?;
+    at.as_object().is_some_and(|o| o.contains_key(member)).then_some(member)
+}
+
+/// The value at a path as [`serde_path_to_error`] prints it (`a.b[2].c`).
+fn path_value<'v>(mut v: &'v serde_json::Value, path: &str) -> Option<&'v serde_json::Value> {
+    for part in path.split('.').filter(|p| !p.is_empty()) {
+        let (key, indices) = part.split_once('[').unwrap_or((part, ""));
+        if !key.is_empty() {
+            v = v.get(key)?;
+        }
+        for index in indices.split('[').filter(|i| !i.is_empty()) {
+            v = v.get(index.trim_end_matches(']').parse::<usize>().ok()?)?;
+        }
+    }
+    Some(v)
 }
 
 /// Parse JSON text into a value, reporting line and column.
@@ -273,5 +301,30 @@ pub fn join_path(prefix: &str, inner: &str) -> String {
         (_, true) => prefix.to_string(),
         _ if inner.starts_with('[') => format!("{prefix}{inner}"),
         _ => format!("{prefix}.{inner}"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::decode_json;
+    use serde_json::json;
+
+    /// An unknown member is named by its path, inside a plain struct and inside an internally
+    /// tagged enum alike (where serde's path stops at the enum).
+    #[test]
+    fn an_unknown_member_is_named_by_its_path() {
+        let field = |v: serde_json::Value| decode_json::<estimator::SolveSettings>(v, "settings").unwrap_err().field().map(str::to_string);
+        assert_eq!(field(json!({"gd": {"max_iterations": 3}})).as_deref(), Some("settings.gd.max_iterations"));
+        assert_eq!(field(json!({"warm_start": {"kind": "sdp_batched", "batch_sise": 3}})).as_deref(), Some("settings.warm_start.batch_sise"));
+        assert_eq!(field(json!({"warm_start": {"kind": "smoother", "batch_size": 3}})).as_deref(), Some("settings.warm_start.batch_size"));
+        assert_eq!(field(json!({"noise_scale": {"kind": "evidence", "factor": 2}})).as_deref(), Some("settings.noise_scale.factor"));
+        assert_eq!(field(json!({"colour": 1})).as_deref(), Some("settings.colour"));
+        #[derive(serde::Deserialize, Debug)]
+        #[allow(dead_code)]
+        struct Rows {
+            rows: Vec<estimator::WarmStart>,
+        }
+        let e = decode_json::<Rows>(json!({"rows": [{"kind": "smoother"}, {"kind": "prior_mean", "x": 1}]}), "").unwrap_err();
+        assert_eq!(e.field(), Some("rows[1].x"));
     }
 }

@@ -218,8 +218,8 @@ pub fn solve_settings_schema() -> Value {
         p.insert("kind".into(), json!({"type": "string", "enum": [k]}));
         let mut req = vec!["kind".to_string()];
         req.extend(required.iter().map(|s| s.to_string()));
-        // No `additionalProperties: false`: serde ignores unknown members of a tagged variant.
-        json!({"type": "object", "description": description, "properties": p, "required": req})
+        // The estimator decodes every kind with `deny_unknown_fields` (`settings::WarmStartForm`).
+        json!({"type": "object", "additionalProperties": false, "description": description, "properties": p, "required": req})
     };
     let tol = |d: &str| json!({"type": "number", "exclusiveMinimum": 0, "description": d});
     json!({
@@ -426,5 +426,27 @@ mod tests {
         let methods: Vec<Value> = [GdMethod::Auto, GdMethod::Lbfgs, GdMethod::Newton].iter().map(|m| serde_json::to_value(m).unwrap()).collect();
         assert_eq!(schema["properties"]["gd"]["properties"]["method"]["enum"].as_array().unwrap(), &methods);
         assert_eq!(schema["properties"]["sdp"]["properties"]["form"]["default"], serde_json::to_value(SdpForm::default()).unwrap());
+    }
+
+    /// Each warm-start and noise-scale kind says `additionalProperties: false`, and the decoder
+    /// holds to it: a member the kind does not have is a 400 naming that member.
+    #[test]
+    fn tagged_settings_admit_no_other_members() {
+        let schema = solve_settings_schema();
+        for member in ["warm_start", "noise_scale"] {
+            for variant in schema["properties"][member]["oneOf"].as_array().unwrap() {
+                assert_eq!(variant["additionalProperties"], json!(false), "{member}: {variant}");
+                let mut v = json!({"kind": variant["properties"]["kind"]["enum"][0]});
+                for (k, p) in variant["properties"].as_object().unwrap() {
+                    if k != "kind" {
+                        v[k] = if p["type"] == "array" { json!([1.0]) } else { json!(2) };
+                    }
+                }
+                v["zz_unknown"] = json!(1);
+                let body = json!({"inputs": {"problem": {}}, "settings": {member: v}});
+                let e = crate::exec::decode_execute("sdpgd", &body).expect_err(&body.to_string());
+                assert_eq!(e.field(), Some(format!("settings.{member}.zz_unknown").as_str()), "{e}");
+            }
+        }
     }
 }
