@@ -23,11 +23,12 @@ start_server SDPGD_AUTH_TOKEN=$token SDPGD_MAX_BODY_BYTES=262144 SDPGD_WORKERS=1
 
 # positive_data_acceptance is excluded: a schema-valid body is not necessarily a solvable request
 # (an inline problem's matrices must agree in n_T, n_x, n_y; runs must exist), which JSON Schema
-# cannot say; every other check runs. Hypothesis' `too_slow` health check is off: it times the
-# generation of inputs on this machine (the execute body's schema is large), not the API, and it
-# failed a run at load 8 on two cores.
+# cannot say; every other check runs. Hypothesis' `too_slow` and `filter_too_much` health checks
+# are off: they judge how fast and with how much rejection schemathesis generates inputs on this
+# machine (the execute body's schema is large), not the API; at load 8-9 on two cores they failed
+# a run each (too_slow in fuzzing, filter_too_much in the stateful phase).
 common=(--checks all --exclude-checks positive_data_acceptance -n "$examples" --seed 11 --no-color --request-timeout 30
-        --suppress-health-check too_slow --report junit)
+        --suppress-health-check too_slow,filter_too_much --report junit)
 
 # One schemathesis run (`$1` names it: its output goes to $SDPGD_ARTIFACTS/schemathesis-$1.log, its
 # JUnit report under $SDPGD_ARTIFACTS/schemathesis/$1). Fails on a finding (schemathesis' exit
